@@ -1,0 +1,285 @@
+"""Run a plant FMU from Python: the FMU wrapper the bridge, the tests and the
+benchmarks share.
+
+FMPy loads the FMU and its binary; the per-step calls (``set_inputs``,
+``step``, ``outputs``) go straight to the binary's ``fmi2SetReal``,
+``fmi2DoStep`` and ``fmi2GetReal`` through ctypes with value-reference and
+value arrays allocated once, because FMPy's convenience methods build new
+ctypes arrays on every call. Every FMI status is checked; a failure raises
+:class:`hilcan.errors.FmuError` with the function, the status and the reason
+the FMU logged.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import shutil
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from types import TracebackType
+
+from fmpy import calloc, extract, free, read_model_description
+from fmpy.fmi1 import FMICallException
+from fmpy.fmi2 import (
+    FMU2Slave,
+    fmi2CallbackAllocateMemoryTYPE,
+    fmi2CallbackFreeMemoryTYPE,
+    fmi2CallbackFunctions,
+    fmi2CallbackLoggerTYPE,
+    fmi2False,
+    fmi2Real,
+    fmi2True,
+    fmi2ValueReference,
+)
+
+from hilcan.errors import ConfigError, FmuError
+
+log = logging.getLogger(__name__)
+
+_WARNING = 1  # fmi2Warning: anything above it is a failure
+_STATUS = {0: "OK", 1: "Warning", 2: "Discard", 3: "Error", 4: "Fatal", 5: "Pending"}
+
+
+class PlantInstance:
+    """One instance of a Co-Simulation FMU driven at a fixed step.
+
+    Parameters
+    ----------
+    fmu:
+        Path of the ``.fmu`` file.
+    step_s:
+        Communication step; time is ``t = start_time_s + k * step_s`` for the
+        integer tick ``k``, never an accumulated sum.
+    inputs, outputs:
+        Variable names in the order ``set_inputs`` takes and ``outputs``
+        returns them. ``outputs`` may name Real and Boolean variables.
+    parameters:
+        Start values to set before initialization, by variable name.
+    instance_name:
+        Name passed to ``fmi2Instantiate`` (appears in FMU log messages).
+    """
+
+    def __init__(
+        self,
+        fmu: str | Path,
+        step_s: float,
+        inputs: Sequence[str],
+        outputs: Sequence[str],
+        parameters: Mapping[str, float | int | bool] | None = None,
+        instance_name: str = "plant",
+        start_time_s: float = 0.0,
+        unzip_dir: str | Path | None = None,
+    ) -> None:
+        self.fmu = Path(fmu)
+        if not self.fmu.is_file():
+            raise FmuError(f"{self.fmu}: FMU file not found", function="load")
+        if not step_s > 0.0:
+            raise ConfigError(f"step_s = {step_s} must be positive")
+        try:
+            self.model_description = read_model_description(str(self.fmu))
+        except Exception as exc:  # FMPy raises plain exceptions for broken archives/XML
+            raise FmuError(f"{self.fmu}: not a readable FMU: {exc}", function="load") from exc
+        self.guid: str = self.model_description.guid
+        self.step_s = float(step_s)
+        self.start_time_s = float(start_time_s)
+        self.tick = 0
+        self.messages: list[str] = []
+        self._vars = {v.name: v for v in self.model_description.modelVariables}
+        problems = [
+            f"{self.fmu}: no variable named {n!r}"
+            for n in [*inputs, *outputs, *(parameters or {})]
+            if n not in self._vars
+        ]
+        if problems:
+            raise ConfigError(f"{self.fmu}: unknown variables", problems)
+        self.input_names = list(inputs)
+        self.output_names = list(outputs)
+        self._owns_unzip = unzip_dir is None
+        self._unzip_dir = str(unzip_dir) if unzip_dir else extract(str(self.fmu))
+        cs = self.model_description.coSimulation
+        self._slave = FMU2Slave(
+            guid=self.guid,
+            unzipDirectory=self._unzip_dir,
+            modelIdentifier=cs.modelIdentifier,
+            instanceName=instance_name,
+        )
+        self._callbacks = fmi2CallbackFunctions()
+        self._callbacks.logger = fmi2CallbackLoggerTYPE(self._on_log)
+        self._callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        self._callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        # No fmpy.fmi2.addLoggerProxy here: that proxy keeps one process-wide
+        # logger, which a later instance would overwrite while an earlier one
+        # still calls it. hilcan FMUs pass preformatted text, '%' doubled.
+        self._alive = False
+        self._call(self._slave.instantiate, "fmi2Instantiate", callbacks=self._callbacks)
+        self._alive = True
+        try:
+            self._call(self._slave.setupExperiment, "fmi2SetupExperiment", startTime=start_time_s)
+            self._call(self._slave.enterInitializationMode, "fmi2EnterInitializationMode")
+            for name, value in (parameters or {}).items():
+                self.set(name, value)
+            self._call(self._slave.exitInitializationMode, "fmi2ExitInitializationMode")
+        except Exception:
+            self.close()
+            raise
+        self._prepare_fast_path()
+
+    # ---- logging and status checks -------------------------------------
+
+    def _on_log(self, env: object, instance: bytes, status: int, category: bytes, msg: bytes) -> None:
+        text = msg.decode("utf-8", "replace").replace("%%", "%") if msg else ""
+        self.messages.append(text)
+        level = logging.ERROR if status >= 3 else logging.WARNING if status else logging.DEBUG
+        log.log(level, "%s [%s] %s", instance.decode() if instance else "", _STATUS.get(status), text)
+
+    def _fail(self, function: str, status: int) -> FmuError:
+        reason = self.messages[-1] if self.messages else "no reason logged"
+        return FmuError(
+            f"{self.fmu.name}: {function} returned {_STATUS.get(status, status)}: {reason}",
+            function=function,
+            status=status,
+        )
+
+    def _call(self, method, function: str, *args, **kwargs):  # noqa: ANN001, ANN202
+        try:
+            return method(*args, **kwargs)
+        except FMICallException as exc:
+            raise self._fail(exc.function, exc.status) from None
+        except Exception as exc:  # fmpy raises Exception("Failed to instantiate model")
+            if function == "fmi2Instantiate":
+                raise self._fail(function, 3) from exc
+            raise
+
+    # ---- variable access by name ----------------------------------------
+
+    def set(self, name: str, value: float | int | bool) -> None:
+        """Set one variable by name (parameters before initialization ends)."""
+        v = self._vars[name]
+        if v.type == "Real":
+            self._call(self._slave.setReal, "fmi2SetReal", [v.valueReference], [float(value)])
+        elif v.type == "Integer":
+            self._call(self._slave.setInteger, "fmi2SetInteger", [v.valueReference], [int(value)])
+        elif v.type == "Boolean":
+            self._call(self._slave.setBoolean, "fmi2SetBoolean", [v.valueReference], [bool(value)])
+        else:
+            raise ConfigError(f"{self.fmu}: {name} has unsupported type {v.type}")
+
+    def get(self, name: str) -> float:
+        """Read one variable by name (Boolean as 0.0/1.0)."""
+        v = self._vars[name]
+        getter = {
+            "Real": self._slave.getReal,
+            "Integer": self._slave.getInteger,
+            "Boolean": self._slave.getBoolean,
+        }[v.type]
+        return float(self._call(getter, f"fmi2Get{v.type}", [v.valueReference])[0])
+
+    # ---- the per-step fast path -----------------------------------------
+
+    def _prepare_fast_path(self) -> None:
+        lib = self._slave.dll
+        self._comp = self._slave.component
+        self._set_real = lib.fmi2SetReal
+        self._do_step = lib.fmi2DoStep
+        self._get_real = lib.fmi2GetReal
+        self._get_bool = lib.fmi2GetBoolean
+        self._do_step.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int]
+        self._do_step.restype = ctypes.c_int
+        for name in self.input_names:
+            if self._vars[name].type != "Real":
+                raise ConfigError(f"{self.fmu}: input {name} must be Real")
+        n_in = len(self.input_names)
+        self._in_vr = (fmi2ValueReference * n_in)(
+            *[self._vars[n].valueReference for n in self.input_names]
+        )
+        self._in_val = (fmi2Real * n_in)()
+        real_out = [n for n in self.output_names if self._vars[n].type == "Real"]
+        bool_out = [n for n in self.output_names if self._vars[n].type == "Boolean"]
+        other = set(self.output_names) - set(real_out) - set(bool_out)
+        if other:
+            raise ConfigError(f"{self.fmu}: outputs {sorted(other)} must be Real or Boolean")
+        self._real_pos = [self.output_names.index(n) for n in real_out]
+        self._bool_pos = [self.output_names.index(n) for n in bool_out]
+        self._out_vr = (fmi2ValueReference * len(real_out))(
+            *[self._vars[n].valueReference for n in real_out]
+        )
+        self._out_val = (fmi2Real * len(real_out))()
+        self._bool_vr = (fmi2ValueReference * len(bool_out))(
+            *[self._vars[n].valueReference for n in bool_out]
+        )
+        self._bool_val = (ctypes.c_int * len(bool_out))()
+        self._only_real = not bool_out and self._real_pos == list(range(len(real_out)))
+
+    @property
+    def time_s(self) -> float:
+        """Current time, ``start_time_s + tick * step_s``."""
+        return self.start_time_s + self.tick * self.step_s
+
+    def set_inputs(self, values: Sequence[float]) -> None:
+        """Set every input (in ``inputs`` order). Non-finite values are the
+        FMU's to refuse: it returns fmi2Error and this raises FmuError."""
+        buf = self._in_val
+        for n, value in enumerate(values):
+            buf[n] = value
+        status = self._set_real(self._comp, self._in_vr, len(buf), buf)
+        if status > _WARNING:
+            raise self._fail("fmi2SetReal", status)
+
+    def step(self) -> None:
+        """Advance one communication step from ``t_k`` to ``t_{k+1}``."""
+        status = self._do_step(self._comp, self.time_s, self.step_s, fmi2True)
+        if status > _WARNING:
+            raise self._fail("fmi2DoStep", status)
+        self.tick += 1
+
+    def outputs(self) -> list[float]:
+        """Every output (in ``outputs`` order) as floats; Booleans as 0.0/1.0."""
+        status = self._get_real(self._comp, self._out_vr, len(self._out_val), self._out_val)
+        if status > _WARNING:
+            raise self._fail("fmi2GetReal", status)
+        if self._only_real:
+            return self._out_val[:]
+        result = [0.0] * len(self.output_names)
+        for k, pos in enumerate(self._real_pos):
+            result[pos] = self._out_val[k]
+        if self._bool_pos:
+            status = self._get_bool(self._comp, self._bool_vr, len(self._bool_val), self._bool_val)
+            if status > _WARNING:
+                raise self._fail("fmi2GetBoolean", status)
+            for k, pos in enumerate(self._bool_pos):
+                result[pos] = 1.0 if self._bool_val[k] != fmi2False else 0.0
+        return result
+
+    # ---- life cycle -------------------------------------------------------
+
+    def close(self) -> None:
+        """Terminate and free the instance (the library is unloaded: make a
+        new PlantInstance to run again)."""
+        if not self._alive:
+            return
+        self._alive = False
+        try:
+            self._slave.terminate()
+        except FMICallException:
+            pass  # terminating a failed instance is refused; freeing still works
+        self._slave.freeInstance()
+        if self._owns_unzip:
+            shutil.rmtree(self._unzip_dir, ignore_errors=True)
+
+    @property
+    def alive(self) -> bool:
+        return self._alive
+
+    def __enter__(self) -> PlantInstance:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+

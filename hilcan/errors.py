@@ -43,3 +43,7 @@ class ProtocolError(HilcanError, ValueError):
 
 class BusError(HilcanError, OSError):
     """A CAN bus could not be opened or used."""
+
+
+class TraceError(HilcanError, ValueError):
+    """An MCAP trace could not be written, read, recovered or merged; names the file."""

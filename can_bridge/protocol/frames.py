@@ -1,0 +1,46 @@
+"""python-can glue for the codec: ``(arbitration_id, data)`` <-> :class:`can.Message`.
+
+The codec itself (:mod:`can_bridge.protocol.codec`) never touches python-can;
+this is the one place that knows both.
+"""
+
+from __future__ import annotations
+
+import can
+
+
+def to_can_message(arbitration_id: int, data: bytes, timestamp: float = 0.0) -> can.Message:
+    """A 29-bit data frame for ``(arbitration_id, data)`` as returned by ``Sender.encode``.
+
+    Parameters
+    ----------
+    arbitration_id : int
+        29-bit identifier.
+    data : bytes
+        Payload, 0..8 bytes.
+    timestamp : float
+        Seconds, as python-can uses it.
+    """
+    return can.Message(
+        arbitration_id=arbitration_id,
+        data=data,
+        is_extended_id=True,
+        timestamp=timestamp,
+        check=True,
+    )
+
+
+def from_can_message(message: can.Message) -> tuple[int, bytes] | None:
+    """``(arbitration_id, data)`` of a received frame, or ``None`` if it cannot be ours.
+
+    Standard-ID, remote, error and CAN FD frames return ``None`` (the protocol
+    uses classic 29-bit data frames only); the caller counts them as unknown.
+    """
+    if (
+        not message.is_extended_id
+        or message.is_remote_frame
+        or message.is_error_frame
+        or message.is_fd
+    ):
+        return None
+    return message.arbitration_id, bytes(message.data)

@@ -1,0 +1,227 @@
+"""Read hilcan MCAP traces (or any MCAP file with JSON messages)."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import re
+import struct
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mcap.exceptions import McapError
+from mcap.reader import SeekingReader
+
+from hilcan.errors import TraceError
+
+from ._mcapfile import inspect
+
+_PATH = re.compile(r"[^.\[\]]+(?:\.[^.\[\]]+|\[\d+\])*")
+_PATH_PART = re.compile(r"([^.\[\]]+)|\[(\d+)\]")
+
+
+@dataclass(frozen=True)
+class TraceAttachment:
+    """One attached file."""
+
+    name: str
+    media_type: str
+    data: bytes
+    log_time_ns: int
+
+
+class TraceReader:
+    """Read an MCAP trace.
+
+    The file is checked when the reader is made; every method then opens it anew, so a
+    reader holds no file handle between calls.
+
+    Parameters
+    ----------
+    path
+        The trace file.
+
+    Raises
+    ------
+    TraceError
+        The file is missing, is not an MCAP file, or is truncated (a writer that was killed
+        leaves such a file: :func:`~can_bridge.trace.recover` makes a readable copy).
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        if inspect(self.path) == "truncated":
+            raise TraceError(
+                f"{self.path}: the MCAP file is truncated (its writer did not finish it, e.g. "
+                "the process was killed); run can_bridge.trace.recover(src, dst) to salvage "
+                "what it holds"
+            )
+        with self._open() as reader:
+            self._summary = reader.get_summary()
+
+    def topics(self) -> dict[str, int]:
+        """Message count per topic, sorted by topic."""
+        counts: dict[str, int] = {}
+        stats = self._summary.statistics if self._summary is not None else None
+        if stats is not None and self._summary is not None:
+            for channel_id, channel in self._summary.channels.items():
+                count = stats.channel_message_counts.get(channel_id, 0)
+                counts[channel.topic] = counts.get(channel.topic, 0) + count
+        else:
+            for topic, _, _ in self._raw_messages(None):
+                counts[topic] = counts.get(topic, 0) + 1
+        return dict(sorted(counts.items()))
+
+    def messages(
+        self, topics: Iterable[str] | None = None
+    ) -> Iterator[tuple[str, int, dict[str, Any]]]:
+        """Messages in log-time order, decoded from JSON.
+
+        Parameters
+        ----------
+        topics
+            Only these topics; all when None.
+
+        Yields
+        ------
+        tuple
+            ``(topic, log_time_ns, message)``.
+        """
+        for topic, log_time, data in self._raw_messages(topics):
+            try:
+                message = json.loads(data)
+            except ValueError as exc:
+                raise TraceError(
+                    f"{self.path}: {topic}: message at {log_time} ns is not JSON: {exc}"
+                ) from exc
+            yield topic, log_time, message
+
+    def series(self, topic: str, field: str) -> tuple[np.ndarray, np.ndarray]:
+        """One field of one topic as arrays, ready to plot.
+
+        Parameters
+        ----------
+        topic
+            e.g. ``"/plant/truth"``.
+        field
+            Field name, or a path into nested fields: ``"timestamp.sec"``, ``"data[3]"``,
+            ``"detail.latency_s"``.
+
+        Returns
+        -------
+        t_s : numpy.ndarray
+            Log time of each message in seconds (float64, computed from integer ns).
+        values : numpy.ndarray
+            float64 (booleans as 0/1, missing or null as NaN) when the field is numeric,
+            else the values as numpy makes them (e.g. strings).
+
+        Raises
+        ------
+        TraceError
+            The topic is not in the trace, or no message has the field.
+        """
+        parts = _parse_path(field, f"{self.path}: {topic}")
+        times: list[int] = []
+        values: list[Any] = []
+        found = False
+        first: dict[str, Any] | None = None
+        for _, log_time, message in self.messages([topic]):
+            first = first if first is not None else message
+            value = _lookup(message, parts)
+            found = found or value is not None
+            times.append(log_time)
+            values.append(value)
+        if first is None:
+            raise TraceError(
+                f"{self.path}: no messages on topic {topic!r}; topics: {sorted(self.topics())}"
+            )
+        if not found and not self._declared(topic, parts[0]):
+            raise TraceError(f"{self.path}: {topic}: no field {field!r}; fields: {sorted(first)}")
+        t_s = np.asarray(times, dtype=np.int64) / 1e9
+        if all(v is None or isinstance(v, bool | int | float) for v in values):
+            array = np.array([np.nan if v is None else float(v) for v in values])
+        else:
+            array = np.array(values)
+        return t_s, array
+
+    def metadata(self) -> dict[str, dict[str, str]]:
+        """Metadata records by name; a repeated name with other content gets ``#2``, ``#3``."""
+        with self._open() as reader:
+            return _unique((m.name, dict(m.metadata)) for m in reader.iter_metadata())
+
+    def attachments(self) -> dict[str, TraceAttachment]:
+        """Attachments by name; a repeated name with other content gets ``#2``, ``#3``."""
+        with self._open() as reader:
+            return _unique(
+                (a.name, TraceAttachment(a.name, a.media_type, bytes(a.data), a.log_time))
+                for a in reader.iter_attachments()
+            )
+
+    # -- internals -------------------------------------------------------------------------
+
+    def _declared(self, topic: str, name: str | int) -> bool:
+        """True when a JSON schema of ``topic`` declares the top-level field ``name``."""
+        if self._summary is None:
+            return False
+        for channel in self._summary.channels.values():
+            schema = self._summary.schemas.get(channel.schema_id)
+            if channel.topic != topic or schema is None or schema.encoding != "jsonschema":
+                continue
+            try:
+                properties = json.loads(schema.data).get("properties", {})
+            except (ValueError, AttributeError):
+                continue
+            if name in properties:
+                return True
+        return False
+
+    def _raw_messages(self, topics: Iterable[str] | None) -> Iterator[tuple[str, int, bytes]]:
+        wanted = None if topics is None else list(topics)
+        with self._open() as reader:
+            for _, channel, message in reader.iter_messages(topics=wanted, log_time_order=True):
+                yield channel.topic, message.log_time, message.data
+
+    def _open(self) -> contextlib.AbstractContextManager[SeekingReader]:
+        return _open(self.path)
+
+
+@contextlib.contextmanager
+def _open(path: Path) -> Iterator[SeekingReader]:
+    """Open ``path`` with mcap's seeking reader; turn mcap's errors into TraceError."""
+    with open(path, "rb") as stream:
+        try:
+            yield SeekingReader(stream)
+        except (McapError, struct.error) as exc:
+            raise TraceError(f"{path}: damaged MCAP file: {exc}") from exc
+
+
+def _parse_path(field: str, where: str) -> list[str | int]:
+    if not _PATH.fullmatch(field):
+        raise TraceError(f"{where}: cannot parse field path {field!r} (use a.b or a[3])")
+    return [name if name else int(index) for name, index in _PATH_PART.findall(field)]
+
+
+def _lookup(message: Any, parts: list[str | int]) -> Any:
+    value = message
+    for part in parts:
+        if isinstance(part, int):
+            if not isinstance(value, list) or part >= len(value):
+                return None
+        elif not isinstance(value, dict):
+            return None
+        value = value[part] if isinstance(part, int) else value.get(part)
+    return value
+
+
+def _unique(items: Iterable[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for name, value in items:
+        key, n = name, 1
+        while key in out and out[key] != value:
+            n += 1
+            key = f"{name}#{n}"
+        out[key] = value
+    return out

@@ -1,0 +1,373 @@
+"""Recover traces that a killed process left behind, and merge the traces of one run."""
+
+from __future__ import annotations
+
+import contextlib
+import heapq
+import itertools
+import os
+import struct
+import tempfile
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, BinaryIO
+
+from mcap.exceptions import McapError
+from mcap.reader import McapReader, make_reader
+from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
+from mcap.writer import Writer
+
+from hilcan import __version__
+from hilcan.errors import TraceError
+
+from ._mcapfile import Compression, Scanner, compression_type, inspect
+
+
+@dataclass(frozen=True)
+class RecoveryReport:
+    """What :func:`recover` kept of a trace file, and where it stopped."""
+
+    source: Path
+    output: Path
+    complete: bool
+    """True when the source was a complete data section: nothing was lost."""
+    messages_kept: int
+    metadata_kept: int
+    attachments_kept: int
+    stopped_at: int
+    """Byte offset of the first byte of the source not kept (its size when all was kept)."""
+    file_size: int
+    reason: str
+    """Why the scan stopped, e.g. ``"truncated CHUNK record at byte 81920 (...)"``."""
+    last_log_time_ns: int | None
+    """Latest log time among the kept messages; None when none was kept."""
+    messages_skipped: int = 0
+    """Messages on a channel whose definition was lost (normally 0)."""
+
+    def __str__(self) -> str:
+        kept = f"kept {self.messages_kept} messages"
+        if self.complete:
+            return f"{self.source}: complete, {kept}"
+        return (
+            f"{self.source}: {kept} (up to byte {self.stopped_at} of {self.file_size}); "
+            f"stopped: {self.reason}"
+        )
+
+
+@dataclass(frozen=True)
+class MergedInput:
+    """One input of :func:`merge`."""
+
+    path: Path
+    messages: int
+    recovery: RecoveryReport | None
+    """None when the input was complete; else what recovering it kept."""
+
+
+@dataclass(frozen=True)
+class MergeReport:
+    """The result of :func:`merge`."""
+
+    output: Path
+    messages: int
+    inputs: tuple[MergedInput, ...]
+    warnings: tuple[str, ...]
+
+    @property
+    def recovered(self) -> tuple[MergedInput, ...]:
+        """Inputs that were truncated and merged only as far as they could be recovered."""
+        return tuple(i for i in self.inputs if i.recovery is not None)
+
+
+class _Copy:
+    """Write records from other MCAP files into one, deduplicating schemas and channels."""
+
+    def __init__(
+        self, stream: BinaryIO, header: Header, compression: Compression, path: Path
+    ) -> None:
+        self.writer = Writer(stream, compression=compression_type(compression, path))
+        self.writer.start(profile=header.profile, library=header.library)
+        self._schemas: dict[tuple[str, str, bytes], int] = {}
+        self._channels: dict[tuple[str, str, int, tuple[tuple[str, str], ...]], int] = {}
+        self._topic_keys: dict[str, tuple[Any, ...]] = {}
+        self._metadata: set[tuple[str, tuple[tuple[str, str], ...]]] = set()
+        self._attachments: set[tuple[str, str, bytes]] = set()
+        self.warnings: list[str] = []
+        self.messages = 0
+        self.metadata_count = 0
+        self.attachment_count = 0
+
+    def schema(self, schema: Schema | None) -> int:
+        if schema is None:
+            return 0
+        key = (schema.name, schema.encoding, bytes(schema.data))
+        if key not in self._schemas:
+            self._schemas[key] = self.writer.register_schema(
+                name=schema.name, encoding=schema.encoding, data=bytes(schema.data)
+            )
+        return self._schemas[key]
+
+    def channel(self, channel: Channel, schema_id: int, origin: str) -> int:
+        meta = tuple(sorted(channel.metadata.items()))
+        key = (channel.topic, channel.message_encoding, schema_id, meta)
+        if key not in self._channels:
+            seen = self._topic_keys.setdefault(channel.topic, key)
+            if seen != key:
+                self.warnings.append(
+                    f"topic {channel.topic!r} in {origin} has another schema or encoding than "
+                    "in an earlier input; both channels kept"
+                )
+            self._channels[key] = self.writer.register_channel(
+                topic=channel.topic,
+                message_encoding=channel.message_encoding,
+                schema_id=schema_id,
+                metadata=dict(channel.metadata),
+            )
+        return self._channels[key]
+
+    def message(self, channel_id: int, message: Message) -> None:
+        self.writer.add_message(
+            channel_id,
+            log_time=message.log_time,
+            data=bytes(message.data),
+            publish_time=message.publish_time,
+            sequence=message.sequence,
+        )
+        self.messages += 1
+
+    def metadata(self, name: str, data: Mapping[str, str]) -> None:
+        key = (name, tuple(sorted(data.items())))
+        if key not in self._metadata:
+            self._metadata.add(key)
+            self.writer.add_metadata(name, dict(data))
+            self.metadata_count += 1
+
+    def attachment(self, attachment: Attachment) -> None:
+        key = (attachment.name, attachment.media_type, bytes(attachment.data))
+        if key not in self._attachments:
+            self._attachments.add(key)
+            self.writer.add_attachment(
+                create_time=attachment.create_time,
+                log_time=attachment.log_time,
+                name=attachment.name,
+                media_type=attachment.media_type,
+                data=bytes(attachment.data),
+            )
+            self.attachment_count += 1
+
+
+@contextlib.contextmanager
+def _atomic_output(output: Path) -> Iterator[BinaryIO]:
+    """Write ``output.partial`` and rename it to ``output`` only when all went well."""
+    partial = output.with_name(output.name + ".partial")
+    try:
+        stream = open(partial, "wb")  # noqa: SIM115 - closed below
+    except OSError as exc:
+        raise TraceError(f"{output}: cannot create file: {exc.strerror}") from exc
+    try:
+        with stream:
+            yield stream
+        os.replace(partial, output)
+    except BaseException:
+        partial.unlink(missing_ok=True)
+        raise
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    return a.resolve() == b.resolve()
+
+
+def recover(
+    src: str | Path, dst: str | Path, *, compression: Compression = "auto"
+) -> RecoveryReport:
+    """Copy what is valid of a truncated or unfinished MCAP file into a complete, indexed one.
+
+    The source is read record by record from its start; the copy keeps every schema,
+    channel, message, metadata and attachment record up to the first record that is cut
+    off or damaged (a chunk counts whole: its messages are kept only if all of it is
+    there and its CRC matches). A complete source is copied whole.
+
+    Parameters
+    ----------
+    src
+        The damaged (or any) MCAP file.
+    dst
+        The file to write; must differ from ``src``.
+    compression
+        Chunk compression of the copy (see :class:`TraceWriter`).
+
+    Returns
+    -------
+    RecoveryReport
+        How many messages were kept and where and why reading stopped.
+
+    Raises
+    ------
+    TraceError
+        ``src`` is missing or not an MCAP file, or ``dst`` is ``src`` or cannot be written.
+    """
+    source, output = Path(src), Path(dst)
+    inspect(source)  # raises for a missing or non-MCAP file
+    if output.exists() and _same_file(source, output):
+        raise TraceError(f"{output}: recover() needs a destination other than its source")
+    size = source.stat().st_size
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, int] = {}
+    skipped = 0
+    last: int | None = None
+    with open(source, "rb") as stream, _atomic_output(output) as out:
+        scanner = Scanner(stream, size)
+        items = iter(scanner)
+        first = next(items, None)
+        if isinstance(first, Header) or first is None:
+            header = first or Header(profile="", library="")
+        else:  # no header record (not written by an MCAP writer we know): keep going
+            header, items = Header(profile="", library=""), itertools.chain([first], items)
+        copy = _Copy(out, header, compression, output)
+        for item in items:
+            if isinstance(item, Schema):
+                schemas[item.id] = item
+            elif isinstance(item, Channel):
+                if item.schema_id != 0 and item.schema_id not in schemas:
+                    continue  # its schema was lost: its messages are skipped below
+                schema = schemas.get(item.schema_id)
+                channels[item.id] = copy.channel(item, copy.schema(schema), str(source))
+            elif isinstance(item, Message):
+                channel_id = channels.get(item.channel_id)
+                if channel_id is None:
+                    skipped += 1
+                    continue
+                copy.message(channel_id, item)
+                last = item.log_time if last is None else max(last, item.log_time)
+            elif isinstance(item, Metadata):
+                copy.metadata(item.name, item.metadata)
+            elif isinstance(item, Attachment):
+                copy.attachment(item)
+        copy.writer.finish()
+    end = scanner.end
+    assert end is not None
+    return RecoveryReport(
+        source=source,
+        output=output,
+        complete=end.complete,
+        messages_kept=copy.messages,
+        metadata_kept=copy.metadata_count,
+        attachments_kept=copy.attachment_count,
+        stopped_at=end.offset,
+        file_size=size,
+        reason=end.reason,
+        last_log_time_ns=last,
+        messages_skipped=skipped,
+    )
+
+
+def merge(
+    inputs: Sequence[str | Path],
+    output: str | Path,
+    extra_metadata: Mapping[str, Mapping[str, str]] | None = None,
+    *,
+    compression: Compression = "auto",
+) -> MergeReport:
+    """Merge the traces the processes of one run recorded into one file.
+
+    Messages come out in log-time order; messages with equal log times keep the order of
+    ``inputs``, then their order within their file. Schemas and channels are deduplicated
+    (one channel per topic when the inputs agree on its schema); metadata and attachments
+    of all inputs are kept (identical ones once). A truncated input is merged as far as
+    :func:`recover` can read it, and the report says so.
+
+    Parameters
+    ----------
+    inputs
+        Trace files, e.g. the bridge's and the controller's.
+    output
+        The merged file; must not be one of the inputs.
+    extra_metadata
+        More metadata records to add, name to key/value strings (e.g. the run config).
+    compression
+        Chunk compression of the merged file.
+
+    Returns
+    -------
+    MergeReport
+        Message counts, which inputs had to be recovered, and warnings.
+
+    Raises
+    ------
+    TraceError
+        An input is missing or is not an MCAP file (checked before anything is written),
+        or the output is one of the inputs.
+    """
+    paths = [Path(p) for p in inputs]
+    out_path = Path(output)
+    states = [inspect(p) for p in paths]
+    for p in paths:
+        if out_path.exists() and _same_file(p, out_path):
+            raise TraceError(f"{out_path}: merge() output must not be one of its inputs")
+    with (
+        tempfile.TemporaryDirectory(prefix="hilcan-merge-") as tmp,
+        contextlib.ExitStack() as stack,
+    ):
+        sources: list[Path] = []
+        recoveries: list[RecoveryReport | None] = []
+        for index, (path, state) in enumerate(zip(paths, states, strict=True)):
+            report = None
+            if state == "complete" and not _summary_ok(path):
+                state = "truncated"
+            if state == "truncated":
+                report = recover(path, Path(tmp) / f"{index}.mcap", compression="none")
+            sources.append(report.output if report else path)
+            recoveries.append(report)
+        readers = [make_reader(stack.enter_context(open(s, "rb"))) for s in sources]
+        headers = [r.get_header() for r in readers]
+        header = Header(
+            profile=headers[0].profile if headers else "", library=f"hilcan {__version__} merge"
+        )
+        counts = [0] * len(paths)
+        with _atomic_output(out_path) as out:
+            copy = _Copy(out, header, compression, out_path)
+            for reader in readers:
+                for record in reader.iter_metadata():
+                    copy.metadata(record.name, record.metadata)
+                for attachment in reader.iter_attachments():
+                    copy.attachment(attachment)
+            for name, data in (extra_metadata or {}).items():
+                copy.metadata(name, data)
+            channel_ids: dict[tuple[int, int], int] = {}
+            streams = [_tagged(index, reader) for index, reader in enumerate(readers)]
+            for index, schema, channel, message in heapq.merge(
+                *streams, key=lambda item: item[3].log_time
+            ):
+                key = (index, channel.id)
+                if key not in channel_ids:
+                    channel_ids[key] = copy.channel(channel, copy.schema(schema), str(paths[index]))
+                copy.message(channel_ids[key], message)
+                counts[index] += 1
+            copy.writer.finish()
+    return MergeReport(
+        output=out_path,
+        messages=copy.messages,
+        inputs=tuple(
+            MergedInput(path, count, report)
+            for path, count, report in zip(paths, counts, recoveries, strict=True)
+        ),
+        warnings=tuple(copy.warnings),
+    )
+
+
+def _tagged(
+    index: int, reader: McapReader
+) -> Iterator[tuple[int, Schema | None, Channel, Message]]:
+    for schema, channel, message in reader.iter_messages(log_time_order=True):
+        yield index, schema, channel, message
+
+
+def _summary_ok(path: Path) -> bool:
+    """True when mcap can read the summary of a file that looks complete."""
+    try:
+        with open(path, "rb") as f:
+            make_reader(f).get_summary()
+    except (McapError, ValueError, OSError, struct.error):
+        return False
+    return True

@@ -739,3 +739,27 @@ def load_scenario(path_or_name: str | Path = DEFAULT_SCENARIO) -> Scenario:
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: cannot read the scenario: {exc}") from exc
     return _parse(path, text)
+
+
+def with_overrides(
+    scenario: Scenario, mode: str | None = None, duration_s: float | None = None
+) -> Scenario:
+    """The scenario with its ``[run]`` mode or duration replaced (command-line flags).
+
+    Raises
+    ------
+    ConfigError
+        If the duration is not positive or not a whole number of ticks.
+    """
+    run = scenario.run
+    if mode is not None:
+        run = dataclasses.replace(run, mode=RunMode(mode))
+    if duration_s is not None:
+        ticks = duration_s * run.rate_hz
+        if not (duration_s > 0 and math.isfinite(duration_s)) or abs(ticks - round(ticks)) > 1e-6:
+            raise ConfigError(
+                f"--duration {duration_s}: must be a positive whole number of ticks "
+                f"of 1/{run.rate_hz:g} s"
+            )
+        run = dataclasses.replace(run, duration_s=float(duration_s))
+    return dataclasses.replace(scenario, run=run)

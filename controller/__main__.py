@@ -1,11 +1,76 @@
-"""``hilcan-controller`` (placeholder until the controller node lands)."""
+"""``hilcan-controller`` / ``python -m controller``: the controller node alone.
+
+Opens its bus only from python-can configuration (``--interface/--channel/
+--bitrate``, ``CAN_INTERFACE``/``CAN_CHANNEL``, or a can.conf ``--context``) and
+closes the loop with whatever machine answers: the hilcan bridge on vcan0, or
+the excavator on can0. Nothing else changes between the two.
+"""
 
 from __future__ import annotations
 
+import argparse
+import logging
+import signal
 import sys
+from pathlib import Path
+
+from can_bridge.bus import add_bus_arguments, config_from_args
+from can_bridge.scenario import DEFAULT_SCENARIO, load_scenario, with_overrides
+from controller.runner import run_controller
+from hilcan.errors import HilcanError
 
 
 def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="hilcan-controller", description=__doc__)
+    parser.add_argument("--scenario", default=DEFAULT_SCENARIO,
+                        help="scenario name or TOML file: law, parameters and l0 trajectory")
+    parser.add_argument("--trace", type=Path, help="write this node's MCAP trace here")
+    parser.add_argument("--duration", type=float, help="override the scenario's duration, s")
+    parser.add_argument("--max-cycles", type=int,
+                        help="stop after this many control cycles (default: run until stopped)")
+    parser.add_argument("--sensor-timeout", type=float, default=0.05, metavar="S",
+                        help="no complete valid sensor set for S seconds: fault, neutral commands")
+    parser.add_argument("--idle-exit", type=float, metavar="S",
+                        help="exit after S seconds without sensor frames")
+    parser.add_argument("--debug", action="store_true")
+    parser.add_argument("--ready", action="store_true", help="print 'ready' once the bus is open")
+    add_bus_arguments(parser)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    holder = {}
+
+    def on_ready(node) -> None:  # noqa: ANN001
+        holder["node"] = node
+        if args.ready:
+            print("ready", flush=True)
+
+    def on_signal(signum: int, frame: object) -> None:
+        if "node" in holder:
+            holder["node"].stop()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        scenario = with_overrides(load_scenario(args.scenario), duration_s=args.duration)
+        stats = run_controller(
+            scenario,
+            config_from_args(args),
+            args.trace,
+            max_cycles=args.max_cycles,
+            sensor_timeout_s=args.sensor_timeout,
+            idle_exit_s=args.idle_exit,
+            on_ready=on_ready,
+        )
+    except KeyboardInterrupt:
+        return 130
+    except HilcanError as exc:
+        if args.debug:
+            raise
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    s = stats.as_dict()
+    print(f"controller: {s['cycles']} cycles, {s['fault_entries']} faults, "
+          f"{sum(s['frames_dropped'].values())} frames dropped", file=sys.stderr)
     return 0
 
 

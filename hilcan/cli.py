@@ -16,7 +16,7 @@ from hilcan import __version__
 from hilcan.errors import ConfigError, HilcanError
 
 #: The verbs, in help order; each is ``hilcan.commands.<module>``.
-COMMANDS: tuple[str, ...] = ("bus_load",)
+COMMANDS: tuple[str, ...] = ("run", "bridge", "bus_load", "vcan")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,89 @@
+"""``python -m can_bridge`` / ``hilcan bridge``: the simulated machine alone on a bus.
+
+Runs the plant FMU as the machine's sensor and valve ECUs, so any controller
+(ours, or a third-party one driven by cansend/candump) can be tested against it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+from pathlib import Path
+
+from can_bridge.bus import add_bus_arguments, config_from_args, default_config
+from can_bridge.progress import Progress
+from can_bridge.runner import prepare, run_bridge
+from can_bridge.scenario import DEFAULT_SCENARIO, load_scenario, with_overrides
+from hilcan.errors import HilcanError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario name or TOML file")
+    parser.add_argument("--fmu", type=Path, help="plant FMU (default: the scenario plant's built FMU)")
+    parser.add_argument("--trace", type=Path, help="write this node's MCAP trace here")
+    parser.add_argument("--duration", type=float, help="override the scenario's duration, s")
+    parser.add_argument("--mode", choices=["lockstep", "realtime"], help="override the scenario's mode")
+    parser.add_argument("--lockstep-wait", type=float, default=1.0, metavar="S",
+                        help="lockstep: wall-clock wait for each command before stepping on (s)")
+    parser.add_argument("--progress", choices=["auto", "machine", "none"], default="auto",
+                        help="machine: 'progress DONE TOTAL' lines on stdout (for launchers)")
+    add_bus_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    scenario = with_overrides(load_scenario(args.scenario), args.mode, args.duration)
+    prepare(scenario, args.fmu)  # every mapping/DBC/FMU problem before a bus is opened
+    bus = config_from_args(args)
+    if not bus.kwargs():
+        bus = default_config()
+    if args.progress == "machine":
+        def progress(done: int, total: int) -> None:
+            if done % 30 == 0 or done == total:
+                print(f"progress {done} {total}", flush=True)
+    elif args.progress == "auto":
+        progress = Progress("bridge", scenario.dt_s)
+    else:
+        progress = None
+    stop = {}
+
+    def on_ready(bridge) -> None:  # noqa: ANN001
+        stop["bridge"] = bridge
+        print("ready", flush=True) if args.progress == "machine" else None
+
+    def on_signal(signum: int, frame: object) -> None:
+        if "bridge" in stop:
+            stop["bridge"].stop()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        stats = run_bridge(scenario, bus, args.trace, fmu=args.fmu, lockstep_wait_s=args.lockstep_wait,
+                           progress=progress, on_ready=on_ready)
+    except KeyboardInterrupt:
+        return 130
+    s = stats.as_dict()
+    print(f"bridge: {s['cycles']} cycles, {s['commands_late']} late/missing commands, "
+          f"{sum(s['frames_dropped'].values())} frames dropped, "
+          f"{s['safe_state_entries']} safe-state entries", file=sys.stderr)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m can_bridge", description=__doc__)
+    parser.add_argument("--debug", action="store_true")
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return run(args)
+    except HilcanError as exc:
+        if args.debug:
+            raise
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

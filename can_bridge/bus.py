@@ -1,0 +1,125 @@
+"""Open CAN buses from python-can configuration only.
+
+A bus is named by python-can's own configuration: ``interface``, ``channel``
+and ``bitrate`` (from command-line flags), else the ``CAN_INTERFACE`` /
+``CAN_CHANNEL`` / ``CAN_BITRATE`` environment, else a ``can.conf`` file and
+its ``[context]`` sections — whatever ``can.util.load_config`` resolves. No
+node knows whether a simulated or a real machine is on the other end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+
+from hilcan.errors import BusError
+
+log = logging.getLogger(__name__)
+
+#: The in-process bus of the embedded default (python-can ``virtual``).
+EMBEDDED = {"interface": "virtual", "channel": "hilcan"}
+#: IPv4 multicast group for ``udp_multicast`` (python-can's IPv4 default group).
+UDP_MULTICAST_GROUP = "239.74.163.2"
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """What to pass to ``can.Bus``; ``None`` fields are left to python-can's
+    configuration (environment, can.conf, context)."""
+
+    interface: str | None = None
+    channel: str | None = None
+    bitrate: int | None = None
+    context: str | None = None
+
+    def kwargs(self) -> dict[str, object]:
+        kw: dict[str, object] = {}
+        if self.interface:
+            kw["interface"] = self.interface
+        if self.channel:
+            kw["channel"] = self.channel
+        if self.bitrate:
+            kw["bitrate"] = self.bitrate
+        if self.context:
+            kw["context"] = self.context
+        return kw
+
+    def resolved(self) -> dict[str, object]:
+        """The configuration python-can will use, after env and config files."""
+        try:
+            cfg = can.util.load_config(config=self.kwargs(), context=self.context)
+        except (can.CanInterfaceNotImplementedError, ValueError) as exc:
+            raise BusError(f"bus configuration {self.kwargs()}: {exc}") from exc
+        if cfg.get("interface") == "udp_multicast" and not cfg.get("channel"):
+            cfg["channel"] = UDP_MULTICAST_GROUP
+        return dict(cfg)
+
+    def describe(self) -> str:
+        try:
+            cfg = self.resolved()
+        except BusError:
+            cfg = self.kwargs()
+        return f"{cfg.get('interface', '?')}:{cfg.get('channel', '?')}"
+
+
+def socketcan_interface_exists(name: str) -> bool:
+    """Whether the kernel has a network interface ``name`` (e.g. vcan0)."""
+    return Path("/sys/class/net", name).exists()
+
+
+def default_config() -> BusConfig:
+    """The bus ``hilcan run`` uses when none is configured: SocketCAN vcan0 when
+    it exists, else the embedded in-process bus."""
+    if os.environ.get("CAN_INTERFACE"):
+        return BusConfig()
+    if socketcan_interface_exists("vcan0"):
+        return BusConfig(interface="socketcan", channel="vcan0")
+    return BusConfig(**EMBEDDED)
+
+
+def open_bus(config: BusConfig, *, receive_own_messages: bool = False) -> can.BusABC:
+    """Open a bus; any failure is a BusError that says which bus and what to try."""
+    cfg = config.resolved()
+    if not cfg.get("interface"):
+        raise BusError(
+            "no CAN interface configured: pass --interface/--channel, set CAN_INTERFACE and "
+            "CAN_CHANNEL, or write a can.conf (python-can configuration)"
+        )
+    kwargs = dict(cfg)
+    if kwargs.get("interface") == "udp_multicast":
+        kwargs.setdefault("fd", False)
+    if receive_own_messages:
+        kwargs["receive_own_messages"] = True
+    try:
+        bus = can.Bus(**kwargs)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        hint = ""
+        if kwargs.get("interface") == "socketcan":
+            hint = " (is the interface up? see vcan_setup/setup_vcan.sh, or run on the embedded bus)"
+        raise BusError(
+            f"cannot open CAN bus {kwargs.get('interface')}:{kwargs.get('channel')}: {exc}{hint}"
+        ) from exc
+    log.info("opened CAN bus %s:%s", kwargs.get("interface"), kwargs.get("channel"))
+    return bus
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    """The python-can bus flags every node and ``hilcan run`` take."""
+    g = parser.add_argument_group(
+        "CAN bus (python-can configuration; else CAN_INTERFACE/CAN_CHANNEL or can.conf)"
+    )
+    g.add_argument("-i", "--interface", help="python-can interface: socketcan, virtual, udp_multicast, ...")
+    g.add_argument("-c", "--channel", help="channel, e.g. vcan0, can0")
+    g.add_argument("-b", "--bitrate", type=int, help="bitrate in bit/s (real buses)")
+    g.add_argument("--context", help="section of can.conf to use")
+
+
+def config_from_args(args: argparse.Namespace) -> BusConfig:
+    return BusConfig(
+        interface=args.interface, channel=args.channel, bitrate=args.bitrate, context=args.context
+    )

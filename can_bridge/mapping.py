@@ -1,0 +1,164 @@
+"""The binding between a plant FMU's variables and its DBC signals.
+
+One TOML file per plant (``can_bridge/mappings/<plant>.toml``). It is checked
+completely against the FMU's model description and the protocol at start-up,
+so that a mapping error stops the run before the first frame, with every
+problem listed.
+"""
+
+from __future__ import annotations
+
+import os
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+from fmpy import read_model_description
+
+from can_bridge.protocol import Protocol
+from hilcan.errors import ConfigError
+
+MAPPING_DIR = Path(__file__).parent / "mappings"
+
+#: FMU unit -> DBC unit spellings accepted as the same unit.
+_SAME_UNIT = {"m3/s": {"m3/s", "m^3/s"}, "N.s/m": {"N.s/m", "Ns/m"}}
+
+
+@dataclass(frozen=True)
+class SensorBinding:
+    """One sensor message: (DBC signal, FMU output) pairs in DBC order."""
+
+    message: str
+    signals: tuple[tuple[str, str], ...]
+
+
+@dataclass(frozen=True)
+class Mapping:
+    """A checked FMU <-> DBC binding."""
+
+    path: Path
+    plant: str
+    protocol: str
+    sensors: tuple[SensorBinding, ...]
+    command: str
+    status: str
+    command_signals: tuple[tuple[str, str], ...]  # (DBC signal, FMU input)
+    neutral: dict[str, float]
+
+    @property
+    def fmu_inputs(self) -> list[str]:
+        return [fmu for _, fmu in self.command_signals]
+
+    @property
+    def fmu_sensor_outputs(self) -> list[str]:
+        return [fmu for s in self.sensors for _, fmu in s.signals]
+
+
+def mapping_path(name_or_path: str | os.PathLike[str]) -> Path:
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        return p
+    return MAPPING_DIR / f"{name_or_path}.toml"
+
+
+def _line_of(text: str, key: str) -> int:
+    for n, line in enumerate(text.splitlines(), start=1):
+        stripped = line.strip()
+        if stripped.startswith(f"{key} ") or stripped.startswith(f"{key}=") or key in stripped:
+            return n
+    return 1
+
+
+def load_mapping(
+    name_or_path: str | os.PathLike[str], protocol: Protocol, fmu: str | os.PathLike[str]
+) -> Mapping:
+    """Load and check a mapping against ``protocol`` and the FMU's model description."""
+    path = mapping_path(name_or_path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read mapping: {exc.strerror}") from exc
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: {exc}") from exc
+    md = read_model_description(str(fmu))
+    fmu_vars = {v.name: v for v in md.modelVariables}
+    problems: list[str] = []
+
+    def where(key: str) -> str:
+        return f"{path}:{_line_of(text, key)}"
+
+    def check_fmu(var: str, causality: str, signal_unit: str, key: str) -> None:
+        v = fmu_vars.get(var)
+        if v is None:
+            problems.append(f"{where(key)}: FMU {Path(fmu).name} has no variable {var!r}")
+            return
+        if v.causality != causality:
+            problems.append(f"{where(key)}: FMU variable {var!r} is an {v.causality}, not an {causality}")
+        unit = v.unit or ""
+        if signal_unit and unit and signal_unit not in _SAME_UNIT.get(unit, {unit}):
+            problems.append(
+                f"{where(key)}: unit mismatch: DBC signal in {signal_unit!r}, FMU {var!r} in {unit!r}"
+            )
+
+    def message(name: object, key: str):  # noqa: ANN202
+        try:
+            return protocol.message(str(name))
+        except Exception:
+            problems.append(f"{where(key)}: protocol {protocol.name!r} has no message {name!r}")
+            return None
+
+    for key in ("plant", "protocol", "sensor_ecu", "valve_ecu"):
+        if key not in data:
+            problems.append(f"{path}: missing {key!r}")
+    if data.get("protocol") and data["protocol"] != protocol.name:
+        problems.append(f"{where('protocol')}: maps protocol {data['protocol']!r}, not {protocol.name!r}")
+    sensors = []
+    for msg_name, signals in data.get("sensor_ecu", {}).items():
+        spec = message(msg_name, f"sensor_ecu.{msg_name}")
+        if spec is None or not isinstance(signals, dict):
+            continue
+        pairs = []
+        for sig, var in signals.items():
+            if sig not in spec.payload_signals:
+                problems.append(f"{where(sig)}: message {msg_name} has no signal {sig!r}")
+                continue
+            check_fmu(str(var), "output", spec.signal_range(sig)[2], sig)
+            pairs.append((sig, str(var)))
+        sensors.append(SensorBinding(msg_name, tuple(pairs)))
+    valve = data.get("valve_ecu", {})
+    command, status = valve.get("command", ""), valve.get("status", "")
+    cmd_spec = message(command, "command")
+    message(status, "status")
+    cmd_pairs = []
+    for sig, var in valve.get("signals", {}).items():
+        if cmd_spec is not None and sig not in cmd_spec.payload_signals:
+            problems.append(f"{where(sig)}: message {command} has no signal {sig!r}")
+            continue
+        unit = cmd_spec.signal_range(sig)[2] if cmd_spec is not None else ""
+        check_fmu(str(var), "input", unit, sig)
+        cmd_pairs.append((sig, str(var)))
+    neutral = {}
+    for var, value in valve.get("neutral", {}).items():
+        if var not in [v for _, v in cmd_pairs]:
+            problems.append(f"{where(var)}: neutral value for {var!r}, which no command signal drives")
+        elif not isinstance(value, int | float):
+            problems.append(f"{where(var)}: neutral value of {var!r} must be a number")
+        else:
+            neutral[var] = float(value)
+    for _, var in cmd_pairs:
+        if var not in neutral:
+            problems.append(f"{path}: [valve_ecu.neutral] lacks a safe value for {var!r}")
+    if problems:
+        raise ConfigError(f"{path}: {len(problems)} mapping problem(s)", problems)
+    return Mapping(
+        path=path,
+        plant=str(data["plant"]),
+        protocol=protocol.name,
+        sensors=tuple(sensors),
+        command=command,
+        status=status,
+        command_signals=tuple(cmd_pairs),
+        neutral=neutral,
+    )

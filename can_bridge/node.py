@@ -1,0 +1,415 @@
+"""The bridge node: a plant FMU that looks, on the bus, like the machine's
+sensor ECU and valve ECU.
+
+Each cycle k (t_k = k * dt, an integer tick):
+
+1. **sensor ECU** — sample the FMU outputs, quantize through the DBC, send the
+   sensor messages carrying ``Cycle = k mod 256`` (E2E counter + CRC);
+2. **valve ECU** — take the command answering cycle k (E2E, source address and
+   echoed cycle checked). ``lockstep`` waits for it (or a wall-clock wait limit);
+   ``realtime`` takes what arrived before the next period boundary;
+3. commands missing or invalid for ``command_timeout_s`` of plant time put the
+   spools to neutral (CiA 408 ``FAULT_DISABLED``), reported in ``ValveStatus``
+   and in the trace; valid commands bring it back to ``DEVICE_ACTIVE``;
+4. step the FMU from t_k to t_{k+1}.
+
+A bad frame is counted by reason and dropped, never a crash.
+"""
+
+from __future__ import annotations
+
+import collections
+import enum
+import gc
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import can
+
+from can_bridge.mapping import Mapping
+from can_bridge.protocol import Protocol, RxStatus
+from can_bridge.protocol.frames import from_can_message, to_can_message
+from can_bridge.trace import TraceWriter
+from plant_fmu.runtime import PlantInstance
+
+log = logging.getLogger(__name__)
+
+#: ValveStatus is broadcast every this many cycles (and at once on a change).
+STATUS_EVERY_S = 0.1
+#: All sensor-valid flags set (SensorStatus bits 0 and 1).
+SENSORS_VALID = 0b0011
+
+
+class Mode(enum.StrEnum):
+    LOCKSTEP = "lockstep"
+    REALTIME = "realtime"
+
+
+class ValveState(enum.StrEnum):
+    """CiA 408 device states the valve ECU reports (ValveStatus.State)."""
+
+    NOT_READY = "NOT_READY"
+    DEVICE_ACTIVE = "DEVICE_ACTIVE"
+    FAULT_DISABLED = "FAULT_DISABLED"
+
+
+#: Rejection reasons -> ValveStatus.FaultReason names.
+_FAULT_REASON = {
+    RxStatus.WRONG_CRC: "E2E_CRC",
+    RxStatus.SHORT_DLC: "E2E_CRC",
+    RxStatus.DECODE_ERROR: "E2E_CRC",
+    RxStatus.REPEATED: "E2E_COUNTER",
+    RxStatus.WRONG_SEQUENCE: "E2E_COUNTER",
+    RxStatus.WRONG_SOURCE: "SOURCE_ADDRESS",
+    RxStatus.INVALID_VALUE: "INVALID_VALUE",
+}
+
+
+@dataclass
+class BridgeStats:
+    """What the bridge counted during a run."""
+
+    cycles: int = 0
+    commands_accepted: int = 0
+    commands_late: int = 0  # lockstep: waited out; realtime: deadline missed
+    stale_commands: int = 0  # valid, but echoing another cycle
+    drops: collections.Counter[str] = field(default_factory=collections.Counter)
+    safe_state_entries: int = 0
+    time_in_safe_state_s: float = 0.0
+    lateness_s: list[float] = field(default_factory=list)  # realtime: send time - t_k
+    latency_s: list[float] = field(default_factory=list)  # realtime: command - sensors
+
+    def as_dict(self) -> dict[str, object]:
+        def pct(xs: list[float], q: float) -> float:
+            if not xs:
+                return math.nan
+            s = sorted(xs)
+            return s[min(len(s) - 1, round(q * (len(s) - 1)))]
+
+        return {
+            "cycles": self.cycles,
+            "commands_accepted": self.commands_accepted,
+            "commands_late": self.commands_late,
+            "stale_commands": self.stale_commands,
+            "frames_dropped": dict(self.drops),
+            "safe_state_entries": self.safe_state_entries,
+            "time_in_safe_state_s": self.time_in_safe_state_s,
+            "lateness_p50_s": pct(self.lateness_s, 0.5),
+            "lateness_p99_s": pct(self.lateness_s, 0.99),
+            "lateness_max_s": max(self.lateness_s, default=math.nan),
+            "latency_p50_s": pct(self.latency_s, 0.5),
+            "latency_p99_s": pct(self.latency_s, 0.99),
+            "latency_max_s": max(self.latency_s, default=math.nan),
+        }
+
+
+class Bridge:
+    """Sensor ECU + valve ECU around one plant instance.
+
+    Parameters
+    ----------
+    plant:
+        The FMU instance, created with ``outputs`` = every output to record and
+        ``inputs`` = the mapping's command inputs (in mapping order).
+    protocol, mapping:
+        The machine's DBC protocol and the checked FMU <-> DBC binding.
+    bus:
+        An open python-can bus (the bridge does not own it).
+    mode:
+        ``lockstep`` or ``realtime``.
+    dt_s:
+        Cycle period (the FMU's communication step).
+    command_timeout_s:
+        Valve ECU timeout in plant time (default 50 ms).
+    lockstep_wait_s:
+        Lockstep only: wall-clock time to wait for the answer to one cycle
+        before counting it missing and stepping on. Generous by default, so a
+        scheduling hiccup of either process does not change the result.
+    lockstep_retry_s:
+        Lockstep only: the wait once a cycle has gone unanswered (the
+        controller is presumably gone), so the valve timeout of
+        ``command_timeout_s`` plant time passes quickly in wall time too.
+    trace:
+        Where to record frames, ground truth and events (optional).
+    """
+
+    def __init__(
+        self,
+        plant: PlantInstance,
+        protocol: Protocol,
+        mapping: Mapping,
+        bus: can.BusABC,
+        *,
+        mode: Mode | str = Mode.LOCKSTEP,
+        dt_s: float,
+        command_timeout_s: float = 0.05,
+        lockstep_wait_s: float = 1.0,
+        lockstep_retry_s: float = 0.02,
+        trace: TraceWriter | None = None,
+        node_name: str = "bridge",
+    ) -> None:
+        self.plant = plant
+        self.protocol = protocol
+        self.mapping = mapping
+        self.bus = bus
+        self.mode = Mode(mode)
+        self.dt_s = dt_s
+        self.dt_ns = round(dt_s * 1e9)
+        self.timeout_ticks = max(1, math.ceil(command_timeout_s / dt_s - 1e-9))
+        self.lockstep_wait_s = lockstep_wait_s
+        self.lockstep_retry_s = lockstep_retry_s
+        self._missed_last = False
+        self.trace = trace
+        self.node = node_name
+        self.stats = BridgeStats()
+        self.state = ValveState.NOT_READY
+        self.fault_reason = "NONE"
+        self.status_every = max(1, round(STATUS_EVERY_S / dt_s))
+        self._senders = [(s, protocol.sender(s.message)) for s in mapping.sensors]
+        self._status_sender = protocol.sender(mapping.status)
+        self._command_rx = protocol.receiver(mapping.command)
+        self._command_modes = self._command_rx.spec.choices("Mode")
+        self._cmd_index = {sig: n for n, (sig, _) in enumerate(mapping.command_signals)}
+        self._neutral = [mapping.neutral[var] for _, var in mapping.command_signals]
+        self._applied = list(self._neutral)
+        self._last_valid_tick: int | None = None
+        self._last_reject: RxStatus | None = None
+        self._sensor_pos = [
+            [plant.output_names.index(var) for _, var in s.signals] for s in mapping.sensors
+        ]
+        self._t0_wall = 0
+        self._stop = threading.Event()
+
+    # ---- helpers ------------------------------------------------------------
+
+    def stop(self) -> None:
+        """Ask the run loop to end after the current cycle (thread-safe)."""
+        self._stop.set()
+
+    def _log_ns(self, tick: int) -> int:
+        """Trace time of an event in cycle ``tick``: plant time in lockstep (so
+        traces are deterministic), wall time since start in realtime."""
+        if self.mode is Mode.LOCKSTEP:
+            return tick * self.dt_ns
+        return time.monotonic_ns() - self._t0_wall
+
+    def _send(self, arb_id: int, data: bytes, t_ns: int) -> None:
+        self.bus.send(to_can_message(arb_id, data))
+        if self.trace is not None:
+            self.trace.frame(t_ns, arb_id, data, "tx", self.node)
+
+    def _send_sensors(self, tick: int, outputs: list[float]) -> None:
+        cycle = tick % 256
+        t_ns = self._log_ns(tick)
+        for (binding, sender), positions in zip(self._senders, self._sensor_pos, strict=True):
+            values: dict[str, float | int] = {"SensorStatus": SENSORS_VALID, "Cycle": cycle}
+            for (sig, _), pos in zip(binding.signals, positions, strict=True):
+                lo, hi, _ = sender.spec.signal_range(sig)
+                # A sensor saturates at its range; it never sends a non-finite value.
+                x = outputs[pos]
+                values[sig] = min(max(x, lo), hi) if math.isfinite(x) else lo
+            arb_id, data = sender.encode(values)
+            self._send(arb_id, data, t_ns)
+
+    def _send_status(self, tick: int) -> None:
+        applied = self._applied[0] if self._applied else 0.0
+        lo, hi, _ = self._status_sender.spec.signal_range("AppliedSpool")
+        arb_id, data = self._status_sender.encode(
+            {
+                "State": self.state.value,
+                "FaultReason": self.fault_reason,
+                "DroppedFrames": min(sum(self.stats.drops.values()), 65535),
+                "AppliedSpool": min(max(applied, lo), hi),
+            }
+        )
+        self._send(arb_id, data, self._log_ns(tick))
+
+    def _on_frame(self, msg: can.Message, tick: int) -> tuple[dict[str, float], int] | None:
+        """Check one received frame; returns (command values, echoed cycle) for a
+        valid command, else None (counted)."""
+        frame = from_can_message(msg)
+        t_ns = self._log_ns(tick)
+        if frame is None:
+            self.stats.drops["not_a_29bit_data_frame"] += 1
+            return None
+        arb_id, data = frame
+        if self.trace is not None:
+            self.trace.frame(t_ns, arb_id, data, "rx", self.node)
+        match = self.protocol.lookup(arb_id)
+        if match.spec is None:
+            self.stats.drops[RxStatus.UNKNOWN_ID.value] += 1
+            return None
+        if match.spec.name != self.mapping.command:
+            return None  # another node's broadcast (e.g. ControllerStatus): not ours to act on
+        result = self._command_rx.check(arb_id, data)
+        if not result.ok:
+            self.stats.drops[result.status.value] += 1
+            self._last_reject = result.status
+            if self.trace is not None:
+                self.trace.event(
+                    t_ns,
+                    "frame_dropped",
+                    {"message": result.message, "reason": result.status.value,
+                     "detail": result.detail},
+                )
+            return None
+        if self.trace is not None:
+            self.trace.signals(t_ns, result.message, _numeric(result.signals))
+        values = {sig: float(result.signals[sig]) for sig, _ in self.mapping.command_signals}
+        if self._command_modes.get(int(result.signals.get("Mode", -1))) != "ACTIVE":
+            values = {sig: self._neutral[self._cmd_index[sig]] for sig in values}
+        return values, int(result.signals["CycleEcho"])
+
+    # ---- the valve ECU ---------------------------------------------------------
+
+    def _valve_update(self, tick: int, command: dict[str, float] | None) -> None:
+        """Apply a valid command, or hold / fall to neutral on timeout."""
+        previous = self.state
+        if command is not None:
+            self._last_valid_tick = tick
+            self._last_reject = None
+            self._applied = [command[sig] for sig, _ in self.mapping.command_signals]
+            self.state = ValveState.DEVICE_ACTIVE
+            self.fault_reason = "NONE"
+        elif self._last_valid_tick is None or tick - self._last_valid_tick >= self.timeout_ticks:
+            self._applied = list(self._neutral)
+            if self._last_valid_tick is not None:
+                self.state = ValveState.FAULT_DISABLED
+                self.fault_reason = _FAULT_REASON.get(self._last_reject, "TIMEOUT")
+        if self.state is ValveState.FAULT_DISABLED:
+            self.stats.time_in_safe_state_s += self.dt_s
+        if self.state is not previous:
+            if self.state is ValveState.FAULT_DISABLED:
+                self.stats.safe_state_entries += 1
+            log.info("valve ECU %s -> %s (%s) at t=%.4f s", previous, self.state,
+                     self.fault_reason, tick * self.dt_s)
+            if self.trace is not None:
+                kind = "safe_state_entered" if self.state is ValveState.FAULT_DISABLED else "valve_state"
+                self.trace.event(
+                    self._log_ns(tick),
+                    kind,
+                    {"state": self.state.value, "previous": previous.value,
+                     "reason": self.fault_reason, "t_s": tick * self.dt_s},
+                )
+            self._send_status(tick)
+
+    # ---- the loop ---------------------------------------------------------------
+
+    def run(self, n_cycles: int, progress: Callable[[int, int], None] | None = None) -> BridgeStats:
+        """Run ``n_cycles`` cycles (or until :meth:`stop`); returns the statistics."""
+        self._t0_wall = time.monotonic_ns()
+        gc_was_enabled = gc.isenabled()
+        if self.mode is Mode.REALTIME:
+            gc.disable()  # collections would land inside periods; collected between runs
+        try:
+            for tick in range(n_cycles):
+                if self._stop.is_set():
+                    break
+                self._cycle(tick)
+                self.stats.cycles = tick + 1
+                if progress is not None:
+                    progress(tick + 1, n_cycles)
+        finally:
+            if gc_was_enabled:
+                gc.enable()
+        return self.stats
+
+    def _cycle(self, tick: int) -> None:
+        outputs = self.plant.outputs()
+        if self.mode is Mode.REALTIME:
+            deadline_ns = self._t0_wall + tick * self.dt_ns
+            _sleep_until(deadline_ns)
+            sent_ns = time.monotonic_ns()
+            self.stats.lateness_s.append((sent_ns - deadline_ns) / 1e9)
+        self._send_sensors(tick, outputs)
+        if self.trace is not None:
+            self.trace.record(tick * self.dt_ns, "/plant/truth",
+                              dict(zip(self.plant.output_names, outputs, strict=True)))
+        if tick % self.status_every == 0:
+            self._send_status(tick)
+        command = self._wait_command(tick)
+        self._valve_update(tick, command)
+        self.plant.set_inputs(self._applied)
+        self.plant.step()
+
+    def _wait_command(self, tick: int) -> dict[str, float] | None:
+        cycle = tick % 256
+        if self.mode is Mode.LOCKSTEP:
+            wait = self.lockstep_retry_s if self._missed_last else self.lockstep_wait_s
+            end = time.monotonic() + wait
+            while True:
+                remaining = end - time.monotonic()
+                msg = self.bus.recv(timeout=max(remaining, 0.0))
+                if msg is None:
+                    if remaining <= 0.0:
+                        self.stats.commands_late += 1
+                        self._missed_last = True
+                        if self.trace is not None:
+                            self.trace.event(self._log_ns(tick), "command_missing",
+                                             {"cycle": tick, "waited_s": wait})
+                        return None
+                    continue
+                got = self._on_frame(msg, tick)
+                if got is None:
+                    continue
+                values, echo = got
+                if echo == cycle:
+                    self.stats.commands_accepted += 1
+                    self._missed_last = False
+                    return values
+                self.stats.stale_commands += 1
+        # realtime: everything that arrives before the next boundary; the command
+        # answering this cycle wins, a late one for an earlier cycle is still
+        # the freshest valid command the valve has.
+        boundary = self._t0_wall + (tick + 1) * self.dt_ns
+        sent_ns = self._t0_wall + tick * self.dt_ns
+        best: dict[str, float] | None = None
+        answered = False
+        while True:
+            now = time.monotonic_ns()
+            if now >= boundary:
+                break
+            msg = self.bus.recv(timeout=(boundary - now) / 1e9)
+            if msg is None:
+                continue
+            got = self._on_frame(msg, tick)
+            if got is None:
+                continue
+            values, echo = got
+            best = values
+            if echo == cycle and not answered:
+                answered = True
+                self.stats.commands_accepted += 1
+                self.stats.latency_s.append((time.monotonic_ns() - sent_ns) / 1e9)
+            elif echo != cycle:
+                self.stats.stale_commands += 1
+        if not answered:
+            self.stats.commands_late += 1
+            if self.trace is not None:
+                self.trace.event(self._log_ns(tick), "deadline_miss", {"cycle": tick})
+        return best
+
+
+def _sleep_until(deadline_ns: int) -> None:
+    """Sleep most of the way, then spin the last 0.5 ms (sleep granularity)."""
+    while True:
+        remaining = deadline_ns - time.monotonic_ns()
+        if remaining <= 0:
+            return
+        if remaining > 600_000:
+            time.sleep((remaining - 500_000) / 1e9)
+
+
+def _numeric(signals: object) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for k, v in dict(signals).items():  # type: ignore[call-overload]
+        raw = getattr(v, "value", v)  # cantools NamedSignalValue carries its number
+        try:
+            out[k] = float(raw)
+        except (TypeError, ValueError):
+            out[k] = math.nan
+    return out

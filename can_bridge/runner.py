@@ -1,0 +1,94 @@
+"""Assemble and run the bridge node from a scenario: the FMU, the protocol, the
+checked mapping, the bus and the trace. Used by ``python -m can_bridge``
+(``hilcan bridge``) and by the launcher's embedded mode."""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Callable
+from pathlib import Path
+
+import can
+
+from can_bridge.bus import BusConfig, open_bus
+from can_bridge.mapping import Mapping, load_mapping
+from can_bridge.node import Bridge, BridgeStats
+from can_bridge.protocol import Protocol, load_protocol
+from can_bridge.scenario import Scenario
+from can_bridge.trace import TraceWriter
+from hilcan import __version__
+from plant_fmu import fmu_path, load_plant
+from plant_fmu.runtime import PlantInstance
+
+log = logging.getLogger(__name__)
+
+
+def prepare(scenario: Scenario, fmu: str | Path | None = None) -> tuple[Path, Protocol, Mapping]:
+    """Everything checkable before a bus is opened: FMU, DBC, mapping."""
+    fmu_file = Path(fmu) if fmu else fmu_path(scenario.run.plant)
+    protocol = load_protocol(scenario.run.plant)
+    mapping = load_mapping(scenario.run.plant, protocol, fmu_file)
+    return fmu_file, protocol, mapping
+
+
+def run_bridge(
+    scenario: Scenario,
+    bus: can.BusABC | BusConfig,
+    trace_path: Path | None,
+    *,
+    fmu: str | Path | None = None,
+    n_cycles: int | None = None,
+    lockstep_wait_s: float = 1.0,
+    progress: Callable[[int, int], None] | None = None,
+    on_ready: Callable[[Bridge], None] | None = None,
+) -> BridgeStats:
+    """Run the bridge for the scenario (``n_cycles`` defaults to its duration)."""
+    fmu_file, protocol, mapping = prepare(scenario, fmu)
+    outputs = [v.name for v in load_plant(scenario.run.plant).by_causality("output")]
+    owns_bus = isinstance(bus, BusConfig)
+    the_bus = open_bus(bus) if isinstance(bus, BusConfig) else bus
+    trace = TraceWriter(trace_path, profile="hilcan") if trace_path else None
+    try:
+        with PlantInstance(
+            fmu_file,
+            scenario.dt_s,
+            mapping.fmu_inputs,
+            outputs,
+            dict(scenario.plant_parameters),
+            instance_name="bridge",
+        ) as plant:
+            if trace is not None:
+                trace.metadata(
+                    "bridge",
+                    {"hilcan": __version__, "fmu": str(fmu_file), "fmu_guid": plant.guid,
+                     "mode": scenario.run.mode.value, "dt_s": repr(scenario.dt_s)},
+                )
+                params = {v.name: repr(plant.get(v.name))
+                          for v in load_plant(scenario.run.plant).by_causality("parameter")}
+                trace.metadata("plant_parameters", params)
+                trace.attach(protocol.path.name, protocol.path.read_bytes(), "text/x-dbc")
+                trace.attach(mapping.path.name, mapping.path.read_bytes(), "application/toml")
+                trace.attach(scenario.path.name, scenario.source_text.encode(), "application/toml")
+            bridge = Bridge(
+                plant,
+                protocol,
+                mapping,
+                the_bus,
+                mode=scenario.run.mode.value,
+                dt_s=scenario.dt_s,
+                command_timeout_s=scenario.bridge.command_timeout_s,
+                lockstep_wait_s=lockstep_wait_s,
+                trace=trace,
+            )
+            if on_ready is not None:
+                on_ready(bridge)
+            stats = bridge.run(scenario.n_ticks if n_cycles is None else n_cycles, progress)
+            if trace is not None:
+                trace.metadata("bridge_summary", {"json": json.dumps(stats.as_dict())})
+            return stats
+    finally:
+        if trace is not None:
+            trace.close()
+        if owns_bus:
+            the_bus.shutdown()

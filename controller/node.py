@@ -1,0 +1,294 @@
+"""The controller node: closes the loop over CAN, read → update → write.
+
+It knows only the machine's protocol (DBC) and a bus opened from python-can
+configuration; nothing tells it whether the frames come from the hilcan bridge
+or from the excavator's own ECUs.
+
+- **read**: collect the sensor messages of one cycle (same ``Cycle`` value),
+  each passing its E2E check;
+- **update**: run the control law once on that complete set; time is the
+  controller's own tick (counted from the sensors' cycle counter);
+- **write**: answer with a ``ValveCommand`` echoing the cycle.
+
+Missing or invalid sensor frames give neutral commands and a fault state
+(``ControllerStatus``); a complete, valid set brings it back.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import can
+
+from can_bridge.protocol import Protocol
+from can_bridge.protocol.frames import from_can_message, to_can_message
+from can_bridge.trace import INTERNALS_TOPIC, TraceWriter
+from controller.laws import ControlMode, ImpedanceController
+from controller.trajectory import Trajectory
+
+log = logging.getLogger(__name__)
+
+SENSOR_MESSAGES = ("StickSensors", "StickPressures")
+COMMAND_MESSAGE = "ValveCommand"
+STATUS_MESSAGE = "ControllerStatus"
+STATUS_EVERY_S = 0.1
+
+
+class Status(enum.StrEnum):
+    """Result of one read → update → write cycle (ros2_control style)."""
+
+    OK = "ok"
+    FAULT = "fault"
+
+
+@dataclass
+class ControllerStats:
+    cycles: int = 0
+    neutral_commands: int = 0
+    faults: int = 0
+    drops: Counter[str] = field(default_factory=Counter)
+    lost_cycles: int = 0
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "cycles": self.cycles,
+            "neutral_commands": self.neutral_commands,
+            "fault_entries": self.faults,
+            "frames_dropped": dict(self.drops),
+            "lost_cycles": self.lost_cycles,
+        }
+
+
+class ControllerNode:
+    """The CAN side of the controller around a pure control law.
+
+    Parameters
+    ----------
+    protocol:
+        The machine protocol.
+    bus:
+        An open python-can bus (not owned).
+    law:
+        The control law (``ImpedanceController``), updated once per cycle.
+    trajectory:
+        Nominal extension l0 by tick.
+    dt_s:
+        Cycle period (must match the sensors' cycle time).
+    sensor_timeout_s:
+        Wall-clock time without a complete valid sensor set before the
+        controller declares a fault and sends neutral commands.
+    max_cycles:
+        Stop after this many control cycles (``None``: until :meth:`stop`).
+    """
+
+    def __init__(
+        self,
+        protocol: Protocol,
+        bus: can.BusABC,
+        law: ImpedanceController,
+        trajectory: Trajectory,
+        *,
+        dt_s: float,
+        sensor_timeout_s: float = 0.05,
+        max_cycles: int | None = None,
+        trace: TraceWriter | None = None,
+        node_name: str = "controller",
+        idle_exit_s: float | None = None,
+    ) -> None:
+        self.protocol = protocol
+        self.bus = bus
+        self.law = law
+        self.trajectory = trajectory
+        self.dt_s = dt_s
+        self.dt_ns = round(dt_s * 1e9)
+        self.sensor_timeout_s = sensor_timeout_s
+        self.max_cycles = max_cycles
+        self.trace = trace
+        self.node = node_name
+        self.idle_exit_s = idle_exit_s
+        self.stats = ControllerStats()
+        self.status = Status.OK
+        self.fault_reason = "NONE"
+        self.tick = -1  # controller time: ticks of dt since the first complete set
+        self._last_cycle: int | None = None
+        self._receivers = protocol.receivers([*SENSOR_MESSAGES, "ValveStatus"])
+        self._command = protocol.sender(COMMAND_MESSAGE)
+        self._status_sender = protocol.sender(STATUS_MESSAGE)
+        self._pending: dict[int, dict[str, dict[str, float]]] = {}
+        self._bad_since_set = False
+        self._stop = threading.Event()
+        self._last_set_wall = time.monotonic()
+        self._last_neutral_wall = 0.0
+        self._last_status_tick = -10**9
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def _t_ns(self) -> int:
+        return max(self.tick, 0) * self.dt_ns
+
+    # ---- write --------------------------------------------------------------
+
+    def _send(self, arb_id: int, data: bytes) -> None:
+        self.bus.send(to_can_message(arb_id, data))
+        if self.trace is not None:
+            self.trace.frame(self._t_ns(), arb_id, data, "tx", self.node)
+
+    def _send_command(self, cycle: int, u_v: float | None) -> None:
+        if u_v is None or not math.isfinite(u_v):
+            values = {"Mode": "NEUTRAL", "CycleEcho": cycle, "SpoolCommand": 0.0}
+            self.stats.neutral_commands += 1
+        else:
+            lo, hi, _ = self._command.spec.signal_range("SpoolCommand")
+            values = {"Mode": "ACTIVE", "CycleEcho": cycle, "SpoolCommand": min(max(u_v, lo), hi)}
+        self._send(*self._command.encode(values))
+
+    def _send_status(self) -> None:
+        mode = "IMPEDANCE" if self.law.mode is ControlMode.IMPEDANCE else "POSITION"
+        self._send(
+            *self._status_sender.encode(
+                {"State": "OK" if self.status is Status.OK else "FAULT",
+                 "FaultReason": self.fault_reason, "Mode": mode}
+            )
+        )
+        self._last_status_tick = self.tick
+
+    def _set_status(self, status: Status, reason: str) -> None:
+        if status is self.status and reason == self.fault_reason:
+            return
+        if status is Status.FAULT:
+            self.stats.faults += 1
+        log.info("controller %s -> %s (%s)", self.status, status, reason)
+        self.status, self.fault_reason = status, reason
+        if self.trace is not None:
+            self.trace.event(self._t_ns(), "controller_fault" if status is Status.FAULT
+                             else "controller_recovered", {"reason": reason, "tick": self.tick})
+        self._send_status()
+
+    # ---- read ------------------------------------------------------------------
+
+    def _on_frame(self, msg: can.Message) -> None:
+        frame = from_can_message(msg)
+        if frame is None:
+            self.stats.drops["not_a_29bit_data_frame"] += 1
+            return
+        arb_id, data = frame
+        match = self.protocol.lookup(arb_id)
+        if match.spec is not None and match.spec.sender == "CONTROLLER" and match.source_ok:
+            return  # our own frames echoed back (receive_own_messages buses)
+        if self.trace is not None:
+            self.trace.frame(self._t_ns(), arb_id, data, "rx", self.node)
+        if match.spec is not None and match.spec.name not in (*SENSOR_MESSAGES, "ValveStatus"):
+            return  # another node's frame we do not consume
+        result = self._receivers.check(arb_id, data)
+        if not result.ok:
+            self.stats.drops[result.status.value] += 1
+            if result.message in SENSOR_MESSAGES:
+                self._on_bad_sensor_frame()
+            if self.trace is not None:
+                self.trace.event(self._t_ns(), "frame_dropped",
+                                 {"message": result.message, "reason": result.status.value,
+                                  "detail": result.detail})
+            return
+        if self.trace is not None:
+            self.trace.signals(self._t_ns(), result.message,
+                               {k: float(v) for k, v in result.signals.items()})
+        if result.message == "ValveStatus":
+            return
+        cycle = int(result.signals["Cycle"])
+        status_ok = int(result.signals["SensorStatus"]) & 0b11 == 0b11
+        parts = self._pending.setdefault(cycle, {})
+        parts[result.message] = dict(result.signals) if status_ok else {}
+        if all(m in parts for m in SENSOR_MESSAGES):
+            del self._pending[cycle]
+            if self._bad_since_set or not all(parts.values()):
+                self._bad_since_set = False
+                self._step_invalid(cycle)
+            else:
+                self._step(cycle, parts)
+        elif self._bad_since_set:
+            # the sibling of this frame was corrupt: this cycle cannot complete
+            del self._pending[cycle]
+            self._bad_since_set = False
+            self._step_invalid(cycle)
+        # cycles older than this one that never completed are lost
+        for old in [c for c in self._pending if 0 < (cycle - c) % 256 < 128]:
+            del self._pending[old]
+            self.stats.lost_cycles += 1
+
+    def _on_bad_sensor_frame(self) -> None:
+        if self._pending:
+            cycle = next(iter(self._pending))
+            del self._pending[cycle]
+            self._step_invalid(cycle)
+        else:
+            self._bad_since_set = True
+
+    # ---- update + write ---------------------------------------------------------
+
+    def _advance_tick(self, cycle: int) -> None:
+        if self._last_cycle is None:
+            self.tick = 0
+        else:
+            self.tick += (cycle - self._last_cycle) % 256 or 256
+        self._last_cycle = cycle
+
+    def _step(self, cycle: int, parts: dict[str, dict[str, float]]) -> None:
+        self._advance_tick(cycle)
+        self._last_set_wall = time.monotonic()
+        l_m = float(parts["StickSensors"]["Extension"])
+        f_n = float(parts["StickSensors"]["LoadPinForce"])
+        l0 = self.trajectory.value_m(self.tick)
+        out = self.law.update(l0, l_m, f_n)
+        self._send_command(cycle, out.u_v if out.ok else None)
+        self._set_status(Status.OK if out.ok else Status.FAULT, "NONE" if out.ok else "SENSOR_INVALID")
+        self.stats.cycles += 1
+        if self.trace is not None:
+            self.trace.record(
+                self._t_ns(),
+                INTERNALS_TOPIC,
+                {"l0_m": l0, "l_m": l_m, "force_n": f_n, "l_d_m": out.l_d_m, "hf_m": out.hf_m,
+                 "u_v": out.u_v, "mode": out.mode.name, "fault": self.status is Status.FAULT,
+                 "cycle": cycle},
+            )
+        if self.tick - self._last_status_tick >= round(STATUS_EVERY_S / self.dt_s):
+            self._send_status()
+
+    def _step_invalid(self, cycle: int) -> None:
+        self._advance_tick(cycle)
+        self._send_command(cycle, None)
+        self._set_status(Status.FAULT, "SENSOR_INVALID")
+        self.stats.cycles += 1
+
+    # ---- the loop ------------------------------------------------------------------
+
+    def run(self) -> ControllerStats:
+        """Serve cycles until ``max_cycles``, :meth:`stop`, or ``idle_exit_s`` of silence."""
+        self._last_set_wall = time.monotonic()
+        self._send_status()
+        while not self._stop.is_set():
+            if self.max_cycles is not None and self.stats.cycles >= self.max_cycles:
+                break
+            msg = self.bus.recv(timeout=min(self.sensor_timeout_s, 0.05))
+            now = time.monotonic()
+            if msg is not None:
+                self._on_frame(msg)
+            silent = now - self._last_set_wall
+            if silent >= self.sensor_timeout_s:
+                if self.idle_exit_s is not None and silent >= self.idle_exit_s:
+                    break
+                if self._last_cycle is not None and self.status is Status.OK:
+                    self._set_status(Status.FAULT, "SENSOR_TIMEOUT")
+                if self._last_cycle is not None and now - self._last_neutral_wall >= self.dt_s:
+                    # No complete set: keep the valves neutral, as the safe state asks.
+                    # The echo is the last cycle answered, never a future one, so a
+                    # lockstep bridge does not take it for the next cycle's answer.
+                    self._send_command(self._last_cycle, None)
+                    self._last_neutral_wall = now
+        return self.stats

@@ -1,0 +1,54 @@
+"""``hilcan run``: launch a co-simulation and get a trace and a summary."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from can_bridge.bus import add_bus_arguments, config_from_args
+from can_bridge.scenario import DEFAULT_SCENARIO, list_scenarios, load_scenario, with_overrides
+
+
+def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "run",
+        help="run a co-simulation (bridge + controller) and record an MCAP trace",
+        description="Run the plant FMU behind the bridge and the controller on one CAN bus. "
+        "With no bus given: SocketCAN vcan0 if it exists, else both nodes in one process on "
+        f"python-can's virtual bus. Shipped scenarios: {', '.join(list_scenarios())}.",
+    )
+    p.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario name or TOML file")
+    p.add_argument("--plant", help="check that the scenario runs this plant")
+    p.add_argument("--mode", choices=["lockstep", "realtime"], help="override the scenario's mode")
+    p.add_argument("--duration", type=float, help="override the scenario's duration, s")
+    p.add_argument("--out", type=Path, help="trace file (default runs/<scenario>-<time>.mcap)")
+    p.add_argument("--lockstep-wait", type=float, default=1.0, metavar="S",
+                   help="lockstep: wall-clock wait for each command before stepping on, s")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--no-progress", action="store_true", help="do not show progress")
+    add_bus_arguments(p)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from hilcan import launcher
+    from hilcan.errors import ConfigError
+
+    scenario = with_overrides(load_scenario(args.scenario), args.mode, args.duration)
+    if args.plant and args.plant != scenario.run.plant:
+        raise ConfigError(
+            f"scenario {scenario.name!r} runs plant {scenario.run.plant!r}, not {args.plant!r}"
+        )
+    result = launcher.run(
+        scenario,
+        config_from_args(args),
+        args.out,
+        lockstep_wait_s=args.lockstep_wait,
+        show_progress=not args.no_progress,
+    )
+    if args.json:
+        print(launcher.dump_json(result))
+    else:
+        print("\n".join(launcher.summary_lines(result)))
+    failed = {k: v for k, v in result.returncodes.items() if v not in (0, -9)}
+    return 1 if failed else 0

@@ -1,0 +1,308 @@
+"""The composition root: start the bridge and the controller on one bus, stop
+them cleanly, merge their traces into one MCAP per run, summarise.
+
+- On a real bus (SocketCAN vcan0/can0, udp_multicast, ...) the two nodes are
+  separate OS processes (``python -m can_bridge``, ``python -m controller``).
+- With no bus configured and no vcan0, the same bridge and controller code runs
+  in one process, in two threads, over python-can's ``virtual`` bus.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+
+import can
+
+from can_bridge.bus import EMBEDDED, BusConfig, default_config
+from can_bridge.progress import Progress
+from can_bridge.runner import prepare, run_bridge
+from can_bridge.scenario import Scenario
+from can_bridge.trace import MergeReport, merge
+from controller.runner import run_controller
+from hilcan import __version__
+from hilcan.errors import HilcanError
+
+#: How long the controller may take to open its bus and say "ready".
+READY_TIMEOUT_S = 30.0
+
+
+@dataclass
+class RunResult:
+    """What a run produced."""
+
+    trace: Path
+    embedded: bool
+    bus: str
+    wall_s: float
+    bridge: dict[str, object] = field(default_factory=dict)
+    controller: dict[str, object] = field(default_factory=dict)
+    merge: MergeReport | None = None
+    returncodes: dict[str, int] = field(default_factory=dict)
+
+
+def default_trace_path(scenario: Scenario) -> Path:
+    stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
+    return Path("runs") / f"{scenario.name}-{stamp}.mcap"
+
+
+def _run_metadata(scenario: Scenario, bus: str, embedded: bool) -> dict[str, dict[str, str]]:
+    return {
+        "run": {
+            "hilcan": __version__,
+            "python": sys.version.split()[0],
+            "python-can": can.__version__,
+            "bus": bus,
+            "embedded": str(embedded).lower(),
+            "started_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+        },
+        "scenario": scenario.to_metadata(),
+    }
+
+
+def run(
+    scenario: Scenario,
+    bus: BusConfig | None = None,
+    out: Path | None = None,
+    *,
+    lockstep_wait_s: float = 1.0,
+    show_progress: bool = True,
+    say=print,  # noqa: ANN001 - a print-like callable for the one-line notices
+) -> RunResult:
+    """Run one co-simulation; returns where the trace is and the node summaries."""
+    prepare(scenario)  # every FMU / DBC / mapping problem before any bus is opened
+    config = bus if bus is not None and bus.kwargs() else default_config()
+    embedded = config.resolved().get("interface") == "virtual"
+    out = out or default_trace_path(scenario)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    parts = Path(tempfile.mkdtemp(prefix=f".{out.stem}-", dir=out.parent))
+    bridge_trace, controller_trace = parts / "bridge.mcap", parts / "controller.mcap"
+    t0 = time.monotonic()
+    if embedded:
+        say("no SocketCAN vcan0 here: running bridge and controller in one process "
+            "on python-can's virtual bus")
+        result = _run_embedded(scenario, config, bridge_trace, controller_trace, lockstep_wait_s,
+                               show_progress)
+    else:
+        result = _run_processes(scenario, config, bridge_trace, controller_trace, lockstep_wait_s,
+                                show_progress)
+    result.trace = out
+    result.wall_s = time.monotonic() - t0
+    inputs = [p for p in (bridge_trace, controller_trace) if p.exists()]
+    try:
+        result.merge = merge(inputs, out, extra_metadata=_run_metadata(scenario, result.bus,
+                                                                         embedded))
+    finally:
+        shutil.rmtree(parts, ignore_errors=True)
+    return result
+
+
+# ---- one process ------------------------------------------------------------
+
+
+def _run_embedded(
+    scenario: Scenario,
+    config: BusConfig,
+    bridge_trace: Path,
+    controller_trace: Path,
+    lockstep_wait_s: float,
+    show_progress: bool,
+) -> RunResult:
+    channel = f"{config.channel or EMBEDDED['channel']}-{os.getpid()}-{time.monotonic_ns()}"
+    bridge_bus = can.Bus(interface="virtual", channel=channel)
+    controller_bus = can.Bus(interface="virtual", channel=channel)
+    result = RunResult(Path(), True, f"virtual:{channel}", 0.0)
+    nodes: dict[str, object] = {}
+    errors: list[BaseException] = []
+    ready = threading.Event()
+    kill_tick = _kill_tick(scenario)
+
+    def on_controller_ready(node) -> None:  # noqa: ANN001
+        nodes["controller"] = node
+        ready.set()
+
+    def controller_main() -> None:
+        try:
+            stats = run_controller(scenario, controller_bus, controller_trace,
+                                   max_cycles=scenario.n_ticks, idle_exit_s=None,
+                                   sensor_timeout_s=_sensor_timeout(scenario, lockstep_wait_s),
+                                   on_ready=on_controller_ready)
+            result.controller = stats.as_dict()
+        except BaseException as exc:  # reported by the main thread
+            errors.append(exc)
+            ready.set()
+
+    progress = Progress("run", scenario.dt_s) if show_progress else None
+
+    def on_progress(done: int, total: int) -> None:
+        if progress is not None:
+            progress(done, total)
+        if kill_tick is not None and done >= kill_tick and "controller" in nodes:
+            nodes.pop("controller").stop()  # the scenario's injected controller failure
+
+    thread = threading.Thread(target=controller_main, name="controller", daemon=True)
+    thread.start()
+    ready.wait(READY_TIMEOUT_S)
+    try:
+        if errors:
+            raise errors[0]
+        stats = run_bridge(scenario, bridge_bus, bridge_trace, lockstep_wait_s=lockstep_wait_s,
+                           progress=on_progress,
+                           on_ready=lambda b: nodes.__setitem__("bridge", b))
+        result.bridge = stats.as_dict()
+    except KeyboardInterrupt:
+        if "bridge" in nodes:
+            nodes["bridge"].stop()
+        raise
+    finally:
+        if "controller" in nodes:
+            nodes["controller"].stop()
+        thread.join(5.0)
+        bridge_bus.shutdown()
+        controller_bus.shutdown()
+    if errors:
+        raise errors[0]
+    return result
+
+
+def _sensor_timeout(scenario: Scenario, lockstep_wait_s: float) -> float:
+    """The controller's sensor timeout is wall-clock time: in lockstep, plant time
+    is not wall time, so it waits as long as the bridge waits for a command."""
+    if scenario.run.mode.value == "lockstep":
+        return max(0.05, lockstep_wait_s)
+    return 0.05
+
+
+def _kill_tick(scenario: Scenario) -> int | None:
+    at = scenario.faults.kill_controller_at_s
+    return None if at is None else round(at / scenario.dt_s)
+
+
+# ---- two processes ------------------------------------------------------------
+
+
+def _bus_flags(config: BusConfig) -> list[str]:
+    flags = []
+    for name, value in config.kwargs().items():
+        flags += [f"--{name}", str(value)]
+    return flags
+
+
+def _die_with_parent() -> None:
+    """In the child: get SIGTERM if the launcher dies, so no node is orphaned."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+def _run_processes(
+    scenario: Scenario,
+    config: BusConfig,
+    bridge_trace: Path,
+    controller_trace: Path,
+    lockstep_wait_s: float,
+    show_progress: bool,
+) -> RunResult:
+    common = ["--scenario", str(scenario.path), "--duration", repr(scenario.run.duration_s)]
+    flags = _bus_flags(config)
+    controller_cmd = [sys.executable, "-m", "controller", *common, "--trace",
+                      str(controller_trace), "--max-cycles", str(scenario.n_ticks),
+                      "--idle-exit", "5", "--ready", "--sensor-timeout",
+                      repr(_sensor_timeout(scenario, lockstep_wait_s)), *flags]
+    bridge_cmd = [sys.executable, "-m", "can_bridge", *common, "--mode", scenario.run.mode.value,
+                  "--trace", str(bridge_trace), "--lockstep-wait", repr(lockstep_wait_s),
+                  "--progress", "machine", *flags]
+    result = RunResult(Path(), False, config.describe(), 0.0)
+    progress = Progress("run", scenario.dt_s) if show_progress else None
+    kill_tick = _kill_tick(scenario)
+    procs: dict[str, subprocess.Popen[str]] = {}
+    try:
+        procs["controller"] = subprocess.Popen(
+            controller_cmd, stdout=subprocess.PIPE, text=True, preexec_fn=_die_with_parent
+        )
+        _wait_ready(procs["controller"], "controller")
+        procs["bridge"] = subprocess.Popen(
+            bridge_cmd, stdout=subprocess.PIPE, text=True, preexec_fn=_die_with_parent
+        )
+        assert procs["bridge"].stdout is not None
+        for line in procs["bridge"].stdout:
+            parts = line.split()
+            if len(parts) == 3 and parts[0] == "progress":
+                done, total = int(parts[1]), int(parts[2])
+                if progress is not None:
+                    progress(done, total)
+                if kill_tick is not None and done >= kill_tick and procs["controller"].poll() is None:
+                    procs["controller"].kill()  # the scenario's injected controller crash
+        result.returncodes["bridge"] = procs["bridge"].wait()
+        try:
+            result.returncodes["controller"] = procs["controller"].wait(timeout=10.0)
+        except subprocess.TimeoutExpired:
+            procs["controller"].terminate()
+            result.returncodes["controller"] = procs["controller"].wait(timeout=5.0)
+    except KeyboardInterrupt:
+        _stop_all(procs)
+        raise
+    finally:
+        _stop_all(procs)
+    if result.returncodes.get("bridge", 0) != 0:
+        raise HilcanError(f"the bridge process failed (exit {result.returncodes['bridge']})")
+    return result
+
+
+def _wait_ready(proc: subprocess.Popen[str], name: str) -> None:
+    assert proc.stdout is not None
+    deadline = time.monotonic() + READY_TIMEOUT_S
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if line.strip() == "ready":
+            threading.Thread(target=proc.stdout.read, daemon=True).start()  # drain
+            return
+        if not line and proc.poll() is not None:
+            raise HilcanError(f"the {name} process exited (code {proc.returncode}) before it was ready")
+    proc.kill()
+    raise HilcanError(f"the {name} process did not open its bus within {READY_TIMEOUT_S:.0f} s")
+
+
+def _stop_all(procs: dict[str, subprocess.Popen[str]]) -> None:
+    """SIGTERM, then SIGKILL: no node outlives the launcher."""
+    for p in procs.values():
+        if p.poll() is None:
+            p.terminate()
+    for p in procs.values():
+        try:
+            p.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def summary_lines(result: RunResult) -> list[str]:
+    """The run summary printed after a run."""
+    from hilcan.summary import summarise
+
+    s = summarise(result.trace)
+    lines = [
+        f"trace: {result.trace} ({result.merge.messages if result.merge else '?'} messages)",
+        f"bus: {result.bus}{' (embedded, one process)' if result.embedded else ''}; "
+        f"wall time {result.wall_s:.1f} s",
+    ]
+    lines += [f"{k}: {v}" for k, v in s.items()]
+    return lines
+
+
+def dump_json(result: RunResult) -> str:
+    from hilcan.summary import summarise
+
+    return json.dumps({"trace": str(result.trace), **summarise(result.trace)}, indent=2,
+                      default=str)

@@ -21,14 +21,27 @@ from hilcan.errors import HilcanError
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario name or TOML file")
-    parser.add_argument("--fmu", type=Path, help="plant FMU (default: the scenario plant's built FMU)")
+    parser.add_argument(
+        "--fmu", type=Path, help="plant FMU (default: the scenario plant's built FMU)"
+    )
     parser.add_argument("--trace", type=Path, help="write this node's MCAP trace here")
     parser.add_argument("--duration", type=float, help="override the scenario's duration, s")
-    parser.add_argument("--mode", choices=["lockstep", "realtime"], help="override the scenario's mode")
-    parser.add_argument("--lockstep-wait", type=float, default=1.0, metavar="S",
-                        help="lockstep: wall-clock wait for each command before stepping on (s)")
-    parser.add_argument("--progress", choices=["auto", "machine", "none"], default="auto",
-                        help="machine: 'progress DONE TOTAL' lines on stdout (for launchers)")
+    parser.add_argument(
+        "--mode", choices=["lockstep", "realtime"], help="override the scenario's mode"
+    )
+    parser.add_argument(
+        "--lockstep-wait",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="lockstep: wall-clock wait for each command before stepping on (s)",
+    )
+    parser.add_argument(
+        "--progress",
+        choices=["auto", "machine", "none"],
+        default="auto",
+        help="machine: 'progress DONE TOTAL' lines on stdout (for launchers)",
+    )
     add_bus_arguments(parser)
 
 
@@ -39,6 +52,7 @@ def run(args: argparse.Namespace) -> int:
     if not bus.kwargs():
         bus = default_config()
     if args.progress == "machine":
+
         def progress(done: int, total: int) -> None:
             if done % 30 == 0 or done == total:
                 print(f"progress {done} {total}", flush=True)
@@ -48,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
         progress = None
     stop = {}
 
-    def on_ready(bridge) -> None:  # noqa: ANN001
+    def on_ready(bridge) -> None:
         stop["bridge"] = bridge
         print("ready", flush=True) if args.progress == "machine" else None
 
@@ -58,14 +72,24 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     try:
-        stats = run_bridge(scenario, bus, args.trace, fmu=args.fmu, lockstep_wait_s=args.lockstep_wait,
-                           progress=progress, on_ready=on_ready)
+        stats = run_bridge(
+            scenario,
+            bus,
+            args.trace,
+            fmu=args.fmu,
+            lockstep_wait_s=args.lockstep_wait,
+            progress=progress,
+            on_ready=on_ready,
+        )
     except KeyboardInterrupt:
         return 130
     s = stats.as_dict()
-    print(f"bridge: {s['cycles']} cycles, {s['commands_late']} late/missing commands, "
-          f"{sum(s['frames_dropped'].values())} frames dropped, "
-          f"{s['safe_state_entries']} safe-state entries", file=sys.stderr)
+    print(
+        f"bridge: {s['cycles']} cycles, {s['commands_late']} late/missing commands, "
+        f"{sum(s['frames_dropped'].values())} frames dropped, "
+        f"{s['safe_state_entries']} safe-state entries",
+        file=sys.stderr,
+    )
     return 0
 
 
@@ -74,8 +98,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--debug", action="store_true")
     add_arguments(parser)
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.DEBUG if args.debug else logging.WARNING,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
     try:
         return run(args)
     except HilcanError as exc:

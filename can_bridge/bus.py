@@ -100,7 +100,9 @@ def open_bus(config: BusConfig, *, receive_own_messages: bool = False) -> can.Bu
     except (can.CanError, OSError, ValueError, ImportError) as exc:
         hint = ""
         if kwargs.get("interface") == "socketcan":
-            hint = " (is the interface up? see vcan_setup/setup_vcan.sh, or run on the embedded bus)"
+            hint = (
+                " (is the interface up? see vcan_setup/setup_vcan.sh, or run on the embedded bus)"
+            )
         raise BusError(
             f"cannot open CAN bus {kwargs.get('interface')}:{kwargs.get('channel')}: {exc}{hint}"
         ) from exc
@@ -113,7 +115,9 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group(
         "CAN bus (python-can configuration; else CAN_INTERFACE/CAN_CHANNEL or can.conf)"
     )
-    g.add_argument("-i", "--interface", help="python-can interface: socketcan, virtual, udp_multicast, ...")
+    g.add_argument(
+        "-i", "--interface", help="python-can interface: socketcan, virtual, udp_multicast, ..."
+    )
     g.add_argument("-c", "--channel", help="channel, e.g. vcan0, can0")
     g.add_argument("-b", "--bitrate", type=int, help="bitrate in bit/s (real buses)")
     g.add_argument("--context", help="section of can.conf to use")

@@ -95,14 +95,17 @@ def load_mapping(
             problems.append(f"{where(key)}: FMU {Path(fmu).name} has no variable {var!r}")
             return
         if v.causality != causality:
-            problems.append(f"{where(key)}: FMU variable {var!r} is an {v.causality}, not an {causality}")
+            problems.append(
+                f"{where(key)}: FMU variable {var!r} is an {v.causality}, not an {causality}"
+            )
         unit = v.unit or ""
         if signal_unit and unit and signal_unit not in _SAME_UNIT.get(unit, {unit}):
             problems.append(
-                f"{where(key)}: unit mismatch: DBC signal in {signal_unit!r}, FMU {var!r} in {unit!r}"
+                f"{where(key)}: unit mismatch: DBC signal in {signal_unit!r}, "
+                f"FMU {var!r} in {unit!r}"
             )
 
-    def message(name: object, key: str):  # noqa: ANN202
+    def message(name: object, key: str):
         try:
             return protocol.message(str(name))
         except Exception:
@@ -113,7 +116,9 @@ def load_mapping(
         if key not in data:
             problems.append(f"{path}: missing {key!r}")
     if data.get("protocol") and data["protocol"] != protocol.name:
-        problems.append(f"{where('protocol')}: maps protocol {data['protocol']!r}, not {protocol.name!r}")
+        problems.append(
+            f"{where('protocol')}: maps protocol {data['protocol']!r}, not {protocol.name!r}"
+        )
     sensors = []
     for msg_name, signals in data.get("sensor_ecu", {}).items():
         spec = message(msg_name, f"sensor_ecu.{msg_name}")
@@ -142,7 +147,9 @@ def load_mapping(
     neutral = {}
     for var, value in valve.get("neutral", {}).items():
         if var not in [v for _, v in cmd_pairs]:
-            problems.append(f"{where(var)}: neutral value for {var!r}, which no command signal drives")
+            problems.append(
+                f"{where(var)}: neutral value for {var!r}, which no command signal drives"
+            )
         elif not isinstance(value, int | float):
             problems.append(f"{where(var)}: neutral value of {var!r} must be a number")
         else:

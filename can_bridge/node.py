@@ -158,7 +158,6 @@ class Bridge:
         self.bus = bus
         self.mode = Mode(mode)
         self.dt_s = dt_s
-        self.dt_ns = round(dt_s * 1e9)
         self.timeout_ticks = max(1, math.ceil(command_timeout_s / dt_s - 1e-9))
         self.lockstep_wait_s = lockstep_wait_s
         self.lockstep_retry_s = lockstep_retry_s
@@ -194,7 +193,7 @@ class Bridge:
         """Trace time of an event in cycle ``tick``: plant time in lockstep (so
         traces are deterministic), wall time since start in realtime."""
         if self.mode is Mode.LOCKSTEP:
-            return tick * self.dt_ns
+            return tick_ns(tick, self.dt_s)
         return time.monotonic_ns() - self._t0_wall
 
     def _send(self, arb_id: int, data: bytes, t_ns: int) -> None:
@@ -253,8 +252,11 @@ class Bridge:
                 self.trace.event(
                     t_ns,
                     "frame_dropped",
-                    {"message": result.message, "reason": result.status.value,
-                     "detail": result.detail},
+                    {
+                        "message": result.message,
+                        "reason": result.status.value,
+                        "detail": result.detail,
+                    },
                 )
             return None
         if self.trace is not None:
@@ -285,15 +287,28 @@ class Bridge:
         if self.state is not previous:
             if self.state is ValveState.FAULT_DISABLED:
                 self.stats.safe_state_entries += 1
-            log.info("valve ECU %s -> %s (%s) at t=%.4f s", previous, self.state,
-                     self.fault_reason, tick * self.dt_s)
+            log.info(
+                "valve ECU %s -> %s (%s) at t=%.4f s",
+                previous,
+                self.state,
+                self.fault_reason,
+                tick * self.dt_s,
+            )
             if self.trace is not None:
-                kind = "safe_state_entered" if self.state is ValveState.FAULT_DISABLED else "valve_state"
+                kind = (
+                    "safe_state_entered"
+                    if self.state is ValveState.FAULT_DISABLED
+                    else "valve_state"
+                )
                 self.trace.event(
                     self._log_ns(tick),
                     kind,
-                    {"state": self.state.value, "previous": previous.value,
-                     "reason": self.fault_reason, "t_s": tick * self.dt_s},
+                    {
+                        "state": self.state.value,
+                        "previous": previous.value,
+                        "reason": self.fault_reason,
+                        "t_s": tick * self.dt_s,
+                    },
                 )
             self._send_status(tick)
 
@@ -321,14 +336,17 @@ class Bridge:
     def _cycle(self, tick: int) -> None:
         outputs = self.plant.outputs()
         if self.mode is Mode.REALTIME:
-            deadline_ns = self._t0_wall + tick * self.dt_ns
+            deadline_ns = self._t0_wall + tick_ns(tick, self.dt_s)
             _sleep_until(deadline_ns)
             sent_ns = time.monotonic_ns()
             self.stats.lateness_s.append((sent_ns - deadline_ns) / 1e9)
         self._send_sensors(tick, outputs)
         if self.trace is not None:
-            self.trace.record(tick * self.dt_ns, "/plant/truth",
-                              dict(zip(self.plant.output_names, outputs, strict=True)))
+            self.trace.record(
+                tick_ns(tick, self.dt_s),
+                "/plant/truth",
+                dict(zip(self.plant.output_names, outputs, strict=True)),
+            )
         if tick % self.status_every == 0:
             self._send_status(tick)
         command = self._wait_command(tick)
@@ -349,8 +367,11 @@ class Bridge:
                         self.stats.commands_late += 1
                         self._missed_last = True
                         if self.trace is not None:
-                            self.trace.event(self._log_ns(tick), "command_missing",
-                                             {"cycle": tick, "waited_s": wait})
+                            self.trace.event(
+                                self._log_ns(tick),
+                                "command_missing",
+                                {"cycle": tick, "waited_s": wait},
+                            )
                         return None
                     continue
                 got = self._on_frame(msg, tick)
@@ -365,8 +386,8 @@ class Bridge:
         # realtime: everything that arrives before the next boundary; the command
         # answering this cycle wins, a late one for an earlier cycle is still
         # the freshest valid command the valve has.
-        boundary = self._t0_wall + (tick + 1) * self.dt_ns
-        sent_ns = self._t0_wall + tick * self.dt_ns
+        boundary = self._t0_wall + tick_ns(tick + 1, self.dt_s)
+        sent_ns = self._t0_wall + tick_ns(tick, self.dt_s)
         best: dict[str, float] | None = None
         answered = False
         while True:
@@ -392,6 +413,12 @@ class Bridge:
             if self.trace is not None:
                 self.trace.event(self._log_ns(tick), "deadline_miss", {"cycle": tick})
         return best
+
+
+def tick_ns(tick: int, dt_s: float) -> int:
+    """Time of ``tick`` in integer nanoseconds: ``round(tick * dt)``, exact for
+    every tick (never a sum of rounded steps)."""
+    return round(tick * dt_s * 1e9)
 
 
 def _sleep_until(deadline_ns: int) -> None:

@@ -10,8 +10,9 @@ from typing import TextIO
 class Progress:
     """Callable ``progress(done, total)`` that redraws at most every ``interval_s``."""
 
-    def __init__(self, label: str, dt_s: float, stream: TextIO | None = None,
-                 interval_s: float = 0.25) -> None:
+    def __init__(
+        self, label: str, dt_s: float, stream: TextIO | None = None, interval_s: float = 0.25
+    ) -> None:
         self.label = label
         self.dt_s = dt_s
         self.stream = stream if stream is not None else sys.stderr

@@ -61,11 +61,18 @@ def run_bridge(
             if trace is not None:
                 trace.metadata(
                     "bridge",
-                    {"hilcan": __version__, "fmu": str(fmu_file), "fmu_guid": plant.guid,
-                     "mode": scenario.run.mode.value, "dt_s": repr(scenario.dt_s)},
+                    {
+                        "hilcan": __version__,
+                        "fmu": str(fmu_file),
+                        "fmu_guid": plant.guid,
+                        "mode": scenario.run.mode.value,
+                        "dt_s": repr(scenario.dt_s),
+                    },
                 )
-                params = {v.name: repr(plant.get(v.name))
-                          for v in load_plant(scenario.run.plant).by_causality("parameter")}
+                params = {
+                    v.name: repr(plant.get(v.name))
+                    for v in load_plant(scenario.run.plant).by_causality("parameter")
+                }
                 trace.metadata("plant_parameters", params)
                 trace.attach(protocol.path.name, protocol.path.read_bytes(), "text/x-dbc")
                 trace.attach(mapping.path.name, mapping.path.read_bytes(), "application/toml")

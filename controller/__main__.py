@@ -22,25 +22,39 @@ from hilcan.errors import HilcanError
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="hilcan-controller", description=__doc__)
-    parser.add_argument("--scenario", default=DEFAULT_SCENARIO,
-                        help="scenario name or TOML file: law, parameters and l0 trajectory")
+    parser.add_argument(
+        "--scenario",
+        default=DEFAULT_SCENARIO,
+        help="scenario name or TOML file: law, parameters and l0 trajectory",
+    )
     parser.add_argument("--trace", type=Path, help="write this node's MCAP trace here")
     parser.add_argument("--duration", type=float, help="override the scenario's duration, s")
-    parser.add_argument("--max-cycles", type=int,
-                        help="stop after this many control cycles (default: run until stopped)")
-    parser.add_argument("--sensor-timeout", type=float, default=0.05, metavar="S",
-                        help="no complete valid sensor set for S seconds: fault, neutral commands")
-    parser.add_argument("--idle-exit", type=float, metavar="S",
-                        help="exit after S seconds without sensor frames")
+    parser.add_argument(
+        "--max-cycles",
+        type=int,
+        help="stop after this many control cycles (default: run until stopped)",
+    )
+    parser.add_argument(
+        "--sensor-timeout",
+        type=float,
+        default=0.05,
+        metavar="S",
+        help="no complete valid sensor set for S seconds: fault, neutral commands",
+    )
+    parser.add_argument(
+        "--idle-exit", type=float, metavar="S", help="exit after S seconds without sensor frames"
+    )
     parser.add_argument("--debug", action="store_true")
     parser.add_argument("--ready", action="store_true", help="print 'ready' once the bus is open")
     add_bus_arguments(parser)
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.DEBUG if args.debug else logging.WARNING,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
     holder = {}
 
-    def on_ready(node) -> None:  # noqa: ANN001
+    def on_ready(node) -> None:
         holder["node"] = node
         if args.ready:
             print("ready", flush=True)
@@ -69,8 +83,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     s = stats.as_dict()
-    print(f"controller: {s['cycles']} cycles, {s['fault_entries']} faults, "
-          f"{sum(s['frames_dropped'].values())} frames dropped", file=sys.stderr)
+    print(
+        f"controller: {s['cycles']} cycles, {s['fault_entries']} faults, "
+        f"{sum(s['frames_dropped'].values())} frames dropped",
+        file=sys.stderr,
+    )
     return 0
 
 

@@ -31,7 +31,7 @@ def first_order_pole(l_d_m: ArrayLike, l_m: ArrayLike, dt_s: float) -> float:
         Sample period T, s.
     """
     ld = np.asarray(l_d_m, dtype=float)
-    l = np.asarray(l_m, dtype=float)  # noqa: E741 - the paper's symbol
+    l = np.asarray(l_m, dtype=float)
     if ld.shape != l.shape or ld.ndim != 1 or ld.size < 3:
         raise ConfigError("l_d and l must be 1-D arrays of the same length (>= 3 samples)")
     if not (np.all(np.isfinite(ld)) and np.all(np.isfinite(l))):
@@ -43,5 +43,7 @@ def first_order_pole(l_d_m: ArrayLike, l_m: ArrayLike, dt_s: float) -> float:
         raise ConfigError("the reference never differs from the response: nothing to identify")
     alpha = float(x @ y) / denom
     if not 0.0 < alpha < 1.0:
-        raise ConfigError(f"least-squares alpha = {alpha:.4g} is not that of a stable first-order lag")
+        raise ConfigError(
+            f"least-squares alpha = {alpha:.4g} is not that of a stable first-order lag"
+        )
     return -math.log(1.0 - alpha) / dt_s

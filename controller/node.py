@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 
 import can
 
+from can_bridge.node import tick_ns
 from can_bridge.protocol import Protocol
 from can_bridge.protocol.frames import from_can_message, to_can_message
 from can_bridge.trace import INTERNALS_TOPIC, TraceWriter
@@ -106,7 +107,6 @@ class ControllerNode:
         self.law = law
         self.trajectory = trajectory
         self.dt_s = dt_s
-        self.dt_ns = round(dt_s * 1e9)
         self.sensor_timeout_s = sensor_timeout_s
         self.max_cycles = max_cycles
         self.trace = trace
@@ -125,13 +125,13 @@ class ControllerNode:
         self._stop = threading.Event()
         self._last_set_wall = time.monotonic()
         self._last_neutral_wall = 0.0
-        self._last_status_tick = -10**9
+        self._last_status_tick = -(10**9)
 
     def stop(self) -> None:
         self._stop.set()
 
     def _t_ns(self) -> int:
-        return max(self.tick, 0) * self.dt_ns
+        return tick_ns(max(self.tick, 0), self.dt_s)
 
     # ---- write --------------------------------------------------------------
 
@@ -153,8 +153,11 @@ class ControllerNode:
         mode = "IMPEDANCE" if self.law.mode is ControlMode.IMPEDANCE else "POSITION"
         self._send(
             *self._status_sender.encode(
-                {"State": "OK" if self.status is Status.OK else "FAULT",
-                 "FaultReason": self.fault_reason, "Mode": mode}
+                {
+                    "State": "OK" if self.status is Status.OK else "FAULT",
+                    "FaultReason": self.fault_reason,
+                    "Mode": mode,
+                }
             )
         )
         self._last_status_tick = self.tick
@@ -167,8 +170,11 @@ class ControllerNode:
         log.info("controller %s -> %s (%s)", self.status, status, reason)
         self.status, self.fault_reason = status, reason
         if self.trace is not None:
-            self.trace.event(self._t_ns(), "controller_fault" if status is Status.FAULT
-                             else "controller_recovered", {"reason": reason, "tick": self.tick})
+            self.trace.event(
+                self._t_ns(),
+                "controller_fault" if status is Status.FAULT else "controller_recovered",
+                {"reason": reason, "tick": self.tick},
+            )
         self._send_status()
 
     # ---- read ------------------------------------------------------------------
@@ -192,13 +198,20 @@ class ControllerNode:
             if result.message in SENSOR_MESSAGES:
                 self._on_bad_sensor_frame()
             if self.trace is not None:
-                self.trace.event(self._t_ns(), "frame_dropped",
-                                 {"message": result.message, "reason": result.status.value,
-                                  "detail": result.detail})
+                self.trace.event(
+                    self._t_ns(),
+                    "frame_dropped",
+                    {
+                        "message": result.message,
+                        "reason": result.status.value,
+                        "detail": result.detail,
+                    },
+                )
             return
         if self.trace is not None:
-            self.trace.signals(self._t_ns(), result.message,
-                               {k: float(v) for k, v in result.signals.items()})
+            self.trace.signals(
+                self._t_ns(), result.message, {k: float(v) for k, v in result.signals.items()}
+            )
         if result.message == "ValveStatus":
             return
         cycle = int(result.signals["Cycle"])
@@ -247,15 +260,25 @@ class ControllerNode:
         l0 = self.trajectory.value_m(self.tick)
         out = self.law.update(l0, l_m, f_n)
         self._send_command(cycle, out.u_v if out.ok else None)
-        self._set_status(Status.OK if out.ok else Status.FAULT, "NONE" if out.ok else "SENSOR_INVALID")
+        self._set_status(
+            Status.OK if out.ok else Status.FAULT, "NONE" if out.ok else "SENSOR_INVALID"
+        )
         self.stats.cycles += 1
         if self.trace is not None:
             self.trace.record(
                 self._t_ns(),
                 INTERNALS_TOPIC,
-                {"l0_m": l0, "l_m": l_m, "force_n": f_n, "l_d_m": out.l_d_m, "hf_m": out.hf_m,
-                 "u_v": out.u_v, "mode": out.mode.name, "fault": self.status is Status.FAULT,
-                 "cycle": cycle},
+                {
+                    "l0_m": l0,
+                    "l_m": l_m,
+                    "force_n": f_n,
+                    "l_d_m": out.l_d_m,
+                    "hf_m": out.hf_m,
+                    "u_v": out.u_v,
+                    "mode": out.mode.name,
+                    "fault": self.status is Status.FAULT,
+                    "cycle": cycle,
+                },
             )
         if self.tick - self._last_status_tick >= round(STATUS_EVERY_S / self.dt_s):
             self._send_status()

@@ -79,7 +79,7 @@ def run(
     *,
     lockstep_wait_s: float = 1.0,
     show_progress: bool = True,
-    say=print,  # noqa: ANN001 - a print-like callable for the one-line notices
+    say=print,
 ) -> RunResult:
     """Run one co-simulation; returns where the trace is and the node summaries."""
     prepare(scenario)  # every FMU / DBC / mapping problem before any bus is opened
@@ -91,19 +91,24 @@ def run(
     bridge_trace, controller_trace = parts / "bridge.mcap", parts / "controller.mcap"
     t0 = time.monotonic()
     if embedded:
-        say("no SocketCAN vcan0 here: running bridge and controller in one process "
-            "on python-can's virtual bus")
-        result = _run_embedded(scenario, config, bridge_trace, controller_trace, lockstep_wait_s,
-                               show_progress)
+        say(
+            "no SocketCAN vcan0 here: running bridge and controller in one process "
+            "on python-can's virtual bus"
+        )
+        result = _run_embedded(
+            scenario, config, bridge_trace, controller_trace, lockstep_wait_s, show_progress
+        )
     else:
-        result = _run_processes(scenario, config, bridge_trace, controller_trace, lockstep_wait_s,
-                                show_progress)
+        result = _run_processes(
+            scenario, config, bridge_trace, controller_trace, lockstep_wait_s, show_progress
+        )
     result.trace = out
     result.wall_s = time.monotonic() - t0
     inputs = [p for p in (bridge_trace, controller_trace) if p.exists()]
     try:
-        result.merge = merge(inputs, out, extra_metadata=_run_metadata(scenario, result.bus,
-                                                                         embedded))
+        result.merge = merge(
+            inputs, out, extra_metadata=_run_metadata(scenario, result.bus, embedded)
+        )
     finally:
         shutil.rmtree(parts, ignore_errors=True)
     return result
@@ -129,16 +134,21 @@ def _run_embedded(
     ready = threading.Event()
     kill_tick = _kill_tick(scenario)
 
-    def on_controller_ready(node) -> None:  # noqa: ANN001
+    def on_controller_ready(node) -> None:
         nodes["controller"] = node
         ready.set()
 
     def controller_main() -> None:
         try:
-            stats = run_controller(scenario, controller_bus, controller_trace,
-                                   max_cycles=scenario.n_ticks, idle_exit_s=None,
-                                   sensor_timeout_s=_sensor_timeout(scenario, lockstep_wait_s),
-                                   on_ready=on_controller_ready)
+            stats = run_controller(
+                scenario,
+                controller_bus,
+                controller_trace,
+                max_cycles=scenario.n_ticks,
+                idle_exit_s=None,
+                sensor_timeout_s=_sensor_timeout(scenario, lockstep_wait_s),
+                on_ready=on_controller_ready,
+            )
             result.controller = stats.as_dict()
         except BaseException as exc:  # reported by the main thread
             errors.append(exc)
@@ -158,9 +168,14 @@ def _run_embedded(
     try:
         if errors:
             raise errors[0]
-        stats = run_bridge(scenario, bridge_bus, bridge_trace, lockstep_wait_s=lockstep_wait_s,
-                           progress=on_progress,
-                           on_ready=lambda b: nodes.__setitem__("bridge", b))
+        stats = run_bridge(
+            scenario,
+            bridge_bus,
+            bridge_trace,
+            lockstep_wait_s=lockstep_wait_s,
+            progress=on_progress,
+            on_ready=lambda b: nodes.__setitem__("bridge", b),
+        )
         result.bridge = stats.as_dict()
     except KeyboardInterrupt:
         if "bridge" in nodes:
@@ -216,13 +231,37 @@ def _run_processes(
 ) -> RunResult:
     common = ["--scenario", str(scenario.path), "--duration", repr(scenario.run.duration_s)]
     flags = _bus_flags(config)
-    controller_cmd = [sys.executable, "-m", "controller", *common, "--trace",
-                      str(controller_trace), "--max-cycles", str(scenario.n_ticks),
-                      "--idle-exit", "5", "--ready", "--sensor-timeout",
-                      repr(_sensor_timeout(scenario, lockstep_wait_s)), *flags]
-    bridge_cmd = [sys.executable, "-m", "can_bridge", *common, "--mode", scenario.run.mode.value,
-                  "--trace", str(bridge_trace), "--lockstep-wait", repr(lockstep_wait_s),
-                  "--progress", "machine", *flags]
+    controller_cmd = [
+        sys.executable,
+        "-m",
+        "controller",
+        *common,
+        "--trace",
+        str(controller_trace),
+        "--max-cycles",
+        str(scenario.n_ticks),
+        "--idle-exit",
+        "5",
+        "--ready",
+        "--sensor-timeout",
+        repr(_sensor_timeout(scenario, lockstep_wait_s)),
+        *flags,
+    ]
+    bridge_cmd = [
+        sys.executable,
+        "-m",
+        "can_bridge",
+        *common,
+        "--mode",
+        scenario.run.mode.value,
+        "--trace",
+        str(bridge_trace),
+        "--lockstep-wait",
+        repr(lockstep_wait_s),
+        "--progress",
+        "machine",
+        *flags,
+    ]
     result = RunResult(Path(), False, config.describe(), 0.0)
     progress = Progress("run", scenario.dt_s) if show_progress else None
     kill_tick = _kill_tick(scenario)
@@ -242,7 +281,11 @@ def _run_processes(
                 done, total = int(parts[1]), int(parts[2])
                 if progress is not None:
                     progress(done, total)
-                if kill_tick is not None and done >= kill_tick and procs["controller"].poll() is None:
+                if (
+                    kill_tick is not None
+                    and done >= kill_tick
+                    and procs["controller"].poll() is None
+                ):
                     procs["controller"].kill()  # the scenario's injected controller crash
         result.returncodes["bridge"] = procs["bridge"].wait()
         try:
@@ -269,7 +312,9 @@ def _wait_ready(proc: subprocess.Popen[str], name: str) -> None:
             threading.Thread(target=proc.stdout.read, daemon=True).start()  # drain
             return
         if not line and proc.poll() is not None:
-            raise HilcanError(f"the {name} process exited (code {proc.returncode}) before it was ready")
+            raise HilcanError(
+                f"the {name} process exited (code {proc.returncode}) before it was ready"
+            )
     proc.kill()
     raise HilcanError(f"the {name} process did not open its bus within {READY_TIMEOUT_S:.0f} s")
 
@@ -304,5 +349,6 @@ def summary_lines(result: RunResult) -> list[str]:
 def dump_json(result: RunResult) -> str:
     from hilcan.summary import summarise
 
-    return json.dumps({"trace": str(result.trace), **summarise(result.trace)}, indent=2,
-                      default=str)
+    return json.dumps(
+        {"trace": str(result.trace), **summarise(result.trace)}, indent=2, default=str
+    )

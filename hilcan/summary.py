@@ -44,7 +44,9 @@ def summarise(path: Path) -> dict[str, object]:
         ok = np.isfinite(l0) & np.isfinite(l) & np.isfinite(ld)
         if ok.any():
             out["tracking RMS l0-l mm"] = round(1e3 * float(np.sqrt(np.mean((l0 - l)[ok] ** 2))), 3)
-            out["tracking RMS l_d-l mm"] = round(1e3 * float(np.sqrt(np.mean((ld - l)[ok] ** 2))), 3)
+            out["tracking RMS l_d-l mm"] = round(
+                1e3 * float(np.sqrt(np.mean((ld - l)[ok] ** 2))), 3
+            )
             out["tracking max |l0-l| mm"] = round(1e3 * float(np.max(np.abs(l0 - l)[ok])), 3)
     for key in ("lateness_p99_s", "latency_p50_s", "latency_p99_s", "latency_max_s"):
         value = bridge.get(key)

@@ -12,7 +12,7 @@ from pathlib import Path
 from hilcan.errors import BuildError
 from plant_fmu.build import BUILD_DIR, PLANTS, build_fmu, load_plant
 
-__all__ = ["PLANTS", "fmu_path", "load_plant", "build_fmu"]
+__all__ = ["PLANTS", "build_fmu", "fmu_path", "load_plant"]
 
 
 def fmu_path(name: str, build: bool = False) -> Path:
@@ -27,7 +27,8 @@ def fmu_path(name: str, build: bool = False) -> Path:
     if not path.is_file():
         if not build:
             raise BuildError(
-                f"{path} is missing: reinstall hilcan or run `python -m plant_fmu build --plant {name}`"
+                f"{path} is missing: reinstall hilcan or run "
+                f"`python -m plant_fmu build --plant {name}`"
             )
         build_fmu(name)
     return path

@@ -12,6 +12,7 @@ the FMU logged.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import logging
 import shutil
@@ -127,11 +128,15 @@ class PlantInstance:
 
     # ---- logging and status checks -------------------------------------
 
-    def _on_log(self, env: object, instance: bytes, status: int, category: bytes, msg: bytes) -> None:
+    def _on_log(
+        self, env: object, instance: bytes, status: int, category: bytes, msg: bytes
+    ) -> None:
         text = msg.decode("utf-8", "replace").replace("%%", "%") if msg else ""
         self.messages.append(text)
         level = logging.ERROR if status >= 3 else logging.WARNING if status else logging.DEBUG
-        log.log(level, "%s [%s] %s", instance.decode() if instance else "", _STATUS.get(status), text)
+        log.log(
+            level, "%s [%s] %s", instance.decode() if instance else "", _STATUS.get(status), text
+        )
 
     def _fail(self, function: str, status: int) -> FmuError:
         reason = self.messages[-1] if self.messages else "no reason logged"
@@ -141,7 +146,7 @@ class PlantInstance:
             status=status,
         )
 
-    def _call(self, method, function: str, *args, **kwargs):  # noqa: ANN001, ANN202
+    def _call(self, method, function: str, *args, **kwargs):
         try:
             return method(*args, **kwargs)
         except FMICallException as exc:
@@ -259,10 +264,9 @@ class PlantInstance:
         if not self._alive:
             return
         self._alive = False
-        try:
+        # terminating a failed instance is refused; freeing still works
+        with contextlib.suppress(FMICallException):
             self._slave.terminate()
-        except FMICallException:
-            pass  # terminating a failed instance is refused; freeing still works
         self._slave.freeInstance()
         if self._owns_unzip:
             shutil.rmtree(self._unzip_dir, ignore_errors=True)
@@ -281,5 +285,3 @@ class PlantInstance:
         tb: TracebackType | None,
     ) -> None:
         self.close()
-
-

@@ -69,9 +69,7 @@ def test_model_description_matches_the_declaration(name: str) -> None:
     plant = load_plant(name)
     md = read_model_description(str(fmu_path(name)))
     declared = {(v.name, v.type, v.vr, v.causality, v.unit) for v in plant.variables}
-    shipped = {
-        (v.name, v.type, v.valueReference, v.causality, v.unit) for v in md.modelVariables
-    }
+    shipped = {(v.name, v.type, v.valueReference, v.causality, v.unit) for v in md.modelVariables}
     assert shipped == declared
     for v in md.modelVariables:
         d = next(x for x in plant.variables if x.name == v.name)
@@ -361,7 +359,7 @@ def test_missing_or_corrupt_fmu_is_a_clear_error(tmp_path: Path) -> None:
         PlantInstance(tmp_path / "nope.fmu", DT, [], [])
     bad = tmp_path / "bad.fmu"
     bad.write_bytes(b"not a zip")
-    with pytest.raises(FmuError, match="bad.fmu"):
+    with pytest.raises(FmuError, match=r"bad\.fmu"):
         PlantInstance(bad, DT, [], [])
 
 
@@ -385,7 +383,7 @@ def test_missing_compiler_is_one_clear_error(monkeypatch: pytest.MonkeyPatch) ->
 def test_failed_compile_is_one_clear_error(tmp_path: Path) -> None:
     from plant_fmu.build import compile_cxx_check
 
-    with pytest.raises(BuildError, match="compiling check.cpp failed"):
+    with pytest.raises(BuildError, match=r"compiling check\.cpp failed"):
         compile_cxx_check("int main( {", [], tmp_path)
 
 

@@ -8,8 +8,11 @@ import can_bridge.__main__ as bridge_main
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    p = sub.add_parser("bridge", help="run the plant FMU as the machine's ECUs on a bus",
-                       description=bridge_main.__doc__)
+    p = sub.add_parser(
+        "bridge",
+        help="run the plant FMU as the machine's ECUs on a bus",
+        description=bridge_main.__doc__,
+    )
     bridge_main.add_arguments(p)
     return p
 

@@ -22,8 +22,13 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=["lockstep", "realtime"], help="override the scenario's mode")
     p.add_argument("--duration", type=float, help="override the scenario's duration, s")
     p.add_argument("--out", type=Path, help="trace file (default runs/<scenario>-<time>.mcap)")
-    p.add_argument("--lockstep-wait", type=float, default=1.0, metavar="S",
-                   help="lockstep: wall-clock wait for each command before stepping on, s")
+    p.add_argument(
+        "--lockstep-wait",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="lockstep: wall-clock wait for each command before stepping on, s",
+    )
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="do not show progress")
     add_bus_arguments(p)

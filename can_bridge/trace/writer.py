@@ -2,15 +2,15 @@
 
 Crash safety
 ------------
-``mcap.writer.Writer`` keeps the open chunk in memory until it exceeds ``chunk_size``
-(1 MiB by mcap's default, 256 KiB here) and never flushes the file on its own, so a SIGKILL
-would lose up to a megabyte of recent data, and Python's file buffer holds the rest.
-:class:`TraceWriter` adds a flusher thread that, every ``flush_interval_s`` (50 ms by default), closes the open chunk,
-writes it with its message index and flushes the file to the kernel. Data written before the
-last flush survives a SIGKILL of the process (it sits in the page cache; surviving power loss
-would take an ``fsync``, which this writer does not do). What a kill loses is therefore
-at most the messages written in the last ``flush_interval_s`` plus thread scheduling jitter,
-and independently never more than one chunk (``chunk_size`` bytes of uncompressed records).
+``mcap.writer.Writer`` keeps the open chunk in memory until it exceeds ``chunk_size`` (1 MiB by
+mcap's default, 256 KiB here) and never flushes the file on its own, so a SIGKILL would lose up
+to a megabyte of recent data, and Python's file buffer holds the rest. :class:`TraceWriter`
+adds a flusher thread that, every ``flush_interval_s`` (50 ms by default), closes the open
+chunk, writes it with its message index and flushes the file to the kernel. Data written before
+the last flush survives a SIGKILL of the process (it sits in the page cache; surviving power
+loss would take an ``fsync``, which this writer does not do). What a kill loses is therefore at
+most the messages written in the last ``flush_interval_s`` plus thread scheduling jitter, and
+independently never more than one chunk (``chunk_size`` bytes of uncompressed records).
 :func:`~can_bridge.trace.recover` turns the file the killed process left into a complete one.
 """
 

@@ -74,6 +74,7 @@ class BridgeStats:
     """What the bridge counted during a run."""
 
     cycles: int = 0
+    wall_s: float = 0.0
     commands_accepted: int = 0
     commands_late: int = 0  # lockstep: waited out; realtime: deadline missed
     stale_commands: int = 0  # valid, but echoing another cycle
@@ -92,6 +93,8 @@ class BridgeStats:
 
         return {
             "cycles": self.cycles,
+            "wall_s": self.wall_s,
+            "cycles_per_s": self.cycles / self.wall_s if self.wall_s > 0 else math.nan,
             "commands_accepted": self.commands_accepted,
             "commands_late": self.commands_late,
             "stale_commands": self.stale_commands,
@@ -329,6 +332,7 @@ class Bridge:
                 if progress is not None:
                     progress(tick + 1, n_cycles)
         finally:
+            self.stats.wall_s = (time.monotonic_ns() - self._t0_wall) / 1e9
             if gc_was_enabled:
                 gc.enable()
         return self.stats

@@ -1,0 +1,109 @@
+"""Closed-loop throughput in lockstep, excavator stick cylinder, in one run:
+
+(a) the direct function-call loop (FMU + law, no CAN, no processes): the baseline;
+(b) bridge and controller in one process (two threads) over python-can's ``virtual`` bus;
+(c) bridge and controller as two processes over ``udp_multicast`` inside a private
+    network namespace (the cross-process bus these machines have; see DESIGN).
+
+Each with the MCAP trace (as ``hilcan run`` records it); (b) also without.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import can
+
+from bench.common import write
+from can_bridge.runner import run_bridge
+from can_bridge.scenario import load_scenario, with_overrides
+from controller.runner import make_law, run_controller
+from plant_fmu import fmu_path
+from plant_fmu.runtime import PlantInstance
+
+
+def direct(scenario) -> float:  # noqa: ANN001
+    law, traj = make_law(scenario), scenario.make_trajectory()
+    with PlantInstance(fmu_path("stick_cylinder"), scenario.dt_s, ["u_V"],
+                       ["extension_m", "load_pin_force_N"], dict(scenario.plant_parameters)) as p:
+        t0 = time.perf_counter()
+        for k in range(scenario.n_ticks):
+            l_m, f_n = p.outputs()
+            p.set_inputs([law.update(traj.value_m(k), l_m, f_n).u_v])
+            p.step()
+        return scenario.n_ticks / (time.perf_counter() - t0)
+
+
+def one_process(scenario, traced: bool, tmp: Path) -> float:  # noqa: ANN001
+    channel = f"bench-{time.monotonic_ns()}"
+    bb, cb = can.Bus(interface="virtual", channel=channel), can.Bus(interface="virtual",
+                                                                     channel=channel)
+    ready = threading.Event()
+    ct = threading.Thread(target=run_controller, args=(scenario, cb,
+                          tmp / "c.mcap" if traced else None),
+                          kwargs={"max_cycles": scenario.n_ticks, "on_ready": lambda n: ready.set(),
+                                  "sensor_timeout_s": 1.0})
+    ct.start()
+    ready.wait(10)
+    t0 = time.perf_counter()
+    stats = run_bridge(scenario, bb, tmp / "b.mcap" if traced else None)
+    rate = stats.cycles / (time.perf_counter() - t0)
+    ct.join(10)
+    bb.shutdown()
+    cb.shutdown()
+    return rate
+
+
+def two_processes(duration_s: float, tmp: Path) -> float | None:
+    if shutil.which("unshare") is None:
+        return None
+    cmd = ["unshare", "-rn", "sh", "-c",
+           "ip link set lo up multicast on && ip route add 224.0.0.0/4 dev lo && exec \"$@\"", "x",
+           sys.executable, "-m", "hilcan", "run", "--interface", "udp_multicast", "--no-progress",
+           "--duration", repr(duration_s), "--out", str(tmp / "x.mcap"), "--json"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    if proc.returncode != 0:
+        print(proc.stderr, file=sys.stderr)
+        return None
+    import json
+
+    from can_bridge.trace import TraceReader
+
+    summary = json.loads(TraceReader(tmp / "x.mcap").metadata()["bridge_summary"]["json"])
+    return summary["cycles"] / summary["wall_s"] if "wall_s" in summary else None
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.loop", description=__doc__)
+    parser.add_argument("--quick", action="store_true")
+    args = parser.parse_args(argv)
+    duration = 2.0 if args.quick else 10.0
+    scenario = with_overrides(load_scenario("pulsed"), duration_s=duration)
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = {
+            "a_direct_calls": direct(scenario),
+            "b_one_process_virtual_traced": one_process(scenario, True, Path(tmp)),
+            "b_one_process_virtual_untraced": one_process(scenario, False, Path(tmp)),
+            "c_two_processes_udp_multicast_traced": two_processes(duration, Path(tmp)),
+        }
+    base = rows["a_direct_calls"]
+    print(f"{'loop':40} {'cycles/s':>10} {'× direct':>9}")
+    for name, rate in rows.items():
+        shown = "n/a" if rate is None else f"{rate:10.0f}"
+        ratio = "" if rate is None else f"{base / rate:9.2f}"
+        print(f"{name:40} {shown:>10} {ratio}")
+    table = {k: {"cycles_per_s": v, "slowdown_vs_direct": None if v is None else base / v}
+             for k, v in rows.items()}
+    print(f"wrote {write('loop', {'duration_s': duration, 'rate_hz': 300, 'loops': table})}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

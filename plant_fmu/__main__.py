@@ -37,9 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("list", help="print every plant with its inputs, outputs and parameters")
     b = sub.add_parser("build", help=f"build FMUs into {BUILD_DIR}")
-    b.add_argument(
-        "--plant", action="append", choices=PLANTS, help="build only this plant (repeatable)"
-    )
+    b.add_argument("--plant", action="append", choices=PLANTS, help="build only this plant (repeatable)")
     args = parser.parse_args(argv)
     try:
         return {"list": _list, "build": _build}[args.command](args)

@@ -24,19 +24,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from hilcan.errors import BuildError
-from plant_fmu import urdf_cxx
 
 HERE = Path(__file__).parent
 FMI_DIR = HERE / "fmi"
 BUILD_DIR = HERE / "_build"
 
 #: The plants, by folder name. A new plant adds its folder and one entry here.
-PLANTS: tuple[str, ...] = ("stick_cylinder", "two_link_arm")
+PLANTS: tuple[str, ...] = ("stick_cylinder",)
 
 _CAUSALITIES = ("parameter", "input", "output")
 _TYPES = ("Real", "Integer", "Boolean")
-#: Who integrates the states: the shared RK4 (default) or the plant's own plant_step().
-_INTEGRATORS = ("rk4", "plant")
 
 #: SI base-unit exponents of every unit a plant may declare (FMI UnitDefinitions).
 UNITS: dict[str, dict[str, int]] = {
@@ -53,15 +50,12 @@ UNITS: dict[str, dict[str, int]] = {
     "N/m": {"kg": 1, "s": -2},
     "N.s/m": {"kg": 1, "s": -1},
     "N.m": {"kg": 1, "m": 2, "s": -2},
-    "N.m/rad": {"kg": 1, "m": 2, "s": -2, "rad": -1},
     "N.m.s/rad": {"kg": 1, "m": 2, "s": -1, "rad": -1},
     "Pa": {"kg": 1, "m": -1, "s": -2},
     "V": {"kg": 1, "m": 2, "s": -3, "A": -1},
     "A": {"A": 1},
     "rad": {"rad": 1},
     "rad/s": {"rad": 1, "s": -1},
-    "rad/s2": {"rad": 1, "s": -2},
-    "Hz": {"s": -1},
 }
 
 #: pinocchio headers (``pin`` wheel) compile header-only with these (DESIGN).
@@ -97,8 +91,6 @@ class Plant:
     language: str
     sources: list[str]
     default_step_s: float
-    integrator: str = "rk4"
-    urdf: str | None = None  # the URDF the build turns into hc_urdf.h (urdf_cxx)
     variables: list[Variable] = field(default_factory=list)
 
     def index_of(self, name: str) -> int:
@@ -117,17 +109,13 @@ class Plant:
     def guid(self) -> str:
         """Deterministic GUID: a hash of everything that defines the binary."""
         h = hashlib.sha256()
-        for path in [self.folder / "plant.toml", *self.input_paths(), *plumbing_paths()]:
+        for path in [self.folder / "plant.toml", *self.source_paths(), *plumbing_paths()]:
             h.update(path.name.encode())
             h.update(path.read_bytes())
         return "{" + str(uuid.UUID(bytes=h.digest()[:16], version=4)) + "}"
 
     def source_paths(self) -> list[Path]:
         return [self.folder / s for s in self.sources]
-
-    def input_paths(self) -> list[Path]:
-        """The plant's own files the binary is made from: sources and the URDF."""
-        return [*self.source_paths(), *([self.folder / self.urdf] if self.urdf else [])]
 
 
 def plumbing_paths() -> list[Path]:
@@ -157,15 +145,7 @@ def load_plant(name: str) -> Plant:
         language=model.get("language", "C99"),
         sources=list(model.get("sources", [])),
         default_step_s=float(model.get("default_step_s", 1e-3)),
-        integrator=model.get("integrator", "rk4"),
-        urdf=model.get("urdf"),
     )
-    if plant.integrator not in _INTEGRATORS:
-        problems.append(f"{path}: [model] integrator must be one of {_INTEGRATORS}")
-    if plant.urdf is not None and not (folder / plant.urdf).is_file():
-        problems.append(f"{path}: urdf {plant.urdf!r} does not exist")
-    if plant.urdf is not None and not plant.is_cxx:
-        problems.append(f"{path}: a plant with a urdf is C++ (pinocchio): set language = \"C++17\"")
     if plant.name != name:
         problems.append(f"{path}: [model] name {plant.name!r} differs from the folder {name!r}")
     for src in plant.sources:
@@ -326,7 +306,6 @@ def vars_header(plant: Plant, guid: str) -> str:
         f"#define HC_NI {counts['Integer']}",
         f"#define HC_NB {counts['Boolean']}",
         f"#define HC_NVARS {len(plant.variables)}",
-        f"#define HC_PLANT_INTEGRATOR {int(plant.integrator == 'plant')}",
     ]
     out += [f"#define VR_{v.name} {v.vr}" for v in plant.variables]
     out += ["#ifdef HC_DEFINE_VAR_TABLE", "static const hc_var_info hc_var_table[HC_NVARS] = {"]
@@ -423,9 +402,6 @@ def build_fmu(name: str, out_dir: Path | None = None, version: str = "0") -> Pat
         for p in [*plumbing_paths(), *plant.source_paths()]:
             shutil.copy2(p, src / p.name)
         (src / "hc_vars.h").write_text(vars_header(plant, guid))
-        if plant.urdf:
-            shutil.copy2(plant.folder / plant.urdf, src / plant.urdf)
-            urdf_cxx.generate(plant.folder / plant.urdf, src)
         shutil.copy2(HERE.parent / "LICENSE", src / "LICENSE.txt")
         lib = work / f"{plant.name}.so"
         cc = find_compiler(cxx=False)

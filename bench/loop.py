@@ -29,10 +29,15 @@ from plant_fmu import fmu_path
 from plant_fmu.runtime import PlantInstance
 
 
-def direct(scenario) -> float:  # noqa: ANN001
+def direct(scenario) -> float:
     law, traj = make_law(scenario), scenario.make_trajectory()
-    with PlantInstance(fmu_path("stick_cylinder"), scenario.dt_s, ["u_V"],
-                       ["extension_m", "load_pin_force_N"], dict(scenario.plant_parameters)) as p:
+    with PlantInstance(
+        fmu_path("stick_cylinder"),
+        scenario.dt_s,
+        ["u_V"],
+        ["extension_m", "load_pin_force_N"],
+        dict(scenario.plant_parameters),
+    ) as p:
         t0 = time.perf_counter()
         for k in range(scenario.n_ticks):
             l_m, f_n = p.outputs()
@@ -41,15 +46,22 @@ def direct(scenario) -> float:  # noqa: ANN001
         return scenario.n_ticks / (time.perf_counter() - t0)
 
 
-def one_process(scenario, traced: bool, tmp: Path) -> float:  # noqa: ANN001
+def one_process(scenario, traced: bool, tmp: Path) -> float:
     channel = f"bench-{time.monotonic_ns()}"
-    bb, cb = can.Bus(interface="virtual", channel=channel), can.Bus(interface="virtual",
-                                                                     channel=channel)
+    bb, cb = (
+        can.Bus(interface="virtual", channel=channel),
+        can.Bus(interface="virtual", channel=channel),
+    )
     ready = threading.Event()
-    ct = threading.Thread(target=run_controller, args=(scenario, cb,
-                          tmp / "c.mcap" if traced else None),
-                          kwargs={"max_cycles": scenario.n_ticks, "on_ready": lambda n: ready.set(),
-                                  "sensor_timeout_s": 1.0})
+    ct = threading.Thread(
+        target=run_controller,
+        args=(scenario, cb, tmp / "c.mcap" if traced else None),
+        kwargs={
+            "max_cycles": scenario.n_ticks,
+            "on_ready": lambda n: ready.set(),
+            "sensor_timeout_s": 1.0,
+        },
+    )
     ct.start()
     ready.wait(10)
     t0 = time.perf_counter()
@@ -64,10 +76,26 @@ def one_process(scenario, traced: bool, tmp: Path) -> float:  # noqa: ANN001
 def two_processes(duration_s: float, tmp: Path) -> float | None:
     if shutil.which("unshare") is None:
         return None
-    cmd = ["unshare", "-rn", "sh", "-c",
-           "ip link set lo up multicast on && ip route add 224.0.0.0/4 dev lo && exec \"$@\"", "x",
-           sys.executable, "-m", "hilcan", "run", "--interface", "udp_multicast", "--no-progress",
-           "--duration", repr(duration_s), "--out", str(tmp / "x.mcap"), "--json"]
+    cmd = [
+        "unshare",
+        "-rn",
+        "sh",
+        "-c",
+        'ip link set lo up multicast on && ip route add 224.0.0.0/4 dev lo && exec "$@"',
+        "x",
+        sys.executable,
+        "-m",
+        "hilcan",
+        "run",
+        "--interface",
+        "udp_multicast",
+        "--no-progress",
+        "--duration",
+        repr(duration_s),
+        "--out",
+        str(tmp / "x.mcap"),
+        "--json",
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     if proc.returncode != 0:
         print(proc.stderr, file=sys.stderr)
@@ -99,8 +127,10 @@ def main(argv: list[str] | None = None) -> int:
         shown = "n/a" if rate is None else f"{rate:10.0f}"
         ratio = "" if rate is None else f"{base / rate:9.2f}"
         print(f"{name:40} {shown:>10} {ratio}")
-    table = {k: {"cycles_per_s": v, "slowdown_vs_direct": None if v is None else base / v}
-             for k, v in rows.items()}
+    table = {
+        k: {"cycles_per_s": v, "slowdown_vs_direct": None if v is None else base / v}
+        for k, v in rows.items()
+    }
     print(f"wrote {write('loop', {'duration_s': duration, 'rate_hz': 300, 'loops': table})}")
     return 0
 

@@ -24,8 +24,8 @@ from can_bridge.protocol.frames import to_can_message
 from can_bridge.runner import run_bridge
 from can_bridge.scenario import load_scenario, with_overrides
 from can_bridge.trace import EVENTS_TOPIC, INTERNALS_TOPIC, TRUTH_TOPIC, TraceReader
-from controller.runner import make_law, run_controller
 from controller.design import steady_state_ratio
+from controller.runner import make_law, run_controller
 from hilcan import launcher
 from plant_fmu import fmu_path
 from plant_fmu.runtime import PlantInstance
@@ -35,8 +35,9 @@ ROOT = Path(__file__).parent.parent
 
 def run_embedded(scenario, tmp_path: Path, name: str = "run") -> Path:
     out = tmp_path / f"{name}.mcap"
-    launcher.run(scenario, BusConfig(interface="virtual"), out, show_progress=False,
-                 say=lambda *a: None)
+    launcher.run(
+        scenario, BusConfig(interface="virtual"), out, show_progress=False, say=lambda *a: None
+    )
     return out
 
 
@@ -66,8 +67,9 @@ def direct_loop(scenario, quantize: bool) -> dict[str, np.ndarray]:
     outputs = ["extension_m", "load_pin_force_N"]
     n = scenario.n_ticks
     ls, us = np.empty(n), np.empty(n)
-    with PlantInstance(fmu_path("stick_cylinder"), scenario.dt_s, ["u_V"], outputs,
-                       dict(scenario.plant_parameters)) as plant:
+    with PlantInstance(
+        fmu_path("stick_cylinder"), scenario.dt_s, ["u_V"], outputs, dict(scenario.plant_parameters)
+    ) as plant:
         for k in range(n):
             l_m, f_n = plant.outputs()
             meas = q(sensors, {"Extension": l_m, "LoadPinForce": f_n})
@@ -83,7 +85,7 @@ def test_cosim_equals_direct_calls_within_dbc_quantization(tmp_path: Path) -> No
     scenario = short("pulsed", 4.0)
     trace = TraceReader(run_embedded(scenario, tmp_path))
     _, l_bus = trace.series(TRUTH_TOPIC, "extension_m")
-    _, u_bus = trace.series(INTERNALS_TOPIC, "u_v")
+    _, _u_bus = trace.series(INTERNALS_TOPIC, "u_v")
     l_bus = l_bus[: scenario.n_ticks]
     # 1. the bus adds nothing but the DBC's quantization: with it applied in the
     #    direct loop the two agree to rounding
@@ -111,7 +113,8 @@ def test_two_lockstep_runs_give_identical_decoded_signals(tmp_path: Path) -> Non
     a = TraceReader(run_embedded(scenario, tmp_path, "a"))
     b = TraceReader(run_embedded(scenario, tmp_path, "b"))
     topics = [t for t in a.topics() if t.startswith("/can/decoded/") or t == INTERNALS_TOPIC]
-    assert "/can/decoded/StickSensors" in topics and "/can/decoded/ValveCommand" in topics
+    assert "/can/decoded/StickSensors" in topics
+    assert "/can/decoded/ValveCommand" in topics
     for topic in topics:
         ma = [(t, d) for _, t, d in a.messages([topic])]
         mb = [(t, d) for _, t, d in b.messages([topic])]
@@ -138,7 +141,8 @@ def pulse_ratio(trace: TraceReader) -> tuple[float, float, float]:
         nominal.append(float(np.interp(t_edge - 0.05, ti, l0)))
     dl = np.abs(np.diff(levels))
     dl0 = np.abs(np.diff(nominal))
-    assert len(dl) >= 2 and np.all(dl0 > 0.019)
+    assert len(dl) >= 2
+    assert np.all(dl0 > 0.019)
     return float(np.mean(dl / dl0)), k_e, k_d
 
 
@@ -176,8 +180,14 @@ def test_killing_the_controller_puts_spools_to_neutral_embedded(tmp_path: Path) 
         scenario, faults=dataclasses.replace(scenario.faults, kill_controller_at_s=1.0)
     )
     out = tmp_path / "kill.mcap"
-    result = launcher.run(scenario, BusConfig(interface="virtual"), out, show_progress=False,
-                          lockstep_wait_s=0.2, say=lambda *a: None)
+    result = launcher.run(
+        scenario,
+        BusConfig(interface="virtual"),
+        out,
+        show_progress=False,
+        lockstep_wait_s=0.2,
+        say=lambda *a: None,
+    )
     assert result.bridge["cycles"] == scenario.n_ticks  # the bridge survived
     safe_state_after_kill(TraceReader(out), 1.0, scenario.bridge.command_timeout_s)
 
@@ -194,9 +204,14 @@ def test_bad_frames_are_dropped_and_counted_and_nobody_crashes(tmp_path: Path) -
     ready = threading.Event()
 
     def controller() -> None:
-        results["c"] = run_controller(scenario, buses[1], tmp_path / "c.mcap",
-                                      max_cycles=scenario.n_ticks, sensor_timeout_s=1.0,
-                                      on_ready=lambda n: ready.set())
+        results["c"] = run_controller(
+            scenario,
+            buses[1],
+            tmp_path / "c.mcap",
+            max_cycles=scenario.n_ticks,
+            sensor_timeout_s=1.0,
+            on_ready=lambda n: ready.set(),
+        )
 
     def rogue() -> None:
         """Frames for both nodes' receive paths, every reason once, repeatedly."""
@@ -207,13 +222,15 @@ def test_bad_frames_are_dropped_and_counted_and_nobody_crashes(tmp_path: Path) -
             bad = bytes([data[0] ^ 0x01]) + data[1:]
             frames = [
                 (arb, bad),  # wrong CRC
-                (arb, data), (arb, data),  # a valid-looking frame, then the same counter again
+                (arb, data),
+                (arb, data),  # a valid-looking frame, then the same counter again
                 (arb & ~0xFF | 0x33, data),  # foreign source address
                 (0x18FEF100 | 0x33, bytes(8)),  # an ID the protocol does not know
                 (arb, data[:3]),  # short DLC
             ]
-            arb2, data2 = sens.encode({"SensorStatus": 3, "Cycle": 1, "PressureA": 1e6,
-                                       "PressureB": 1e6})
+            arb2, data2 = sens.encode(
+                {"SensorStatus": 3, "Cycle": 1, "PressureA": 1e6, "PressureB": 1e6}
+            )
             frames += [(arb2, bytes([data2[0] ^ 0x80]) + data2[1:]), (arb2, data2[:2])]
             for a, d in frames:
                 buses[2].send(to_can_message(a, d))
@@ -235,7 +252,8 @@ def test_bad_frames_are_dropped_and_counted_and_nobody_crashes(tmp_path: Path) -
         assert drops[reason] >= 5, (reason, drops)
     assert drops["repeated"] + drops["wrong_sequence"] >= 5, drops
     cdrops = results["c"].drops
-    assert cdrops["wrong_crc"] >= 5 and cdrops["short_dlc"] >= 5, cdrops
+    assert cdrops["wrong_crc"] >= 5, cdrops
+    assert cdrops["short_dlc"] >= 5, cdrops
     # the rogue's valid-looking command never moved the valve: it echoes cycle 0
     assert stats.safe_state_entries == 0
 
@@ -247,14 +265,28 @@ def netns_prefix() -> list[str]:
     """Run inside a private network namespace with multicast on loopback (DESIGN)."""
     if shutil.which("unshare") is None or shutil.which("ip") is None:
         pytest.fail("unshare and ip (util-linux, iproute2) are needed; .ci/run installs them")
-    return ["unshare", "-rn", "sh", "-c",
-            "ip link set lo up multicast on && ip route add 224.0.0.0/4 dev lo && exec \"$@\"",
-            "netns"]
+    return [
+        "unshare",
+        "-rn",
+        "sh",
+        "-c",
+        'ip link set lo up multicast on && ip route add 224.0.0.0/4 dev lo && exec "$@"',
+        "netns",
+    ]
 
 
 def hilcan_run(args: list[str], tmp_path: Path) -> subprocess.CompletedProcess[str]:
-    cmd = [*netns_prefix(), sys.executable, "-m", "hilcan", "run", "--interface", "udp_multicast",
-           "--no-progress", *args]
+    cmd = [
+        *netns_prefix(),
+        sys.executable,
+        "-m",
+        "hilcan",
+        "run",
+        "--interface",
+        "udp_multicast",
+        "--no-progress",
+        *args,
+    ]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
 
 
@@ -278,8 +310,9 @@ def test_killing_the_controller_process_two_processes(tmp_path: Path) -> None:
     scen = tmp_path / "kill.toml"
     scen.write_text(text + "\n[faults]\nkill_controller_at_s = 1.0\n")
     out = tmp_path / "kill.mcap"
-    proc = hilcan_run(["--scenario", str(scen), "--out", str(out), "--lockstep-wait", "0.3"],
-                      tmp_path)
+    proc = hilcan_run(
+        ["--scenario", str(scen), "--out", str(out), "--lockstep-wait", "0.3"], tmp_path
+    )
     assert proc.returncode == 0, proc.stderr
     trace = TraceReader(out)  # merged from the bridge's and the killed controller's files
     safe_state_after_kill(trace, 1.0, 0.05)
@@ -293,15 +326,18 @@ def test_killing_the_controller_process_two_processes(tmp_path: Path) -> None:
 def test_realtime_mode_measures_lateness_and_latency(tmp_path: Path) -> None:
     scenario = with_overrides(load_scenario("pulsed"), mode="realtime", duration_s=1.0)
     out = tmp_path / "rt.mcap"
-    result = launcher.run(scenario, BusConfig(interface="virtual"), out, show_progress=False,
-                          say=lambda *a: None)
+    result = launcher.run(
+        scenario, BusConfig(interface="virtual"), out, show_progress=False, say=lambda *a: None
+    )
     b = result.bridge
     assert b["cycles"] == 300
     assert b["commands_accepted"] + b["commands_late"] == 300
-    assert b["lateness_p50_s"] >= 0.0 and b["latency_p50_s"] > 0.0
+    assert b["lateness_p50_s"] >= 0.0
+    assert b["latency_p50_s"] > 0.0
     assert result.wall_s >= 0.99  # paced by the wall clock
-    misses = [d for _, _, d in TraceReader(out).messages([EVENTS_TOPIC])
-              if d["kind"] == "deadline_miss"]
+    misses = [
+        d for _, _, d in TraceReader(out).messages([EVENTS_TOPIC]) if d["kind"] == "deadline_miss"
+    ]
     assert len(misses) == b["commands_late"]
 
 
@@ -309,8 +345,13 @@ def test_realtime_mode_measures_lateness_and_latency(tmp_path: Path) -> None:
 
 
 def cli(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "hilcan", *args], capture_output=True,
-                          text=True, timeout=300, cwd=cwd)
+    return subprocess.run(
+        [sys.executable, "-m", "hilcan", *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=cwd,
+    )
 
 
 def test_hilcan_run_embedded_default_says_so_and_summarises(tmp_path: Path) -> None:
@@ -322,7 +363,9 @@ def test_hilcan_run_embedded_default_says_so_and_summarises(tmp_path: Path) -> N
     traces = list((tmp_path / "runs").glob("pulsed-*.mcap"))
     assert len(traces) == 1
     meta = TraceReader(traces[0]).metadata()
-    assert meta["bridge"]["fmu_guid"] == read_model_description(str(fmu_path("stick_cylinder"))).guid
+    assert (
+        meta["bridge"]["fmu_guid"] == read_model_description(str(fmu_path("stick_cylinder"))).guid
+    )
     assert {"stick_cylinder.dbc", "pulsed.toml"} <= set(TraceReader(traces[0]).attachments())
 
 
@@ -331,11 +374,13 @@ def test_malformed_scenario_is_one_error_naming_file_line_and_key(tmp_path: Path
     bad.write_text('[run]\nplant = "stick_cylinder"\nduration_s = "long"\n')
     proc = cli("run", "--scenario", str(bad), cwd=tmp_path)
     assert proc.returncode == 1
-    assert f"{bad}:3" in proc.stderr and "duration_s" in proc.stderr
+    assert f"{bad}:3" in proc.stderr
+    assert "duration_s" in proc.stderr
     assert "Traceback" not in proc.stderr
 
 
 def test_version() -> None:
-    proc = subprocess.run([sys.executable, "-m", "hilcan", "--version"], capture_output=True,
-                          text=True, check=True)
+    proc = subprocess.run(
+        [sys.executable, "-m", "hilcan", "--version"], capture_output=True, text=True, check=True
+    )
     assert proc.stdout.startswith("hilcan ")

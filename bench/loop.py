@@ -73,7 +73,17 @@ def one_process(scenario, traced: bool, tmp: Path) -> float:
     return rate
 
 
-def two_processes(duration_s: float, tmp: Path) -> float | None:
+def one_process_rate(scenario, traced: bool) -> float:
+    """Cycles per second of (b), in a temporary folder."""
+    with tempfile.TemporaryDirectory() as tmp:
+        return one_process(scenario, traced, Path(tmp))
+
+
+def two_processes(duration_s: float, tmp: Path | None = None) -> float | None:
+    """Cycles per second of (c); None where no private network namespace can be made."""
+    if tmp is None:
+        with tempfile.TemporaryDirectory() as t:
+            return two_processes(duration_s, Path(t))
     if shutil.which("unshare") is None:
         return None
     cmd = [

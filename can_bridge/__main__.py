@@ -7,6 +7,7 @@ Runs the plant FMU as the machine's sensor and valve ECUs, so any controller
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import signal
 import sys
@@ -26,6 +27,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--trace", type=Path, help="write this node's MCAP trace here")
     parser.add_argument("--duration", type=float, help="override the scenario's duration, s")
+    parser.add_argument("--rate", type=float, help="override the scenario's rate, Hz")
+    parser.add_argument(
+        "--rt-priority",
+        type=int,
+        metavar="N",
+        help="realtime: run under SCHED_FIFO priority N when permitted",
+    )
     parser.add_argument(
         "--mode", choices=["lockstep", "realtime"], help="override the scenario's mode"
     )
@@ -46,7 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    scenario = with_overrides(load_scenario(args.scenario), args.mode, args.duration)
+    scenario = with_overrides(load_scenario(args.scenario), args.mode, args.duration, args.rate)
     prepare(scenario, args.fmu)  # every mapping/DBC/FMU problem before a bus is opened
     bus = config_from_args(args)
     if not bus.kwargs():
@@ -80,10 +88,13 @@ def run(args: argparse.Namespace) -> int:
             lockstep_wait_s=args.lockstep_wait,
             progress=progress,
             on_ready=on_ready,
+            rt_priority=getattr(args, "rt_priority", None),
         )
     except KeyboardInterrupt:
         return 130
     s = stats.as_dict()
+    if args.progress == "machine":
+        print(f"summary {json.dumps(s)}", flush=True)
     print(
         f"bridge: {s['cycles']} cycles, {s['commands_late']} late/missing commands, "
         f"{sum(s['frames_dropped'].values())} frames dropped, "

@@ -23,6 +23,7 @@ import enum
 import gc
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -81,6 +82,7 @@ class BridgeStats:
     drops: collections.Counter[str] = field(default_factory=collections.Counter)
     safe_state_entries: int = 0
     time_in_safe_state_s: float = 0.0
+    sched_fifo: bool = False  # realtime: ran under SCHED_FIFO
     lateness_s: list[float] = field(default_factory=list)  # realtime: send time - t_k
     latency_s: list[float] = field(default_factory=list)  # realtime: command - sensors
 
@@ -101,6 +103,7 @@ class BridgeStats:
             "frames_dropped": dict(self.drops),
             "safe_state_entries": self.safe_state_entries,
             "time_in_safe_state_s": self.time_in_safe_state_s,
+            "sched_fifo": self.sched_fifo,
             "lateness_p50_s": pct(self.lateness_s, 0.5),
             "lateness_p99_s": pct(self.lateness_s, 0.99),
             "lateness_max_s": max(self.lateness_s, default=math.nan),
@@ -132,6 +135,9 @@ class Bridge:
         Lockstep only: wall-clock time to wait for the answer to one cycle
         before counting it missing and stepping on. Generous by default, so a
         scheduling hiccup of either process does not change the result.
+    rt_priority:
+        Realtime only: run the loop under SCHED_FIFO at this priority when the
+        process may (root or CAP_SYS_NICE); ``None`` keeps the default scheduler.
     lockstep_retry_s:
         Lockstep only: the wait once a cycle has gone unanswered (the
         controller is presumably gone), so the valve timeout of
@@ -152,6 +158,7 @@ class Bridge:
         command_timeout_s: float = 0.05,
         lockstep_wait_s: float = 1.0,
         lockstep_retry_s: float = 0.02,
+        rt_priority: int | None = None,
         trace: TraceWriter | None = None,
         node_name: str = "bridge",
     ) -> None:
@@ -164,6 +171,7 @@ class Bridge:
         self.timeout_ticks = max(1, math.ceil(command_timeout_s / dt_s - 1e-9))
         self.lockstep_wait_s = lockstep_wait_s
         self.lockstep_retry_s = lockstep_retry_s
+        self.rt_priority = rt_priority
         self._missed_last = False
         self.trace = trace
         self.node = node_name
@@ -319,10 +327,12 @@ class Bridge:
 
     def run(self, n_cycles: int, progress: Callable[[int, int], None] | None = None) -> BridgeStats:
         """Run ``n_cycles`` cycles (or until :meth:`stop`); returns the statistics."""
-        self._t0_wall = time.monotonic_ns()
         gc_was_enabled = gc.isenabled()
         if self.mode is Mode.REALTIME:
-            gc.disable()  # collections would land inside periods; collected between runs
+            gc.collect()
+            gc.disable()  # a collection would land inside a period; collected before and after
+            self.stats.sched_fifo = _try_sched_fifo(self.rt_priority)
+        self._t0_wall = time.monotonic_ns()  # after the set-up above: tick 0 is now
         try:
             for tick in range(n_cycles):
                 if self._stop.is_set():
@@ -417,6 +427,18 @@ class Bridge:
             if self.trace is not None:
                 self.trace.event(self._log_ns(tick), "deadline_miss", {"cycle": tick})
         return best
+
+
+def _try_sched_fifo(priority: int | None) -> bool:
+    """Realtime mode, when asked and permitted (root or CAP_SYS_NICE): SCHED_FIFO."""
+    if priority is None or not hasattr(os, "sched_setscheduler"):
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, OSError) as exc:
+        log.warning("SCHED_FIFO priority %d not permitted (%s); keeping the default", priority, exc)
+        return False
+    return True
 
 
 def tick_ns(tick: int, dt_s: float) -> int:

@@ -42,6 +42,7 @@ def run_bridge(
     lockstep_wait_s: float = 1.0,
     progress: Callable[[int, int], None] | None = None,
     on_ready: Callable[[Bridge], None] | None = None,
+    rt_priority: int | None = None,
 ) -> BridgeStats:
     """Run the bridge for the scenario (``n_cycles`` defaults to its duration)."""
     fmu_file, protocol, mapping = prepare(scenario, fmu)
@@ -86,6 +87,7 @@ def run_bridge(
                 dt_s=scenario.dt_s,
                 command_timeout_s=scenario.bridge.command_timeout_s,
                 lockstep_wait_s=lockstep_wait_s,
+                rt_priority=rt_priority,
                 trace=trace,
             )
             if on_ready is not None:

@@ -742,16 +742,32 @@ def load_scenario(path_or_name: str | Path = DEFAULT_SCENARIO) -> Scenario:
 
 
 def with_overrides(
-    scenario: Scenario, mode: str | None = None, duration_s: float | None = None
+    scenario: Scenario,
+    mode: str | None = None,
+    duration_s: float | None = None,
+    rate_hz: float | None = None,
 ) -> Scenario:
-    """The scenario with its ``[run]`` mode or duration replaced (command-line flags).
+    """The scenario with its ``[run]`` mode, duration or rate replaced (command-line flags).
+
+    A new rate also becomes the period of the control laws.
 
     Raises
     ------
     ConfigError
-        If the duration is not positive or not a whole number of ticks.
+        If the rate is not positive, or the duration is not positive or not a
+        whole number of ticks.
     """
     run = scenario.run
+    controller = scenario.controller
+    if rate_hz is not None:
+        if not (rate_hz > 0 and math.isfinite(rate_hz)):
+            raise ConfigError(f"--rate {rate_hz}: must be a positive number of Hz")
+        run = dataclasses.replace(run, rate_hz=float(rate_hz))
+        controller = dataclasses.replace(
+            controller,
+            impedance=dataclasses.replace(controller.impedance, dt_s=1.0 / rate_hz),
+            position=dataclasses.replace(controller.position, dt_s=1.0 / rate_hz),
+        )
     if mode is not None:
         run = dataclasses.replace(run, mode=RunMode(mode))
     if duration_s is not None:
@@ -762,4 +778,4 @@ def with_overrides(
                 f"of 1/{run.rate_hz:g} s"
             )
         run = dataclasses.replace(run, duration_s=float(duration_s))
-    return dataclasses.replace(scenario, run=run)
+    return dataclasses.replace(scenario, run=run, controller=controller)

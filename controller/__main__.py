@@ -29,6 +29,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--trace", type=Path, help="write this node's MCAP trace here")
     parser.add_argument("--duration", type=float, help="override the scenario's duration, s")
+    parser.add_argument("--rate", type=float, help="override the scenario's rate, Hz")
     parser.add_argument(
         "--max-cycles",
         type=int,
@@ -65,7 +66,9 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     try:
-        scenario = with_overrides(load_scenario(args.scenario), duration_s=args.duration)
+        scenario = with_overrides(
+            load_scenario(args.scenario), duration_s=args.duration, rate_hz=args.rate
+        )
         stats = run_controller(
             scenario,
             config_from_args(args),

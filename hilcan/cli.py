@@ -16,7 +16,17 @@ from hilcan import __version__
 from hilcan.errors import ConfigError, HilcanError
 
 #: The verbs, in help order; each is ``hilcan.commands.<module>``.
-COMMANDS: tuple[str, ...] = ("run", "bridge", "bus_load", "vcan")
+COMMANDS: tuple[str, ...] = (
+    "run",
+    "bridge",
+    "bus_load",
+    "bench",
+    "vcan",
+    "trace",
+    "identify",
+    "replay",
+    "record",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -20,6 +20,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -79,16 +80,24 @@ def run(
     *,
     lockstep_wait_s: float = 1.0,
     show_progress: bool = True,
-    say=print,
+    say: Callable[[str], object] = print,
+    record: bool = True,
+    rt_priority: int | None = None,
 ) -> RunResult:
-    """Run one co-simulation; returns where the trace is and the node summaries."""
+    """Run one co-simulation; returns where the trace is and the node summaries.
+
+    ``say`` prints the one-line notices; ``record=False`` runs without any trace
+    (to measure what recording costs); ``rt_priority`` asks for SCHED_FIFO in
+    realtime mode.
+    """
     prepare(scenario)  # every FMU / DBC / mapping problem before any bus is opened
     config = bus if bus is not None and bus.kwargs() else default_config()
     embedded = config.resolved().get("interface") == "virtual"
     out = out or default_trace_path(scenario)
     out.parent.mkdir(parents=True, exist_ok=True)
     parts = Path(tempfile.mkdtemp(prefix=f".{out.stem}-", dir=out.parent))
-    bridge_trace, controller_trace = parts / "bridge.mcap", parts / "controller.mcap"
+    bridge_trace: Path | None = parts / "bridge.mcap" if record else None
+    controller_trace: Path | None = parts / "controller.mcap" if record else None
     t0 = time.monotonic()
     if embedded:
         say(
@@ -96,15 +105,30 @@ def run(
             "on python-can's virtual bus"
         )
         result = _run_embedded(
-            scenario, config, bridge_trace, controller_trace, lockstep_wait_s, show_progress
+            scenario,
+            config,
+            bridge_trace,
+            controller_trace,
+            lockstep_wait_s,
+            show_progress,
+            rt_priority,
         )
     else:
         result = _run_processes(
-            scenario, config, bridge_trace, controller_trace, lockstep_wait_s, show_progress
+            scenario,
+            config,
+            bridge_trace,
+            controller_trace,
+            lockstep_wait_s,
+            show_progress,
+            rt_priority,
         )
     result.trace = out
     result.wall_s = time.monotonic() - t0
-    inputs = [p for p in (bridge_trace, controller_trace) if p.exists()]
+    inputs = [p for p in (bridge_trace, controller_trace) if p is not None and p.exists()]
+    if not record:
+        shutil.rmtree(parts, ignore_errors=True)
+        return result
     try:
         result.merge = merge(
             inputs, out, extra_metadata=_run_metadata(scenario, result.bus, embedded)
@@ -120,10 +144,11 @@ def run(
 def _run_embedded(
     scenario: Scenario,
     config: BusConfig,
-    bridge_trace: Path,
-    controller_trace: Path,
+    bridge_trace: Path | None,
+    controller_trace: Path | None,
     lockstep_wait_s: float,
     show_progress: bool,
+    rt_priority: int | None = None,
 ) -> RunResult:
     channel = f"{config.channel or EMBEDDED['channel']}-{os.getpid()}-{time.monotonic_ns()}"
     bridge_bus = can.Bus(interface="virtual", channel=channel)
@@ -174,6 +199,7 @@ def _run_embedded(
             bridge_trace,
             lockstep_wait_s=lockstep_wait_s,
             progress=on_progress,
+            rt_priority=rt_priority,
             on_ready=lambda b: nodes.__setitem__("bridge", b),
         )
         result.bridge = stats.as_dict()
@@ -224,20 +250,27 @@ def _die_with_parent() -> None:
 def _run_processes(
     scenario: Scenario,
     config: BusConfig,
-    bridge_trace: Path,
-    controller_trace: Path,
+    bridge_trace: Path | None,
+    controller_trace: Path | None,
     lockstep_wait_s: float,
     show_progress: bool,
+    rt_priority: int | None = None,
 ) -> RunResult:
-    common = ["--scenario", str(scenario.path), "--duration", repr(scenario.run.duration_s)]
+    common = [
+        "--scenario",
+        str(scenario.path),
+        "--duration",
+        repr(scenario.run.duration_s),
+        "--rate",
+        repr(scenario.run.rate_hz),
+    ]
     flags = _bus_flags(config)
     controller_cmd = [
         sys.executable,
         "-m",
         "controller",
         *common,
-        "--trace",
-        str(controller_trace),
+        *(["--trace", str(controller_trace)] if controller_trace else []),
         "--max-cycles",
         str(scenario.n_ticks),
         "--idle-exit",
@@ -254,12 +287,12 @@ def _run_processes(
         *common,
         "--mode",
         scenario.run.mode.value,
-        "--trace",
-        str(bridge_trace),
+        *(["--trace", str(bridge_trace)] if bridge_trace else []),
         "--lockstep-wait",
         repr(lockstep_wait_s),
         "--progress",
         "machine",
+        *(["--rt-priority", str(rt_priority)] if rt_priority is not None else []),
         *flags,
     ]
     result = RunResult(Path(), False, config.describe(), 0.0)
@@ -276,6 +309,9 @@ def _run_processes(
         )
         assert procs["bridge"].stdout is not None
         for line in procs["bridge"].stdout:
+            if line.startswith("summary "):
+                result.bridge = json.loads(line[len("summary ") :])
+                continue
             parts = line.split()
             if len(parts) == 3 and parts[0] == "progress":
                 done, total = int(parts[1]), int(parts[2])

@@ -21,6 +21,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--plant", help="check that the scenario runs this plant")
     p.add_argument("--mode", choices=["lockstep", "realtime"], help="override the scenario's mode")
     p.add_argument("--duration", type=float, help="override the scenario's duration, s")
+    p.add_argument("--rate", type=float, help="override the scenario's loop rate, Hz")
     p.add_argument("--out", type=Path, help="trace file (default runs/<scenario>-<time>.mcap)")
     p.add_argument(
         "--lockstep-wait",
@@ -28,6 +29,12 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         default=1.0,
         metavar="S",
         help="lockstep: wall-clock wait for each command before stepping on, s",
+    )
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        metavar="N",
+        help="realtime: run the bridge under SCHED_FIFO priority N when permitted",
     )
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="do not show progress")
@@ -39,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     from hilcan import launcher
     from hilcan.errors import ConfigError
 
-    scenario = with_overrides(load_scenario(args.scenario), args.mode, args.duration)
+    scenario = with_overrides(load_scenario(args.scenario), args.mode, args.duration, args.rate)
     if args.plant and args.plant != scenario.run.plant:
         raise ConfigError(
             f"scenario {scenario.name!r} runs plant {scenario.run.plant!r}, not {args.plant!r}"
@@ -50,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
         args.out,
         lockstep_wait_s=args.lockstep_wait,
         show_progress=not args.no_progress,
+        rt_priority=args.rt_priority,
     )
     if args.json:
         print(launcher.dump_json(result))

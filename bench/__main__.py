@@ -1,0 +1,142 @@
+"""``python -m bench`` / ``hilcan bench``: every benchmark, one table, one JSON file.
+
+1. FMU step cost: hilcan's wrapper vs FMPy's API vs direct ctypes, per plant.
+2. Closed-loop lockstep throughput: direct calls vs one process vs two processes,
+   and where one cycle's time goes (each operation alone).
+3. What the MCAP trace costs (two processes, with and without).
+4. Realtime mode at 300 Hz and 1 kHz: lateness, latency, deadline misses.
+5. Bus load of each shipped DBC, and the frame rate of a recorded run.
+6. Growth of the cycle cost with the number of frames per cycle.
+
+Figures are medians over repeats with the baseline measured in the same run;
+these machines are shared and noisy, so read ratios first.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+
+from bench import fmu_step, loop, sections
+from bench.common import write
+from can_bridge.scenario import load_scenario, with_overrides
+
+
+def _fmt(x: object) -> str:
+    if isinstance(x, float):
+        return "nan" if math.isnan(x) else f"{x:.4g}"
+    return str(x)
+
+
+def run(quick: bool, rt_priority: int | None = None) -> dict[str, object]:
+    t0 = time.monotonic()
+    calls, repeats = (300, 5) if quick else (3000, 15)
+    duration = 2.0 if quick else 10.0
+    rt_duration = 5.0 if quick else 60.0
+    say = lambda *a: print(*a, file=sys.stderr, flush=True)  # noqa: E731
+    results: dict[str, object] = {"quick": quick}
+    say("1/6 FMU step cost ...")
+    results["fmu_step"] = {p: fmu_step.bench_plant(p, calls, repeats) for p in fmu_step.PLANTS}
+    say("2/6 closed-loop throughput and hot path ...")
+    scenario = with_overrides(load_scenario("pulsed"), duration_s=duration)
+    rates = {
+        "a_direct_calls": loop.direct(scenario),
+        "b_one_process_virtual": loop.one_process_rate(scenario, traced=True),
+    }
+    ok, why = sections.cross_process_available()
+    rates["c_two_processes_udp_multicast"] = loop.two_processes(duration) if ok else None
+    results["loop_cycles_per_s"] = rates
+    base = rates["a_direct_calls"]
+    results["loop_ratios_to_direct"] = {
+        k: (None if v is None else base / v) for k, v in rates.items()
+    }
+    results["hot_path_us"] = sections.hot_path(calls, repeats)
+    say("3/6 recording overhead ...")
+    results["recording"] = sections.recording_overhead(duration)
+    say("4/6 realtime at 300 Hz and 1 kHz ...")
+    results["realtime"] = [
+        sections.realtime(rate, rt_duration, rt_priority) for rate in (300.0, 1000.0)
+    ]
+    say("5/6 bus load ...")
+    results["bus_load"] = sections.bus_loads(2.0 if quick else 10.0)
+    say("6/6 growth with frames per cycle ...")
+    results["growth"] = sections.growth(calls // 3, repeats)
+    results["wall_s"] = time.monotonic() - t0
+    if not ok:
+        results["cross_process_skipped"] = why
+    return results
+
+
+def print_table(r: dict) -> None:
+    print("\n== FMU step cost (µs per setReal+doStep+getReal)")
+    for plant, rows in r["fmu_step"].items():
+        for way, s in rows.items():
+            print(
+                f"  {plant:16} {way:16} median {s['median_us']:8.2f}  p99 {s['p99_us']:8.2f}  "
+                f"× direct {s['ratio_to_direct']:5.2f}"
+            )
+    print("\n== lockstep closed loop (cycles/s; slowdown vs direct calls)")
+    for k, v in r["loop_cycles_per_s"].items():
+        ratio = r["loop_ratios_to_direct"][k]
+        shown = "n/a" if v is None else f"{v:9.0f}"
+        print(f"  {k:34} {shown:>9}  {'' if ratio is None else f'{ratio:6.2f}×'}")
+    print("\n== where a cycle's time goes (µs per operation, median)")
+    for k, v in r["hot_path_us"].items():
+        print(f"  {k:40} {v['median_us']:8.2f}")
+    print("\n== MCAP recording (two processes)")
+    print("  " + ", ".join(f"{k} {_fmt(v)}" for k, v in r["recording"].items()))
+    print("\n== realtime (fractions of the period)")
+    for rt in r["realtime"]:
+        print("  " + ", ".join(f"{k} {_fmt(v)}" for k, v in rt.items()))
+    print("\n== bus load (worst-case stuffing)")
+    for name, loads in r["bus_load"]["load"].items():
+        print(f"  {name:16} " + "  ".join(f"{b} {v:6.1%}" for b, v in loads.items()))
+    for name, m in r["bus_load"]["recorded_run_frame_rates"].items():
+        print(
+            f"  {name:18} promised {m['promised_per_s']:7.1f}/s  recorded "
+            f"{m['measured_per_s']:7.1f}/s"
+        )
+    g = r["growth"]
+    print("\n== growth (µs per cycle by sensor frames per cycle)")
+    print("  " + "  ".join(f"{n}: {v:.1f}" for n, v in g["median_us_per_cycle"].items()))
+    print(
+        f"  {g['us_per_frame']:.1f} µs per frame + {g['us_fixed_per_cycle']:.1f} µs fixed; "
+        f"linear: {g['linear']} (max residual {g['max_relative_residual']:.1%})"
+    )
+    print(f"\nwall time {r['wall_s']:.0f} s")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m bench",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_arguments(parser)
+    return run_args(parser.parse_args(argv))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--quick", action="store_true", help="short runs (under 2 minutes)")
+    parser.add_argument(
+        "--rt-priority",
+        type=int,
+        metavar="N",
+        help="realtime runs under SCHED_FIFO priority N when permitted",
+    )
+
+
+def run_args(args: argparse.Namespace) -> int:
+    results = run(args.quick, args.rt_priority)
+    print_table(results)
+    path = write("bench", results)
+    json.loads(path.read_text())  # what we wrote is valid JSON
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 
 from hilcan import __version__
 from hilcan.errors import BuildError
@@ -27,8 +28,9 @@ def _build(args: argparse.Namespace) -> int:
     names = args.plant or list(PLANTS)
     for n, name in enumerate(names, start=1):
         print(f"[{n}/{len(names)}] building {name} ...", flush=True)
-        path = build_fmu(name, version=__version__)
-        print(f"        {path}")
+        t0 = time.monotonic()
+        path = build_fmu(name, version=__version__, force=args.force)
+        print(f"        {path} ({time.monotonic() - t0:.1f} s)")
     return 0
 
 
@@ -37,7 +39,12 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("list", help="print every plant with its inputs, outputs and parameters")
     b = sub.add_parser("build", help=f"build FMUs into {BUILD_DIR}")
-    b.add_argument("--plant", action="append", choices=PLANTS, help="build only this plant (repeatable)")
+    b.add_argument(
+        "--plant", action="append", choices=PLANTS, help="build only this plant (repeatable)"
+    )
+    b.add_argument(
+        "--force", action="store_true", help="rebuild even an FMU whose sources are unchanged"
+    )
     args = parser.parse_args(argv)
     try:
         return {"list": _list, "build": _build}[args.command](args)

@@ -31,11 +31,11 @@ def _build_fmus() -> None:
         print(f"hilcan: built {path}", flush=True)
 
 
-def build_wheel(wheel_directory, config_settings=None, metadata_directory=None):  # noqa: ANN001, ANN201
+def build_wheel(wheel_directory, config_settings=None, metadata_directory=None):
     _build_fmus()
     return _setuptools.build_wheel(wheel_directory, config_settings, metadata_directory)
 
 
-def build_editable(wheel_directory, config_settings=None, metadata_directory=None):  # noqa: ANN001, ANN201
+def build_editable(wheel_directory, config_settings=None, metadata_directory=None):
     _build_fmus()
     return _setuptools.build_editable(wheel_directory, config_settings, metadata_directory)

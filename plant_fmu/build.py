@@ -24,16 +24,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from hilcan.errors import BuildError
+from plant_fmu import urdf_cxx
 
 HERE = Path(__file__).parent
 FMI_DIR = HERE / "fmi"
 BUILD_DIR = HERE / "_build"
 
 #: The plants, by folder name. A new plant adds its folder and one entry here.
-PLANTS: tuple[str, ...] = ("stick_cylinder",)
+PLANTS: tuple[str, ...] = ("stick_cylinder", "two_link_arm")
 
 _CAUSALITIES = ("parameter", "input", "output")
 _TYPES = ("Real", "Integer", "Boolean")
+#: Who integrates the states: the shared RK4 (default) or the plant's own plant_step().
+_INTEGRATORS = ("rk4", "plant")
 
 #: SI base-unit exponents of every unit a plant may declare (FMI UnitDefinitions).
 UNITS: dict[str, dict[str, int]] = {
@@ -50,12 +53,15 @@ UNITS: dict[str, dict[str, int]] = {
     "N/m": {"kg": 1, "s": -2},
     "N.s/m": {"kg": 1, "s": -1},
     "N.m": {"kg": 1, "m": 2, "s": -2},
+    "N.m/rad": {"kg": 1, "m": 2, "s": -2, "rad": -1},
     "N.m.s/rad": {"kg": 1, "m": 2, "s": -1, "rad": -1},
     "Pa": {"kg": 1, "m": -1, "s": -2},
     "V": {"kg": 1, "m": 2, "s": -3, "A": -1},
     "A": {"A": 1},
     "rad": {"rad": 1},
     "rad/s": {"rad": 1, "s": -1},
+    "rad/s2": {"rad": 1, "s": -2},
+    "Hz": {"s": -1},
 }
 
 #: pinocchio headers (``pin`` wheel) compile header-only with these (DESIGN).
@@ -91,6 +97,8 @@ class Plant:
     language: str
     sources: list[str]
     default_step_s: float
+    integrator: str = "rk4"
+    urdf: str | None = None  # the URDF the build turns into hc_urdf.h (urdf_cxx)
     variables: list[Variable] = field(default_factory=list)
 
     def index_of(self, name: str) -> int:
@@ -109,7 +117,13 @@ class Plant:
     def guid(self) -> str:
         """Deterministic GUID: a hash of everything that defines the binary."""
         h = hashlib.sha256()
-        for path in [self.folder / "plant.toml", *self.source_paths(), *plumbing_paths()]:
+        generators = [HERE / "build.py", HERE / "urdf_cxx.py"]  # they shape the FMU too
+        for path in [
+            self.folder / "plant.toml",
+            *self.input_paths(),
+            *plumbing_paths(),
+            *generators,
+        ]:
             h.update(path.name.encode())
             h.update(path.read_bytes())
         return "{" + str(uuid.UUID(bytes=h.digest()[:16], version=4)) + "}"
@@ -117,10 +131,18 @@ class Plant:
     def source_paths(self) -> list[Path]:
         return [self.folder / s for s in self.sources]
 
+    def input_paths(self) -> list[Path]:
+        """The plant's own files the binary is made from: sources and the URDF."""
+        return [*self.source_paths(), *([self.folder / self.urdf] if self.urdf else [])]
+
 
 def plumbing_paths() -> list[Path]:
     """The shared FMI plumbing and the FMI headers, shipped in every FMU."""
-    return [FMI_DIR / "hc_fmi2.c", FMI_DIR / "hc_plant.h", *sorted((FMI_DIR / "include").glob("*.h"))]
+    return [
+        FMI_DIR / "hc_fmi2.c",
+        FMI_DIR / "hc_plant.h",
+        *sorted((FMI_DIR / "include").glob("*.h")),
+    ]
 
 
 def load_plant(name: str) -> Plant:
@@ -145,7 +167,15 @@ def load_plant(name: str) -> Plant:
         language=model.get("language", "C99"),
         sources=list(model.get("sources", [])),
         default_step_s=float(model.get("default_step_s", 1e-3)),
+        integrator=model.get("integrator", "rk4"),
+        urdf=model.get("urdf"),
     )
+    if plant.integrator not in _INTEGRATORS:
+        problems.append(f"{path}: [model] integrator must be one of {_INTEGRATORS}")
+    if plant.urdf is not None and not (folder / plant.urdf).is_file():
+        problems.append(f"{path}: urdf {plant.urdf!r} does not exist")
+    if plant.urdf is not None and not plant.is_cxx:
+        problems.append(f'{path}: a plant with a urdf is C++ (pinocchio): set language = "C++17"')
     if plant.name != name:
         problems.append(f"{path}: [model] name {plant.name!r} differs from the folder {name!r}")
     for src in plant.sources:
@@ -251,7 +281,8 @@ def model_description(plant: Plant, guid: str, version: str) -> str:
         '    <Category name="logEvents" description="Informational messages"/>',
         '    <Category name="logStatusError" description="Errors and their reasons"/>',
         "  </LogCategories>",
-        f'  <DefaultExperiment startTime="0.0" stopTime="10.0" stepSize="{plant.default_step_s!r}"/>',
+        '  <DefaultExperiment startTime="0.0" stopTime="10.0"'
+        f' stepSize="{plant.default_step_s!r}"/>',
         "  <ModelVariables>",
     ]
     for n, v in enumerate(plant.variables, start=1):
@@ -274,7 +305,7 @@ def model_description(plant: Plant, guid: str, version: str) -> str:
             attrs.append(f'start="{_fmt(v.start, v.type)}"')
         lines += [
             f"    <!-- {n} -->",
-            f"    <ScalarVariable name={q(v.name)} valueReference=\"{v.vr}\""
+            f'    <ScalarVariable name={q(v.name)} valueReference="{v.vr}"'
             f' causality="{v.causality}" variability="{variability}"{initial}'
             f" description={q(v.description)}>",
             f"      <{v.type} {' '.join(attrs)}/>".replace(" />", "/>"),
@@ -306,6 +337,7 @@ def vars_header(plant: Plant, guid: str) -> str:
         f"#define HC_NI {counts['Integer']}",
         f"#define HC_NB {counts['Boolean']}",
         f"#define HC_NVARS {len(plant.variables)}",
+        f"#define HC_PLANT_INTEGRATOR {int(plant.integrator == 'plant')}",
     ]
     out += [f"#define VR_{v.name} {v.vr}" for v in plant.variables]
     out += ["#ifdef HC_DEFINE_VAR_TABLE", "static const hc_var_info hc_var_table[HC_NVARS] = {"]
@@ -341,7 +373,7 @@ def find_compiler(cxx: bool) -> str:
 
 
 def pinocchio_include_dirs() -> list[Path]:
-    """Include folders for pinocchio's C++ headers and Eigen, from the pin and cmeel-eigen wheels."""
+    """Include folders for pinocchio's C++ headers and Eigen (the pin and cmeel-eigen wheels)."""
     seen = []
     for key in ("purelib", "platlib"):
         prefix = Path(sysconfig.get_paths()[key]) / "cmeel.prefix" / "include"
@@ -389,12 +421,28 @@ def platform_folder() -> str:
     raise BuildError(f"building FMUs on {sys.platform}/{platform.machine()} is not supported yet")
 
 
-def build_fmu(name: str, out_dir: Path | None = None, version: str = "0") -> Path:
-    """Build one plant's FMU; returns the .fmu path."""
+def fmu_is_current(fmu: Path, guid: str) -> bool:
+    """Whether ``fmu`` was built from exactly the present sources (same GUID) and
+    holds its binary, so that a rebuild would produce the same FMU."""
+    try:
+        with zipfile.ZipFile(fmu) as z:
+            md = z.read("modelDescription.xml").decode()
+            names = set(z.namelist())
+    except (OSError, KeyError, zipfile.BadZipFile):
+        return False
+    return f'guid="{guid}"' in md and any(n.startswith("binaries/") for n in names)
+
+
+def build_fmu(
+    name: str, out_dir: Path | None = None, version: str = "0", force: bool = False
+) -> Path:
+    """Build one plant's FMU (unless an up-to-date one is there); returns the .fmu path."""
     plant = load_plant(name)
     out_dir = BUILD_DIR if out_dir is None else out_dir
     out_dir.mkdir(parents=True, exist_ok=True)
     guid = plant.guid()
+    if not force and fmu_is_current(out_dir / f"{plant.name}.fmu", guid):
+        return out_dir / f"{plant.name}.fmu"
     with tempfile.TemporaryDirectory(prefix=f"hilcan-{name}-") as tmp:
         work = Path(tmp)
         src = work / "sources"
@@ -402,6 +450,9 @@ def build_fmu(name: str, out_dir: Path | None = None, version: str = "0") -> Pat
         for p in [*plumbing_paths(), *plant.source_paths()]:
             shutil.copy2(p, src / p.name)
         (src / "hc_vars.h").write_text(vars_header(plant, guid))
+        if plant.urdf:
+            shutil.copy2(plant.folder / plant.urdf, src / plant.urdf)
+            urdf_cxx.generate(plant.folder / plant.urdf, src)
         shutil.copy2(HERE.parent / "LICENSE", src / "LICENSE.txt")
         lib = work / f"{plant.name}.so"
         cc = find_compiler(cxx=False)
@@ -409,8 +460,21 @@ def build_fmu(name: str, out_dir: Path | None = None, version: str = "0") -> Pat
         objs = []
         plumbing = src / "hc_fmi2.c"
         obj = work / "hc_fmi2.o"
-        _run([cc, "-std=c99", "-O2", "-fPIC", *warn, f"-I{src}", "-c", str(plumbing), "-o", str(obj)],
-             f"compiling {plumbing.name} for {name}")
+        _run(
+            [
+                cc,
+                "-std=c99",
+                "-O2",
+                "-fPIC",
+                *warn,
+                f"-I{src}",
+                "-c",
+                str(plumbing),
+                "-o",
+                str(obj),
+            ],
+            f"compiling {plumbing.name} for {name}",
+        )
         objs.append(obj)
         cxx_flags: list[str] = []
         if plant.is_cxx:
@@ -421,7 +485,9 @@ def build_fmu(name: str, out_dir: Path | None = None, version: str = "0") -> Pat
                 cmd = [find_compiler(cxx=True), "-std=c++17", "-O2", "-fPIC", *warn, *cxx_flags]
             else:
                 cmd = [cc, "-std=c99", "-O2", "-fPIC", *warn]
-            _run([*cmd, f"-I{src}", "-c", str(src / s), "-o", str(obj)], f"compiling {s} for {name}")
+            _run(
+                [*cmd, f"-I{src}", "-c", str(src / s), "-o", str(obj)], f"compiling {s} for {name}"
+            )
             objs.append(obj)
         linker = find_compiler(cxx=True) if plant.is_cxx else cc
         _run([linker, "-shared", "-o", str(lib), *map(str, objs), "-lm"], f"linking {lib.name}")
@@ -440,6 +506,11 @@ def build_fmu(name: str, out_dir: Path | None = None, version: str = "0") -> Pat
     return fmu
 
 
-def build_all(out_dir: Path | None = None, version: str = "0", plants: list[str] | None = None) -> list[Path]:
-    """Build every plant (or the ones named); returns the FMU paths."""
-    return [build_fmu(p, out_dir, version) for p in (plants or list(PLANTS))]
+def build_all(
+    out_dir: Path | None = None,
+    version: str = "0",
+    plants: list[str] | None = None,
+    force: bool = False,
+) -> list[Path]:
+    """Build every plant (or the ones named) that is not up to date; returns the FMU paths."""
+    return [build_fmu(p, out_dir, version, force) for p in (plants or list(PLANTS))]

@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Create and raise virtual CAN (vcan) interfaces for hilcan.
 #
-#   vcan_setup/setup_vcan.sh [-q LEN] [NAME...]      (default NAME: vcan0; needs root)
+#   vcan_setup/setup_vcan.sh [--fd] [-q LEN] [NAME...]   (default NAME: vcan0; needs root)
 #
 # Loads the vcan module, then for each NAME: `ip link add dev NAME type vcan` unless it exists,
-# optionally `ip link set NAME txqueuelen LEN`, and `ip link set up NAME`. Idempotent: interfaces
+# sets its MTU to classic CAN's 16 (a vcan starts as CAN FD, 72; --fd keeps 72) like a real
+# classic controller's can0, optionally `ip link set NAME txqueuelen LEN`, and raises it. Idempotent: interfaces
 # that already exist are kept, and when every NAME is already an up CAN interface nothing needs
 # root. When it cannot (no CAN in the kernel, no vcan module, not root) it exits non-zero and
 # says why and what to do instead. `hilcan vcan check NAME` reports without changing anything.
@@ -39,6 +40,7 @@ fail() {
 }
 
 txqueuelen=""
+mtu=16
 names=()
 while [ $# -gt 0 ]; do
     case $1 in
@@ -47,6 +49,10 @@ while [ $# -gt 0 ]; do
         txqueuelen=$2
         [[ $txqueuelen =~ ^[0-9]+$ ]] || fail 2 "txqueuelen must be a number: $txqueuelen"
         shift 2
+        ;;
+    --fd)
+        mtu=72
+        shift
         ;;
     -h | --help) usage ;;
     -*) usage ;;
@@ -62,21 +68,22 @@ done
 kernel=$(uname -r)
 
 # The kernel configuration, when the kernel publishes it: "y", "m" or "" per option.
-kernel_config=""
+kernel_config_source=""
 if [ -r /proc/config.gz ] && command -v zcat >/dev/null; then
     kernel_config_source=/proc/config.gz
-    kernel_config=$(zcat /proc/config.gz)
 elif [ -r "/boot/config-$kernel" ]; then
     kernel_config_source=/boot/config-$kernel
-    kernel_config=$(cat "/boot/config-$kernel")
 fi
 config_value() {
-    sed -n "s/^$1=\(.*\)$/\1/p" <<<"$kernel_config"
+    local read=cat
+    [ "$kernel_config_source" = /proc/config.gz ] && read=zcat
+    "$read" "$kernel_config_source" | sed -n "s/^$1=\(.*\)$/\1/p"
 }
 
-is_can_up() { # NAME: an existing CAN interface that is administratively up
+is_ready() { # NAME: an existing CAN interface, administratively up, with the MTU asked for
     [ -d "/sys/class/net/$1" ] || return 1
     [ "$(cat "/sys/class/net/$1/type")" = "$ARPHRD_CAN" ] || return 1
+    [ "$(cat "/sys/class/net/$1/mtu")" = "$mtu" ] || return 1
     (($(cat "/sys/class/net/$1/flags") & 1))
 }
 
@@ -90,7 +97,7 @@ report() {
 
 all_up=1
 for name in "${names[@]}"; do
-    is_can_up "$name" || all_up=0
+    is_ready "$name" || all_up=0
 done
 if [ $all_up = 1 ] && [ -z "$txqueuelen" ]; then
     report
@@ -98,7 +105,7 @@ if [ $all_up = 1 ] && [ -z "$txqueuelen" ]; then
 fi
 
 # 1. Does this kernel have CAN at all?
-if [ -n "$kernel_config" ]; then
+if [ -n "$kernel_config_source" ]; then
     can=$(config_value CONFIG_CAN)
     if [ -z "$can" ]; then
         echo "setup_vcan: no CAN in this kernel: CONFIG_CAN is not set" \
@@ -146,6 +153,11 @@ for name in "${names[@]}"; do
             || fail 6 "$name exists but is not a CAN interface (link type $type, CAN is 280)"
     else
         ip link add dev "$name" type vcan || fail 7 "ip link add dev $name type vcan failed"
+    fi
+    if [ "$(cat "/sys/class/net/$name/mtu")" != "$mtu" ]; then
+        # A vcan's MTU can change only while it is down.
+        ip link set down "$name" && ip link set "$name" mtu "$mtu" \
+            || fail 7 "ip link set $name mtu $mtu failed"
     fi
     if [ -n "$txqueuelen" ]; then
         ip link set "$name" txqueuelen "$txqueuelen" \

@@ -6,19 +6,24 @@ import argparse
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    import bench.__main__ as bench_main
-
     p = sub.add_parser(
         "bench",
         help="run the benchmarks; print a table and write JSON",
-        description=bench_main.__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="FMU step cost, closed-loop throughput and where the time goes, recording "
+        "overhead, realtime timing, bus load, growth with frames per cycle. "
+        "Writes bench/results/bench.json.",
     )
-    bench_main.add_arguments(p)
+    p.add_argument("--quick", action="store_true", help="short runs (under 2 minutes)")
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        metavar="N",
+        help="realtime runs under SCHED_FIFO priority N when permitted",
+    )
     return p
 
 
 def run(args: argparse.Namespace) -> int:
-    import bench.__main__ as bench_main
+    import bench.__main__ as bench_main  # the benchmarks load only when asked for
 
     return bench_main.run_args(args)

@@ -288,7 +288,7 @@ fmi2Status fmi2Reset(fmi2Component comp) {
             return fail(c);                                                                    \
         }                                                                                      \
         for (size_t n = 0; n < nvr; n++) {                                                     \
-            if (vr[n] >= (NMAX) || find_var(HCTYPE, vr[n]) == NULL) {                          \
+            if (find_var(HCTYPE, vr[n]) == NULL) { /* also bounds vr[n] below NMAX */          \
                 log_error(c, #FN ": unknown value reference %u", vr[n]);                       \
                 return fail(c);                                                                \
             }                                                                                  \
@@ -323,7 +323,7 @@ fmi2Status fmi2GetString(fmi2Component comp, const fmi2ValueReference vr[], size
             return fail(c);                                                                    \
         }                                                                                      \
         for (size_t n = 0; n < nvr; n++) {                                                     \
-            const hc_var_info *v = vr[n] < (NMAX) ? find_var(HCTYPE, vr[n]) : NULL;            \
+            const hc_var_info *v = find_var(HCTYPE, vr[n]); /* vr[n] < NMAX if found */        \
             if (v == NULL) {                                                                   \
                 log_error(c, #FN ": unknown value reference %u", vr[n]);                       \
                 return fail(c);                                                                \
@@ -426,6 +426,7 @@ fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReferenc
     return unsupported(c, "fmi2GetRealOutputDerivatives");
 }
 
+#if !HC_PLANT_INTEGRATOR
 /* One RK4 step of size h from m->x, in place. */
 static void rk4(hc_instance *c, double h) {
     const size_t nx = c->nx;
@@ -442,6 +443,7 @@ static void rk4(hc_instance *c, double h) {
     for (size_t n = 0; n < nx; n++) x[n] += h / 6.0 * (k1[n] + 2.0 * k2[n] + 2.0 * k3[n] + k4[n]);
     plant_project(&c->model, x);
 }
+#endif
 
 fmi2Status fmi2DoStep(fmi2Component comp, fmi2Real currentCommunicationPoint,
                       fmi2Real communicationStepSize,
@@ -466,7 +468,11 @@ fmi2Status fmi2DoStep(fmi2Component comp, fmi2Real currentCommunicationPoint,
     long nsub = (long)ceil(h / dt_max - 1e-9);
     if (nsub < 1) nsub = 1;
     const double dt = h / (double)nsub;
+#if HC_PLANT_INTEGRATOR
+    for (long n = 0; n < nsub; n++) plant_step(&c->model, c->model.x, dt);
+#else
     for (long n = 0; n < nsub; n++) rk4(c, dt);
+#endif
     for (size_t n = 0; n < c->nx; n++) {
         if (!isfinite(c->model.x[n])) {
             log_error(c, "fmi2DoStep: state %zu became non-finite at t = %g", n,

@@ -2,7 +2,8 @@
  *
  * The FMI 2.0 state machine, argument checks, logging and the fixed-step
  * integrator live once, in hc_fmi2.c. A plant provides the five functions
- * declared at the bottom of this file and nothing else. Variable storage and
+ * declared at the bottom of this file and nothing else (plant_step() only if it
+ * integrates its own states). Variable storage and
  * value references come from the header generated out of the plant's
  * plant.toml (HC_NR, HC_NI, HC_NB, VR_* macros, hc_var_table).
  *
@@ -90,6 +91,12 @@ void plant_outputs(hc_model *m, const double *x);
 
 /* Maximum internal sub-step in seconds (a plant parameter). */
 double plant_max_substep(const hc_model *m);
+
+/* Only for a plant whose plant.toml declares integrator = "plant" (hc_vars.h then defines
+ * HC_PLANT_INTEGRATOR 1): advance the states x by one sub-step dt in place, instead of the
+ * shared RK4 over plant_derivatives() + plant_project(). For plants whose stiff parts need an
+ * implicit treatment (a stiff contact) that an explicit RK4 would need tiny steps for. */
+void plant_step(hc_model *m, double *x, double dt);
 
 #ifdef __cplusplus
 }

@@ -1,0 +1,91 @@
+"""Real SocketCAN, inside a small VM (tests/vm/harness.py): vcan setup, `hilcan vcan check`,
+python-can across processes on vcan0, and can-utils interop.
+
+The VM boots once for this module and runs tests/vm/guest_socketcan.sh; each of its `step`
+lines is one test here. The guest's whole output and the measured figures are printed into
+pytest's output (also when everything passes), so CI's log keeps them. Skipped, with the
+reason, when this host cannot run the VM; `.ci/vm_deps.sh` installs what it needs.
+"""
+
+from __future__ import annotations
+
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+from vm.harness import (
+    VmResult,
+    find_vm_host,
+    metrics,
+    run_in_vm,
+    step_output,
+    step_results,
+)
+
+GUEST_SCRIPT = Path(__file__).parent / "vm" / "guest_socketcan.sh"
+STEPS = re.findall(r"^step (\S+) ", GUEST_SCRIPT.read_text(), flags=re.MULTILINE)
+
+pytestmark = pytest.mark.slow
+
+_host = find_vm_host()
+needs_vm = pytest.mark.skipif(isinstance(_host, str), reason=str(_host))
+
+
+@pytest.fixture(scope="module")
+def guest(request: pytest.FixtureRequest) -> VmResult:
+    assert not isinstance(_host, str)
+    result = run_in_vm(f"bash {shlex.quote(str(GUEST_SCRIPT))}", host=_host)
+    capture = request.config.pluginmanager.getplugin("capturemanager")
+    with capture.global_and_fixture_disabled():
+        print(f"\n----- VM guest output ({GUEST_SCRIPT.name}, kernel {result.kernel}) -----")
+        print(result.output)
+        print(f"----- end of guest output: exit {result.exit_code} -----")
+        found = metrics(result.output)
+        print(
+            f"VM: boot {result.boot_s:.1f} s, guest script {result.run_s:.1f} s, "
+            f"total {result.total_s:.1f} s; "
+            + ", ".join(f"{k}={v:g}" for k, v in sorted(found.items()))
+        )
+    return result
+
+
+@needs_vm
+@pytest.mark.parametrize("name", STEPS)
+def test_guest_step(guest: VmResult, name: str) -> None:
+    results = step_results(guest.output)
+    assert name in results, f"step {name} never reported (guest exit {guest.exit_code})"
+    assert results[name], f"step {name} failed:\n{step_output(guest.output, name)}"
+
+
+@needs_vm
+def test_guest_script_exits_zero(guest: VmResult) -> None:
+    assert set(step_results(guest.output)) == set(STEPS)
+    assert guest.exit_code == 0, guest.output[-2000:]
+
+
+@needs_vm
+def test_frames_exchanged_without_loss(guest: VmResult) -> None:
+    for name, frames in (("exchange-1000-frames", 1000), ("burst-10000-frames", 10_000)):
+        found = metrics(step_output(guest.output, name))
+        assert found.get("frames_received") == frames, (name, found)
+        assert found.get("frames_lost") == 0, (name, found)
+        assert found.get("frames_corrupt") == 0, (name, found)
+
+
+@needs_vm
+def test_exit_status_and_output_come_back() -> None:
+    """The harness carries any command's exit status and output (both streams) out; the
+    command runs as root on the VM's kernel, and the VM has no network device but loopback."""
+    assert not isinstance(_host, str)
+    command = "echo out; echo err >&2; id -u; uname -r; ls /sys/class/net; printf tail; exit 7"
+    result = run_in_vm(command, host=_host)
+    release = result.kernel.name.removeprefix("vmlinuz-")
+    assert result.exit_code == 7, result.console
+    assert result.output.splitlines() == ["out", "err", "0", release, "lo", "tail"]
+
+
+@needs_vm
+def test_setup_makes_classic_can_interfaces(guest: VmResult) -> None:
+    assert "vcan0: up, mtu 16, txqueuelen 1000" in step_output(guest.output, "setup-vcan")
+    assert "vcan0: up, mtu 16 (classic CAN)" in step_output(guest.output, "vcan-check")

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import socket
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -106,8 +107,33 @@ def open_bus(config: BusConfig, *, receive_own_messages: bool = False) -> can.Bu
         raise BusError(
             f"cannot open CAN bus {kwargs.get('interface')}:{kwargs.get('channel')}: {exc}{hint}"
         ) from exc
+    if kwargs.get("interface") == "socketcan":
+        _size_receive_buffer(bus)
     log.info("opened CAN bus %s:%s", kwargs.get("interface"), kwargs.get("channel"))
     return bus
+
+
+#: Receive buffer asked for on SocketCAN: vcan drops frames when a socket's buffer
+#: fills (the default ~212 KB overflowed in a 10,000-frame burst, DESIGN).
+RECEIVE_BUFFER_BYTES = 16 * 1024 * 1024
+_SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
+
+
+def _size_receive_buffer(bus: can.BusABC, size: int = RECEIVE_BUFFER_BYTES) -> int:
+    """Enlarge the socket's receive buffer: SO_RCVBUFFORCE as root (beyond
+    rmem_max), else SO_RCVBUF up to the kernel's limit. Returns the size granted."""
+    sock = getattr(bus, "socket", None)
+    if sock is None:
+        return 0
+    for option in (_SO_RCVBUFFORCE, socket.SO_RCVBUF):
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, option, size)
+            break
+        except OSError:
+            continue
+    granted = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+    log.info("SocketCAN receive buffer: %d bytes", granted)
+    return granted
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:

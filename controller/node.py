@@ -125,7 +125,7 @@ class ControllerNode:
         self._stop = threading.Event()
         self._last_set_wall = time.monotonic()
         self._last_neutral_wall = 0.0
-        self._last_status_tick = -(10**9)
+        self._status_every = max(1, round(STATUS_EVERY_S / dt_s))
 
     def stop(self) -> None:
         self._stop.set()
@@ -160,7 +160,6 @@ class ControllerNode:
                 }
             )
         )
-        self._last_status_tick = self.tick
 
     def _set_status(self, status: Status, reason: str) -> None:
         if status is self.status and reason == self.fault_reason:
@@ -280,7 +279,9 @@ class ControllerNode:
                     "cycle": cycle,
                 },
             )
-        if self.tick - self._last_status_tick >= round(STATUS_EVERY_S / self.dt_s):
+        # on a fixed tick grid (plus at once on a change), so the pattern of frames
+        # on the bus depends on the plant time alone
+        if self.tick % self._status_every == 0:
             self._send_status()
 
     def _step_invalid(self, cycle: int) -> None:
@@ -294,7 +295,6 @@ class ControllerNode:
     def run(self) -> ControllerStats:
         """Serve cycles until ``max_cycles``, :meth:`stop`, or ``idle_exit_s`` of silence."""
         self._last_set_wall = time.monotonic()
-        self._send_status()
         while not self._stop.is_set():
             if self.max_cycles is not None and self.stats.cycles >= self.max_cycles:
                 break

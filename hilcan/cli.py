@@ -15,39 +15,59 @@ import sys
 from hilcan import __version__
 from hilcan.errors import ConfigError, HilcanError
 
-#: The verbs, in help order; each is ``hilcan.commands.<module>``.
-COMMANDS: tuple[str, ...] = (
-    "run",
-    "bridge",
-    "bus_load",
-    "bench",
-    "vcan",
-    "trace",
-    "identify",
-    "replay",
-    "record",
-)
+#: The verbs, in help order: the verb, its module under ``hilcan.commands`` and one
+#: line of help. A command's module (and what it imports) loads only when it runs,
+#: so ``hilcan --version`` and ``hilcan --help`` stay fast.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "run": ("run", "run a co-simulation (bridge + controller) and record an MCAP trace"),
+    "bridge": ("bridge", "run the plant FMU as the machine's ECUs on a bus"),
+    "bus-load": ("bus_load", "worst-case bus load of a DBC at its cycle times"),
+    "trace": ("trace", "inspect MCAP traces: info, plot, export, compare, decode, recover"),
+    "identify": ("identify", "identify the position loop pole or the environment from a trace"),
+    "record": ("record", "record a live bus passively into an MCAP trace"),
+    "replay": ("replay", "play one side of a recorded run back onto a bus"),
+    "vcan": ("vcan", "check SocketCAN and a vcan/can interface"),
+    "bench": ("bench", "run the benchmarks; print a table and write JSON"),
+}
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _top_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="hilcan",
         description="Hardware-in-the-loop co-simulation over CAN.",
+        epilog="commands:\n"
+        + "\n".join(f"  {verb:10} {help_}" for verb, (_, help_) in COMMANDS.items())
+        + "\n\n'hilcan COMMAND --help' tells more.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"hilcan {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks, log at DEBUG")
     parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO")
+    parser.add_argument("command", metavar="COMMAND", choices=list(COMMANDS))
+    parser.add_argument("args", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+    return parser
+
+
+def build_parser(verb: str) -> argparse.ArgumentParser:
+    """The parser of one verb (imports that command's module only)."""
+    module = importlib.import_module(f"hilcan.commands.{COMMANDS[verb][0]}")
+    parser = argparse.ArgumentParser(prog="hilcan")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for name in COMMANDS:
-        module = importlib.import_module(f"hilcan.commands.{name}")
-        p = module.add_parser(sub)
-        p.set_defaults(_run=module.run)
+    module.add_parser(sub).set_defaults(_run=module.run)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    top = _top_parser().parse_args(argv)
+    rest = list(top.args)
+    # the global flags are welcome after the verb too (`hilcan run --debug`)
+    for flag, attr in (("--debug", "debug"), ("-v", "verbose"), ("--verbose", "verbose")):
+        cut = rest.index("--") if "--" in rest else len(rest)
+        if flag in rest[:cut]:
+            rest.remove(flag)
+            setattr(top, attr, True)
+    args = build_parser(top.command).parse_args([top.command, *rest])
+    args.debug, args.verbose = top.debug, top.verbose
     level = logging.DEBUG if args.debug else logging.INFO if args.verbose else logging.WARNING
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     try:

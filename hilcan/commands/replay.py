@@ -14,6 +14,7 @@ recorded in that cycle (the answers), so a slow node under test is not overrun.
 from __future__ import annotations
 
 import argparse
+import collections
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -96,14 +97,14 @@ def load_side(reader: Any, side: str) -> tuple[list[tuple[int, int, bytes, bool]
     from can_bridge.trace.export import frame_nodes, iter_frames
 
     frames: list[tuple[int, int, bytes, bool]] = []
-    answers: list[int] = []
+    answers: list[tuple[int, int]] = []  # (log time, arbitration ID) of the other side
     for t_ns, frame in iter_frames(reader, "tx"):
         if frame.get("node") == side:
             frames.append(
                 (t_ns, int(frame["id"]), bytes(frame["data"]), bool(frame.get("extended", True)))
             )
         else:
-            answers.append(t_ns)
+            answers.append((t_ns, int(frame["id"])))
     if not frames:
         nodes = ", ".join(f"{n} {d} {c}" for (n, d), c in sorted(frame_nodes(reader).items()))
         raise ConfigError(
@@ -170,14 +171,15 @@ def replay(
         stats.cycles += 1
         if lockstep:
             t_next = cycles[n + 1][0][0] if n + 1 < len(cycles) else None
-            while a < len(answers) and answers[a] < t_ns:
+            while a < len(answers) and answers[a][0] < t_ns:
                 a += 1
             start = a
-            while a < len(answers) and (t_next is None or answers[a] < t_next):
+            while a < len(answers) and (t_next is None or answers[a][0] < t_next):
                 a += 1
-            want = a - start
+            wanted = collections.Counter(arb_id for _, arb_id in answers[start:a])
+            want = sum(wanted.values())
             stats.expected_answers += want
-            got = _wait_for(bus, want, timeout_s)
+            got = _wait_for(bus, wanted, timeout_s)
             stats.received += got
             stats.timeouts += int(got < want)
         if on_sent is not None:
@@ -194,14 +196,19 @@ def _drain(bus: can.BusABC) -> int:
     return n
 
 
-def _wait_for(bus: can.BusABC, count: int, timeout_s: float) -> int:
-    """Receive up to ``count`` frames within ``timeout_s``; returns how many came."""
+def _wait_for(bus: can.BusABC, wanted: collections.Counter[int], timeout_s: float) -> int:
+    """Receive until the frames ``wanted`` (by arbitration ID, with counts) have come or
+    ``timeout_s`` passed; other frames (our own echoes, extra status frames, the other
+    side's repeats) do not count. Returns how many wanted frames came."""
+    missing = collections.Counter(wanted)
     got = 0
     deadline = time.monotonic() + timeout_s
-    while got < count:
+    while sum(missing.values()) > 0:
         left = deadline - time.monotonic()
         if left <= 0:
             break
-        if bus.recv(timeout=left) is not None:
+        msg = bus.recv(timeout=left)
+        if msg is not None and missing[msg.arbitration_id] > 0:
+            missing[msg.arbitration_id] -= 1
             got += 1
     return got

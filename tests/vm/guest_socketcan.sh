@@ -71,6 +71,62 @@ setup_needs_root() {
         "$repo/vcan_setup/setup_vcan.sh" vcan1
 }
 
+checks=(python "$here/guest_checks.py")
+
+cosim_pulsed() { # hilcan run: bridge and controller as two processes on vcan0, candump listening
+    cd /tmp || return 1
+    candump -L vcan0 >/tmp/candump.log &
+    local dump=$! status
+    hilcan run --interface socketcan --channel vcan0 --scenario pulsed --duration 8 \
+        --no-progress --out /tmp/pulsed.mcap
+    status=$?
+    sleep 0.5
+    kill "$dump"
+    [ $status -eq 0 ] || return $status
+    "${checks[@]}" pulsed /tmp/pulsed.mcap /tmp/candump.log
+}
+
+cosim_kill_controller() { # SIGKILL of the controller process at 1 s: the valve goes neutral
+    cd /tmp || return 1
+    sed 's/^duration_s = .*/duration_s = 3.0/' "$repo/hilcan/scenarios/pulsed.toml" >/tmp/kill.toml
+    printf '\n[faults]\nkill_controller_at_s = 1.0\n' >>/tmp/kill.toml
+    hilcan run --interface socketcan --channel vcan0 --scenario /tmp/kill.toml --no-progress \
+        --lockstep-wait 0.3 --out /tmp/kill.mcap || return 1
+    "${checks[@]}" kill /tmp/kill.mcap
+}
+
+bridge_alone_cansend() { # the simulated machine alone; commands from cansend, bad CRC, then valid
+    cd /tmp || return 1
+    local frames bad good bridge status
+    frames=$("${checks[@]}" frames) || return 1
+    read -r bad good <<<"$frames"
+    hilcan bridge --interface socketcan --channel vcan0 --mode realtime --duration 6 \
+        --trace /tmp/alone.mcap --progress none &
+    bridge=$!
+    timeout 120 candump -n 1 vcan0,0CFF1021:1FFFFFFF >/dev/null || { kill "$bridge"; return 1; }
+    sleep 0.5
+    cansend vcan0 "$bad" && sleep 0.3 && cansend vcan0 "$good"
+    wait "$bridge"
+    status=$?
+    [ $status -eq 0 ] || return $status
+    "${checks[@]}" alone /tmp/alone.mcap
+}
+
+controller_alone_replay() { # hilcan-controller against a recorded machine from another process tree
+    cd /tmp || return 1
+    local ctl i
+    hilcan-controller --scenario pulsed --duration 8 --max-cycles 2400 --sensor-timeout 1 \
+        --interface socketcan \
+        --channel vcan0 --trace /tmp/ctl.mcap --ready >/tmp/ctl.out &
+    ctl=$!
+    for i in $(seq 240); do grep -q ready /tmp/ctl.out && break; sleep 0.5; done
+    grep -q ready /tmp/ctl.out || { kill "$ctl"; echo "controller never ready"; return 1; }
+    hilcan replay /tmp/pulsed.mcap --side bridge --lockstep --interface socketcan \
+        --channel vcan0 || { kill "$ctl"; return 1; }
+    wait "$ctl" || return 1
+    "${checks[@]}" controller-alone /tmp/pulsed.mcap /tmp/ctl.mcap
+}
+
 echo "kernel $(uname -r); python $(command -v python); $(python -c 'import can; print("python-can", can.__version__)')"
 step modprobe-vcan modprobe vcan
 step setup-vcan "$repo/vcan_setup/setup_vcan.sh" vcan0
@@ -83,6 +139,10 @@ step burst-10000-frames "${probe[@]}" exchange vcan0 --frames 10000
 step roundtrip "${probe[@]}" roundtrip vcan0 --count 200
 step candump-sees-python-can "${probe[@]}" candump vcan0
 step python-can-sees-cansend "${probe[@]}" cansend vcan0
+step cosim-pulsed-two-processes cosim_pulsed
+step cosim-kill-controller cosim_kill_controller
+step bridge-alone-cansend bridge_alone_cansend
+step controller-alone-replay controller_alone_replay
 
 if [ ${#failed[@]} -gt 0 ]; then
     echo "failed steps: ${failed[*]}"

@@ -19,6 +19,7 @@ import json
 import math
 import sys
 import time
+from pathlib import Path
 
 from bench import fmu_step, loop, sections
 from bench.common import write
@@ -121,6 +122,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true", help="short runs (under 2 minutes)")
+    parser.add_argument("--out", type=Path, help="folder for bench.json (default bench/results)")
     parser.add_argument(
         "--rt-priority",
         type=int,
@@ -132,7 +134,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run_args(args: argparse.Namespace) -> int:
     results = run(args.quick, args.rt_priority)
     print_table(results)
-    path = write("bench", results)
+    path = write("bench", results, args.out)
     json.loads(path.read_text())  # what we wrote is valid JSON
     print(f"wrote {path}")
     return 0

@@ -49,8 +49,10 @@ def machine() -> dict[str, str | int]:
     }
 
 
-def write(name: str, payload: dict) -> Path:
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    path = RESULTS / f"{name}.json"
+def write(name: str, payload: dict, out_dir: Path | None = None) -> Path:
+    """Write ``payload`` with the machine facts as ``<out_dir>/<name>.json``."""
+    out_dir = RESULTS if out_dir is None else out_dir
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / f"{name}.json"
     path.write_text(json.dumps({"benchmark": name, "machine": machine(), **payload}, indent=2))
     return path

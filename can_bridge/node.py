@@ -406,10 +406,12 @@ class Bridge:
         answered = False
         while True:
             now = time.monotonic_ns()
-            if now >= boundary:
-                break
-            msg = self.bus.recv(timeout=(boundary - now) / 1e9)
+            # Behind schedule, the period is already over: still take what has arrived
+            # (non-blocking), so a late cycle drops no frame.
+            msg = self.bus.recv(timeout=max(boundary - now, 0) / 1e9)
             if msg is None:
+                if time.monotonic_ns() >= boundary:
+                    break
                 continue
             got = self._on_frame(msg, tick)
             if got is None:

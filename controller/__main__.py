@@ -43,7 +43,10 @@ def main(argv: list[str] | None = None) -> int:
         help="no complete valid sensor set for S seconds: fault, neutral commands",
     )
     parser.add_argument(
-        "--idle-exit", type=float, metavar="S", help="exit after S seconds without sensor frames"
+        "--idle-exit",
+        type=float,
+        metavar="S",
+        help="exit after S seconds without sensor frames (once a machine has answered)",
     )
     parser.add_argument("--debug", action="store_true")
     parser.add_argument("--ready", action="store_true", help="print 'ready' once the bus is open")

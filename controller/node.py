@@ -304,7 +304,10 @@ class ControllerNode:
                 self._on_frame(msg)
             silent = now - self._last_set_wall
             if silent >= self.sensor_timeout_s:
-                if self.idle_exit_s is not None and silent >= self.idle_exit_s:
+                # idle exit counts only once a machine has answered: a slow-starting
+                # bridge is waited for
+                connected = self._last_cycle is not None
+                if connected and self.idle_exit_s is not None and silent >= self.idle_exit_s:
                     break
                 if self._last_cycle is not None and self.status is Status.OK:
                     self._set_status(Status.FAULT, "SENSOR_TIMEOUT")

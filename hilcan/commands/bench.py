@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -14,6 +15,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "Writes bench/results/bench.json.",
     )
     p.add_argument("--quick", action="store_true", help="short runs (under 2 minutes)")
+    p.add_argument("--out", type=Path, help="folder for bench.json (default bench/results)")
     p.add_argument(
         "--rt-priority",
         type=int,

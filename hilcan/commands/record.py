@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -56,7 +57,10 @@ def run(args: argparse.Namespace) -> int:
     from can_bridge.bus import open_bus
 
     bus = open_bus(config_from_args(args))
-    print(f"recording {config_from_args(args).describe()} to {args.out} (Ctrl-C stops)")
+    stop = threading.Event()
+    # SIGTERM stops the recording like Ctrl-C: the trace is closed and complete
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: stop.set())
+    print(f"recording {config_from_args(args).describe()} to {args.out} (Ctrl-C stops)", flush=True)
     try:
         stats = record(
             bus,
@@ -64,9 +68,11 @@ def run(args: argparse.Namespace) -> int:
             dbc=args.dbc,
             duration_s=args.duration,
             max_frames=args.max_frames,
+            stop=stop,
             bus_name=config_from_args(args).describe(),
         )
     finally:
+        signal.signal(signal.SIGTERM, previous)
         bus.shutdown()
     rejected = ", ".join(f"{k} {v}" for k, v in sorted(stats.rejected.items()))
     print(

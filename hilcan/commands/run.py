@@ -36,6 +36,11 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         metavar="N",
         help="realtime: run the bridge under SCHED_FIFO priority N when permitted",
     )
+    p.add_argument(
+        "--plot",
+        action="store_true",
+        help="also write the scenario's figure preset (PNG) next to the trace",
+    )
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="do not show progress")
     add_bus_arguments(p)
@@ -59,6 +64,13 @@ def run(args: argparse.Namespace) -> int:
         show_progress=not args.no_progress,
         rt_priority=args.rt_priority,
     )
+    if args.plot:
+        from can_bridge.trace import TraceReader
+        from can_bridge.trace.plots import PRESET_FOR_SCENARIO, preset, save_png
+
+        name = PRESET_FOR_SCENARIO.get(scenario.name, "fig8")
+        png = save_png(preset(name, TraceReader(result.trace)), result.trace.with_suffix(".png"))
+        print(f"plot: {png} ({name})")
     if args.json:
         print(launcher.dump_json(result))
     else:

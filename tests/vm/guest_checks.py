@@ -125,12 +125,48 @@ def controller_alone(original: str, replayed: str) -> None:
     check(not faults, f"no controller fault: {faults}")
 
 
+def record(run_path: str, rec_path: str) -> None:
+    """hilcan record listened passively and decoded what the bridge sent."""
+    run, rec = TraceReader(run_path), TraceReader(rec_path)
+    check(bool(rec.metadata().get("record_summary")), "the recording closed cleanly on SIGTERM")
+    nodes = {(d["node"], d["direction"]) for _, _, d in rec.messages(["/can/frames"])}
+    check(nodes == {("recorder", "rx")}, f"it only listened: {nodes}")
+    for message, signal in (("StickSensors", "Extension"), ("StickPressures", "PressureA")):
+        _, sent = run.series(f"/can/decoded/{message}", signal)
+        _, heard = rec.series(f"/can/decoded/{message}", signal)
+        check(
+            bool(np.array_equal(heard, sent)), f"recorded {message}.{signal} = sent ({len(sent)})"
+        )
+
+
+def controller_canplayer(original: str, replayed: str) -> None:
+    """hilcan-controller against a candump log of the machine side played by canplayer:
+    locks on, commands as in the original run, falls to neutral with a fault at the end."""
+    a, b = TraceReader(original), TraceReader(replayed)
+    _, u_a = a.series(INTERNALS_TOPIC, "u_v")
+    _, u_b = b.series(INTERNALS_TOPIC, "u_v")
+    check(len(u_b) == len(u_a), f"the controller ran {len(u_b)} of {len(u_a)} cycles")
+    check(bool(np.array_equal(u_a, u_b)), "and computed the same commands, to the bit")
+    faults = [
+        d["detail"]["reason"]
+        for _, _, d in b.messages([EVENTS_TOPIC])
+        if d["kind"] == "controller_fault"
+    ]
+    check(faults == ["SENSOR_TIMEOUT"], f"one fault, when the machine went silent: {faults}")
+    import json
+
+    summary = json.loads(b.metadata()["controller_summary"]["json"])
+    check(summary["neutral_commands"] > 0, f"neutral commands after: {summary['neutral_commands']}")
+
+
 VERBS = {
     "pulsed": pulsed,
     "kill": kill,
     "frames": frames,
     "alone": alone,
     "controller-alone": controller_alone,
+    "record": record,
+    "controller-canplayer": controller_canplayer,
 }
 
 if __name__ == "__main__":

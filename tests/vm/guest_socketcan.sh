@@ -73,17 +73,37 @@ setup_needs_root() {
 
 checks=(python "$here/guest_checks.py")
 
-cosim_pulsed() { # hilcan run: bridge and controller as two processes on vcan0, candump listening
+cosim_pulsed() { # hilcan run: bridge and controller as two processes on vcan0, candump and
+    # hilcan record listening
     cd /tmp || return 1
+    local dump rec i status
+    hilcan record --interface socketcan --channel vcan0 -o /tmp/rec.mcap >/tmp/rec.out &
+    rec=$!
+    for i in $(seq 600); do grep -q recording /tmp/rec.out && break; sleep 0.2; done
     candump -L vcan0 >/tmp/candump.log &
-    local dump=$! status
+    dump=$!
     hilcan run --interface socketcan --channel vcan0 --scenario pulsed --duration 8 \
         --no-progress --out /tmp/pulsed.mcap
     status=$?
     sleep 0.5
     kill "$dump"
+    kill -TERM "$rec" && wait "$rec" || { echo "hilcan record did not stop cleanly"; return 1; }
     [ $status -eq 0 ] || return $status
-    "${checks[@]}" pulsed /tmp/pulsed.mcap /tmp/candump.log
+    "${checks[@]}" pulsed /tmp/pulsed.mcap /tmp/candump.log &&
+        "${checks[@]}" record /tmp/pulsed.mcap /tmp/rec.mcap
+}
+
+controller_alone_canplayer() { # the machine side of the candump log, played by canplayer
+    cd /tmp || return 1
+    local ctl i
+    grep -E ' (0CFF1021|0CFF1121|18FF2122)#' /tmp/candump.log >/tmp/machine.log
+    hilcan-controller --scenario pulsed --duration 8 --sensor-timeout 0.3 --idle-exit 3 \
+        --interface socketcan --channel vcan0 --trace /tmp/ctl2.mcap --ready >/tmp/ctl2.out &
+    ctl=$!
+    for i in $(seq 600); do grep -q ready /tmp/ctl2.out && break; sleep 0.2; done
+    canplayer -I /tmp/machine.log || { kill "$ctl"; return 1; }
+    wait "$ctl" || return 1
+    "${checks[@]}" controller-canplayer /tmp/pulsed.mcap /tmp/ctl2.mcap
 }
 
 cosim_kill_controller() { # SIGKILL of the controller process at 1 s: the valve goes neutral
@@ -143,6 +163,7 @@ step cosim-pulsed-two-processes cosim_pulsed
 step cosim-kill-controller cosim_kill_controller
 step bridge-alone-cansend bridge_alone_cansend
 step controller-alone-replay controller_alone_replay
+step controller-alone-canplayer controller_alone_canplayer
 
 if [ ${#failed[@]} -gt 0 ]; then
     echo "failed steps: ${failed[*]}"

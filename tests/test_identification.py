@@ -57,3 +57,38 @@ def test_identification_recovers_a_known_pole() -> None:
     alpha = 1.0 - np.exp(-a_true * DT)
     l = signal.lfilter([0.0, alpha], [1.0, alpha - 1.0], l_d)
     assert first_order_pole(l_d, l, DT) == pytest.approx(a_true, rel=1e-9)
+
+
+def step_response_pole(step_m: float) -> float:
+    """The pole the simulation itself shows: fit l = l_0 + step (1 - e^{-a t}) to the
+    response of the same loop to a step of l_d (least squares, scipy)."""
+    from scipy.optimize import curve_fit
+
+    n0, n = 30, round(3.0 / DT)
+    l_d = np.full(n, 0.30)
+    l_d[n0:] += step_m
+    l = track(l_d)
+    t = (np.arange(n) - n0) * DT
+    after = t >= 0
+
+    def model(t_s: np.ndarray, a: float) -> np.ndarray:
+        return 0.30 + step_m * (1.0 - np.exp(-a * t_s))
+
+    (a,), _ = curve_fit(model, t[after], l[after], p0=[4.0])
+    return float(a)
+
+
+def test_identified_pole_predicts_the_simulated_step_response() -> None:
+    """The pole the simulation itself shows in a step response, against the one §5.1's
+    least squares finds on a tracking run. The §5.1 loop is not exactly first order: with
+    the valve's velocity gain G (m/s per V) it is G (K_v s + K_p) / ((1 + G K_v) s + G K_p),
+    a lag whose low-frequency pole G K_p is what the tracking fit sees (a = G K_p), and
+    whose step response settles with the pole G K_p / (1 + G K_v). So the identified a
+    must predict the step-response pole a / (1 + a K_v / K_p)."""
+    params = PositionLoopParams(dt_s=DT)
+    l_d = low_pass_white_noise(round(40.0 / DT), 1, cutoff_hz=0.5, std_m=0.025)
+    a_ls = first_order_pole(l_d, track(l_d), DT)
+    predicted = a_ls / (1.0 + a_ls * params.kv_v_s_per_m / params.kp_v_per_m)
+    a_step = float(np.mean([step_response_pole(s) for s in (0.01, -0.01)]))
+    assert a_step == pytest.approx(predicted, rel=0.10)
+    assert a_step < 0.8 * a_ls  # the two really differ: the K_v zero is there

@@ -176,6 +176,7 @@ class Bridge:
         self.trace = trace
         self.node = node_name
         self.stats = BridgeStats()
+        self.tick = 0  # the cycle being run
         self.state = ValveState.NOT_READY
         self.fault_reason = "NONE"
         self.status_every = max(1, round(STATUS_EVERY_S / dt_s))
@@ -199,6 +200,10 @@ class Bridge:
     def stop(self) -> None:
         """Ask the run loop to end after the current cycle (thread-safe)."""
         self._stop.set()
+
+    def now_ns(self) -> int:
+        """Trace time of the current cycle (see :meth:`_log_ns`)."""
+        return self._log_ns(self.tick)
 
     def _log_ns(self, tick: int) -> int:
         """Trace time of an event in cycle ``tick``: plant time in lockstep (so
@@ -337,6 +342,7 @@ class Bridge:
             for tick in range(n_cycles):
                 if self._stop.is_set():
                     break
+                self.tick = tick
                 self._cycle(tick)
                 self.stats.cycles = tick + 1
                 if progress is not None:

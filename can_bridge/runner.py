@@ -12,6 +12,7 @@ from pathlib import Path
 import can
 
 from can_bridge.bus import BusConfig, open_bus
+from can_bridge.faults import wrap_rx
 from can_bridge.mapping import Mapping, load_mapping
 from can_bridge.node import Bridge, BridgeStats
 from can_bridge.protocol import Protocol, load_protocol
@@ -50,6 +51,21 @@ def run_bridge(
     owns_bus = isinstance(bus, BusConfig)
     the_bus = open_bus(bus) if isinstance(bus, BusConfig) else bus
     trace = TraceWriter(trace_path, profile="hilcan") if trace_path else None
+    nodes: list[Bridge] = []  # the bridge, once built: the fault clock and time stamps
+
+    def on_fault(kind: str, detail: dict[str, object]) -> None:
+        log.debug("bridge rx fault %s %s", kind, detail)
+        if trace is not None and nodes:
+            trace.event(nodes[0].now_ns(), "fault_injected", {"fault": kind, **detail})
+
+    node_bus = wrap_rx(
+        the_bus,
+        scenario.faults.bridge_rx,
+        protocol,
+        on_fault,
+        clock=lambda: nodes[0].tick * scenario.dt_s if nodes else 0.0,
+        close_inner=owns_bus,
+    )
     try:
         with PlantInstance(
             fmu_file,
@@ -82,7 +98,7 @@ def run_bridge(
                 plant,
                 protocol,
                 mapping,
-                the_bus,
+                node_bus,
                 mode=scenario.run.mode.value,
                 dt_s=scenario.dt_s,
                 command_timeout_s=scenario.bridge.command_timeout_s,
@@ -90,6 +106,7 @@ def run_bridge(
                 rt_priority=rt_priority,
                 trace=trace,
             )
+            nodes.append(bridge)
             if on_ready is not None:
                 on_ready(bridge)
             stats = bridge.run(scenario.n_ticks if n_cycles is None else n_cycles, progress)
@@ -99,5 +116,7 @@ def run_bridge(
     finally:
         if trace is not None:
             trace.close()
-        if owns_bus:
+        if node_bus is not the_bus:
+            node_bus.shutdown()  # and the_bus, if owned
+        elif owns_bus:
             the_bus.shutdown()

@@ -31,8 +31,16 @@ has a default)::
     base_m = 0.47                    # the fields of controller.trajectory.PulseSpec ...
     [faults]
     kill_controller_at_s = 3.0       # optional: stop the controller at that time
+    bridge_rx = { drop_p = 1.0, ids = ["ValveCommand"], start_s = 1.0, stop_s = 1.5 }
+    controller_rx = [{ bitflip_p = 0.1 }]  # a table, or an array of tables (rules in order)
     [bridge]
     command_timeout_s = 0.05         # commands missing this long -> valve neutral
+
+The receive-path fault rules of ``[faults] bridge_rx`` and ``controller_rx``
+(keys, defaults, what each fault does) are documented in :mod:`can_bridge.faults`;
+each rule is checked here like any other key: ``drop_p`` etc. in 0..1,
+``burst_every > burst_n``, ``start_s < stop_s`` and before the end of the run,
+``ids`` DBC message names of the plant's protocol or 29-bit identifiers.
 """
 
 from __future__ import annotations
@@ -51,6 +59,7 @@ from types import MappingProxyType
 from typing import Any
 
 import hilcan
+from can_bridge.faults import RxFaults
 from controller.laws import ControlMode, ImpedanceParams, PositionLoopParams
 from controller.trajectory import (
     KINDS,
@@ -152,9 +161,15 @@ class FaultSpec:
     ----------
     kill_controller_at_s : float or None
         Stop the controller node at this time, s (within the run), or never.
+    bridge_rx : tuple of RxFaults
+        Fault rules on the bridge's receive path, applied in order.
+    controller_rx : tuple of RxFaults
+        Fault rules on the controller's receive path, applied in order.
     """
 
     kill_controller_at_s: float | None = None
+    bridge_rx: tuple[RxFaults, ...] = ()
+    controller_rx: tuple[RxFaults, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -374,7 +389,14 @@ class _Lines:
 # --------------------------------------------------------------------------- checking
 
 
-_TOML_TYPE = {str: "a string", int: "an integer", float: "a float", bool: "a boolean"}
+_TOML_TYPE = {
+    str: "a string",
+    int: "an integer",
+    float: "a float",
+    bool: "a boolean",
+    list: "an array",
+    dict: "a table",
+}
 
 
 def _toml_type(value: object) -> str:
@@ -413,6 +435,10 @@ def _ge0(v: float) -> str | None:
 
 def _le0(v: float) -> str | None:
     return None if v <= 0.0 else f"must be <= 0, got {v!r}"
+
+
+def _probability(v: float) -> str | None:
+    return None if 0.0 <= v <= 1.0 else f"must be a probability in 0..1, got {v!r}"
 
 
 def _one_of(*choices: str) -> Check:
@@ -468,7 +494,27 @@ _CONTROLLER_KEYS: dict[str, _Key] = {
     **_IMPEDANCE_KEYS,
     **_POSITION_KEYS,
 }
-_FAULT_KEYS: dict[str, _Key] = {"kill_controller_at_s": _Key(float, None, _ge0)}
+_RX_RULES = ("bridge_rx", "controller_rx")
+_FAULT_KEYS: dict[str, _Key] = {
+    "kill_controller_at_s": _Key(float, None, _ge0),
+    **{name: _Key(dict, ()) for name in _RX_RULES},  # checked by _check_rx_rules
+}
+_RX_DEFAULTS = RxFaults()
+_RX_KEYS: dict[str, _Key] = {
+    "drop_p": _Key(float, _RX_DEFAULTS.drop_p, _probability),
+    "burst_n": _Key(int, _RX_DEFAULTS.burst_n, _ge0),
+    "burst_every": _Key(int, _RX_DEFAULTS.burst_every, _ge0),
+    "delay_s": _Key(float, _RX_DEFAULTS.delay_s, _ge0),
+    "duplicate_p": _Key(float, _RX_DEFAULTS.duplicate_p, _probability),
+    "reorder_p": _Key(float, _RX_DEFAULTS.reorder_p, _probability),
+    "bitflip_p": _Key(float, _RX_DEFAULTS.bitflip_p, _probability),
+    "bitflip_bits": _Key(int, _RX_DEFAULTS.bitflip_bits, _gt0),
+    "ids": _Key(list, _RX_DEFAULTS.ids),
+    "start_s": _Key(float, _RX_DEFAULTS.start_s, _ge0),
+    "stop_s": _Key(float, _RX_DEFAULTS.stop_s, _ge0),
+    "seed": _Key(int, _RX_DEFAULTS.seed),
+}
+_MAX_EXTENDED_ID = 0x1FFFFFFF
 _BRIDGE_KEYS: dict[str, _Key] = {
     "command_timeout_s": _Key(float, BridgeSpec.command_timeout_s, _gt0)
 }
@@ -485,7 +531,9 @@ class _Checker:
         self.problems: list[tuple[int, str]] = []  # (line, problem)
 
     def add(self, section: str | None, key: str | None, what: str, line: int | None = None) -> None:
-        where = self.lines.of(*(p for p in (section, key) if p is not None))
+        # a key may be a dotted path into a sub-table, e.g. "bridge_rx[1].drop_p"
+        parts = () if key is None else tuple(re.sub(r"\[\d+\]", "", key).split("."))
+        where = self.lines.of(*(p for p in (section, *parts) if p is not None))
         if section is None:
             label = key or ""
         else:
@@ -509,6 +557,7 @@ class _Checker:
         schema: Mapping[str, _Key],
         ignore: tuple[str, ...] = (),
         what: str = "",
+        prefix: str = "",
     ) -> dict[str, Any]:
         """Check ``raw`` against ``schema``; return the valid values, defaults filled in.
 
@@ -524,20 +573,20 @@ class _Checker:
                 close = difflib.get_close_matches(key, list(schema), n=1)
                 hint = f"; did you mean {close[0]!r}?" if close else ""
                 known = ", ".join(schema) or "none"
-                self.add(section, key, f"unknown key{what} (known: {known}){hint}")
+                self.add(section, prefix + key, f"unknown key{what} (known: {known}){hint}")
                 continue
             problem = _type_problem(value, spec.type)
             if problem is None and spec.check is not None:
                 problem = spec.check(value)
             if problem is not None:
-                self.add(section, key, problem)
+                self.add(section, prefix + key, problem)
                 continue
             out[key] = float(value) if spec.type is float else value
         for key, spec in schema.items():
             if key in out or key in raw:
                 continue
             if spec.default is _REQUIRED:
-                self.add(section, key, f"missing{what}: this key is required")
+                self.add(section, prefix + key, f"missing{what}: this key is required")
             else:
                 out[key] = spec.default
         return out
@@ -620,6 +669,88 @@ def _check_trajectory(
     return spec
 
 
+def _message_names(plant_name: str | None) -> set[str] | None:
+    """Names of the messages of the plant's protocol, or None if it cannot be read."""
+    from can_bridge.protocol import load_protocol  # the DBC is read only when ids name messages
+    from hilcan.errors import HilcanError
+
+    if plant_name is None:
+        return None
+    try:
+        return {m.name for m in load_protocol(plant_name).messages}
+    except HilcanError:
+        return None
+
+
+def _check_rx_rules(
+    checker: _Checker,
+    name: str,
+    raw: object,
+    plant_name: str | None,
+    duration_s: float | None,
+) -> tuple[RxFaults, ...]:
+    """``[faults] bridge_rx`` / ``controller_rx``: a table or an array of tables of rules."""
+    if isinstance(raw, dict):
+        tables, labels = [raw], [name]
+    elif isinstance(raw, list):
+        tables, labels = raw, [f"{name}[{n}]" for n in range(len(raw))]
+    else:
+        checker.add("faults", name, f"must be a table or an array of tables, got {_toml_type(raw)}")
+        return ()
+    rules: list[RxFaults] = []
+    for table, label in zip(tables, labels, strict=True):
+        if not isinstance(table, dict):
+            checker.add("faults", label, f"must be a table, got {_toml_type(table)}")
+            continue
+        before = len(checker.problems)
+        values = checker.keys(
+            table, "faults", _RX_KEYS, what=f" of a {name} rule", prefix=f"{label}."
+        )
+        ids = values.get("ids")
+        if ids is not None:
+            known = _message_names(plant_name) if any(isinstance(i, str) for i in ids) else set()
+            for item in ids:
+                if isinstance(item, str):
+                    if known is not None and item not in known:
+                        checker.add(
+                            "faults",
+                            f"{label}.ids",
+                            f"{item!r} is not a message of the {plant_name!r} protocol "
+                            f"(it has {', '.join(sorted(known))})",
+                        )
+                elif isinstance(item, bool) or not isinstance(item, int):
+                    checker.add(
+                        "faults",
+                        f"{label}.ids",
+                        f"must hold message names or integer IDs, got {_toml_type(item)} {item!r}",
+                    )
+                elif not 0 <= item <= _MAX_EXTENDED_ID:
+                    checker.add("faults", f"{label}.ids", f"{item:#x} is not a 29-bit identifier")
+            values["ids"] = tuple(ids)
+        burst_n, burst_every = values.get("burst_n", 0), values.get("burst_every", 0)
+        if burst_n > 0 and burst_every <= burst_n:
+            checker.add(
+                "faults",
+                f"{label}.burst_every",
+                f"must be greater than burst_n = {burst_n} (a burst of {burst_n} frames "
+                f"every burst_every frames), got {burst_every!r}",
+            )
+        start_s, stop_s = values.get("start_s"), values.get("stop_s")
+        if start_s is not None and stop_s is not None and stop_s <= start_s:
+            checker.add(
+                "faults", f"{label}.stop_s", f"{stop_s!r} s is not after start_s = {start_s!r} s"
+            )
+        if start_s is not None and duration_s is not None and start_s >= duration_s:
+            checker.add(
+                "faults",
+                f"{label}.start_s",
+                f"{start_s!r} s is not before the end of the run ({duration_s!r} s)",
+            )
+        if len(checker.problems) == before:
+            rules.append(RxFaults(**values))
+    return tuple(rules)
+
+
 def _parse(path: Path, text: str) -> Scenario:
     checker = _Checker(path, text)
     try:
@@ -664,7 +795,12 @@ def _parse(path: Path, text: str) -> Scenario:
     trajectory = _check_trajectory(
         checker, checker.table(data, "trajectory") if "trajectory" in data else None, dt_s
     )
-    faults = checker.keys(checker.table(data, "faults"), "faults", _FAULT_KEYS)
+    raw_faults = checker.table(data, "faults")
+    faults = checker.keys(raw_faults, "faults", _FAULT_KEYS, ignore=_RX_RULES)
+    for name in _RX_RULES:
+        faults[name] = _check_rx_rules(
+            checker, name, raw_faults.get(name, []), run.get("plant"), run.get("duration_s")
+        )
     bridge = checker.keys(checker.table(data, "bridge"), "bridge", _BRIDGE_KEYS)
 
     kill_s = faults.get("kill_controller_at_s")

@@ -10,17 +10,55 @@ from pathlib import Path
 import can
 
 from can_bridge.bus import BusConfig, open_bus
-from can_bridge.protocol import load_protocol
+from can_bridge.faults import wrap_rx
+from can_bridge.node import tick_ns
+from can_bridge.protocol import Protocol, load_protocol
+from can_bridge.protocol.frames import from_can_message
 from can_bridge.scenario import Scenario
 from can_bridge.trace import TraceWriter
 from controller.laws import ImpedanceController
-from controller.node import ControllerNode, ControllerStats
+from controller.node import SENSOR_MESSAGES, ControllerNode, ControllerStats
 from hilcan import __version__
 
 
 def make_law(scenario: Scenario) -> ImpedanceController:
     spec = scenario.controller
     return ImpedanceController(spec.impedance, spec.position, mode=spec.mode)
+
+
+class SensorCycleClock:
+    """Plant time read from the sensor frames on the wire, before any injected fault.
+
+    The ``Cycle`` of each valid sensor frame (mod 256) is unwrapped into a tick
+    counted from the first one seen. It is the controller side's clock for
+    fault windows and ``fault_injected`` time stamps: the controller's own tick
+    stops while its sensor frames are lost, this one does not.
+    """
+
+    def __init__(self, protocol: Protocol, dt_s: float) -> None:
+        self.protocol = protocol
+        self.dt_s = dt_s
+        self.tick = 0
+        self._last_cycle: int | None = None
+
+    def observe(self, msg: can.Message) -> None:
+        """Advance on a valid sensor frame of a new cycle."""
+        frame = from_can_message(msg)
+        if frame is None:
+            return
+        result = self.protocol.decode(*frame)
+        if not result.ok or result.message not in SENSOR_MESSAGES:
+            return
+        cycle = int(result.signals["Cycle"])
+        if self._last_cycle is None:
+            self.tick = cycle
+        else:
+            self.tick += (cycle - self._last_cycle) % 256
+        self._last_cycle = cycle
+
+    def __call__(self) -> float:
+        """The time of the newest sensor cycle, s."""
+        return self.tick * self.dt_s
 
 
 def run_controller(
@@ -38,12 +76,28 @@ def run_controller(
     owns_bus = isinstance(bus, BusConfig)
     the_bus = open_bus(bus) if isinstance(bus, BusConfig) else bus
     trace = TraceWriter(trace_path, profile="hilcan") if trace_path else None
+    clock = SensorCycleClock(protocol, scenario.dt_s)
+
+    def on_fault(kind: str, detail: dict[str, object]) -> None:
+        if trace is not None:
+            t_ns = tick_ns(clock.tick, scenario.dt_s)
+            trace.event(t_ns, "fault_injected", {"fault": kind, **detail})
+
+    node_bus = wrap_rx(
+        the_bus,
+        scenario.faults.controller_rx,
+        protocol,
+        on_fault,
+        clock=clock,
+        close_inner=owns_bus,
+        observe=clock.observe,
+    )
     try:
         if trace is not None:
             trace.metadata("controller", {"hilcan": __version__, "scenario": scenario.name})
         node = ControllerNode(
             protocol,
-            the_bus,
+            node_bus,
             make_law(scenario),
             scenario.make_trajectory(),
             dt_s=scenario.dt_s,
@@ -61,5 +115,7 @@ def run_controller(
     finally:
         if trace is not None:
             trace.close()
-        if owns_bus:
+        if node_bus is not the_bus:
+            node_bus.shutdown()  # and the_bus, if owned
+        elif owns_bus:
             the_bus.shutdown()

@@ -31,7 +31,7 @@ from hilcan.errors import ConfigError
 from plant_fmu import load_plant
 
 DT_S = 1.0 / 300.0
-SHIPPED = ("environment_id", "position_noise", "pulsed", "sinusoid_contact")
+SHIPPED = ("environment_id", "faults_command_loss", "position_noise", "pulsed", "sinusoid_contact")
 
 VALID = """\
 name = "t"

@@ -92,3 +92,15 @@ def test_identified_pole_predicts_the_simulated_step_response() -> None:
     a_step = float(np.mean([step_response_pole(s) for s in (0.01, -0.01)]))
     assert a_step == pytest.approx(predicted, rel=0.10)
     assert a_step < 0.8 * a_ls  # the two really differ: the K_v zero is there
+
+
+@pytest.mark.parametrize("step_m", [0.01, -0.01])
+def test_identification_on_a_step_run_recovers_its_step_response_pole(step_m: float) -> None:
+    """The least squares of `hilcan identify position` on a simulated step-tracking run
+    recovers the pole the simulation's own step response shows (a curve fit of
+    l_0 + step (1 - e^{-a t}) to the same response)."""
+    n0, n = 30, round(3.0 / DT)
+    l_d = np.full(n, 0.30)
+    l_d[n0:] += step_m
+    a_ls = first_order_pole(l_d, track(l_d), DT)
+    assert a_ls == pytest.approx(step_response_pole(step_m), rel=0.10)

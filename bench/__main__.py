@@ -105,7 +105,8 @@ def print_table(r: dict) -> None:
     print("  " + "  ".join(f"{n}: {v:.1f}" for n, v in g["median_us_per_cycle"].items()))
     print(
         f"  {g['us_per_frame']:.1f} µs per frame + {g['us_fixed_per_cycle']:.1f} µs fixed; "
-        f"linear: {g['linear']} (max residual {g['max_relative_residual']:.1%})"
+        f"linear: {g['linear']} (R² {g['r_squared']:.4f}, max residual "
+        f"{g['max_relative_residual']:.1%})"
     )
     print(f"\nwall time {r['wall_s']:.0f} s")
 

@@ -329,10 +329,12 @@ def growth(cycles: int, repeats: int) -> dict[str, object]:
     us = np.array([rows[n] for n in ns])
     slope, intercept = np.polyfit(ns, us, 1)
     resid = us - (slope * ns + intercept)
+    r2 = 1.0 - float(np.sum(resid**2) / np.sum((us - us.mean()) ** 2))
     return {
         "median_us_per_cycle": {str(k): v for k, v in rows.items()},
         "us_per_frame": float(slope),
         "us_fixed_per_cycle": float(intercept),
         "max_relative_residual": float(np.max(np.abs(resid) / us)),
-        "linear": bool(np.max(np.abs(resid) / us) < 0.1),
+        "r_squared": r2,
+        "linear": r2 > 0.98,  # a straight line explains the growth
     }

@@ -6,8 +6,10 @@ Every figure comes with the baseline it is compared to, measured in the same run
 
 from __future__ import annotations
 
+import json
 import math
 import shutil
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -43,6 +45,28 @@ def cross_process_available() -> tuple[bool, str]:
     if shutil.which("unshare") is None:
         return False, "no unshare (util-linux) for a private network namespace"
     return True, ""
+
+
+def _run_in_netns(out: Path, overrides: str, run_kwargs: str, timeout_s: float) -> dict:
+    """One ``launcher.run`` of the pulsed scenario (``with_overrides(..., overrides)``)
+    over udp_multicast in a private network namespace; a child process, since the
+    namespace belongs to the process. Returns the bridge's statistics, or ``{"error"}``."""
+    code = (
+        "import json; from pathlib import Path;"
+        "from can_bridge.bus import BusConfig;"
+        "from can_bridge.scenario import load_scenario, with_overrides;"
+        "from hilcan import launcher;"
+        f"sc = with_overrides(load_scenario('pulsed'), {overrides});"
+        "r = launcher.run(sc, BusConfig(interface='udp_multicast'), "
+        f"Path({str(out)!r}), show_progress=False, say=lambda *a: None, {run_kwargs});"
+        "print(json.dumps(r.bridge))"
+    )
+    proc = subprocess.run(
+        [*NETNS, sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout_s
+    )
+    if proc.returncode != 0:
+        return {"error": proc.stderr[-2000:]}
+    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 # ---- 2. where the time of a cycle goes ----------------------------------------------
@@ -141,30 +165,14 @@ def recording_overhead(duration_s: float) -> dict[str, object]:
     ok, why = cross_process_available()
     if not ok:
         return {"skipped": why}
-    import json
-    import subprocess
-
     rates = {}
     with tempfile.TemporaryDirectory() as tmp:
         for traced in (True, False):
-            out = Path(tmp) / "r.mcap"
-            code = (
-                "import sys, json; from pathlib import Path;"
-                "from can_bridge.bus import BusConfig;"
-                "from can_bridge.scenario import load_scenario, with_overrides;"
-                "from hilcan import launcher;"
-                f"sc = with_overrides(load_scenario('pulsed'), duration_s={duration_s!r});"
-                "r = launcher.run(sc, BusConfig(interface='udp_multicast'), "
-                f"Path({str(out)!r}), show_progress=False, say=lambda *a: None, "
-                f"record={traced});"
-                "print(json.dumps(r.bridge))"
+            stats = _run_in_netns(
+                Path(tmp) / "r.mcap", f"duration_s={duration_s!r}", f"record={traced}", 600
             )
-            proc = subprocess.run(
-                [*NETNS, sys.executable, "-c", code], capture_output=True, text=True, timeout=600
-            )
-            if proc.returncode != 0:
-                return {"error": proc.stderr[-2000:]}
-            stats = json.loads(proc.stdout.strip().splitlines()[-1])
+            if "error" in stats:
+                return stats
             rates["traced" if traced else "untraced"] = stats["cycles_per_s"]
     return {
         "cycles_per_s_traced": rates["traced"],
@@ -183,30 +191,13 @@ def realtime(rate_hz: float, duration_s: float, rt_priority: int | None) -> dict
     scenario = with_overrides(
         load_scenario("pulsed"), mode="realtime", duration_s=duration_s, rate_hz=rate_hz
     )
-    import json
-    import subprocess
-
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "rt.mcap"
         if ok:
-            code = (
-                "import json; from pathlib import Path;"
-                "from can_bridge.bus import BusConfig;"
-                "from can_bridge.scenario import load_scenario, with_overrides;"
-                "from hilcan import launcher;"
-                "sc = with_overrides(load_scenario('pulsed'), mode='realtime', "
-                f"duration_s={duration_s!r}, rate_hz={rate_hz!r});"
-                "r = launcher.run(sc, BusConfig(interface='udp_multicast'), "
-                f"Path({str(out)!r}), show_progress=False, say=lambda *a: None, "
-                f"rt_priority={rt_priority!r});"
-                "print(json.dumps(r.bridge))"
-            )
-            proc = subprocess.run(
-                [*NETNS, sys.executable, "-c", code], capture_output=True, text=True, timeout=900
-            )
-            if proc.returncode != 0:
-                return {"error": proc.stderr[-2000:]}
-            stats = json.loads(proc.stdout.strip().splitlines()[-1])
+            overrides = f"mode='realtime', duration_s={duration_s!r}, rate_hz={rate_hz!r}"
+            stats = _run_in_netns(out, overrides, f"rt_priority={rt_priority!r}", 900)
+            if "error" in stats:
+                return stats
             where = "two processes, udp_multicast"
         else:
             r = launcher.run(

@@ -15,10 +15,14 @@ import os
 import socket
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import can
 
 from hilcan.errors import BusError
+
+if TYPE_CHECKING:
+    from can_bridge.trace import TraceWriter
 
 log = logging.getLogger(__name__)
 
@@ -153,3 +157,16 @@ def config_from_args(args: argparse.Namespace) -> BusConfig:
     return BusConfig(
         interface=args.interface, channel=args.channel, bitrate=args.bitrate, context=args.context
     )
+
+
+def close_node_io(
+    trace: TraceWriter | None, node_bus: can.BusABC, bus: can.BusABC, owns_bus: bool
+) -> None:
+    """A node's teardown: close its trace, then shut down the bus it used (a fault
+    wrapper closes the bus it wraps when that one is owned)."""
+    if trace is not None:
+        trace.close()
+    if node_bus is not bus:
+        node_bus.shutdown()
+    elif owns_bus:
+        bus.shutdown()

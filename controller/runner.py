@@ -9,7 +9,7 @@ from pathlib import Path
 
 import can
 
-from can_bridge.bus import BusConfig, open_bus
+from can_bridge.bus import BusConfig, close_node_io, open_bus
 from can_bridge.faults import wrap_rx
 from can_bridge.node import tick_ns
 from can_bridge.protocol import Protocol, load_protocol
@@ -113,9 +113,4 @@ def run_controller(
             trace.metadata("controller_summary", {"json": json.dumps(stats.as_dict())})
         return stats
     finally:
-        if trace is not None:
-            trace.close()
-        if node_bus is not the_bus:
-            node_bus.shutdown()  # and the_bus, if owned
-        elif owns_bus:
-            the_bus.shutdown()
+        close_node_io(trace, node_bus, the_bus, owns_bus)

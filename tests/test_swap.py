@@ -60,7 +60,8 @@ def test_controller_alone_against_a_replayed_machine(tmp_path: Path) -> None:
     faults = [
         d["detail"] for _, _, d in alone.messages([EVENTS_TOPIC]) if d["kind"] == "controller_fault"
     ]
-    assert [f["reason"] for f in faults] == ["SENSOR_TIMEOUT"]  # only once the machine is gone
+    # the fault that matters: the silence after the machine's last cycle
+    assert faults[-1] == {"reason": "SENSOR_TIMEOUT", "tick": len(u_run) - 1}, faults
     summary = json.loads(alone.metadata()["controller_summary"]["json"])
     assert summary["neutral_commands"] > 0  # it kept the valves neutral
 

@@ -147,12 +147,17 @@ def controller_canplayer(original: str, replayed: str) -> None:
     _, u_b = b.series(INTERNALS_TOPIC, "u_v")
     check(len(u_b) == len(u_a), f"the controller ran {len(u_b)} of {len(u_a)} cycles")
     check(bool(np.array_equal(u_a, u_b)), "and computed the same commands, to the bit")
+    # canplayer keeps the log's timing, and a lockstep log may hold pauses longer than
+    # the sensor timeout (the bridge waiting for a slow controller): faults inside the
+    # run are the machine's; the last one must be the silence after the last set.
     faults = [
-        d["detail"]["reason"]
-        for _, _, d in b.messages([EVENTS_TOPIC])
-        if d["kind"] == "controller_fault"
+        d["detail"] for _, _, d in b.messages([EVENTS_TOPIC]) if d["kind"] == "controller_fault"
     ]
-    check(faults == ["SENSOR_TIMEOUT"], f"one fault, when the machine went silent: {faults}")
+    last = faults[-1] if faults else {}
+    check(
+        last.get("reason") == "SENSOR_TIMEOUT" and last.get("tick") == len(u_b) - 1,
+        f"a fault once the machine went silent after the last cycle: {faults}",
+    )
     import json
 
     summary = json.loads(b.metadata()["controller_summary"]["json"])

@@ -10,6 +10,10 @@
 
 Figures are medians over repeats with the baseline measured in the same run;
 these machines are shared and noisy, so read ratios first.
+
+Not in the default run, each alone with ``--only``: ``fuzz`` (10^6 random frames into a
+running bridge and controller, every bad frame counted; ``bench/fuzz.py``) and ``soak``
+(10^6 lockstep cycles with recording, memory and file descriptors; ``bench/soak.py``).
 """
 
 from __future__ import annotations
@@ -130,9 +134,54 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="N",
         help="realtime runs under SCHED_FIFO priority N when permitted",
     )
+    add_only_arguments(parser)
+
+
+def add_only_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--only fuzz|soak`` and their sizes (also used by ``hilcan bench``)."""
+    parser.add_argument(
+        "--only",
+        choices=ONLY,
+        help="run one long benchmark not in the default set: fuzz (random frames into a "
+        "running loop) or soak (lockstep cycles with recording; memory and descriptors)",
+    )
+    parser.add_argument(
+        "--frames", type=int, metavar="N", help="--only fuzz: random frames (default 10^6)"
+    )
+    parser.add_argument(
+        "--cycles", type=int, metavar="N", help="--only soak: lockstep cycles (default 10^6)"
+    )
+
+
+#: The benchmarks ``--only`` runs, none of them part of the default run.
+ONLY = ("fuzz", "soak")
+
+
+def run_only(args: argparse.Namespace) -> int:
+    """One of :data:`ONLY`: its report, ``<name>.json``; non-zero when it failed."""
+    say = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
+    size = 10_000 if args.quick else 1_000_000
+    if args.only == "fuzz":
+        from bench import fuzz
+
+        r = fuzz.run_fuzz(args.frames or size, say=say)
+        fuzz.print_report(r)
+        ok = r["counting_holds"]
+    else:
+        from bench import soak
+
+        r = soak.run_soak(args.cycles or size, say=say)
+        soak.print_report(r)
+        ok = not r["errors"]
+    path = write(args.only, r, args.out)
+    json.loads(path.read_text())
+    print(f"wrote {path}")
+    return 0 if ok else 1
 
 
 def run_args(args: argparse.Namespace) -> int:
+    if getattr(args, "only", None):
+        return run_only(args)
     results = run(args.quick, args.rt_priority)
     print_table(results)
     path = write("bench", results, args.out)

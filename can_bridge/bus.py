@@ -10,6 +10,7 @@ node knows whether a simulated or a real machine is on the other end.
 from __future__ import annotations
 
 import argparse
+import configparser
 import logging
 import os
 import socket
@@ -28,6 +29,11 @@ log = logging.getLogger(__name__)
 
 #: The in-process bus of the embedded default (python-can ``virtual``).
 EMBEDDED = {"interface": "virtual", "channel": "hilcan"}
+#: What to do when python-can's configuration names no interface.
+_NO_INTERFACE = (
+    "pass --interface/--channel, set CAN_INTERFACE and CAN_CHANNEL, or write a "
+    "~/can.conf (python-can configuration)"
+)
 #: IPv4 multicast group for ``udp_multicast`` (python-can's IPv4 default group).
 UDP_MULTICAST_GROUP = "239.74.163.2"
 
@@ -58,8 +64,19 @@ class BusConfig:
         """The configuration python-can will use, after env and config files."""
         try:
             cfg = can.util.load_config(config=self.kwargs(), context=self.context)
+        except configparser.Error as exc:  # a malformed can.conf: name its file and line
+            raise BusError(_config_file_problem(exc)) from exc
+        except UnicodeDecodeError as exc:
+            files = [f for f in map(os.path.expanduser, can.util.CONFIG_FILES) if os.path.isfile(f)]
+            raise BusError(
+                f"{', '.join(files) or 'can.conf'}: python-can configuration is not text: {exc}"
+            ) from exc
         except (can.CanInterfaceNotImplementedError, ValueError) as exc:
-            raise BusError(f"bus configuration {self.kwargs()}: {exc}") from exc
+            if not self.interface and str(exc).endswith('"None"'):
+                section = f" (no [{self.context}] section names one)" if self.context else ""
+                raise BusError(f"no CAN interface configured{section}: {_NO_INTERFACE}") from exc
+            given = self.kwargs() or "from CAN_INTERFACE/CAN_CHANNEL or can.conf"
+            raise BusError(f"bus configuration {given}: {exc}") from exc
         if cfg.get("interface") == "udp_multicast" and not cfg.get("channel"):
             cfg["channel"] = UDP_MULTICAST_GROUP
         return dict(cfg)
@@ -70,6 +87,17 @@ class BusConfig:
         except BusError:
             cfg = self.kwargs()
         return f"{cfg.get('interface', '?')}:{cfg.get('channel', '?')}"
+
+
+def _config_file_problem(exc: configparser.Error) -> str:
+    """``FILE:LINE: what`` for a can.conf that configparser cannot read."""
+    source = getattr(exc, "source", None) or "can.conf"
+    errors = getattr(exc, "errors", None)  # ParsingError: [(line, text), ...]
+    if errors:
+        return f"{source}:{errors[0][0]}: python-can configuration: cannot parse {errors[0][1]}"
+    line = getattr(exc, "lineno", None)
+    what = str(exc).splitlines()[0]
+    return f"{source}:{line}: python-can configuration: {what}" if line else f"{source}: {what}"
 
 
 def socketcan_interface_exists(name: str) -> bool:
@@ -91,10 +119,7 @@ def open_bus(config: BusConfig, *, receive_own_messages: bool = False) -> can.Bu
     """Open a bus; any failure is a BusError that says which bus and what to try."""
     cfg = config.resolved()
     if not cfg.get("interface"):
-        raise BusError(
-            "no CAN interface configured: pass --interface/--channel, set CAN_INTERFACE and "
-            "CAN_CHANNEL, or write a can.conf (python-can configuration)"
-        )
+        raise BusError(f"no CAN interface configured: {_NO_INTERFACE}")
     kwargs = dict(cfg)
     if kwargs.get("interface") == "udp_multicast":
         kwargs.setdefault("fd", False)

@@ -16,6 +16,7 @@ import contextlib
 import ctypes
 import logging
 import shutil
+import zipfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
@@ -33,6 +34,8 @@ from fmpy.fmi2 import (
     fmi2True,
     fmi2ValueReference,
 )
+from fmpy.model_description import ModelDescription, ValidationError
+from lxml import etree
 
 from hilcan.errors import ConfigError, FmuError
 
@@ -40,6 +43,44 @@ log = logging.getLogger(__name__)
 
 _WARNING = 1  # fmi2Warning: anything above it is a failure
 _STATUS = {0: "OK", 1: "Warning", 2: "Discard", 3: "Error", 4: "Fatal", 5: "Pending"}
+
+
+def read_description(fmu: str | Path) -> ModelDescription:
+    """The model description of an FMI 2.0 Co-Simulation FMU, validated by FMPy.
+
+    Raises
+    ------
+    FmuError
+        (``function="load"``) naming the file: missing, not a zip archive, no
+        or broken ``modelDescription.xml`` (with its line), not FMI 2.0 CS.
+    """
+    path = Path(fmu)
+    if not path.is_file():
+        raise FmuError(f"{path}: FMU file not found", function="load")
+    try:
+        md = read_model_description(str(path))
+    except zipfile.BadZipFile as exc:
+        raise FmuError(f"{path}: not an FMU (not a zip archive: {exc})", function="load") from exc
+    except KeyError as exc:  # zipfile: no such member
+        raise FmuError(f"{path}: not an FMU (no modelDescription.xml)", function="load") from exc
+    except etree.XMLSyntaxError as exc:
+        raise FmuError(
+            f"{path}: modelDescription.xml:{exc.lineno}: XML syntax error: {exc.msg}",
+            function="load",
+        ) from exc
+    except ValidationError as exc:  # schema problems, each "ERROR (line N, column M): ..."
+        raise FmuError(
+            f"{path}: modelDescription.xml is invalid: {'; '.join(exc.problems)}", function="load"
+        ) from exc
+    except Exception as exc:  # FMPy raises plain exceptions (e.g. an unsupported FMI version)
+        raise FmuError(f"{path}: not a readable FMU: {exc}", function="load") from exc
+    if md.fmiVersion != "2.0" or md.coSimulation is None:
+        raise FmuError(
+            f"{path}: not an FMI 2.0 Co-Simulation FMU (FMI {md.fmiVersion}, "
+            f"{'no ' if md.coSimulation is None else ''}CoSimulation element)",
+            function="load",
+        )
+    return md
 
 
 class PlantInstance:
@@ -73,19 +114,15 @@ class PlantInstance:
         unzip_dir: str | Path | None = None,
     ) -> None:
         self.fmu = Path(fmu)
-        if not self.fmu.is_file():
-            raise FmuError(f"{self.fmu}: FMU file not found", function="load")
         if not step_s > 0.0:
             raise ConfigError(f"step_s = {step_s} must be positive")
-        try:
-            self.model_description = read_model_description(str(self.fmu))
-        except Exception as exc:  # FMPy raises plain exceptions for broken archives/XML
-            raise FmuError(f"{self.fmu}: not a readable FMU: {exc}", function="load") from exc
+        self.model_description = read_description(self.fmu)
         self.guid: str = self.model_description.guid
         self.step_s = float(step_s)
         self.start_time_s = float(start_time_s)
         self.tick = 0
         self.messages: list[str] = []
+        self._failed = False  # a call failed: the FMU refuses fmi2Terminate (only free)
         self._vars = {v.name: v for v in self.model_description.modelVariables}
         problems = [
             f"{self.fmu}: no variable named {n!r}"
@@ -99,12 +136,18 @@ class PlantInstance:
         self._owns_unzip = unzip_dir is None
         self._unzip_dir = str(unzip_dir) if unzip_dir else extract(str(self.fmu))
         cs = self.model_description.coSimulation
-        self._slave = FMU2Slave(
-            guid=self.guid,
-            unzipDirectory=self._unzip_dir,
-            modelIdentifier=cs.modelIdentifier,
-            instanceName=instance_name,
-        )
+        try:
+            self._slave = FMU2Slave(
+                guid=self.guid,
+                unzipDirectory=self._unzip_dir,
+                modelIdentifier=cs.modelIdentifier,
+                instanceName=instance_name,
+            )
+        except Exception as exc:  # FMPy: Exception("Cannot find shared library ...")
+            if self._owns_unzip:
+                shutil.rmtree(self._unzip_dir, ignore_errors=True)
+            reason = str(exc).replace(f"{self._unzip_dir}/", "")  # a path inside the archive
+            raise FmuError(f"{self.fmu}: cannot load its binary: {reason}", "load") from exc
         self._callbacks = fmi2CallbackFunctions()
         self._callbacks.logger = fmi2CallbackLoggerTYPE(self._on_log)
         self._callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
@@ -133,12 +176,15 @@ class PlantInstance:
     ) -> None:
         text = msg.decode("utf-8", "replace").replace("%%", "%") if msg else ""
         self.messages.append(text)
-        level = logging.ERROR if status >= 3 else logging.WARNING if status else logging.DEBUG
+        # an error's reason is the text of the FmuError raised right after: log it below
+        # WARNING so that a command line shows it once, as that error
+        level = logging.INFO if status > _WARNING else logging.WARNING if status else logging.DEBUG
         log.log(
             level, "%s [%s] %s", instance.decode() if instance else "", _STATUS.get(status), text
         )
 
     def _fail(self, function: str, status: int) -> FmuError:
+        self._failed = True
         reason = self.messages[-1] if self.messages else "no reason logged"
         return FmuError(
             f"{self.fmu.name}: {function} returned {_STATUS.get(status, status)}: {reason}",
@@ -264,9 +310,10 @@ class PlantInstance:
         if not self._alive:
             return
         self._alive = False
-        # terminating a failed instance is refused; freeing still works
-        with contextlib.suppress(FMICallException):
-            self._slave.terminate()
+        # terminating a failed instance is refused (and logged as one more error); freeing works
+        if not self._failed:
+            with contextlib.suppress(FMICallException):
+                self._slave.terminate()
         self._slave.freeInstance()
         if self._owns_unzip:
             shutil.rmtree(self._unzip_dir, ignore_errors=True)

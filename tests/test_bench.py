@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -34,3 +35,49 @@ def test_bench_quick_runs_and_writes_json(tmp_path: Path) -> None:
         assert key in data, key
     assert data["loop_cycles_per_s"]["a_direct_calls"] > 0
     assert "== lockstep closed loop" in proc.stdout
+
+
+def test_bench_only_fuzz_counts_every_injected_bad_frame(tmp_path: Path) -> None:
+    """`hilcan bench --only fuzz`: 10^4 random frames into a running loop, no crash, and each
+    node's counted drops equal the bad frames injected, reason by reason."""
+    cmd = ["bench", "--only", "fuzz", "--frames", "10000", "--out", str(tmp_path)]
+    proc = subprocess.run(
+        [sys.executable, "-m", "hilcan", *cmd],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    r = json.loads((tmp_path / "fuzz.json").read_text())
+    assert r["crashes"] == 0
+    assert r["frames_injected"] == 10000
+    assert set(r["by_kind"]) == {"noise", "protocol_id", "corrupted_live", "corrupted_valid"}
+    for node in ("bridge", "controller"):
+        n = r["nodes"][node]
+        assert n["bad_frames_injected"] > 0
+        assert n["drops_counted"] == n["bad_frames_injected"]
+        assert n["counted_by_reason"] == n["injected_by_reason"]
+        assert n["bad_frames_injected"] + n["not_ours_injected"] == 10000
+    assert r["nodes"]["bridge"]["stats"]["commands_late"] == 0  # the loop kept going
+    assert r["counting_holds"] is True
+    assert "== fuzz" in proc.stdout
+    assert not (tmp_path / "bench.json").exists()  # the default sections did not run
+
+
+def test_soak_figures_are_produced_and_finite() -> None:
+    from bench.soak import run_soak
+
+    r = run_soak(1500, samples=10)
+    assert r["errors"] == []
+    assert r["cycles"] == 1500
+    assert len(r["samples"]) >= 10
+    for key in ("rss_kb", "open_fds", "python_objects"):
+        for figure in ("start", "end", "max", "growth_per_1e5_cycles"):
+            assert math.isfinite(r[key][figure]), (key, figure)
+    assert r["rss_kb"]["start"] > 0
+    assert r["open_fds"]["start"] > 0
+    assert r["trace_bytes"]["bridge"] > 0
+    assert r["trace_bytes"]["controller"] > 0
+    assert r["merged"]["bytes"] > 0
+    assert isinstance(r["rss_flat"], bool)
+    assert isinstance(r["fds_flat"], bool)

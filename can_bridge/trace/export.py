@@ -397,8 +397,10 @@ class FrameDecoder:
             self.note = f"not a hilcan protocol ({str(exc).splitlines()[0]}); plain cantools"
             try:
                 self.database = cantools.database.load_file(str(self.path), strict=False)
-            except (OSError, cantools.database.UnsupportedDatabaseFormatError) as err:
-                raise ConfigError(f"{self.path}: cannot read the DBC: {err}") from err
+            except (OSError, ValueError, cantools.database.UnsupportedDatabaseFormatError) as err:
+                # the protocol loader's problems name the file and the line; cantools' do not
+                problems = exc.problems if isinstance(exc, ConfigError) else [f"{self.path}: {err}"]
+                raise ConfigError(f"{self.path}: cannot read the DBC", problems) from err
         self._by_id = {m.frame_id: m for m in self.database.messages}
 
     def decode(self, arb_id: int, data: bytes) -> tuple[str | None, str, dict[str, float]]:
@@ -438,16 +440,15 @@ def redecode(
     total = reader.topics().get(FRAMES_TOPIC, 0)
     tick = _ticker(progress, total)
     for done, (t_ns, frame) in enumerate(iter_frames(reader, direction, node), start=1):
-        name, status, signals = decoder.decode(int(frame["id"]), bytes(frame["data"]))
-        yield Decoded(
-            t_ns,
-            str(frame["node"]),
-            str(frame["direction"]),
-            int(frame["id"]),
-            name,
-            status,
-            signals,
-        )
+        try:
+            arb_id, data = int(frame["id"]), bytes(frame["data"])
+            who, direction_ = str(frame["node"]), str(frame["direction"])
+        except (KeyError, TypeError, ValueError) as exc:  # a damaged file's valid JSON
+            raise TraceError(
+                f"{reader.path}: {FRAMES_TOPIC}: frame at {t_ns} ns is malformed: {exc!r}"
+            ) from exc
+        name, status, signals = decoder.decode(arb_id, data)
+        yield Decoded(t_ns, who, direction_, arb_id, name, status, signals)
         tick(done)
 
 

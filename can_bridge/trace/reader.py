@@ -19,6 +19,23 @@ from hilcan.errors import TraceError
 
 from ._mcapfile import inspect
 
+#: What damaged bytes surface as while mcap reads: its own errors, a failed decompression
+#: (lz4 raises RuntimeError, zstandard ZstdError), bad UTF-8 in a record, an unknown channel
+#: or schema id, a huge length, a seek to a negative offset (OSError).
+_DAMAGED: tuple[type[Exception], ...] = (
+    McapError,
+    struct.error,
+    ValueError,
+    KeyError,
+    MemoryError,
+    RuntimeError,
+    OSError,
+)
+with contextlib.suppress(ImportError):  # zstandard is optional
+    from zstandard import ZstdError
+
+    _DAMAGED += (ZstdError,)
+
 _PATH = re.compile(r"[^.\[\]]+(?:\.[^.\[\]]+|\[\d+\])*")
 _PATH_PART = re.compile(r"([^.\[\]]+)|\[(\d+)\]")
 
@@ -194,8 +211,8 @@ def _open(path: Path) -> Iterator[SeekingReader]:
     with open(path, "rb") as stream:
         try:
             yield SeekingReader(stream)
-        except (McapError, struct.error) as exc:
-            raise TraceError(f"{path}: damaged MCAP file: {exc}") from exc
+        except _DAMAGED as exc:
+            raise TraceError(f"{path}: damaged MCAP file: {type(exc).__name__}: {exc}") from exc
 
 
 def _parse_path(field: str, where: str) -> list[str | int]:

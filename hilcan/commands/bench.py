@@ -22,6 +22,14 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         metavar="N",
         help="realtime runs under SCHED_FIFO priority N when permitted",
     )
+    p.add_argument(
+        "--only",
+        choices=("fuzz", "soak"),
+        help="run one long benchmark not in the default set: fuzz (random frames into a "
+        "running loop) or soak (lockstep cycles with recording; memory and descriptors)",
+    )
+    p.add_argument("--frames", type=int, metavar="N", help="--only fuzz: random frames (10^6)")
+    p.add_argument("--cycles", type=int, metavar="N", help="--only soak: lockstep cycles (10^6)")
     return p
 
 

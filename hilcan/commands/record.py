@@ -23,6 +23,7 @@ import can
 
 from can_bridge.bus import add_bus_arguments, config_from_args
 from hilcan import __version__
+from hilcan.errors import TraceError
 
 
 @dataclass
@@ -148,7 +149,13 @@ def record(
                     continue
                 t_ns = max(0, round(msg.timestamp * 1e9))
                 data = bytes(msg.data)
-                trace.frame(t_ns, msg.arbitration_id, data, "rx", "recorder", msg.is_extended_id)
+                try:
+                    trace.frame(
+                        t_ns, msg.arbitration_id, data, "rx", "recorder", msg.is_extended_id
+                    )
+                except TraceError:  # not a CAN frame (an ID or length out of range): count it
+                    stats.skipped += 1
+                    continue
                 stats.frames += 1
                 name, status, signals = decoder.decode(msg.arbitration_id, data)
                 if status == "ok" and name is not None:

@@ -120,7 +120,7 @@ def open_trace(path: Path) -> Any:
     try:
         return TraceReader(path)
     except TraceError as exc:
-        if "truncated" in str(exc):
+        if "file is truncated" in str(exc).removeprefix(str(path)):  # not a word of the path
             fixed = path.with_name(f"{path.stem}-recovered{path.suffix}")
             raise TraceError(
                 f"{path}: the MCAP file is truncated (its writer did not finish it); salvage "

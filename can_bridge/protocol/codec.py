@@ -98,6 +98,10 @@ class RxStatus(enum.StrEnum):
     WRONG_SEQUENCE = "wrong_sequence"
     #: E2E valid, but a signal lies outside its DBC range.
     INVALID_VALUE = "invalid_value"
+    #: Authenticated profile only (:mod:`can_bridge.protocol.secoc`): the MAC verifies for no
+    #: fresh freshness value (forged, replayed, from a node without the key), or the frame
+    #: is not authenticated at all.
+    AUTH_FAILED = "auth_failed"
 
 
 @dataclass(frozen=True, slots=True)
@@ -462,6 +466,15 @@ class Receiver:
             self.drops[result.status] += 1
         return result
 
+    def _authenticate(self, data: bytes, signals: Mapping[str, SignalValue]) -> RxResult | None:
+        """Between the CRC and the counter check: ``None`` lets the frame on.
+
+        Plain E2E has nothing to add here; the authenticated profile's receiver
+        (:class:`~can_bridge.protocol.secoc.SecuredReceiver`) verifies its MAC, so
+        that a frame without a valid one never touches the counter state.
+        """
+        return None
+
     def _check(self, arbitration_id: int, data: bytes | bytearray | memoryview) -> RxResult:
         spec = self.spec
         if not isinstance(arbitration_id, int) or not 0 <= arbitration_id <= MAX_EXTENDED_ID:
@@ -482,6 +495,9 @@ class Receiver:
         if status is not RxStatus.OK:
             return RxResult(status, spec.name, counter=counter, detail=detail)
         assert counter is not None  # _inspect decoded the frame
+        rejected = self._authenticate(bytes(data), signals)
+        if rejected is not None:
+            return rejected
         lost = 0
         if self._last_counter is not None:
             delta = (counter - self._last_counter) % P01_COUNTER_MODULUS
@@ -690,9 +706,20 @@ def _load_and_validate(path: Path) -> tuple[Database | None, list[MessageSpec], 
         text = path.read_text(encoding="cp1252")
     except OSError as exc:
         return None, [], [f"{path}: cannot read: {exc.strerror or exc}"]
+    except UnicodeDecodeError as exc:  # cp1252 leaves 5 byte values undefined: binary data
+        line = exc.object.count(b"\n", 0, exc.start) + 1
+        return None, [], [f"{path}:{line}: not a DBC text file (byte {exc.object[exc.start]:#04x})"]
+    if not text.strip():
+        return None, [], [f"{path}: empty file, not a DBC"]
     try:
         database = cantools.database.load_string(text, database_format="dbc", strict=False)
     except (cantools.database.UnsupportedDatabaseFormatError, ValueError) as exc:
+        syntax = getattr(exc, "e_dbc", None)  # textparser.ParseError: line and column
+        if getattr(syntax, "line", None):
+            lines = text.splitlines()
+            snippet = lines[syntax.line - 1].strip()[:80] if syntax.line <= len(lines) else ""
+            problem = f"{path}:{syntax.line}: DBC syntax error at column {syntax.column}: "
+            return None, [], [problem + repr(snippet)]
         detail = str(exc).replace("\n", " ")
         return None, [], [f"{path}: not a DBC cantools can parse: {detail}"]
     assert isinstance(database, Database)

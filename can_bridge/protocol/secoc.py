@@ -1,0 +1,637 @@
+"""The authenticated command profile: SecOC-style MACs on the commands that move a valve.
+
+Plain E2E (Profile 1: CRC-8 with a data ID, alive counter) detects corruption,
+loss, repetition and a node that copies a source address without the E2E state.
+It cannot stop a node that reproduces the whole protocol: data ID, counter,
+CRC and source address are all public. This opt-in profile adds what AUTOSAR
+SecOC adds: a truncated AES-128-CMAC (RFC 4493) under a 128-bit key that only
+the controller and the valve ECU hold, over
+
+    data ID (16 bit, big-endian) ‖ the plain frame without its CRC byte ‖
+    full freshness value (64 bit, big-endian)
+
+The layout lives in a DBC overlay, ``secoc/<plant>.dbc`` next to the plant's
+protocol: each message listed there replaces the plant's message of that name.
+A secured message is its plain frame (same identifier, same signals at the same
+bits) followed by the ``Authenticator`` signal, which fills the rest of the 8
+bytes of classic CAN and carries the first bytes of the CMAC. The E2E Profile 1
+CRC is computed last, over all bytes, MAC included, so corruption on the wire is
+still reported as a CRC failure and only a frame that is intact but not
+authentic as :attr:`~can_bridge.protocol.RxStatus.AUTH_FAILED`.
+
+Freshness: the full freshness value is a per-message frame counter, 0 for the
+first frame of a session. What the frame carries of it is the Profile 1 alive
+counter, ``freshness mod 15``: the counter is already there, so all the free bits
+go to the MAC. The receiver keeps the last accepted full value ``L`` and
+accepts a frame only for a value ``F`` with ``L < F <= L + window`` whose
+residue is the frame's counter and for which the MAC verifies; it tries those
+candidates in turn (one MAC per 15 frames of window). A frame that is not
+authentic never touches the E2E counter state, so a forger cannot push the real
+controller's next frame out as a repetition. See docs/secoc.md for what this
+protects against and what it costs.
+
+>>> from can_bridge.protocol import load_protocol
+>>> key = CommandKey(bytes(range(16)), source="example")
+>>> proto = SecuredProtocol(load_protocol("stick_cylinder"), key, freshness_window=300)
+>>> arb_id, data = proto.sender("ValveCommand").encode(
+...     {"Mode": "ACTIVE", "CycleEcho": 7, "SpoolCommand": 1.25})
+>>> len(data), proto.receiver("ValveCommand").check(arb_id, data).signals["SpoolCommand"]
+(8, 1.25)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hmac
+import logging
+import os
+import stat
+import string
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import e2e.p01
+
+from can_bridge.protocol.codec import (
+    COUNTER_SIGNAL,
+    P01_COUNTER_MODULUS,
+    P01_DATA_ID_MODE,
+    PROTOCOL_DIR,
+    MessageSpec,
+    Protocol,
+    Receiver,
+    RxResult,
+    RxStatus,
+    Sender,
+    SignalValue,
+    load_protocol,
+)
+from hilcan.errors import ConfigError, ProtocolError
+
+if TYPE_CHECKING:
+    from can_bridge.scenario import SecuritySpec
+
+log = logging.getLogger(__name__)
+
+#: Folder of the overlays: ``secoc/<plant>.dbc`` holds the plant's secured messages.
+SECOC_DIR = PROTOCOL_DIR / "secoc"
+#: The signal that carries the truncated MAC in a secured message.
+AUTHENTICATOR_SIGNAL = "Authenticator"
+#: AES-128: the key is 16 bytes.
+KEY_BYTES = 16
+#: Bytes of the full freshness value in the MAC input (big-endian).
+FRESHNESS_BYTES = 8
+#: Largest window allowed: a rejected frame costs one MAC per 15 frames of window.
+MAX_FRESHNESS_WINDOW = 15 * 256
+#: Shortest truncated MAC an overlay may declare, bits.
+MIN_MAC_BITS = 24
+
+
+# --------------------------------------------------------------------------- the key
+
+
+class CommandKey:
+    """A 128-bit AES key for the command MACs.
+
+    The key bytes are held only inside the ``cryptography`` CMAC context; they
+    appear in no ``repr``, no log line and no trace.
+
+    Parameters
+    ----------
+    key : bytes
+        16 bytes.
+    source : str
+        Where it came from (a file name, an environment variable), for messages.
+
+    Raises
+    ------
+    ConfigError
+        If ``key`` is not 16 bytes.
+    """
+
+    def __init__(self, key: bytes, *, source: str) -> None:
+        if not isinstance(key, bytes | bytearray) or len(key) != KEY_BYTES:
+            size = len(key) if isinstance(key, bytes | bytearray) else type(key).__name__
+            raise ConfigError(f"command key from {source}: {size} bytes, an AES-128 key is 16")
+        try:  # imported here: only a run with the profile on needs the package
+            from cryptography.hazmat.primitives.ciphers import algorithms
+            from cryptography.hazmat.primitives.cmac import CMAC
+        except ImportError as exc:
+            raise ConfigError(
+                "the authenticated command profile needs the cryptography package "
+                "(pip install cryptography==51.0.1, a hilcan dependency)"
+            ) from exc
+
+        self.source = source
+        self._cmac = CMAC(algorithms.AES(bytes(key)))  # copied for every MAC, never finalized
+
+    def __repr__(self) -> str:
+        return f"CommandKey(<128-bit key from {self.source}>)"
+
+    def mac(self, message: bytes) -> bytes:
+        """The full 16-byte AES-128-CMAC of ``message`` (RFC 4493)."""
+        cmac = self._cmac.copy()
+        cmac.update(message)
+        return cmac.finalize()
+
+    def authenticator(self, data_id: int, authentic: bytes, freshness: int, size: int) -> bytes:
+        """The first ``size`` bytes of the CMAC over ``data_id ‖ authentic ‖ freshness``.
+
+        Parameters
+        ----------
+        data_id : int
+            16-bit data ID of the secured message.
+        authentic : bytes
+            The secured part of the frame (the plain frame without its CRC byte).
+        freshness : int
+            Full freshness value, 0 .. 2**64 - 1.
+        size : int
+            Bytes of MAC to keep (SecOC keeps the most significant ones).
+        """
+        message = (
+            data_id.to_bytes(2, "big")
+            + bytes(authentic)
+            + freshness.to_bytes(FRESHNESS_BYTES, "big")
+        )
+        return self.mac(message)[:size]
+
+
+def _parse_key(raw: bytes, where: str) -> bytes:
+    """16 raw bytes, or 32 hex digits (whitespace around them ignored)."""
+    text = raw.strip()
+    hexdigits = string.hexdigits.encode()
+    if text and all(c in hexdigits for c in text):
+        if len(text) != 2 * KEY_BYTES:
+            raise ConfigError(
+                f"{where}: {len(text)} hex digits; a 128-bit key is 32 hex digits (or 16 raw bytes)"
+            )
+        return bytes.fromhex(text.decode())
+    if len(raw) != KEY_BYTES:
+        raise ConfigError(
+            f"{where}: {len(raw)} bytes; a 128-bit key is 16 raw bytes or 32 hex digits"
+        )
+    return raw
+
+
+def read_key(*, file: str | os.PathLike[str] | None = None, env: str | None = None) -> CommandKey:
+    """Read the command key from a file or from an environment variable (exactly one).
+
+    A key file holds 16 raw bytes or 32 hex digits; the variable holds 32 hex
+    digits. A key file that group or others may read is used, with a warning.
+
+    Raises
+    ------
+    ConfigError
+        No source, both, a missing file or variable, or a key that is not 128
+        bits; the message names the file or the variable, never the key.
+    """
+    if (file is None) == (env is None):
+        raise ConfigError("the command key needs exactly one source: a key file or a variable")
+    if file is not None:
+        path = Path(file)
+        where = f"command key file {path}"
+        try:
+            raw = path.read_bytes()
+            mode = path.stat().st_mode
+        except FileNotFoundError:
+            raise ConfigError(f"{where}: no such file") from None
+        except OSError as exc:
+            raise ConfigError(f"{where}: cannot read it: {exc.strerror or exc}") from None
+        if mode & (stat.S_IRWXG | stat.S_IRWXO):
+            log.warning("%s is accessible to group or others (mode %o)", where, mode & 0o777)
+        return CommandKey(_parse_key(raw, where), source=str(path))
+    assert env is not None
+    where = f"command key variable {env}"
+    value = os.environ.get(env)
+    if value is None:
+        raise ConfigError(f"{where}: not set in the environment")
+    if not value.strip():
+        raise ConfigError(f"{where}: empty; it must hold 32 hex digits")
+    text = value.strip().encode()
+    if not all(c in string.hexdigits.encode() for c in text):
+        raise ConfigError(f"{where}: not hex digits; it must hold 32 hex digits")
+    return CommandKey(_parse_key(text, where), source=f"${env}")
+
+
+def key_problem(
+    *, file: str | os.PathLike[str] | None = None, env: str | None = None
+) -> str | None:
+    """Why :func:`read_key` would fail for this source, or ``None`` (for config checks)."""
+    try:
+        read_key(file=file, env=env)
+    except ConfigError as exc:
+        return str(exc)
+    return None
+
+
+# --------------------------------------------------------------------------- layouts
+
+
+@dataclass(frozen=True, slots=True)
+class AuthLayout:
+    """Where a secured message keeps its MAC.
+
+    Attributes
+    ----------
+    plain : MessageSpec
+        The plant's plain message of that name.
+    mac_offset : int
+        First byte of the MAC (equal to the plain DLC).
+    mac_bytes : int
+        Truncated MAC length, bytes.
+    """
+
+    plain: MessageSpec
+    mac_offset: int
+    mac_bytes: int
+
+
+def overlay_path(plant: str) -> Path:
+    """The overlay DBC of ``plant`` (it need not exist)."""
+    return SECOC_DIR / f"{plant}.dbc"
+
+
+def secured_plants() -> list[str]:
+    """Plants with an authenticated command layout (an overlay in :data:`SECOC_DIR`)."""
+    return sorted(p.stem for p in SECOC_DIR.glob("*.dbc"))
+
+
+_SAME_SIGNAL = (
+    "start",
+    "length",
+    "byte_order",
+    "is_signed",
+    "scale",
+    "offset",
+    "minimum",
+    "maximum",
+    "unit",
+    "choices",
+)
+
+
+def _layout_problems(plain: MessageSpec, secured: MessageSpec) -> list[str]:
+    problems = []
+    if secured.arbitration_id != plain.arbitration_id:
+        problems.append(
+            f"ID {secured.arbitration_id:#010x}, the plain message has {plain.arbitration_id:#010x}"
+        )
+    if secured.sender != plain.sender:
+        problems.append(f"sender {secured.sender}, the plain message's is {plain.sender}")
+    if secured.cycle_time_us != plain.cycle_time_us:
+        problems.append(
+            f"cycle {secured.cycle_time_us} µs, the plain message's is {plain.cycle_time_us} µs"
+        )
+    db = secured.db_message
+    for sig in plain.db_message.signals:
+        if sig.name not in {s.name for s in db.signals}:
+            problems.append(f"no signal {sig.name} (the plain message has it)")
+            continue
+        mine = db.get_signal_by_name(sig.name)
+        differ = [a for a in _SAME_SIGNAL if getattr(mine, a) != getattr(sig, a)]
+        if differ:
+            problems.append(f"signal {sig.name} differs from the plain one in {', '.join(differ)}")
+    extra = {s.name for s in db.signals} - {s.name for s in plain.db_message.signals}
+    if extra != {AUTHENTICATOR_SIGNAL}:
+        problems.append(
+            f"must add exactly the signal {AUTHENTICATOR_SIGNAL} to the plain ones, "
+            f"adds {', '.join(sorted(extra)) or 'none'}"
+        )
+        return problems
+    auth = db.get_signal_by_name(AUTHENTICATOR_SIGNAL)
+    if (
+        auth.byte_order != "little_endian"
+        or auth.is_signed
+        or auth.scale != 1
+        or auth.offset != 0
+        or auth.start != 8 * plain.dlc
+        or auth.start + auth.length != 8 * secured.dlc
+        or auth.length % 8
+    ):
+        problems.append(
+            f"{AUTHENTICATOR_SIGNAL} must be {8 * plain.dlc}|{8 * (secured.dlc - plain.dlc)}@1+ "
+            "(1,0): whole bytes right after the plain frame, up to the end of the frame"
+        )
+    elif auth.length < MIN_MAC_BITS:
+        problems.append(f"{AUTHENTICATOR_SIGNAL} of {auth.length} bits; at least {MIN_MAC_BITS}")
+    return problems
+
+
+def load_overlay(protocol: Protocol) -> dict[str, tuple[MessageSpec, AuthLayout]]:
+    """The secured messages of ``protocol``'s plant, checked against its plain ones.
+
+    Returns
+    -------
+    dict
+        Message name -> (secured spec, MAC layout).
+
+    Raises
+    ------
+    ConfigError
+        No overlay for the plant, or every problem of it, each naming the file.
+    """
+    path = overlay_path(protocol.name)
+    if not path.is_file():
+        known = ", ".join(secured_plants()) or "none"
+        raise ConfigError(
+            f"plant {protocol.name!r} has no authenticated command layout ({path} is missing; "
+            f"plants with one: {known})"
+        )
+    overlay = load_protocol(path)
+    problems = []
+    if overlay.bitrate != protocol.bitrate:
+        problems.append(f"{path}: bitrate {overlay.bitrate}, the plant's is {protocol.bitrate}")
+    out: dict[str, tuple[MessageSpec, AuthLayout]] = {}
+    plain_ids = {m.data_id: m.name for m in protocol.messages}
+    for spec in overlay.messages:
+        here = f"{path}: {spec.name}"
+        plain = next((m for m in protocol.messages if m.name == spec.name), None)
+        if plain is None:
+            problems.append(f"{here}: not a message of {protocol.path}")
+            continue
+        found = _layout_problems(plain, spec)
+        if spec.data_id in plain_ids:
+            found.append(
+                f"E2EDataID {spec.data_id:#06x} already used by {plain_ids[spec.data_id]} "
+                "of the plain protocol; a secured layout needs its own"
+            )
+        problems += [f"{here}: {p}" for p in found]
+        if found:
+            continue
+        auth = spec.db_message.get_signal_by_name(AUTHENTICATOR_SIGNAL)
+        secured = dataclasses.replace(
+            spec,
+            payload_signals=tuple(s for s in spec.payload_signals if s != AUTHENTICATOR_SIGNAL),
+        )
+        out[spec.name] = (secured, AuthLayout(plain, auth.start // 8, auth.length // 8))
+    if problems:
+        raise ConfigError(f"invalid authenticated layout {path}", problems)
+    return out
+
+
+def secured_layout(protocol: Protocol) -> Protocol:
+    """``protocol`` with its secured messages' layouts, and no key.
+
+    For what needs only the frame layout: bus load, and stateless decoding of
+    traces (E2E checked, the MAC not). Its senders and receivers are the plain
+    ones: to send or accept commands use :class:`SecuredProtocol`.
+    """
+    overlay = load_overlay(protocol)
+    messages = [overlay[m.name][0] if m.name in overlay else m for m in protocol.messages]
+    return Protocol(protocol.database, protocol.path, messages)
+
+
+# --------------------------------------------------------------------------- protocol
+
+
+class SecuredProtocol(Protocol):
+    """A plant protocol with the authenticated command profile on.
+
+    :meth:`sender` and :meth:`receiver` of a secured message give a
+    :class:`SecuredSender` / :class:`SecuredReceiver`; every other message is
+    the plain protocol's. The nodes use it exactly as a :class:`Protocol`.
+
+    Parameters
+    ----------
+    base : Protocol
+        The plant's plain protocol.
+    key : CommandKey
+        The shared command key.
+    freshness_window : int
+        Frames ahead of the last accepted one a receiver accepts, 1 ..
+        :data:`MAX_FRESHNESS_WINDOW` (a scenario's default:
+        :attr:`~can_bridge.scenario.SecuritySpec.freshness_window`).
+
+    Raises
+    ------
+    ConfigError
+        No overlay for the plant, or a bad one; a window out of range.
+    """
+
+    def __init__(self, base: Protocol, key: CommandKey, *, freshness_window: int) -> None:
+        if not 1 <= freshness_window <= MAX_FRESHNESS_WINDOW:
+            raise ConfigError(
+                f"freshness window {freshness_window} frames outside 1..{MAX_FRESHNESS_WINDOW}"
+            )
+        self._overlay = load_overlay(base)
+        messages = [
+            self._overlay[m.name][0] if m.name in self._overlay else m for m in base.messages
+        ]
+        super().__init__(base.database, base.path, messages)
+        self.plain = base
+        self.key = key
+        self.freshness_window = freshness_window
+        self.overlay_path = overlay_path(base.name)
+
+    def __repr__(self) -> str:
+        return (
+            f"SecuredProtocol({self.name!r}, secured: {', '.join(self._overlay)}, "
+            f"{self.bitrate} bit/s)"
+        )
+
+    @property
+    def secured_messages(self) -> tuple[str, ...]:
+        """Names of the messages that carry a MAC."""
+        return tuple(self._overlay)
+
+    def sender(self, name: str, *, freshness: int = 0) -> Sender:
+        """A sender for ``name``: a :class:`SecuredSender` if secured, its first frame
+        carrying ``freshness``."""
+        if name not in self._overlay:
+            return super().sender(name)
+        spec, layout = self._overlay[name]
+        return SecuredSender(spec, layout, self.key, freshness=freshness)
+
+    def receiver(self, name: str, *, max_delta_counter_init: int = 1) -> Receiver:
+        """A receiver for ``name``; a :class:`SecuredReceiver` if the message is secured."""
+        if name not in self._overlay:
+            return super().receiver(name, max_delta_counter_init=max_delta_counter_init)
+        spec, layout = self._overlay[name]
+        return SecuredReceiver(
+            spec,
+            layout,
+            self.key,
+            freshness_window=self.freshness_window,
+            max_delta_counter_init=max_delta_counter_init,
+        )
+
+
+def secure_protocol(protocol: Protocol, security: SecuritySpec) -> Protocol:
+    """``protocol`` with the profile on if the scenario's ``[security]`` asks for it.
+
+    Raises
+    ------
+    ConfigError
+        The key cannot be read (naming the file or variable), or the plant has
+        no valid authenticated layout.
+    """
+    if not security.enabled:
+        return protocol
+    key = read_key(file=security.command_key_file, env=security.command_key_env)
+    return SecuredProtocol(protocol, key, freshness_window=security.freshness_window)
+
+
+# --------------------------------------------------------------------------- send, receive
+
+
+class SecuredSender(Sender):
+    """Encodes one secured message: the plain frame, its MAC, then the CRC.
+
+    The plain message's :class:`~can_bridge.protocol.Sender` checks the values
+    and keeps the alive counter, which is ``freshness mod 15`` throughout.
+
+    Parameters
+    ----------
+    spec : MessageSpec
+        The secured message.
+    layout : AuthLayout
+        Its plain message and MAC position.
+    key : CommandKey
+        The command key.
+    freshness : int
+        Full freshness value of the first frame (0 at the start of a session).
+    """
+
+    def __init__(
+        self, spec: MessageSpec, layout: AuthLayout, key: CommandKey, *, freshness: int = 0
+    ) -> None:
+        if not 0 <= freshness < 1 << (8 * FRESHNESS_BYTES):
+            raise ProtocolError(f"freshness value {freshness} outside 0..2**64-1")
+        super().__init__(spec, freshness % P01_COUNTER_MODULUS)
+        self.layout = layout
+        self._key = key
+        self._plain = Sender(layout.plain, freshness % P01_COUNTER_MODULUS)
+        self._freshness = freshness
+
+    @property
+    def counter(self) -> int:
+        """Alive counter the next frame will carry."""
+        return self._plain.counter
+
+    @property
+    def freshness(self) -> int:
+        """Full freshness value the next frame will carry."""
+        return self._freshness
+
+    def encode(self, signals: Mapping[str, SignalValue]) -> tuple[int, bytes]:
+        """Encode and authenticate one frame; advance counter and freshness.
+
+        Takes the same signals as the plain message (the MAC is not the caller's).
+
+        Raises
+        ------
+        ProtocolError
+            As :meth:`Sender.encode`, or if ``signals`` sets the Authenticator.
+        """
+        spec, layout = self.spec, self.layout
+        if AUTHENTICATOR_SIGNAL in signals:
+            raise ProtocolError(
+                f"cannot encode {spec.name}: {AUTHENTICATOR_SIGNAL} set by the SecOC layer, "
+                "not the caller"
+            )
+        _, plain = self._plain.encode(signals)
+        frame = bytearray(spec.dlc)
+        frame[: len(plain)] = plain
+        frame[layout.mac_offset :] = self._key.authenticator(
+            spec.data_id, frame[1 : layout.mac_offset], self._freshness, layout.mac_bytes
+        )
+        e2e.p01.e2e_p01_protect(
+            frame,
+            spec.data_id,
+            data_id_mode=P01_DATA_ID_MODE,
+            length=spec.dlc,
+            increment_counter=False,
+        )
+        self._freshness += 1
+        self._counter = self._plain.counter
+        return spec.arbitration_id, bytes(frame)
+
+
+class SecuredReceiver(Receiver):
+    """Checks frames of one secured message: E2E, then MAC and freshness, then the counter.
+
+    On top of :class:`~can_bridge.protocol.Receiver`'s checks, a frame is accepted
+    only if its MAC verifies for a freshness value ``F`` with ``L < F <= L +
+    freshness_window`` and ``F mod 15`` equal to its counter, ``L`` being the
+    last accepted value (-1 before the first frame). Otherwise it is
+    :attr:`RxStatus.AUTH_FAILED` (an exact copy of the last accepted frame is
+    ``REPEATED``, as in plain E2E), and it changes no state, so it cannot push
+    the genuine sender's next frame out. A frame of the plain message's length
+    is ``AUTH_FAILED`` too: this receiver accepts authenticated commands only.
+
+    :meth:`reset` clears statistics and the counter reference, never the
+    freshness: freshness must not go back within a session.
+
+    Parameters
+    ----------
+    spec : MessageSpec
+        The secured message.
+    layout : AuthLayout
+        Its plain message and MAC position.
+    key : CommandKey
+        The command key.
+    freshness_window : int
+        Acceptance window, frames.
+    max_delta_counter_init : int
+        Profile 1's ``MaxDeltaCounterInit``, as for the plain receiver.
+    """
+
+    def __init__(
+        self,
+        spec: MessageSpec,
+        layout: AuthLayout,
+        key: CommandKey,
+        *,
+        freshness_window: int,
+        max_delta_counter_init: int = 1,
+    ) -> None:
+        super().__init__(spec, max_delta_counter_init=max_delta_counter_init)
+        self.layout = layout
+        self.freshness_window = freshness_window
+        self._key = key
+        self._freshness = -1
+        self._last_frame = b""
+
+    @property
+    def freshness(self) -> int | None:
+        """Full freshness value of the last accepted frame (``None`` before the first)."""
+        return None if self._freshness < 0 else self._freshness
+
+    def _check(self, arbitration_id: int, data: bytes | bytearray | memoryview) -> RxResult:
+        result = super()._check(arbitration_id, data)
+        if result.status is RxStatus.SHORT_DLC and len(data) == self.layout.plain.dlc:
+            return RxResult(
+                RxStatus.AUTH_FAILED,
+                self.spec.name,
+                detail=f"{len(data)}-byte {self.spec.name}: not authenticated "
+                f"(the authenticated command profile sends {self.spec.dlc} bytes)",
+            )
+        return result
+
+    def _authenticate(self, data: bytes, signals: Mapping[str, SignalValue]) -> RxResult | None:
+        spec, layout = self.spec, self.layout
+        counter = int(signals[COUNTER_SIGNAL])
+        if data == self._last_frame:
+            return RxResult(
+                RxStatus.REPEATED, spec.name, counter=counter, detail="the last frame again"
+            )
+        tag = data[layout.mac_offset :]
+        authentic = data[1 : layout.mac_offset]
+        last, window = self._freshness, self.freshness_window
+        candidate = last + ((counter - last) % P01_COUNTER_MODULUS or P01_COUNTER_MODULUS)
+        while candidate <= last + window:
+            mac = self._key.authenticator(spec.data_id, authentic, candidate, layout.mac_bytes)
+            if hmac.compare_digest(mac, tag):
+                self._freshness = candidate
+                self._last_frame = data
+                return None
+            candidate += P01_COUNTER_MODULUS
+        return RxResult(
+            RxStatus.AUTH_FAILED,
+            spec.name,
+            counter=counter,
+            detail=f"MAC verifies for no freshness value in {last + 1}..{last + window} "
+            "(forged, replayed, or from a node without the key)",
+        )

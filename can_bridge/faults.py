@@ -13,14 +13,21 @@ Faults, applied to each received frame in this order (one rule may combine them)
     the frame is lost, with probability ``drop_p``;
 ``burst``
     of every ``burst_every`` selected frames, the first ``burst_n`` are lost;
+``repeat``
+    with probability ``repeat_p`` the frame is replaced by a copy of the last frame of
+    its ID that passed the rule (a sender stuck repeating itself; with ``repeat_p = 1``
+    every frame in the window repeats the last one before it). The receiver's E2E
+    counter check sees the same counter again;
 ``bitflip``
     with probability ``bitflip_p``, ``bitflip_bits`` distinct random payload bits are
     inverted (the E2E CRC of the receiver should catch it);
 ``duplicate``
     with probability ``duplicate_p`` the frame is delivered twice in a row;
 ``delay``
-    the frame is held and delivered once the clock has advanced by ``delay_s``
-    (frames keep their order among themselves);
+    with probability ``delay_p`` (default 1) the frame is held and delivered once the
+    clock has advanced by ``delay_s`` (held frames keep their order among themselves;
+    with ``delay_p < 1`` a held frame arrives after newer frames that were not held:
+    a wrong sequence for the receiver's counter check);
 ``reorder``
     with probability ``reorder_p`` the frame is held and delivered right after
     the next received frame (adjacent frames swapped). If nothing follows before
@@ -42,9 +49,10 @@ Scenario schema (``[faults]`` of a scenario file, see :mod:`can_bridge.scenario`
     ]
 
 Keys of one rule (all optional): ``drop_p``, ``duplicate_p``, ``reorder_p``,
-``bitflip_p`` (probabilities, 0..1; default 0), ``bitflip_bits`` (integer >= 1,
-default 1), ``burst_n`` and ``burst_every`` (integers, default 0 = off;
-``burst_every > burst_n``), ``delay_s`` (s, >= 0; default 0), ``ids`` (DBC
+``bitflip_p``, ``repeat_p`` (probabilities, 0..1; default 0), ``bitflip_bits``
+(integer >= 1, default 1), ``burst_n`` and ``burst_every`` (integers, default 0 =
+off; ``burst_every > burst_n``), ``delay_s`` (s, >= 0; default 0), ``delay_p``
+(probability, default 1), ``ids`` (DBC
 message names or integer 29-bit arbitration IDs; default all), ``start_s``
 (s, default 0), ``stop_s`` (s, default: the end of the run), ``seed``
 (integer, default 0).
@@ -53,6 +61,12 @@ message names or integer 29-bit arbitration IDs; default all), ``start_s``
 clock is its plant tick; ``controller_rx`` on what the controller receives,
 whose clock is the plant time of the newest sensor frame on the wire (the
 controller's own tick stops while its sensor frames are lost).
+
+Faults from outside the receive path — a rogue node on the bus (insert,
+masquerade, replay, flood) and a node that goes silent — are ``[faults] rogue``
+entries, described by :class:`RogueSpec`; the rogue node itself is
+:mod:`can_bridge.rogue`, a node's silence is :class:`SilentBus` (see
+:func:`mute_tx`).
 """
 
 from __future__ import annotations
@@ -70,10 +84,30 @@ import can
 if TYPE_CHECKING:
     from can_bridge.protocol import Protocol
 
-__all__ = ["FAULT_KINDS", "FaultCallback", "FaultyBus", "RxFaults", "resolve_ids", "wrap_rx"]
+__all__ = [
+    "COUNTER_POLICIES",
+    "FAULT_KINDS",
+    "ROGUE_KINDS",
+    "SILENT_NODES",
+    "FaultCallback",
+    "FaultyBus",
+    "RogueSpec",
+    "RxFaults",
+    "SilentBus",
+    "mute_tx",
+    "resolve_ids",
+    "silences",
+    "wrap_rx",
+]
 
-#: Kinds reported to ``on_fault``.
-FAULT_KINDS = ("drop", "burst", "bitflip", "duplicate", "delay", "reorder")
+#: Kinds reported to ``on_fault`` by a receive-path rule.
+FAULT_KINDS = ("drop", "burst", "repeat", "bitflip", "duplicate", "delay", "reorder")
+#: Kinds of ``[faults] rogue`` entries (the rogue node's attacks, and a node's silence).
+ROGUE_KINDS = ("insert", "masquerade", "replay", "flood", "silence")
+#: How a masquerading rogue sets the E2E alive counter of its forged frames.
+COUNTER_POLICIES = ("copy", "own", "next")
+#: Nodes that can be made silent.
+SILENT_NODES = ("controller", "bridge")
 
 #: ``on_fault(kind, detail)``: kind is one of :data:`FAULT_KINDS`.
 FaultCallback = Callable[[str, dict[str, Any]], None]
@@ -96,6 +130,11 @@ class RxFaults:
         ``burst_n`` are lost; 0 = off.
     delay_s : float
         Delivery delay of every selected frame, s of the node's clock; 0 = off.
+    delay_p : float
+        Probability that a selected frame is delayed (when ``delay_s > 0``).
+    repeat_p : float
+        Probability that a selected frame is replaced by a repeat of the last frame
+        of its ID that passed the rule.
     duplicate_p : float
         Probability that a selected frame is delivered twice.
     reorder_p : float
@@ -116,6 +155,8 @@ class RxFaults:
     burst_n: int = 0
     burst_every: int = 0
     delay_s: float = 0.0
+    delay_p: float = 1.0
+    repeat_p: float = 0.0
     duplicate_p: float = 0.0
     reorder_p: float = 0.0
     bitflip_p: float = 0.0
@@ -143,8 +184,8 @@ class FaultyBus(can.BusABC):
         Seed of the random draws (usually ``spec.seed``).
     on_fault : callable
         ``on_fault(kind, detail)`` for every injected fault; ``detail`` gives
-        ``id`` (arbitration ID) and ``t_s`` (the clock), and per kind
-        ``bits`` (bitflip) or ``delay_s`` (delay).
+        ``id`` (arbitration ID), ``data`` (the payload as delivered, hex) and
+        ``t_s`` (the clock), and per kind ``bits`` (bitflip) or ``delay_s`` (delay).
     clock : callable
         The node's time, s (plant time in lockstep); windows and delays use it.
     ids : collection of int, optional
@@ -179,6 +220,10 @@ class FaultyBus(can.BusABC):
             ids = [int(i) for i in spec.ids]
         self.ids: frozenset[int] | None = None if ids is None else frozenset(ids)
         self._rng = random.Random(rng_seed)
+        # the faults added later (repeat, partial delay) draw from their own generator,
+        # so the earlier faults keep their sequence for a given seed
+        self._rng_more = random.Random(f"hilcan-faults-{rng_seed}")
+        self._last_by_id: dict[int, can.Message] = {}
         self._selected = 0  # selected frames seen inside the window (burst phase)
         self._ready: collections.deque[can.Message] = collections.deque()
         self._delayed: collections.deque[tuple[float, can.Message]] = collections.deque()
@@ -232,7 +277,8 @@ class FaultyBus(can.BusABC):
         return None
 
     def _report(self, kind: str, msg: can.Message, t_s: float, **extra: Any) -> None:
-        self.on_fault(kind, {"id": msg.arbitration_id, "t_s": t_s, **extra})
+        data = bytes(msg.data).hex()  # the frame as delivered (a bit flip: after the flip)
+        self.on_fault(kind, {"id": msg.arbitration_id, "data": data, "t_s": t_s, **extra})
 
     def _deliver(self, msg: can.Message) -> None:
         """Queue a frame that passed the rule; a frame held for a swap follows it."""
@@ -248,6 +294,8 @@ class FaultyBus(can.BusABC):
         spec = self.spec
         selected = self.ids is None or msg.arbitration_id in self.ids
         if not (selected and spec.active(t_s)):
+            if selected and spec.repeat_p > 0.0:
+                self._last_by_id[msg.arbitration_id] = msg  # what a stuck sender repeats
             self._deliver(msg)
             return
         rng = self._rng
@@ -259,12 +307,19 @@ class FaultyBus(can.BusABC):
         flip = rng.random() < spec.bitflip_p
         duplicate = rng.random() < spec.duplicate_p
         reorder = rng.random() < spec.reorder_p
+        repeat = self._rng_more.random() < spec.repeat_p
+        delay = spec.delay_s > 0.0 and self._rng_more.random() < spec.delay_p
         if drop:
             self._report("drop", msg, t_s)
             return
         if spec.burst_n > 0 and index % spec.burst_every < spec.burst_n:
             self._report("burst", msg, t_s, index=index % spec.burst_every)
             return
+        last = self._last_by_id.get(msg.arbitration_id)
+        if repeat and last is not None:
+            msg = copy.copy(last)
+            self._report("repeat", msg, t_s)
+        self._last_by_id[msg.arbitration_id] = msg
         if flip and msg.dlc > 0:
             n_bits = 8 * min(msg.dlc, len(msg.data))
             bits = sorted(rng.sample(range(n_bits), min(spec.bitflip_bits, n_bits)))
@@ -278,7 +333,7 @@ class FaultyBus(can.BusABC):
         if duplicate:
             copies.append(copy.copy(msg))
             self._report("duplicate", msg, t_s)
-        if spec.delay_s > 0.0:
+        if delay:
             for m in copies:
                 self._delayed.append((t_s + spec.delay_s, m))
             self._report("delay", msg, t_s, delay_s=spec.delay_s)
@@ -344,3 +399,184 @@ def wrap_rx(
             observe=observe if n == 0 else None,
         )
     return wrapped
+
+
+# --------------------------------------------------------------------------- rogue entries
+
+
+@dataclass(frozen=True)
+class RogueSpec:
+    """One ``[faults] rogue`` entry: an attack by the rogue node, or a node's silence.
+
+    The rogue node (:mod:`can_bridge.rogue`) is a separate node on the bus. It reads
+    the plant time from the sensor frames it hears (their ``Cycle``), so its windows
+    are in plant time like every other fault's. Kinds:
+
+    ``insert``
+        valid-looking frames of ``message``: the right ID and layout, but no valid E2E
+        protection (the CRC is computed with data ID ``data_id``, not the message's; its
+        own alive counter). With ``source_address`` set, the frames come from that
+        address instead of the genuine sender's. One right after each genuine frame of
+        the message (``rate_hz``: more or fewer).
+    ``masquerade``
+        copies of each genuine frame of ``message`` with the command changed
+        (``signals``), the genuine sender's source address and a valid CRC (the data ID
+        is in the DBC), but not the sender's E2E counter state: ``counter = "copy"``
+        re-uses the counter of the frame it has just heard, ``"own"`` counts on its own
+        from 0, ``"next"`` predicts the sender's next counter and cycle (the full
+        protocol: what plain E2E cannot tell from the genuine sender).
+    ``replay``
+        genuine frames of ``message`` sent back unchanged, each right after the genuine
+        frame that came ``start_s - replay_from_s`` later (the bus played back with a
+        fixed delay: it records from ``replay_from_s`` on).
+    ``flood``
+        a babbling idiot: frames with arbitration ID ``id`` (default 0, the highest
+        priority) and ``dlc`` zero bytes, ``rate_hz`` frames per second of plant time
+        (default: as many as the bus's declared bitrate carries), or as fast as the
+        rogue can send with ``rate_hz = "max"`` (wall clock).
+    ``silence``
+        ``node`` (``controller`` or ``bridge``) sends nothing in the window: its frames
+        are dropped on its transmit path (:class:`SilentBus`), as if it had stopped.
+
+    Attributes
+    ----------
+    kind : str
+        One of :data:`ROGUE_KINDS`.
+    start_s, stop_s : float, float or None
+        Window of plant time; ``stop_s = None``: to the end of the run.
+    rate_hz : float, "max" or None
+        Frames per second of plant time (see the kinds); ``None``: the kind's default.
+    message : str or None
+        DBC message forged or replayed; ``None``: the plant's command message.
+    source_address : int or None
+        Source address of inserted frames; ``None``: the genuine sender's.
+    signals : tuple of (str, float or str)
+        Signal values of forged frames; by default the command signals at their DBC
+        maximum (full stroke) and ``Mode`` ``ACTIVE``.
+    counter : str
+        Masquerade: one of :data:`COUNTER_POLICIES`.
+    data_id : int or None
+        Insert: the data ID its CRC is computed with; ``None``: the message's with
+        every bit inverted.
+    replay_from_s : float
+        Replay: start of the recording, s; the frames sent are ``start_s -
+        replay_from_s`` old.
+    id : int
+        Flood: the 29-bit arbitration ID.
+    dlc : int
+        Flood: data bytes per frame.
+    node : str
+        Silence: one of :data:`SILENT_NODES`.
+    """
+
+    kind: str
+    start_s: float = 0.0
+    stop_s: float | None = None
+    rate_hz: float | str | None = None
+    message: str | None = None
+    source_address: int | None = None
+    signals: tuple[tuple[str, float | str], ...] = ()
+    counter: str = "copy"
+    data_id: int | None = None
+    replay_from_s: float = 0.0
+    id: int = 0
+    dlc: int = 8
+    node: str = "controller"
+
+    def active(self, t_s: float) -> bool:
+        """Whether ``t_s`` is inside the window (with a tolerance of 1 ns)."""
+        return t_s >= self.start_s - 1e-9 and (self.stop_s is None or t_s < self.stop_s - 1e-9)
+
+
+def silences(rogue: Collection[RogueSpec], node: str) -> tuple[RogueSpec, ...]:
+    """The ``silence`` entries of ``rogue`` that name ``node``."""
+    return tuple(r for r in rogue if r.kind == "silence" and r.node == node)
+
+
+class SilentBus(can.BusABC):
+    """A bus that drops what its node sends inside the windows of ``silence`` entries.
+
+    ``recv`` passes through: the node still hears the bus, it only goes quiet.
+    Every frame not sent is reported as ``on_fault("silence", {"id", "data", "t_s"})``.
+
+    Parameters
+    ----------
+    bus : can.BusABC
+        The bus the node uses (possibly a :class:`FaultyBus`).
+    specs : collection of RogueSpec
+        The node's ``silence`` entries.
+    on_fault : callable
+        As for :class:`FaultyBus`.
+    clock : callable
+        The node's time, s.
+    close_inner : bool
+        Whether :meth:`shutdown` also shuts the wrapped bus down.
+    observe : callable, optional
+        Called with every frame received (a clock that reads the time from the
+        frames, when no :class:`FaultyBus` below does it already).
+    """
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        specs: Collection[RogueSpec],
+        on_fault: FaultCallback,
+        *,
+        clock: Callable[[], float],
+        close_inner: bool = True,
+        observe: Callable[[can.Message], None] | None = None,
+    ) -> None:
+        self.inner = bus
+        self.specs = tuple(specs)
+        self.on_fault = on_fault
+        self.clock = clock
+        self.close_inner = close_inner
+        self.observe = observe
+        self.muted = 0
+        self.channel_info = f"silent({getattr(bus, 'channel_info', '?')})"
+        super().__init__(channel=getattr(bus, "channel", None))
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Send, unless the node is silent now."""
+        t_s = self.clock()
+        if any(s.active(t_s) for s in self.specs):
+            self.muted += 1
+            data = bytes(msg.data).hex()
+            self.on_fault("silence", {"id": msg.arbitration_id, "data": data, "t_s": t_s})
+            return
+        self.inner.send(msg, timeout)
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """Receive from the wrapped bus, unchanged."""
+        msg = self.inner.recv(timeout)
+        if msg is not None and self.observe is not None:
+            self.observe(msg)
+        return msg
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return self.recv(timeout), True
+
+    def shutdown(self) -> None:
+        """Shut down (and the wrapped bus too, if ``close_inner``)."""
+        if self.close_inner:
+            self.inner.shutdown()
+        super().shutdown()
+
+
+def mute_tx(
+    bus: can.BusABC,
+    specs: Collection[RogueSpec],
+    on_fault: FaultCallback,
+    *,
+    clock: Callable[[], float],
+    close_inner: bool,
+    observe: Callable[[can.Message], None] | None = None,
+) -> can.BusABC:
+    """``bus`` wrapped in a :class:`SilentBus` for ``specs``, or ``bus`` itself if none.
+
+    ``close_inner`` says whether shutting the result down also shuts ``bus`` down;
+    ``observe`` sees every frame received (see :class:`SilentBus`).
+    """
+    if not specs:
+        return bus
+    return SilentBus(bus, specs, on_fault, clock=clock, close_inner=close_inner, observe=observe)

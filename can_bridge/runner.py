@@ -12,13 +12,15 @@ from pathlib import Path
 import can
 
 from can_bridge.bus import BusConfig, close_node_io, open_bus
-from can_bridge.faults import wrap_rx
+from can_bridge.faults import mute_tx, silences, wrap_rx
 from can_bridge.mapping import Mapping, load_mapping
 from can_bridge.node import Bridge, BridgeStats
 from can_bridge.protocol import Protocol, load_protocol
+from can_bridge.protocol.secoc import secure_protocol
 from can_bridge.scenario import Scenario
 from can_bridge.trace import TraceWriter
 from hilcan import __version__
+from hilcan.errors import FmuError
 from plant_fmu import fmu_path, load_plant
 from plant_fmu.runtime import PlantInstance
 
@@ -28,7 +30,7 @@ log = logging.getLogger(__name__)
 def prepare(scenario: Scenario, fmu: str | Path | None = None) -> tuple[Path, Protocol, Mapping]:
     """Everything checkable before a bus is opened: FMU, DBC, mapping."""
     fmu_file = Path(fmu) if fmu else fmu_path(scenario.run.plant)
-    protocol = load_protocol(scenario.run.plant)
+    protocol = secure_protocol(load_protocol(scenario.run.plant), scenario.security)
     mapping = load_mapping(scenario.run.plant, protocol, fmu_file)
     return fmu_file, protocol, mapping
 
@@ -65,6 +67,13 @@ def run_bridge(
         on_fault,
         clock=lambda: nodes[0].tick * scenario.dt_s if nodes else 0.0,
         close_inner=owns_bus,
+    )
+    node_bus = mute_tx(  # [faults] rogue silence entries: this node sends nothing
+        node_bus,
+        silences(scenario.faults.rogue, "bridge"),
+        on_fault,
+        clock=lambda: nodes[0].tick * scenario.dt_s if nodes else 0.0,
+        close_inner=owns_bus or node_bus is not the_bus,
     )
     try:
         with PlantInstance(
@@ -109,7 +118,13 @@ def run_bridge(
             nodes.append(bridge)
             if on_ready is not None:
                 on_ready(bridge)
-            stats = bridge.run(scenario.n_ticks if n_cycles is None else n_cycles, progress)
+            try:
+                stats = bridge.run(scenario.n_ticks if n_cycles is None else n_cycles, progress)
+            except FmuError as exc:  # the trace keeps why it ends here, and when
+                if trace is not None:
+                    detail = {"function": exc.function, "status": exc.status, "message": str(exc)}
+                    trace.event(bridge.now_ns(), "fmu_error", detail)
+                raise
             if trace is not None:
                 trace.metadata("bridge_summary", {"json": json.dumps(stats.as_dict())})
             return stats

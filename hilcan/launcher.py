@@ -27,8 +27,9 @@ from pathlib import Path
 
 import can
 
-from can_bridge.bus import EMBEDDED, BusConfig, default_config
+from can_bridge.bus import EMBEDDED, BusConfig, default_config, open_bus
 from can_bridge.progress import Progress
+from can_bridge.rogue import RogueThread, needs_rogue
 from can_bridge.runner import prepare, run_bridge
 from can_bridge.scenario import Scenario
 from can_bridge.trace import MergeReport, merge
@@ -50,6 +51,7 @@ class RunResult:
     wall_s: float
     bridge: dict[str, object] = field(default_factory=dict)
     controller: dict[str, object] = field(default_factory=dict)
+    rogue: dict[str, object] = field(default_factory=dict)
     merge: MergeReport | None = None
     returncodes: dict[str, int] = field(default_factory=dict)
 
@@ -93,39 +95,54 @@ def run(
     prepare(scenario)  # every FMU / DBC / mapping problem before any bus is opened
     config = bus if bus is not None and bus.kwargs() else default_config()
     embedded = config.resolved().get("interface") == "virtual"
+    if not embedded:  # a bus that cannot be opened: one error, before any process starts
+        open_bus(config).shutdown()
     out = out or default_trace_path(scenario)
     out.parent.mkdir(parents=True, exist_ok=True)
     parts = Path(tempfile.mkdtemp(prefix=f".{out.stem}-", dir=out.parent))
     bridge_trace: Path | None = parts / "bridge.mcap" if record else None
     controller_trace: Path | None = parts / "controller.mcap" if record else None
+    rogue_trace = parts / "rogue.mcap" if record and needs_rogue(scenario) else None
     t0 = time.monotonic()
-    if embedded:
-        say(
-            "no SocketCAN vcan0 here: running bridge and controller in one process "
-            "on python-can's virtual bus"
-        )
-        result = _run_embedded(
-            scenario,
-            config,
-            bridge_trace,
-            controller_trace,
-            lockstep_wait_s,
-            show_progress,
-            rt_priority,
-        )
-    else:
-        result = _run_processes(
-            scenario,
-            config,
-            bridge_trace,
-            controller_trace,
-            lockstep_wait_s,
-            show_progress,
-            rt_priority,
-        )
+    try:
+        if embedded:
+            say(
+                "no SocketCAN vcan0 here: running bridge and controller in one process "
+                "on python-can's virtual bus"
+            )
+            result = _run_embedded(
+                scenario,
+                config,
+                bridge_trace,
+                controller_trace,
+                lockstep_wait_s,
+                show_progress,
+                rt_priority,
+                rogue_trace=rogue_trace,
+            )
+        else:
+            result = _run_processes(
+                scenario,
+                config,
+                bridge_trace,
+                controller_trace,
+                lockstep_wait_s,
+                show_progress,
+                rt_priority,
+                rogue_trace=rogue_trace,
+            )
+    except HilcanError:  # a node failed mid-run (e.g. the FMU): keep the trace up to there
+        inputs = [p for p in (bridge_trace, controller_trace, rogue_trace) if p and p.exists()]
+        meta = _run_metadata(scenario, config.describe(), embedded)
+        with contextlib.suppress(HilcanError):  # the run's own error is the one to report
+            if inputs:
+                merge(inputs, out, extra_metadata=meta)
+                say(f"trace up to the failure: {out}")
+        shutil.rmtree(parts, ignore_errors=True)
+        raise
     result.trace = out
     result.wall_s = time.monotonic() - t0
-    inputs = [p for p in (bridge_trace, controller_trace) if p is not None and p.exists()]
+    inputs = [p for p in (bridge_trace, controller_trace, rogue_trace) if p and p.exists()]
     if not record:
         shutil.rmtree(parts, ignore_errors=True)
         return result
@@ -149,6 +166,7 @@ def _run_embedded(
     lockstep_wait_s: float,
     show_progress: bool,
     rt_priority: int | None = None,
+    rogue_trace: Path | None = None,
 ) -> RunResult:
     channel = f"{config.channel or EMBEDDED['channel']}-{os.getpid()}-{time.monotonic_ns()}"
     bridge_bus = can.Bus(interface="virtual", channel=channel)
@@ -190,9 +208,13 @@ def _run_embedded(
     thread = threading.Thread(target=controller_main, name="controller", daemon=True)
     thread.start()
     ready.wait(READY_TIMEOUT_S)
+    rogue: RogueThread | None = None
     try:
         if errors:
             raise errors[0]
+        if needs_rogue(scenario):  # [faults] rogue: a third node on the bus, listening first
+            rogue_bus = can.Bus(interface="virtual", channel=channel)
+            rogue = RogueThread(scenario, rogue_bus, rogue_trace).start()
         stats = run_bridge(
             scenario,
             bridge_bus,
@@ -211,6 +233,9 @@ def _run_embedded(
         if "controller" in nodes:
             nodes["controller"].stop()
         thread.join(5.0)
+        if rogue is not None:
+            rogue_stats = rogue.stop()
+            result.rogue = rogue_stats.as_dict() if rogue_stats is not None else {}
         bridge_bus.shutdown()
         controller_bus.shutdown()
     if errors:
@@ -220,9 +245,12 @@ def _run_embedded(
 
 def _sensor_timeout(scenario: Scenario, lockstep_wait_s: float) -> float:
     """The controller's sensor timeout is wall-clock time: in lockstep, plant time
-    is not wall time, so it waits as long as the bridge waits for a command."""
+    is not wall time, so it waits as long as the bridge waits for a command, and as
+    long again: a bridge that waited out one missing command and stepped on is alive
+    (with equal waits the two raced, and the controller declared a sensor timeout,
+    sending extra neutral commands, whenever the valve ECU missed one command)."""
     if scenario.run.mode.value == "lockstep":
-        return max(0.05, lockstep_wait_s)
+        return 2 * max(0.05, lockstep_wait_s)
     return 0.05
 
 
@@ -255,6 +283,7 @@ def _run_processes(
     lockstep_wait_s: float,
     show_progress: bool,
     rt_priority: int | None = None,
+    rogue_trace: Path | None = None,
 ) -> RunResult:
     common = [
         "--scenario",
@@ -263,6 +292,7 @@ def _run_processes(
         repr(scenario.run.duration_s),
         "--rate",
         repr(scenario.run.rate_hz),
+        *[flag for line in scenario.fault_args for flag in ("--fault", line)],
     ]
     flags = _bus_flags(config)
     controller_cmd = [
@@ -304,6 +334,13 @@ def _run_processes(
             controller_cmd, stdout=subprocess.PIPE, text=True, preexec_fn=_die_with_parent
         )
         _wait_ready(procs["controller"], "controller")
+        if needs_rogue(scenario):  # [faults] rogue: a third node on the bus, listening first
+            rogue_cmd = [sys.executable, "-m", "can_bridge.rogue", *common, "--ready", *flags]
+            rogue_cmd += ["--trace", str(rogue_trace)] if rogue_trace else []
+            procs["rogue"] = subprocess.Popen(
+                rogue_cmd, stdout=subprocess.PIPE, text=True, preexec_fn=_die_with_parent
+            )
+            _wait_ready(procs["rogue"], "rogue")
         procs["bridge"] = subprocess.Popen(
             bridge_cmd, stdout=subprocess.PIPE, text=True, preexec_fn=_die_with_parent
         )

@@ -4,8 +4,10 @@ which the valve ECU and the controller must fall to neutral and recover."""
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import itertools
+import sys
 import textwrap
 from pathlib import Path
 from typing import Any
@@ -353,3 +355,143 @@ def test_lost_sensor_frames_fault_the_controller_which_recovers(tmp_path: Path) 
     assert result.controller["neutral_commands"] > 0
     # its neutral commands echo a past cycle: the valve times out and comes back too
     assert_neutral_then_recovered(scenario, trace, "TIMEOUT")
+
+
+# ---- repetition and partial delay on the FaultyBus (added with the rogue node) -------------
+
+
+def test_repeat_replaces_each_frame_by_the_last_one_before_the_window(rigs) -> None:
+    """A sender stuck repeating itself: every frame in the window is the last one that
+    passed before it, ID by ID; outside the window frames pass unchanged."""
+    rig = rigs(RxFaults(repeat_p=1.0, start_s=1.0, stop_s=2.0))
+    rig.send(2, 0x100)
+    rig.send(1, 0x200, start=50)
+    before = rig.drain()
+    rig.t_s = 1.0
+    rig.send(3, 0x100, start=10)
+    rig.send(2, 0x200, start=60)
+    inside = rig.drain()
+    rig.t_s = 2.0
+    rig.send(1, 0x100, start=20)
+    after = rig.drain()
+    assert before == [(0x100, 0), (0x100, 1), (0x200, 50)]
+    assert inside == [(0x100, 1)] * 3 + [(0x200, 50)] * 2
+    assert after == [(0x100, 20)]
+    assert [(k, d["id"], d["data"]) for k, d in rig.faults] == [
+        ("repeat", 0x100, "00000001")
+    ] * 3 + [("repeat", 0x200, "00000032")] * 2
+
+
+def test_a_partial_delay_delivers_held_frames_after_newer_ones(rigs) -> None:
+    """With delay_p < 1 only some frames are held: they arrive after frames sent later
+    (a wrong sequence), none is lost, and one seed gives the same choice every time."""
+
+    def run(seed: int) -> tuple[list[int], list[int], int]:
+        rig = rigs(RxFaults(delay_s=0.1, delay_p=0.3, seed=seed))
+        rig.send(20)
+        prompt = [n for _, n in rig.drain()]
+        rig.t_s = 0.1
+        late = [n for _, n in rig.drain()]
+        return prompt, late, len(rig.faults)
+
+    prompt, late, n_faults = run(4)
+    assert run(4) == (prompt, late, n_faults)
+    assert sorted(prompt + late) == list(range(20))  # late, never lost
+    assert 0 < len(late) < 20
+    assert n_faults == len(late)
+    assert min(late) < max(prompt)  # a held frame comes after a newer one
+    assert late == sorted(late)  # held frames keep their order among themselves
+
+
+# ---- SIGKILL of either node in a two-process run -----------------------------------------
+
+BRIDGE_SAS, CONTROLLER_SAS = {0x21, 0x22}, {0x27}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("victim", ["controller", "bridge"])
+def test_sigkill_leaves_the_other_node_safe_and_no_frame_lost(tmp_path: Path, victim) -> None:
+    """Bridge and controller as two processes on the cross-process bus, with `hilcan
+    record` listening as an independent witness; one node is killed with SIGKILL one
+    second of plant time in. The survivor reaches its safe state, the killed node's
+    trace is recovered by the merge, and every frame the recorder saw on the bus — before
+    the kill and after — is in the merged trace, because the survivor recorded it (as tx,
+    or as rx of the killed node's frames). The killed node's own file loses only what it
+    wrote after its last flush (the writer flushes every 50 ms): measured, and bounded."""
+    from test_swap import in_netns
+
+    from can_bridge.trace import FRAMES_TOPIC, merge
+
+    py = sys.executable
+    killed, survivor = ("$ctl", "$br") if victim == "controller" else ("$br", "$ctl")
+    proc = in_netns(
+        f"""
+        BUS="--interface udp_multicast"
+        {py} -m hilcan record $BUS -o rec.mcap > rec.out &
+        rec=$!
+        for i in $(seq 300); do grep -q recording rec.out && break; sleep 0.1; done
+        {py} -m controller $BUS --scenario pulsed --duration 3 --trace controller.mcap \\
+            --sensor-timeout 0.3 --idle-exit 1.5 --max-cycles 900 --ready > ctl.out &
+        ctl=$!
+        for i in $(seq 300); do grep -q ready ctl.out && break; sleep 0.1; done
+        {py} -m can_bridge $BUS --scenario pulsed --duration 3 --trace bridge.mcap \\
+            --lockstep-wait 0.3 --progress machine > br.out &
+        br=$!
+        for i in $(seq 1500); do grep -q "^progress 300 " br.out && break; sleep 0.02; done
+        kill -KILL {killed}
+        wait {killed} || true
+        wait {survivor}
+        sleep 0.5
+        kill -TERM $rec
+        wait $rec
+        """,
+        tmp_path,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    report = merge([tmp_path / "bridge.mcap", tmp_path / "controller.mcap"], tmp_path / "m.mcap")
+    names = [i.path.stem for i in report.recovered]
+    assert names == [victim]  # the killed node's file was truncated and recovered
+    merged, recorded = TraceReader(tmp_path / "m.mcap"), TraceReader(tmp_path / "rec.mcap")
+
+    def key(f: dict[str, Any]) -> tuple[int, bytes]:
+        return f["id"], bytes(f["data"])
+
+    on_bus = [(t, key(f)) for _, t, f in recorded.messages([FRAMES_TOPIC])]
+    frames = [f for _, _, f in merged.messages([FRAMES_TOPIC])]
+    by_survivor = collections.Counter(key(f) for f in frames if f["node"] != victim)
+    missing = collections.Counter(k for _, k in on_bus) - by_survivor
+    assert len(on_bus) > 600
+    assert not missing, f"{sum(missing.values())} frames on the bus not in the trace"
+
+    # the killed node's own file: what it lost is its last moments before the kill
+    own_sas = CONTROLLER_SAS if victim == "controller" else BRIDGE_SAS
+    kept = collections.Counter(
+        key(f) for f in frames if f["node"] == victim and f["direction"] == "tx"
+    )
+    sent = [(t, k) for t, k in on_bus if k[0] & 0xFF in own_sas]
+    last_kept = max(t for t, k in sent if kept[k] > 0)
+    tail_s = (sent[-1][0] - last_kept) / 1e9
+    lost = sum(1 for t, _ in sent if t > last_kept)
+    assert 0.0 <= tail_s <= 0.5, (tail_s, lost)  # 50 ms flush interval, a loaded machine
+    print(f"{victim}'s own trace lost its last {tail_s * 1e3:.0f} ms ({lost} frames sent)")
+
+    events = [d for _, _, d in merged.messages([EVENTS_TOPIC])]
+    if victim == "controller":  # the valve ECU: neutral within its timeout, and stays so
+        t_cmd, _ = merged.series("/can/decoded/ValveCommand", "SpoolCommand")
+        entered = [e["detail"] for e in events if e["kind"] == "safe_state_entered"]
+        assert [e["reason"] for e in entered] == ["TIMEOUT"]
+        assert 0 < entered[0]["t_s"] - t_cmd.max() <= 0.05 + 1e-6
+        t, spool = merged.series(TRUTH_TOPIC, "spool_position")
+        assert np.all(np.abs(spool[t > entered[0]["t_s"] + 0.3]) < 0.02)
+    else:  # the controller: a sensor-timeout fault and neutral commands, heard on the bus
+        faults = [e["detail"] for e in events if e["kind"] == "controller_fault"]
+        assert faults[-1]["reason"] == "SENSOR_TIMEOUT"
+        last_sensor = max(t for t, k in on_bus if k[0] & 0xFF in BRIDGE_SAS)
+        command = load_protocol("stick_cylinder").message("ValveCommand")
+        after = [  # once its 0.3 s sensor timeout has passed (wall time, +50 ms)
+            command.db_message.decode(k[1], decode_choices=False)
+            for t, k in on_bus
+            if t > last_sensor + 0.35e9 and k[0] == command.arbitration_id
+        ]
+        assert len(after) > 10
+        assert all(c["Mode"] == 0 for c in after)  # NEUTRAL, nothing else

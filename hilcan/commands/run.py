@@ -6,7 +6,13 @@ import argparse
 from pathlib import Path
 
 from can_bridge.bus import add_bus_arguments, config_from_args
-from can_bridge.scenario import DEFAULT_SCENARIO, list_scenarios, load_scenario, with_overrides
+from can_bridge.scenario import (
+    DEFAULT_SCENARIO,
+    list_scenarios,
+    load_scenario,
+    with_faults,
+    with_overrides,
+)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -22,6 +28,15 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=["lockstep", "realtime"], help="override the scenario's mode")
     p.add_argument("--duration", type=float, help="override the scenario's duration, s")
     p.add_argument("--rate", type=float, help="override the scenario's loop rate, Hz")
+    p.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="TOML",
+        help="a [faults] key in TOML, added to the scenario's (repeatable), e.g. "
+        "'rogue = [{ kind = \"masquerade\", start_s = 1.0, stop_s = 1.5 }]'"
+        " (see docs/faults.md)",
+    )
     p.add_argument("--out", type=Path, help="trace file (default runs/<scenario>-<time>.mcap)")
     p.add_argument(
         "--lockstep-wait",
@@ -52,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
     from hilcan.errors import ConfigError
 
     scenario = with_overrides(load_scenario(args.scenario), args.mode, args.duration, args.rate)
+    scenario = with_faults(scenario, args.fault)
     if args.plant and args.plant != scenario.run.plant:
         raise ConfigError(
             f"scenario {scenario.name!r} runs plant {scenario.run.plant!r}, not {args.plant!r}"

@@ -16,18 +16,15 @@ from pathlib import Path
 from can_bridge.bus import add_bus_arguments, config_from_args, default_config
 from can_bridge.progress import Progress
 from can_bridge.runner import prepare, run_bridge
-from can_bridge.scenario import DEFAULT_SCENARIO, load_scenario, with_overrides
+from can_bridge.scenario import add_scenario_arguments, scenario_from_args
 from hilcan.errors import HilcanError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario name or TOML file")
+    add_scenario_arguments(parser)
     parser.add_argument(
         "--fmu", type=Path, help="plant FMU (default: the scenario plant's built FMU)"
     )
-    parser.add_argument("--trace", type=Path, help="write this node's MCAP trace here")
-    parser.add_argument("--duration", type=float, help="override the scenario's duration, s")
-    parser.add_argument("--rate", type=float, help="override the scenario's rate, Hz")
     parser.add_argument(
         "--rt-priority",
         type=int,
@@ -54,7 +51,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    scenario = with_overrides(load_scenario(args.scenario), args.mode, args.duration, args.rate)
+    scenario = scenario_from_args(args, args.mode)
     prepare(scenario, args.fmu)  # every mapping/DBC/FMU problem before a bus is opened
     bus = config_from_args(args)
     if not bus.kwargs():

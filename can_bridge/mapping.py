@@ -9,14 +9,14 @@ problem listed.
 from __future__ import annotations
 
 import os
+import re
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from fmpy import read_model_description
-
 from can_bridge.protocol import Protocol
 from hilcan.errors import ConfigError
+from plant_fmu.runtime import read_description
 
 MAPPING_DIR = Path(__file__).parent / "mappings"
 
@@ -44,6 +44,7 @@ class Mapping:
     status: str
     command_signals: tuple[tuple[str, str], ...]  # (DBC signal, FMU input)
     neutral: dict[str, float]
+    applied: tuple[tuple[str, str], ...] = ()  # (status DBC signal, FMU input it reports)
 
     @property
     def fmu_inputs(self) -> list[str]:
@@ -62,9 +63,12 @@ def mapping_path(name_or_path: str | os.PathLike[str]) -> Path:
 
 
 def _line_of(text: str, key: str) -> int:
-    for n, line in enumerate(text.splitlines(), start=1):
-        stripped = line.strip()
-        if stripped.startswith(f"{key} ") or stripped.startswith(f"{key}=") or key in stripped:
+    lines = [line.strip() for line in text.splitlines()]
+    for n, stripped in enumerate(lines, start=1):  # the key itself (``key = ...``) first
+        if stripped.startswith(f"{key} ") or stripped.startswith(f"{key}="):
+            return n
+    for n, stripped in enumerate(lines, start=1):  # else a header or a value naming it
+        if key in stripped:
             return n
     return 1
 
@@ -75,14 +79,19 @@ def load_mapping(
     """Load and check a mapping against ``protocol`` and the FMU's model description."""
     path = mapping_path(name_or_path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read mapping: {exc.strerror}") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: cannot read mapping: not UTF-8 text ({exc.reason})") from exc
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: {exc}") from exc
-    md = read_model_description(str(fmu))
+        found = re.search(r"\s*\(at line (\d+), column (\d+)\)", str(exc))
+        at = f"{path}:{found.group(1)}" if found else f"{path}"
+        reason = str(exc).replace(found.group(0), f" (column {found.group(2)})") if found else exc
+        raise ConfigError(f"{path}: invalid TOML", [f"{at}: TOML syntax error: {reason}"]) from exc
+    md = read_description(fmu)
     fmu_vars = {v.name: v for v in md.modelVariables}
     problems: list[str] = []
 
@@ -112,16 +121,32 @@ def load_mapping(
             problems.append(f"{where(key)}: protocol {protocol.name!r} has no message {name!r}")
             return None
 
+    def table(parent: dict, key: str, label: str) -> dict:
+        value = parent.get(key, {})
+        if isinstance(value, dict):
+            return value
+        problems.append(f"{where(label)}: {label} must be a table, got {value!r}")
+        return {}
+
     for key in ("plant", "protocol", "sensor_ecu", "valve_ecu"):
         if key not in data:
             problems.append(f"{path}: missing {key!r}")
+    for key in sorted(set(data) - {"plant", "protocol", "sensor_ecu", "valve_ecu"}):
+        problems.append(
+            f"{where(key)}: unknown key {key!r} (known: plant, protocol, sensor_ecu, valve_ecu)"
+        )
     if data.get("protocol") and data["protocol"] != protocol.name:
         problems.append(
             f"{where('protocol')}: maps protocol {data['protocol']!r}, not {protocol.name!r}"
         )
     sensors = []
-    for msg_name, signals in data.get("sensor_ecu", {}).items():
+    for msg_name, signals in table(data, "sensor_ecu", "sensor_ecu").items():
         spec = message(msg_name, f"sensor_ecu.{msg_name}")
+        if not isinstance(signals, dict):
+            problems.append(
+                f"{where(msg_name)}: sensor_ecu.{msg_name} must be a table of "
+                f"DBC signal = FMU output, got {signals!r}"
+            )
         if spec is None or not isinstance(signals, dict):
             continue
         pairs = []
@@ -132,12 +157,17 @@ def load_mapping(
             check_fmu(str(var), "output", spec.signal_range(sig)[2], sig)
             pairs.append((sig, str(var)))
         sensors.append(SensorBinding(msg_name, tuple(pairs)))
-    valve = data.get("valve_ecu", {})
+    valve = table(data, "valve_ecu", "valve_ecu")
+    valve_keys = ("command", "status", "signals", "neutral", "applied")
+    for key in sorted(set(valve) - set(valve_keys)):
+        problems.append(
+            f"{where(key)}: [valve_ecu] unknown key {key!r} (known: {', '.join(valve_keys)})"
+        )
     command, status = valve.get("command", ""), valve.get("status", "")
     cmd_spec = message(command, "command")
     message(status, "status")
     cmd_pairs = []
-    for sig, var in valve.get("signals", {}).items():
+    for sig, var in table(valve, "signals", "valve_ecu.signals").items():
         if cmd_spec is not None and sig not in cmd_spec.payload_signals:
             problems.append(f"{where(sig)}: message {command} has no signal {sig!r}")
             continue
@@ -145,7 +175,7 @@ def load_mapping(
         check_fmu(str(var), "input", unit, sig)
         cmd_pairs.append((sig, str(var)))
     neutral = {}
-    for var, value in valve.get("neutral", {}).items():
+    for var, value in table(valve, "neutral", "valve_ecu.neutral").items():
         if var not in [v for _, v in cmd_pairs]:
             problems.append(
                 f"{where(var)}: neutral value for {var!r}, which no command signal drives"
@@ -157,6 +187,15 @@ def load_mapping(
     for _, var in cmd_pairs:
         if var not in neutral:
             problems.append(f"{path}: [valve_ecu.neutral] lacks a safe value for {var!r}")
+    status_spec = protocol.message(status) if status in _names(protocol) else None
+    applied = []
+    for sig, var in table(valve, "applied", "valve_ecu.applied").items():
+        if status_spec is not None and sig not in status_spec.payload_signals:
+            problems.append(f"{where(sig)}: message {status} has no signal {sig!r}")
+        elif str(var) not in [v for _, v in cmd_pairs]:
+            problems.append(f"{where(sig)}: {sig} reports {var!r}, which no command signal drives")
+        else:
+            applied.append((sig, str(var)))
     if problems:
         raise ConfigError(f"{path}: {len(problems)} mapping problem(s)", problems)
     return Mapping(
@@ -168,4 +207,9 @@ def load_mapping(
         status=status,
         command_signals=tuple(cmd_pairs),
         neutral=neutral,
+        applied=tuple(applied),
     )
+
+
+def _names(protocol: Protocol) -> set[str]:
+    return {m.name for m in protocol.messages}

@@ -41,7 +41,8 @@ log = logging.getLogger(__name__)
 
 #: ValveStatus is broadcast every this many cycles (and at once on a change).
 STATUS_EVERY_S = 0.1
-#: All sensor-valid flags set (SensorStatus bits 0 and 1).
+#: All sensor-valid flags set (SensorStatus bits 0 and 1: each sensor message
+#: carries two measured signals, one flag each).
 SENSORS_VALID = 0b0011
 
 
@@ -67,6 +68,9 @@ _FAULT_REASON = {
     RxStatus.WRONG_SEQUENCE: "E2E_COUNTER",
     RxStatus.WRONG_SOURCE: "SOURCE_ADDRESS",
     RxStatus.INVALID_VALUE: "INVALID_VALUE",
+    # authenticated profile: a frame whose MAC fails is treated as one that fails E2E
+    # (the DBC's FaultReason table has no value of its own for it)
+    RxStatus.AUTH_FAILED: "E2E_CRC",
 }
 
 
@@ -187,6 +191,8 @@ class Bridge:
         self._cmd_index = {sig: n for n, (sig, _) in enumerate(mapping.command_signals)}
         self._neutral = [mapping.neutral[var] for _, var in mapping.command_signals]
         self._applied = list(self._neutral)
+        inputs = [var for _, var in mapping.command_signals]
+        self._applied_pos = [(sig, inputs.index(var)) for sig, var in mapping.applied]
         self._last_valid_tick: int | None = None
         self._last_reject: RxStatus | None = None
         self._sensor_pos = [
@@ -231,16 +237,15 @@ class Bridge:
             self._send(arb_id, data, t_ns)
 
     def _send_status(self, tick: int) -> None:
-        applied = self._applied[0] if self._applied else 0.0
-        lo, hi, _ = self._status_sender.spec.signal_range("AppliedSpool")
-        arb_id, data = self._status_sender.encode(
-            {
-                "State": self.state.value,
-                "FaultReason": self.fault_reason,
-                "DroppedFrames": min(sum(self.stats.drops.values()), 65535),
-                "AppliedSpool": min(max(applied, lo), hi),
-            }
-        )
+        values: dict[str, float | str] = {
+            "State": self.state.value,
+            "FaultReason": self.fault_reason,
+            "DroppedFrames": min(sum(self.stats.drops.values()), 65535),
+        }
+        for sig, pos in self._applied_pos:
+            lo, hi, _ = self._status_sender.spec.signal_range(sig)
+            values[sig] = min(max(self._applied[pos], lo), hi)
+        arb_id, data = self._status_sender.encode(values)
         self._send(arb_id, data, self._log_ns(tick))
 
     def _on_frame(self, msg: can.Message, tick: int) -> tuple[dict[str, float], int] | None:
@@ -272,6 +277,7 @@ class Bridge:
                         "message": result.message,
                         "reason": result.status.value,
                         "detail": result.detail,
+                        "frame": f"{arb_id:08X}#{data.hex().upper()}",  # candump notation
                     },
                 )
             return None

@@ -33,18 +33,27 @@ has a default)::
     kill_controller_at_s = 3.0       # optional: stop the controller at that time
     bridge_rx = { drop_p = 1.0, ids = ["ValveCommand"], start_s = 1.0, stop_s = 1.5 }
     controller_rx = [{ bitflip_p = 0.1 }]  # a table, or an array of tables (rules in order)
+    rogue = [{ kind = "masquerade", start_s = 1.0, stop_s = 1.5 }]  # the rogue node, silence
     [bridge]
     command_timeout_s = 0.05         # commands missing this long -> valve neutral
+    [security]                       # optional: the authenticated command profile (SecOC)
+    command_key_file = "valve.key"   # 128-bit key, relative to this file (or command_key_env)
+    freshness_window = 300           # frames a command may be ahead of the last accepted one
 
 The receive-path fault rules of ``[faults] bridge_rx`` and ``controller_rx``
 (keys, defaults, what each fault does) are documented in :mod:`can_bridge.faults`;
 each rule is checked here like any other key: ``drop_p`` etc. in 0..1,
 ``burst_every > burst_n``, ``start_s < stop_s`` and before the end of the run,
 ``ids`` DBC message names of the plant's protocol or 29-bit identifiers.
+The ``[faults] rogue`` entries (a rogue node on the bus: insert, masquerade,
+replay, flood; and a node that goes silent) are described by
+:class:`can_bridge.faults.RogueSpec`; each entry's keys are checked for its
+``kind``. :func:`with_faults` adds ``[faults]`` keys given on the command line.
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import difflib
 import enum
@@ -59,8 +68,10 @@ from types import MappingProxyType
 from typing import Any
 
 import hilcan
-from can_bridge.faults import RxFaults
+from can_bridge.faults import COUNTER_POLICIES, ROGUE_KINDS, SILENT_NODES, RogueSpec, RxFaults
+from controller.arm_trajectory import ARM_KINDS, make_arm_trajectory
 from controller.laws import ControlMode, ImpedanceParams, PositionLoopParams
+from controller.sliding_mode import SlidingModeParams
 from controller.trajectory import (
     KINDS,
     Trajectory,
@@ -71,6 +82,9 @@ from controller.trajectory import (
 from hilcan.errors import BuildError, ConfigError
 from plant_fmu import PLANTS, load_plant
 
+#: One of :data:`controller.arm_trajectory.ARM_KINDS`' classes.
+ArmTrajectorySpec = Any
+
 __all__ = [
     "DEFAULT_SCENARIO",
     "SCENARIO_DIR",
@@ -80,9 +94,11 @@ __all__ = [
     "RunMode",
     "RunSpec",
     "Scenario",
+    "SecuritySpec",
     "list_scenarios",
     "load_scenario",
     "scenario_path",
+    "with_faults",
 ]
 
 #: Folder of the shipped scenarios (``hilcan/scenarios/<name>.toml``).
@@ -165,11 +181,14 @@ class FaultSpec:
         Fault rules on the bridge's receive path, applied in order.
     controller_rx : tuple of RxFaults
         Fault rules on the controller's receive path, applied in order.
+    rogue : tuple of RogueSpec
+        The rogue node's attacks and the nodes' silences.
     """
 
     kill_controller_at_s: float | None = None
     bridge_rx: tuple[RxFaults, ...] = ()
     controller_rx: tuple[RxFaults, ...] = ()
+    rogue: tuple[RogueSpec, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -184,6 +203,37 @@ class BridgeSpec:
     """
 
     command_timeout_s: float = 0.05
+
+
+@dataclass(frozen=True)
+class SecuritySpec:
+    """``[security]``: the authenticated command profile (see :mod:`can_bridge.protocol.secoc`).
+
+    Off unless the scenario names where the key is. The key itself is never in
+    the scenario (whose text goes into the trace), only its file or variable.
+
+    Attributes
+    ----------
+    command_key_file : str or None
+        File holding the 128-bit command key (16 raw bytes or 32 hex digits),
+        resolved against the scenario's folder.
+    command_key_env : str or None
+        Environment variable holding the key as 32 hex digits (instead of a file).
+    freshness_window : int
+        How many frames a command's freshness value may be ahead of the last
+        accepted one: the longest command outage the valve ECU recovers from
+        (300: 1 s at 300 Hz). Each 15 frames of window is one more MAC a
+        receiver tries on a frame that is not authentic.
+    """
+
+    command_key_file: str | None = None
+    command_key_env: str | None = None
+    freshness_window: int = 300
+
+    @property
+    def enabled(self) -> bool:
+        """``True`` when commands are authenticated."""
+        return self.command_key_file is not None or self.command_key_env is not None
 
 
 @dataclass(frozen=True)
@@ -213,6 +263,11 @@ class Scenario:
         Faults to inject.
     bridge : BridgeSpec
         Bridge settings.
+    security : SecuritySpec
+        The authenticated command profile (off by default).
+    fault_args : tuple of str
+        ``[faults]`` lines added on the command line (:func:`with_faults`), passed on
+        to node processes.
     """
 
     name: str
@@ -221,10 +276,12 @@ class Scenario:
     source_text: str = field(repr=False)
     run: RunSpec
     plant_parameters: Mapping[str, float | int | bool]
-    controller: ControllerSpec
-    trajectory: TrajectorySpec
+    controller: ControllerSpec | SlidingModeParams
+    trajectory: TrajectorySpec | ArmTrajectorySpec
     faults: FaultSpec
     bridge: BridgeSpec
+    security: SecuritySpec = field(default_factory=SecuritySpec)
+    fault_args: tuple[str, ...] = ()
 
     @property
     def dt_s(self) -> float:
@@ -244,6 +301,8 @@ class Scenario:
         Trajectory
             ``l₀`` by tick, m.
         """
+        if isinstance(self.trajectory, tuple(ARM_KINDS.values())):
+            return make_arm_trajectory(self.trajectory, self.dt_s, self.n_ticks)  # type: ignore[return-value]
         return make_trajectory(self.trajectory, self.dt_s, self.n_ticks)
 
     def to_dict(self) -> dict[str, Any]:
@@ -255,10 +314,15 @@ class Scenario:
             ``name``, ``description``, ``path`` and one entry per section
             (``run`` also gives ``dt_s`` and ``n_ticks``); enums as their values.
         """
-        impedance = dataclasses.asdict(self.controller.impedance)
-        position = dataclasses.asdict(self.controller.position)
-        impedance.pop("dt_s")
-        position.pop("dt_s")
+        if isinstance(self.controller, SlidingModeParams):
+            controller = dataclasses.asdict(self.controller)
+            controller.pop("dt_s")
+        else:
+            impedance = dataclasses.asdict(self.controller.impedance)
+            position = dataclasses.asdict(self.controller.position)
+            impedance.pop("dt_s")
+            position.pop("dt_s")
+            controller = {"mode": self.controller.mode.value, **impedance, **position}
         return {
             "name": self.name,
             "description": self.description,
@@ -272,10 +336,11 @@ class Scenario:
                 "n_ticks": self.n_ticks,
             },
             "plant": dict(self.plant_parameters),
-            "controller": {"mode": self.controller.mode.value, **impedance, **position},
+            "controller": controller,
             "trajectory": {"kind": self.trajectory.kind, **dataclasses.asdict(self.trajectory)},
             "faults": dataclasses.asdict(self.faults),
             "bridge": dataclasses.asdict(self.bridge),
+            "security": dataclasses.asdict(self.security),
         }
 
     def to_metadata(self) -> dict[str, str]:
@@ -363,6 +428,8 @@ class _Lines:
     def __init__(self, text: str) -> None:
         self._lines: dict[tuple[str, ...], int] = {}
         table: tuple[str, ...] = ()
+        indexed: tuple[str, ...] | None = None  # an [[array]] table: (*table, "[n]")
+        arrays: dict[tuple[str, ...], int] = {}
         in_multiline: str | None = None
         for number, line in enumerate(text.splitlines(), start=1):
             if in_multiline is None:
@@ -371,8 +438,15 @@ class _Lines:
                 if header:
                     table = _key_parts(header.group(1))
                     self._lines.setdefault(table, number)
+                    indexed = None
+                    if line.lstrip().startswith("[["):
+                        arrays[table] = arrays.get(table, -1) + 1
+                        indexed = (*table, f"[{arrays[table]}]")
+                        self._lines.setdefault(indexed, number)
                 elif key:
                     self._lines.setdefault((*table, *_key_parts(key.group(1))), number)
+                    if indexed is not None:
+                        self._lines.setdefault((*indexed, *_key_parts(key.group(1))), number)
             for quote in ('"""', "'''"):
                 if in_multiline in (None, quote) and line.count(quote) % 2 == 1:
                     in_multiline = quote if in_multiline is None else None
@@ -498,6 +572,61 @@ _RX_RULES = ("bridge_rx", "controller_rx")
 _FAULT_KEYS: dict[str, _Key] = {
     "kill_controller_at_s": _Key(float, None, _ge0),
     **{name: _Key(dict, ()) for name in _RX_RULES},  # checked by _check_rx_rules
+    "rogue": _Key(list, ()),  # checked by _check_rogue
+}
+_ROGUE_COMMON = ("kind", "start_s", "stop_s")
+
+
+def _rate(v: object) -> str | None:
+    return _type_problem(v, float) or _gt0(v)  # type: ignore[arg-type]
+
+
+def _flood_rate(v: object) -> str | None:
+    if v == "max":
+        return None
+    problem = _rate(v)
+    return None if problem is None else f'{problem} (or "max": as fast as the rogue can send)'
+
+
+#: Keys of a ``[faults] rogue`` entry beyond kind/start_s/stop_s, by kind.
+_ROGUE_KIND_KEYS: dict[str, tuple[str, ...]] = {
+    "insert": ("rate_hz", "message", "source_address", "signals", "data_id"),
+    "masquerade": ("rate_hz", "message", "signals", "counter"),
+    "replay": ("rate_hz", "message", "replay_from_s"),
+    "flood": ("rate_hz", "id", "dlc"),
+    "silence": ("node",),
+}
+_ROGUE_DEFAULTS = RogueSpec(kind="insert")
+_ROGUE_KEYS: dict[str, _Key] = {
+    "kind": _Key(str, _REQUIRED, _one_of(*ROGUE_KINDS)),
+    "start_s": _Key(float, _ROGUE_DEFAULTS.start_s, _ge0),
+    "rate_hz": _Key(object, _ROGUE_DEFAULTS.rate_hz, _rate),
+    "stop_s": _Key(float, _ROGUE_DEFAULTS.stop_s, _ge0),
+    "message": _Key(str, _ROGUE_DEFAULTS.message),
+    "source_address": _Key(
+        int,
+        _ROGUE_DEFAULTS.source_address,
+        lambda v: None if 0 <= v <= 0xFF else f"must be a J1939 source address 0..255, got {v!r}",
+    ),
+    "signals": _Key(dict, {}),
+    "data_id": _Key(
+        int,
+        _ROGUE_DEFAULTS.data_id,
+        lambda v: None if 0 <= v <= 0xFFFF else f"must be a 16-bit data ID 0..65535, got {v!r}",
+    ),
+    "counter": _Key(str, _ROGUE_DEFAULTS.counter, _one_of(*COUNTER_POLICIES)),
+    "replay_from_s": _Key(float, _ROGUE_DEFAULTS.replay_from_s, _ge0),
+    "id": _Key(
+        int,
+        _ROGUE_DEFAULTS.id,
+        lambda v: None if 0 <= v <= 0x1FFFFFFF else f"{v:#x} is not a 29-bit identifier",
+    ),
+    "dlc": _Key(
+        int,
+        _ROGUE_DEFAULTS.dlc,
+        lambda v: None if 0 <= v <= 8 else f"must be 0..8 data bytes, got {v!r}",
+    ),
+    "node": _Key(str, _ROGUE_DEFAULTS.node, _one_of(*SILENT_NODES)),
 }
 _RX_DEFAULTS = RxFaults()
 _RX_KEYS: dict[str, _Key] = {
@@ -505,6 +634,8 @@ _RX_KEYS: dict[str, _Key] = {
     "burst_n": _Key(int, _RX_DEFAULTS.burst_n, _ge0),
     "burst_every": _Key(int, _RX_DEFAULTS.burst_every, _ge0),
     "delay_s": _Key(float, _RX_DEFAULTS.delay_s, _ge0),
+    "delay_p": _Key(float, _RX_DEFAULTS.delay_p, _probability),
+    "repeat_p": _Key(float, _RX_DEFAULTS.repeat_p, _probability),
     "duplicate_p": _Key(float, _RX_DEFAULTS.duplicate_p, _probability),
     "reorder_p": _Key(float, _RX_DEFAULTS.reorder_p, _probability),
     "bitflip_p": _Key(float, _RX_DEFAULTS.bitflip_p, _probability),
@@ -518,8 +649,28 @@ _MAX_EXTENDED_ID = 0x1FFFFFFF
 _BRIDGE_KEYS: dict[str, _Key] = {
     "command_timeout_s": _Key(float, BridgeSpec.command_timeout_s, _gt0)
 }
+
+
+def _window(v: int) -> str | None:
+    from can_bridge.protocol.secoc import MAX_FRESHNESS_WINDOW
+
+    if 1 <= v <= MAX_FRESHNESS_WINDOW:
+        return None
+    return f"must be 1..{MAX_FRESHNESS_WINDOW} frames, got {v!r}"
+
+
+_SECURITY_KEYS: dict[str, _Key] = {
+    "command_key_file": _Key(str, None),
+    "command_key_env": _Key(str, None),
+    "freshness_window": _Key(int, SecuritySpec.freshness_window, _window),
+}
 _TOP_KEYS: dict[str, _Key] = {"name": _Key(str, None), "description": _Key(str, "")}
-_SECTIONS = ("run", "plant", "controller", "trajectory", "faults", "bridge")
+#: Plants whose scenarios configure the adaptive sliding-mode law
+#: (:class:`~controller.sliding_mode.SlidingModeParams`) on a task-space reference
+#: (:data:`~controller.arm_trajectory.ARM_KINDS`).
+_ARM_PLANTS = ("two_link_arm",)
+
+_SECTIONS = ("run", "plant", "controller", "trajectory", "faults", "bridge", "security")
 
 
 class _Checker:
@@ -531,8 +682,9 @@ class _Checker:
         self.problems: list[tuple[int, str]] = []  # (line, problem)
 
     def add(self, section: str | None, key: str | None, what: str, line: int | None = None) -> None:
-        # a key may be a dotted path into a sub-table, e.g. "bridge_rx[1].drop_p"
-        parts = () if key is None else tuple(re.sub(r"\[\d+\]", "", key).split("."))
+        # a key may be a dotted path into a sub-table, e.g. "bridge_rx[1].drop_p": the
+        # line of that key of the second [[faults.bridge_rx]] table, else of its table
+        parts = () if key is None else tuple(re.sub(r"\[(\d+)\]", r".[\1]", key).split("."))
         where = self.lines.of(*(p for p in (section, *parts) if p is not None))
         if section is None:
             label = key or ""
@@ -637,36 +789,105 @@ def _check_plant_parameters(
     return out
 
 
+def _schema_of(cls: type, exclude: tuple[str, ...] = ()) -> dict[str, _Key]:
+    """A section schema from a dataclass's fields (types and defaults)."""
+    return {
+        f.name: _Key(
+            {"float": float, "int": int, "str": str, "bool": bool}[str(f.type)],
+            _REQUIRED if f.default is dataclasses.MISSING else f.default,
+        )
+        for f in dataclasses.fields(cls)
+        if f.name not in exclude
+    }
+
+
+def _check_arm_controller(
+    checker: _Checker, raw: dict[str, Any], dt_s: float | None
+) -> SlidingModeParams | None:
+    """``[controller]`` of an arm: the fields of :class:`SlidingModeParams` but ``dt_s``."""
+    schema = _schema_of(SlidingModeParams, exclude=("dt_s",))
+    values = checker.keys(raw, "controller", schema)
+    if set(values) != set(schema) or dt_s is None:
+        return None
+    spec = SlidingModeParams(dt_s=dt_s, **values)
+    for key, what in spec.problems():
+        checker.add("controller", key, what)
+    return spec
+
+
 def _check_trajectory(
-    checker: _Checker, raw: dict[str, Any] | None, dt_s: float | None
-) -> TrajectorySpec | None:
+    checker: _Checker,
+    raw: dict[str, Any] | None,
+    dt_s: float | None,
+    kinds: Mapping[str, type] = KINDS,
+) -> TrajectorySpec | ArmTrajectorySpec | None:
     """``[trajectory]``: ``kind`` selects the spec class; its fields are the keys."""
     if raw is None:
         checker.add("trajectory", None, "missing: every scenario needs a nominal trajectory")
         return None
     kind = raw.get("kind")
     if kind is None:
-        checker.add("trajectory", "kind", f"missing: must be one of {', '.join(KINDS)}")
+        checker.add("trajectory", "kind", f"missing: must be one of {', '.join(kinds)}")
         return None
-    problem = _type_problem(kind, str) or _one_of(*KINDS)(kind)
+    problem = _type_problem(kind, str) or _one_of(*kinds)(kind)
     if problem is not None:
         checker.add("trajectory", "kind", problem)
         return None
-    cls = KINDS[kind]
-    schema = {
-        f.name: _Key(
-            {"float": float, "int": int}[str(f.type)],
-            _REQUIRED if f.default is dataclasses.MISSING else f.default,
-        )
-        for f in dataclasses.fields(cls)
-    }
+    cls = kinds[kind]
+    schema = _schema_of(cls)
     values = checker.keys(raw, "trajectory", schema, ignore=("kind",), what=f" for kind {kind!r}")
     if set(values) != set(schema):
         return None
     spec = cls(**values)
-    for key, what in trajectory_problems(spec, dt_s if dt_s is not None else math.inf):
+    problems = (
+        spec.problems()
+        if kinds is ARM_KINDS
+        else trajectory_problems(spec, dt_s if dt_s is not None else math.inf)
+    )
+    for key, what in problems:
         checker.add("trajectory", key, what)
     return spec
+
+
+def _check_security(
+    checker: _Checker, raw: dict[str, Any], folder: Path, plant_name: str | None
+) -> SecuritySpec:
+    """``[security]``: one key source that yields a 128-bit key, for a plant with a layout."""
+    values = checker.keys(raw, "security", _SECURITY_KEYS)
+    if not raw:
+        return SecuritySpec()
+    from can_bridge.protocol.secoc import key_problem, overlay_path, secured_plants
+
+    file, env = values.get("command_key_file"), values.get("command_key_env")
+    if file is not None and env is not None:
+        checker.add(
+            "security", "command_key_env", "give command_key_file or command_key_env, not both"
+        )
+        return SecuritySpec()
+    if file is None and env is None:
+        if "command_key_file" not in raw and "command_key_env" not in raw:
+            checker.add(
+                "security",
+                None,
+                "needs command_key_file (a key file) or command_key_env (a variable holding "
+                "the key); the key itself never goes into a scenario",
+            )
+        return SecuritySpec()
+    if file is not None:
+        file = str(folder / Path(file).expanduser())
+    problem = key_problem(file=file, env=env)
+    if problem is not None:
+        checker.add(
+            "security", "command_key_file" if file is not None else "command_key_env", problem
+        )
+    if plant_name is not None and not overlay_path(plant_name).is_file():
+        checker.add(
+            "security",
+            None,
+            f"plant {plant_name!r} has no authenticated command layout "
+            f"({overlay_path(plant_name)}); plants with one: {', '.join(secured_plants())}",
+        )
+    return SecuritySpec(file, env, values.get("freshness_window", SecuritySpec.freshness_window))
 
 
 def _message_names(plant_name: str | None) -> set[str] | None:
@@ -680,6 +901,23 @@ def _message_names(plant_name: str | None) -> set[str] | None:
         return {m.name for m in load_protocol(plant_name).messages}
     except HilcanError:
         return None
+
+
+def _check_window(
+    checker: _Checker, label: str, values: dict[str, Any], duration_s: float | None
+) -> None:
+    """A fault's ``start_s``/``stop_s``: stop after start, start before the end of the run."""
+    start_s, stop_s = values.get("start_s"), values.get("stop_s")
+    if start_s is not None and stop_s is not None and stop_s <= start_s:
+        checker.add(
+            "faults", f"{label}.stop_s", f"{stop_s!r} s is not after start_s = {start_s!r} s"
+        )
+    if start_s is not None and duration_s is not None and start_s >= duration_s:
+        checker.add(
+            "faults",
+            f"{label}.start_s",
+            f"{start_s!r} s is not before the end of the run ({duration_s!r} s)",
+        )
 
 
 def _check_rx_rules(
@@ -735,20 +973,133 @@ def _check_rx_rules(
                 f"must be greater than burst_n = {burst_n} (a burst of {burst_n} frames "
                 f"every burst_every frames), got {burst_every!r}",
             )
-        start_s, stop_s = values.get("start_s"), values.get("stop_s")
-        if start_s is not None and stop_s is not None and stop_s <= start_s:
-            checker.add(
-                "faults", f"{label}.stop_s", f"{stop_s!r} s is not after start_s = {start_s!r} s"
-            )
-        if start_s is not None and duration_s is not None and start_s >= duration_s:
-            checker.add(
-                "faults",
-                f"{label}.start_s",
-                f"{start_s!r} s is not before the end of the run ({duration_s!r} s)",
-            )
+        _check_window(checker, label, values, duration_s)
         if len(checker.problems) == before:
             rules.append(RxFaults(**values))
     return tuple(rules)
+
+
+def _protocol_message(plant_name: str | None, name: str | None) -> Any:
+    """The spec of message ``name`` (default: the plant's command message), or None."""
+    from can_bridge.mapping import mapping_path  # read only when a rogue entry needs it
+    from can_bridge.protocol import load_protocol
+    from hilcan.errors import HilcanError
+
+    if plant_name is None:
+        return None
+    try:
+        protocol = load_protocol(plant_name)
+        if name is None:
+            mapping = tomllib.loads(mapping_path(plant_name).read_text(encoding="utf-8"))
+            name = mapping["valve_ecu"]["command"]
+        return protocol.message(str(name))
+    except (HilcanError, OSError, KeyError, tomllib.TOMLDecodeError):
+        return None
+
+
+def _check_rogue(
+    checker: _Checker, raw: object, plant_name: str | None, duration_s: float | None
+) -> tuple[RogueSpec, ...]:
+    """``[faults] rogue``: an array of tables, each checked for the keys of its kind."""
+    if isinstance(raw, dict):
+        raw = [raw]
+    if not isinstance(raw, list):
+        checker.add("faults", "rogue", f"must be an array of tables, got {_toml_type(raw)}")
+        return ()
+    entries: list[RogueSpec] = []
+    for n, table in enumerate(raw):
+        label = f"rogue[{n}]"
+        if not isinstance(table, dict):
+            checker.add("faults", label, f"must be a table, got {_toml_type(table)}")
+            continue
+        kind = table.get("kind")
+        if kind is None:
+            checker.add("faults", f"{label}.kind", f"missing: one of {', '.join(ROGUE_KINDS)}")
+            continue
+        problem = _type_problem(kind, str) or _one_of(*ROGUE_KINDS)(kind)
+        if problem is not None:
+            checker.add("faults", f"{label}.kind", problem)
+            continue
+        before = len(checker.problems)
+        schema = {k: _ROGUE_KEYS[k] for k in (*_ROGUE_COMMON, *_ROGUE_KIND_KEYS[kind])}
+        if kind == "flood":
+            schema["rate_hz"] = _Key(object, None, _flood_rate)
+        article = "an" if kind[0] in "aeiou" else "a"
+        values = checker.keys(
+            table, "faults", schema, what=f" of {article} {kind} entry", prefix=f"{label}."
+        )
+        if isinstance(values.get("rate_hz"), int | float):
+            values["rate_hz"] = float(values["rate_hz"])
+        _check_window(checker, label, values, duration_s)
+        replay_from, start_s = values.get("replay_from_s"), values.get("start_s")
+        if kind == "replay" and None not in (replay_from, start_s) and replay_from >= start_s:
+            checker.add(
+                "faults",
+                f"{label}.replay_from_s",
+                f"{replay_from!r} s is not before start_s = {start_s!r} s: the frames "
+                "replayed are start_s - replay_from_s old",
+            )
+        if "message" in schema and plant_name is not None:
+            spec = _protocol_message(plant_name, values.get("message"))
+            if spec is None and values.get("message") is not None:
+                known = _message_names(plant_name) or set()
+                checker.add(
+                    "faults",
+                    f"{label}.message",
+                    f"{values['message']!r} is not a message of the {plant_name!r} protocol "
+                    f"(it has {', '.join(sorted(known))})",
+                )
+            for sig, value in dict(values.get("signals", {})).items():
+                problem = _signal_problem(spec, sig, value)
+                if problem is not None:
+                    checker.add("faults", f"{label}.signals", problem)
+        values["signals"] = tuple(dict(values.get("signals", {})).items())
+        if len(checker.problems) == before:
+            entries.append(RogueSpec(**values))
+    return tuple(entries)
+
+
+def _signal_problem(spec: Any, name: str, value: object) -> str | None:
+    """Why ``value`` cannot be signal ``name`` of message ``spec``, or None."""
+    if spec is None:
+        return None
+    if name not in spec.payload_signals:
+        return (
+            f"{name!r} is not a signal {spec.name} lets a sender set "
+            f"(it has {', '.join(spec.payload_signals)})"
+        )
+    if isinstance(value, str):
+        choices = spec.choices(name)
+        if value not in choices.values():
+            return f"{name} = {value!r} is not in its value table ({', '.join(choices.values())})"
+        return None
+    problem = _type_problem(value, float)
+    if problem is not None:
+        return f"{name} {problem}"
+    lo, hi, unit = spec.signal_range(name)
+    if not lo <= value <= hi:
+        return f"{name} = {value!r} is outside its range {lo:g}..{hi:g} {unit}".rstrip()
+    return None
+
+
+def _check_faults(
+    checker: _Checker, raw_faults: dict[str, Any], plant_name: str | None, duration_s: float | None
+) -> dict[str, Any]:
+    """``[faults]``: the section's keys, rules and rogue entries, as FaultSpec fields."""
+    faults = checker.keys(raw_faults, "faults", _FAULT_KEYS, ignore=(*_RX_RULES, "rogue"))
+    for name in _RX_RULES:
+        faults[name] = _check_rx_rules(
+            checker, name, raw_faults.get(name, []), plant_name, duration_s
+        )
+    faults["rogue"] = _check_rogue(checker, raw_faults.get("rogue", []), plant_name, duration_s)
+    kill_s = faults.get("kill_controller_at_s")
+    if kill_s is not None and duration_s is not None and kill_s >= duration_s:
+        checker.add(
+            "faults",
+            "kill_controller_at_s",
+            f"{kill_s!r} s is not before the end of the run ({duration_s!r} s)",
+        )
+    return faults
 
 
 def _parse(path: Path, text: str) -> Scenario:
@@ -791,25 +1142,25 @@ def _parse(path: Path, text: str) -> Scenario:
     plant_parameters = _check_plant_parameters(
         checker, checker.table(data, "plant"), run.get("plant")
     )
-    controller = checker.keys(checker.table(data, "controller"), "controller", _CONTROLLER_KEYS)
+    arm = run.get("plant") in _ARM_PLANTS
+    if arm:
+        arm_controller = _check_arm_controller(checker, checker.table(data, "controller"), dt_s)
+    else:
+        controller = checker.keys(checker.table(data, "controller"), "controller", _CONTROLLER_KEYS)
     trajectory = _check_trajectory(
-        checker, checker.table(data, "trajectory") if "trajectory" in data else None, dt_s
+        checker,
+        checker.table(data, "trajectory") if "trajectory" in data else None,
+        dt_s,
+        ARM_KINDS if arm else KINDS,
     )
-    raw_faults = checker.table(data, "faults")
-    faults = checker.keys(raw_faults, "faults", _FAULT_KEYS, ignore=_RX_RULES)
-    for name in _RX_RULES:
-        faults[name] = _check_rx_rules(
-            checker, name, raw_faults.get(name, []), run.get("plant"), run.get("duration_s")
-        )
+    faults = _check_faults(
+        checker, checker.table(data, "faults"), run.get("plant"), run.get("duration_s")
+    )
     bridge = checker.keys(checker.table(data, "bridge"), "bridge", _BRIDGE_KEYS)
+    security = _check_security(
+        checker, checker.table(data, "security"), path.parent, run.get("plant")
+    )
 
-    kill_s = faults.get("kill_controller_at_s")
-    if kill_s is not None and "duration_s" in run and kill_s >= run["duration_s"]:
-        checker.add(
-            "faults",
-            "kill_controller_at_s",
-            f"{kill_s!r} s is not before the end of the run ({run['duration_s']!r} s)",
-        )
     timeout_s = bridge.get("command_timeout_s")
     if timeout_s is not None and dt_s is not None and timeout_s <= dt_s:
         checker.add(
@@ -837,7 +1188,9 @@ def _parse(path: Path, text: str) -> Scenario:
             mode=RunMode(run["mode"]),
         ),
         plant_parameters=MappingProxyType(dict(plant_parameters)),
-        controller=ControllerSpec(
+        controller=arm_controller
+        if arm
+        else ControllerSpec(
             mode=ControlMode(controller["mode"]),
             impedance=ImpedanceParams(**{k: controller[k] for k in _IMPEDANCE_KEYS}, dt_s=dt_s),
             position=PositionLoopParams(**{k: controller[k] for k in _POSITION_KEYS}, dt_s=dt_s),
@@ -845,6 +1198,7 @@ def _parse(path: Path, text: str) -> Scenario:
         trajectory=trajectory,
         faults=FaultSpec(**faults),
         bridge=BridgeSpec(**bridge),
+        security=security,
     )
 
 
@@ -915,3 +1269,71 @@ def with_overrides(
             )
         run = dataclasses.replace(run, duration_s=float(duration_s))
     return dataclasses.replace(scenario, run=run, controller=controller)
+
+
+def with_faults(scenario: Scenario, lines: list[str] | tuple[str, ...]) -> Scenario:
+    """The scenario with ``[faults]`` keys added from the command line (``--fault``).
+
+    Each line is one key of a ``[faults]`` section in TOML, e.g.
+    ``'rogue = [{ kind = "flood", start_s = 1.0, stop_s = 1.2 }]'`` or
+    ``'bridge_rx = { drop_p = 0.1 }'``, checked like the scenario file's own keys.
+    Rules and rogue entries are appended to the scenario's; ``kill_controller_at_s``
+    replaces it.
+
+    Raises
+    ------
+    ConfigError
+        Every problem, as ``--fault N: [faults] key: what is wrong`` (N counts the
+        lines from 1).
+    """
+    merged = scenario.faults
+    problems: list[str] = []
+    for number, line in enumerate(lines, start=1):
+        checker = _Checker(Path(f"--fault {number}"), f"[faults]\n{line}")
+        try:
+            raw = tomllib.loads(line)
+        except tomllib.TOMLDecodeError as exc:
+            message = _TOML_ERROR_RE.sub("", str(exc)).strip()
+            problems.append(f"--fault {number}: {line!r} is not a TOML key = value: {message}")
+            continue
+        faults = _check_faults(checker, raw, scenario.run.plant, scenario.run.duration_s)
+        # "--fault 1:2: [faults] ..." -> "--fault 1: [faults] ...": the line is the flag
+        problems += [re.sub(r"^(--fault \d+):\d+:", r"\1:", t) for _, t in checker.problems]
+        kill_s = merged.kill_controller_at_s
+        if "kill_controller_at_s" in raw:
+            kill_s = faults.get("kill_controller_at_s", kill_s)
+        merged = FaultSpec(
+            kill_controller_at_s=kill_s,
+            bridge_rx=merged.bridge_rx + faults["bridge_rx"],
+            controller_rx=merged.controller_rx + faults["controller_rx"],
+            rogue=merged.rogue + faults["rogue"],
+        )
+    if problems:
+        n = len(problems)
+        raise ConfigError(f"--fault: {n} problem{'s' if n > 1 else ''}", problems)
+    return dataclasses.replace(scenario, faults=merged, fault_args=(*scenario.fault_args, *lines))
+
+
+def add_scenario_arguments(
+    parser: argparse.ArgumentParser, scenario_help: str = "scenario name or TOML file"
+) -> None:
+    """The node CLIs' scenario flags: ``--scenario``, ``--trace``, ``--duration``,
+    ``--rate`` and the repeatable ``--fault``; :func:`scenario_from_args` reads them."""
+    parser.add_argument("--scenario", default=DEFAULT_SCENARIO, help=scenario_help)
+    parser.add_argument("--trace", type=Path, help="write this node's MCAP trace here")
+    parser.add_argument("--duration", type=float, help="override the scenario's duration, s")
+    parser.add_argument("--rate", type=float, help="override the scenario's rate, Hz")
+    parser.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="TOML",
+        help="a [faults] key in TOML, added to the scenario's (repeatable), e.g. "
+        "'rogue = [{ kind = \"masquerade\", start_s = 1.0, stop_s = 1.5 }]'",
+    )
+
+
+def scenario_from_args(args: argparse.Namespace, mode: str | None = None) -> Scenario:
+    """The scenario the flags of :func:`add_scenario_arguments` designate, overrides applied."""
+    scenario = with_overrides(load_scenario(args.scenario), mode, args.duration, args.rate)
+    return with_faults(scenario, args.fault)

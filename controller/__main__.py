@@ -12,24 +12,16 @@ import argparse
 import logging
 import signal
 import sys
-from pathlib import Path
 
 from can_bridge.bus import add_bus_arguments, config_from_args
-from can_bridge.scenario import DEFAULT_SCENARIO, load_scenario, with_overrides
+from can_bridge.scenario import add_scenario_arguments, scenario_from_args
 from controller.runner import run_controller
 from hilcan.errors import HilcanError
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="hilcan-controller", description=__doc__)
-    parser.add_argument(
-        "--scenario",
-        default=DEFAULT_SCENARIO,
-        help="scenario name or TOML file: law, parameters and l0 trajectory",
-    )
-    parser.add_argument("--trace", type=Path, help="write this node's MCAP trace here")
-    parser.add_argument("--duration", type=float, help="override the scenario's duration, s")
-    parser.add_argument("--rate", type=float, help="override the scenario's rate, Hz")
+    add_scenario_arguments(parser, "scenario name or TOML file: law, parameters and trajectory")
     parser.add_argument(
         "--max-cycles",
         type=int,
@@ -69,9 +61,7 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     try:
-        scenario = with_overrides(
-            load_scenario(args.scenario), duration_s=args.duration, rate_hz=args.rate
-        )
+        scenario = scenario_from_args(args)
         stats = run_controller(
             scenario,
             config_from_args(args),

@@ -6,12 +6,13 @@ or from the excavator's own ECUs.
 
 - **read**: collect the sensor messages of one cycle (same ``Cycle`` value),
   each passing its E2E check;
-- **update**: run the control law once on that complete set; time is the
+- **update**: run the machine's control program (a
+  :class:`~controller.app.ControlApp`) once on that complete set; time is the
   controller's own tick (counted from the sensors' cycle counter);
-- **write**: answer with a ``ValveCommand`` echoing the cycle.
+- **write**: answer with the app's command message echoing the cycle.
 
 Missing or invalid sensor frames give neutral commands and a fault state
-(``ControllerStatus``); a complete, valid set brings it back.
+(the app's status message); a complete, valid set brings it back.
 """
 
 from __future__ import annotations
@@ -30,15 +31,13 @@ from can_bridge.node import tick_ns
 from can_bridge.protocol import Protocol
 from can_bridge.protocol.frames import from_can_message, to_can_message
 from can_bridge.trace import INTERNALS_TOPIC, TraceWriter
-from controller.laws import ControlMode, ImpedanceController
-from controller.trajectory import Trajectory
+from controller.app import ControlApp
 
 log = logging.getLogger(__name__)
 
-SENSOR_MESSAGES = ("StickSensors", "StickPressures")
-COMMAND_MESSAGE = "ValveCommand"
-STATUS_MESSAGE = "ControllerStatus"
 STATUS_EVERY_S = 0.1
+#: SensorStatus validity flags of a sensor message: bit0 and bit1, one per measured signal.
+SENSORS_VALID = 0b11
 
 
 class Status(enum.StrEnum):
@@ -75,10 +74,8 @@ class ControllerNode:
         The machine protocol.
     bus:
         An open python-can bus (not owned).
-    law:
-        The control law (``ImpedanceController``), updated once per cycle.
-    trajectory:
-        Nominal extension l0 by tick.
+    app:
+        The machine's control program: its messages and one step per cycle.
     dt_s:
         Cycle period (must match the sensors' cycle time).
     sensor_timeout_s:
@@ -92,8 +89,7 @@ class ControllerNode:
         self,
         protocol: Protocol,
         bus: can.BusABC,
-        law: ImpedanceController,
-        trajectory: Trajectory,
+        app: ControlApp,
         *,
         dt_s: float,
         sensor_timeout_s: float = 0.05,
@@ -104,8 +100,8 @@ class ControllerNode:
     ) -> None:
         self.protocol = protocol
         self.bus = bus
-        self.law = law
-        self.trajectory = trajectory
+        self.app = app
+        self._sensor_messages = tuple(app.sensor_messages)
         self.dt_s = dt_s
         self.sensor_timeout_s = sensor_timeout_s
         self.max_cycles = max_cycles
@@ -117,9 +113,16 @@ class ControllerNode:
         self.fault_reason = "NONE"
         self.tick = -1  # controller time: ticks of dt since the first complete set
         self._last_cycle: int | None = None
-        self._receivers = protocol.receivers([*SENSOR_MESSAGES, "ValveStatus"])
-        self._command = protocol.sender(COMMAND_MESSAGE)
-        self._status_sender = protocol.sender(STATUS_MESSAGE)
+        self._consumed = (*self._sensor_messages, app.actuator_status_message)
+        self._receivers = protocol.receivers(list(self._consumed))
+        self._command = protocol.sender(app.command_message)
+        self._command_signals = [
+            s for s in self._command.spec.payload_signals if s not in ("Mode", "CycleEcho")
+        ]
+        self._command_ranges = {
+            s: self._command.spec.signal_range(s) for s in self._command_signals
+        }
+        self._status_sender = protocol.sender(app.status_message)
         self._pending: dict[int, dict[str, dict[str, float]]] = {}
         self._bad_since_set = False
         self._stop = threading.Event()
@@ -140,23 +143,28 @@ class ControllerNode:
         if self.trace is not None:
             self.trace.frame(self._t_ns(), arb_id, data, "tx", self.node)
 
-    def _send_command(self, cycle: int, u_v: float | None) -> None:
-        if u_v is None or not math.isfinite(u_v):
-            values = {"Mode": "NEUTRAL", "CycleEcho": cycle, "SpoolCommand": 0.0}
+    def _send_command(self, cycle: int, command: dict[str, float] | None) -> None:
+        """The command answering ``cycle``: the app's values clamped to their DBC
+        ranges, or NEUTRAL (zeros) when there are none or one is not finite."""
+        values: dict[str, float | int | str]
+        if command is None or not all(math.isfinite(command[s]) for s in self._command_signals):
+            values = {"Mode": "NEUTRAL", "CycleEcho": cycle}
+            values.update({s: 0.0 for s in self._command_signals})
             self.stats.neutral_commands += 1
         else:
-            lo, hi, _ = self._command.spec.signal_range("SpoolCommand")
-            values = {"Mode": "ACTIVE", "CycleEcho": cycle, "SpoolCommand": min(max(u_v, lo), hi)}
+            values = {"Mode": "ACTIVE", "CycleEcho": cycle}
+            for s in self._command_signals:
+                lo, hi, _ = self._command_ranges[s]
+                values[s] = min(max(command[s], lo), hi)
         self._send(*self._command.encode(values))
 
     def _send_status(self) -> None:
-        mode = "IMPEDANCE" if self.law.mode is ControlMode.IMPEDANCE else "POSITION"
         self._send(
             *self._status_sender.encode(
                 {
                     "State": "OK" if self.status is Status.OK else "FAULT",
                     "FaultReason": self.fault_reason,
-                    "Mode": mode,
+                    "Mode": self.app.mode,
                 }
             )
         )
@@ -189,12 +197,12 @@ class ControllerNode:
             return  # our own frames echoed back (receive_own_messages buses)
         if self.trace is not None:
             self.trace.frame(self._t_ns(), arb_id, data, "rx", self.node)
-        if match.spec is not None and match.spec.name not in (*SENSOR_MESSAGES, "ValveStatus"):
+        if match.spec is not None and match.spec.name not in self._consumed:
             return  # another node's frame we do not consume
         result = self._receivers.check(arb_id, data)
         if not result.ok:
             self.stats.drops[result.status.value] += 1
-            if result.message in SENSOR_MESSAGES:
+            if result.message in self._sensor_messages:
                 self._on_bad_sensor_frame()
             if self.trace is not None:
                 self.trace.event(
@@ -204,6 +212,7 @@ class ControllerNode:
                         "message": result.message,
                         "reason": result.status.value,
                         "detail": result.detail,
+                        "frame": f"{arb_id:08X}#{data.hex().upper()}",  # candump notation
                     },
                 )
             return
@@ -211,13 +220,15 @@ class ControllerNode:
             self.trace.signals(
                 self._t_ns(), result.message, {k: float(v) for k, v in result.signals.items()}
             )
-        if result.message == "ValveStatus":
-            return
+        if result.message not in self._sensor_messages:
+            return  # the actuator's status: recorded above, not acted on
         cycle = int(result.signals["Cycle"])
-        status_ok = int(result.signals["SensorStatus"]) & 0b11 == 0b11
+        if cycle == self._last_cycle:
+            return  # a late sibling of the set already answered (e.g. after a corrupt frame)
+        status_ok = int(result.signals["SensorStatus"]) & SENSORS_VALID == SENSORS_VALID
         parts = self._pending.setdefault(cycle, {})
         parts[result.message] = dict(result.signals) if status_ok else {}
-        if all(m in parts for m in SENSOR_MESSAGES):
+        if all(m in parts for m in self._sensor_messages):
             del self._pending[cycle]
             if self._bad_since_set or not all(parts.values()):
                 self._bad_since_set = False
@@ -254,11 +265,8 @@ class ControllerNode:
     def _step(self, cycle: int, parts: dict[str, dict[str, float]]) -> None:
         self._advance_tick(cycle)
         self._last_set_wall = time.monotonic()
-        l_m = float(parts["StickSensors"]["Extension"])
-        f_n = float(parts["StickSensors"]["LoadPinForce"])
-        l0 = self.trajectory.value_m(self.tick)
-        out = self.law.update(l0, l_m, f_n)
-        self._send_command(cycle, out.u_v if out.ok else None)
+        out = self.app.step(self.tick, parts)
+        self._send_command(cycle, out.command if out.ok else None)
         self._set_status(
             Status.OK if out.ok else Status.FAULT, "NONE" if out.ok else "SENSOR_INVALID"
         )
@@ -267,17 +275,7 @@ class ControllerNode:
             self.trace.record(
                 self._t_ns(),
                 INTERNALS_TOPIC,
-                {
-                    "l0_m": l0,
-                    "l_m": l_m,
-                    "force_n": f_n,
-                    "l_d_m": out.l_d_m,
-                    "hf_m": out.hf_m,
-                    "u_v": out.u_v,
-                    "mode": out.mode.name,
-                    "fault": self.status is Status.FAULT,
-                    "cycle": cycle,
-                },
+                {**out.internals, "fault": self.status is Status.FAULT, "cycle": cycle},
             )
         # on a fixed tick grid (plus at once on a change), so the pattern of frames
         # on the bus depends on the plant time alone

@@ -10,20 +10,19 @@ from pathlib import Path
 import can
 
 from can_bridge.bus import BusConfig, close_node_io, open_bus
-from can_bridge.faults import wrap_rx
+from can_bridge.faults import mute_tx, silences, wrap_rx
 from can_bridge.node import tick_ns
 from can_bridge.protocol import Protocol, load_protocol
 from can_bridge.protocol.frames import from_can_message
+from can_bridge.protocol.secoc import secure_protocol
 from can_bridge.scenario import Scenario
 from can_bridge.trace import TraceWriter
-from controller.laws import ImpedanceController
-from controller.node import SENSOR_MESSAGES, ControllerNode, ControllerStats
+from controller.app import make_app
+from controller.node import ControllerNode, ControllerStats
+from controller.stick_cylinder import make_law
 from hilcan import __version__
 
-
-def make_law(scenario: Scenario) -> ImpedanceController:
-    spec = scenario.controller
-    return ImpedanceController(spec.impedance, spec.position, mode=spec.mode)
+__all__ = ["SensorCycleClock", "make_law", "run_controller"]
 
 
 class SensorCycleClock:
@@ -35,9 +34,10 @@ class SensorCycleClock:
     stops while its sensor frames are lost, this one does not.
     """
 
-    def __init__(self, protocol: Protocol, dt_s: float) -> None:
+    def __init__(self, protocol: Protocol, dt_s: float, sensor_messages: tuple[str, ...]) -> None:
         self.protocol = protocol
         self.dt_s = dt_s
+        self.sensor_messages = sensor_messages
         self.tick = 0
         self._last_cycle: int | None = None
 
@@ -47,7 +47,7 @@ class SensorCycleClock:
         if frame is None:
             return
         result = self.protocol.decode(*frame)
-        if not result.ok or result.message not in SENSOR_MESSAGES:
+        if not result.ok or result.message not in self.sensor_messages:
             return
         cycle = int(result.signals["Cycle"])
         if self._last_cycle is None:
@@ -72,11 +72,12 @@ def run_controller(
     on_ready: Callable[[ControllerNode], None] | None = None,
 ) -> ControllerStats:
     """Serve the loop until ``max_cycles`` cycles, a stop, or ``idle_exit_s`` of silence."""
-    protocol = load_protocol(scenario.run.plant)
+    protocol = secure_protocol(load_protocol(scenario.run.plant), scenario.security)
     owns_bus = isinstance(bus, BusConfig)
     the_bus = open_bus(bus) if isinstance(bus, BusConfig) else bus
     trace = TraceWriter(trace_path, profile="hilcan") if trace_path else None
-    clock = SensorCycleClock(protocol, scenario.dt_s)
+    app = make_app(scenario)
+    clock = SensorCycleClock(protocol, scenario.dt_s, app.sensor_messages)
 
     def on_fault(kind: str, detail: dict[str, object]) -> None:
         if trace is not None:
@@ -92,14 +93,21 @@ def run_controller(
         close_inner=owns_bus,
         observe=clock.observe,
     )
+    node_bus = mute_tx(  # [faults] rogue silence entries: this node sends nothing
+        node_bus,
+        silences(scenario.faults.rogue, "controller"),
+        on_fault,
+        clock=clock,
+        close_inner=owns_bus or node_bus is not the_bus,
+        observe=clock.observe if node_bus is the_bus else None,  # else wrap_rx observes
+    )
     try:
         if trace is not None:
             trace.metadata("controller", {"hilcan": __version__, "scenario": scenario.name})
         node = ControllerNode(
             protocol,
             node_bus,
-            make_law(scenario),
-            scenario.make_trajectory(),
+            app,
             dt_s=scenario.dt_s,
             sensor_timeout_s=sensor_timeout_s,
             max_cycles=max_cycles,

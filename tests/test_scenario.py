@@ -32,6 +32,8 @@ from plant_fmu import load_plant
 
 DT_S = 1.0 / 300.0
 SHIPPED = ("environment_id", "faults_command_loss", "position_noise", "pulsed", "sinusoid_contact")
+#: The two-link arm's scenarios (checked in tests/test_arm_control.py).
+SHIPPED_ARM = ("arm_circle", "arm_s5_corner")
 
 VALID = """\
 name = "t"
@@ -68,7 +70,7 @@ def one_problem(path: Path, line: int, label: str) -> str:
 
 
 def test_the_shipped_scenarios_are_listed() -> None:
-    assert tuple(list_scenarios()) == SHIPPED
+    assert tuple(list_scenarios()) == tuple(sorted(SHIPPED + SHIPPED_ARM))
     assert DEFAULT_SCENARIO in list_scenarios()
 
 
@@ -155,7 +157,9 @@ def test_values_are_read(tmp_path: Path) -> None:
 
 
 def test_an_unknown_name_is_a_config_error() -> None:
-    with pytest.raises(ConfigError, match="shipped scenarios: environment_id"):
+    with pytest.raises(
+        ConfigError, match="shipped scenarios: arm_circle, arm_s5_corner, environment_id"
+    ):
         load_scenario("no_such_scenario")
 
 

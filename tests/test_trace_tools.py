@@ -155,6 +155,8 @@ def test_presets_plot_the_trace_series(runs) -> None:
 
 def test_plot_command_writes_pngs(runs, tmp_path) -> None:
     for scenario, preset in plots.PRESET_FOR_SCENARIO.items():
+        if scenario.startswith("arm_"):
+            continue  # the two-link arm's presets: tests/test_arm_control.py
         key = next(k for k, (name, _) in RUNS.items() if name == scenario)
         out = tmp_path / f"{preset}.png"
         assert hilcan("trace", "plot", runs[key], "--preset", preset, "-o", out) == 0

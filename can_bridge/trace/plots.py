@@ -34,6 +34,8 @@ PRESET_FOR_SCENARIO: dict[str, str] = {
     "environment_id": "fig5",
     "sinusoid_contact": "fig6",
     "pulsed": "fig8",
+    "arm_s5_corner": "lanzon_fig7",
+    "arm_circle": "lanzon_fig24",
 }
 
 #: Sensor topic and fields that stand in for the plant truth in a recorded trace.
@@ -208,6 +210,37 @@ def fig8(reader: TraceReader) -> Figure:
     return fig
 
 
+def _arm_portrait(reader: TraceReader, title: str) -> Figure:
+    """Two-link arm: the x₁-x₂ portrait of x_r and x (top), the contact forces (bottom)."""
+    fig, (top, bottom) = _figure(2, sharex=False)
+    _, xr1 = _numeric(reader, Signal(INTERNALS_TOPIC, "x_r_1_m"))
+    _, xr2 = _numeric(reader, Signal(INTERNALS_TOPIC, "x_r_2_m"))
+    _, x1 = _numeric(reader, Signal(TRUTH_TOPIC, "x_1_m"))
+    _, x2 = _numeric(reader, Signal(TRUTH_TOPIC, "x_2_m"))
+    top.plot(1e3 * xr1, 1e3 * xr2, "--", label="reference $x_r$")
+    top.plot(1e3 * x1, 1e3 * x2, label="end effector $x$")
+    top.axvline(0.0, color="k", lw=0.8)
+    top.set(xlabel="$x_1$ (mm)", ylabel="$x_2$ (mm)", title=title, aspect="equal")
+    top.legend(loc="best")
+    for n in (1, 2):
+        t, f = _numeric(reader, Signal(TRUTH_TOPIC, f"F_{n}_N"))
+        if np.any(f != 0.0):
+            bottom.plot(t, f, label=f"contact force $F_{n}$")
+    bottom.set(xlabel="time (s)", ylabel="force (N)")
+    bottom.legend(loc="best")
+    return fig
+
+
+def lanzon_fig7(reader: TraceReader) -> Figure:
+    """Lanzon and Richards Fig 7 and 15: trajectory portrait in the corner and reaction forces."""
+    return _arm_portrait(reader, "Lanzon & Richards Fig 7/15: corner, portrait and forces")
+
+
+def lanzon_fig24(reader: TraceReader) -> Figure:
+    """Lanzon and Richards Fig 24 and 27: end-effector motion in the x₁-x₂ plane, reaction force."""
+    return _arm_portrait(reader, "Lanzon & Richards Fig 24/27: circle, motion and force")
+
+
 #: Preset name to the function drawing it.
 PRESETS: dict[str, Callable[[TraceReader], Figure]] = {
     "fig3": fig3,
@@ -215,6 +248,8 @@ PRESETS: dict[str, Callable[[TraceReader], Figure]] = {
     "fig6": fig6,
     "fig7": fig7,
     "fig8": fig8,
+    "lanzon_fig7": lanzon_fig7,
+    "lanzon_fig24": lanzon_fig24,
 }
 
 
@@ -272,14 +307,14 @@ def contact_data(
 # -- internals ---------------------------------------------------------------------------
 
 
-def _figure(rows: int) -> tuple[Figure, list[Axes]]:
+def _figure(rows: int, sharex: bool = True) -> tuple[Figure, list[Axes]]:
     """A new figure (no pyplot: no global state, no display; PNGs render through Agg)."""
     try:
         from matplotlib.figure import Figure
     except ImportError as exc:
         raise PlotError("plots need matplotlib: `pip install matplotlib`") from exc
     fig = Figure(figsize=(8.0, 3.2 * rows + 0.6), layout="constrained")
-    axes = fig.subplots(rows, 1, sharex=rows > 1, squeeze=False)[:, 0]
+    axes = fig.subplots(rows, 1, sharex=sharex and rows > 1, squeeze=False)[:, 0]
     for ax in axes:
         ax.grid(True, alpha=0.3)
     return fig, list(axes)

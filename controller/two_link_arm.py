@@ -1,0 +1,314 @@
+"""The two-link arm's control program: partial feedback linearisation (eq 5)
+around the adaptive sliding-mode law (:mod:`controller.sliding_mode`), on the
+``two_link_arm`` protocol.
+
+The nominal model is the paper's *lumped* one (§5, §6.2): each link's mass a
+point at its far end, no inertia about it. It is built with pinocchio's Python
+bindings from the plant's own URDF (`plant_fmu/two_link_arm/two_link_arm.urdf`):
+the geometry (joint placements, the ``end_effector`` frame) and the link
+masses come from that file, only the mass distribution is replaced. So the
+plant (distributed masses, joint friction, torque limits, strain-gauge
+dynamics) and the controller differ exactly as the paper's model uncertainty
+does: Ĥ ≠ H, ĥ ≠ h, Ĵ = J (the kinematics are known).
+
+Per sample (eq 4, 5):
+
+    x = ᶜR₀ (p(q) − o),  ẋ = J q̇,  J = ᶜR₀ J₀
+    u = sliding-mode law (x, ẋ, F; x_r, ẋ_r, ẍ_r)
+    τ = Ĥ J⁻¹ (u − J̇ q̇) + ĥ − Jᵀ F
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import NDArray
+
+from controller.app import AppOutput
+from controller.arm_trajectory import ArmTrajectory, make_arm_trajectory
+from controller.sliding_mode import AdaptiveSlidingMode, SlidingModeParams
+
+if TYPE_CHECKING:
+    from can_bridge.scenario import Scenario
+    from can_bridge.trace import TraceReader
+
+__all__ = [
+    "SENSOR_MESSAGES",
+    "ArmApp",
+    "ArmModel",
+    "TaskFrame",
+    "make_app",
+    "urdf_path",
+]
+
+SENSOR_MESSAGES = ("ArmAngles", "ArmSpeeds", "ArmForces")
+
+
+def urdf_path() -> Path:
+    """The arm's URDF, shipped in its plant folder."""
+    import plant_fmu
+
+    return Path(plant_fmu.__file__).parent / "two_link_arm" / "two_link_arm.urdf"
+
+
+@dataclass(frozen=True)
+class TaskFrame:
+    """The compliance frame in the base frame (the plant's ``surface_*`` parameters).
+
+    Attributes
+    ----------
+    origin_m : tuple of float
+        A point of surface 1 (and of surface 2, at the corner), base frame, m.
+    angle_rad : float
+        Angle from the base x axis to compliance axis x₁ (into the environment).
+    """
+
+    origin_m: tuple[float, float] = (0.4, 0.0)
+    angle_rad: float = 0.0
+
+    @cached_property
+    def rotation(self) -> NDArray[np.float64]:
+        """ᶜR₀: base-frame vectors to compliance-frame ones."""
+        c, s = math.cos(self.angle_rad), math.sin(self.angle_rad)
+        return np.array([[c, s], [-s, c]])
+
+
+class ArmModel:
+    """Kinematics and dynamics of the arm with pinocchio, from the URDF.
+
+    Parameters
+    ----------
+    lumped:
+        ``True``: the paper's nominal model (point masses at the link ends);
+        ``False``: the URDF as it is (the plant's model).
+    tilt_rad:
+        The arm plane's tilt from horizontal about the base x axis (gravity).
+    """
+
+    def __init__(self, *, lumped: bool = True, tilt_rad: float = 0.0, urdf: Path | None = None):
+        model = pin.buildModelFromUrdf(str(urdf or urdf_path()))
+        self.ee = model.getFrameId("end_effector")
+        if lumped:
+            # link 1's mass at the elbow, link 2's at the end effector, no inertia about them
+            shoulder, elbow = model.getJointId("shoulder"), model.getJointId("elbow")
+            tip = model.frames[self.ee].placement.translation  # in the elbow joint's frame
+            ends = {shoulder: model.jointPlacements[elbow].translation, elbow: tip}
+            for j, end in ends.items():
+                model.inertias[j] = pin.Inertia(
+                    model.inertias[j].mass, np.array(end, dtype=float), np.zeros((3, 3))
+                )
+        g = 9.81  # pinocchio's default, as the plant's
+        model.gravity.linear = np.array([0.0, -g * math.sin(tilt_rad), -g * math.cos(tilt_rad)])
+        self.model = model
+        self.data = model.createData()
+        self.masses = tuple(float(model.inertias[j].mass) for j in (1, 2))
+
+    def kinematics(
+        self, q: NDArray, qd: NDArray, frame: TaskFrame
+    ) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+        """x, ẋ, J and J̇q̇ in the compliance frame at (q, q̇)."""
+        m, d = self.model, self.data
+        pin.forwardKinematics(m, d, q, qd, np.zeros(2))
+        pin.updateFramePlacements(m, d)
+        rot = frame.rotation
+        p = d.oMf[self.ee].translation[:2]
+        j0 = pin.computeFrameJacobian(m, d, q, self.ee, pin.LOCAL_WORLD_ALIGNED)[:2]
+        drift = pin.getFrameClassicalAcceleration(m, d, self.ee, pin.LOCAL_WORLD_ALIGNED)
+        jac = rot @ j0
+        x = rot @ (p - np.asarray(frame.origin_m))
+        return x, jac @ qd, jac, rot @ drift.linear[:2]
+
+    def inertia(self, q: NDArray) -> NDArray:
+        """H(q), the joint-space inertia matrix."""
+        h = pin.crba(self.model, self.data, q)
+        return np.triu(h) + np.triu(h, 1).T
+
+    def bias(self, q: NDArray, qd: NDArray) -> NDArray:
+        """h(q, q̇): Coriolis, centrifugal and gravity torques."""
+        return pin.nonLinearEffects(self.model, self.data, q, qd)
+
+
+# --------------------------------------------------------------------------- the app
+
+
+class ArmApp:
+    """Joint angles, speeds and contact forces in; joint torques out."""
+
+    sensor_messages = SENSOR_MESSAGES
+    command_message = "TorqueCommand"
+    status_message = "ControllerStatus"
+    actuator_status_message = "MotorStatus"
+
+    def __init__(
+        self,
+        law: AdaptiveSlidingMode,
+        trajectory: ArmTrajectory,
+        model: ArmModel,
+        frame: TaskFrame,
+    ) -> None:
+        self.law = law
+        self.trajectory = trajectory
+        self.model = model
+        self.frame = frame
+        self._force_mode = False
+
+    @property
+    def mode(self) -> str:
+        return "FORCE" if self._force_mode else "TRACKING"
+
+    def step(self, tick: int, sensors: Mapping[str, Mapping[str, float]]) -> AppOutput:
+        q = np.array([sensors["ArmAngles"]["Q1"], sensors["ArmAngles"]["Q2"]], dtype=float)
+        qd = np.array([sensors["ArmSpeeds"]["Qd1"], sensors["ArmSpeeds"]["Qd2"]], dtype=float)
+        force = np.array(
+            [sensors["ArmForces"]["Force1"], sensors["ArmForces"]["Force2"]], dtype=float
+        )
+        force = np.where(self.law.env, force, 0.0)
+        x, xd, jac, drift = self.model.kinematics(q, qd, self.frame)
+        x_r, xd_r, xdd_r = self.trajectory.at(tick)
+        out = self.law.update(x, xd, force, x_r, xd_r, xdd_r)
+        ok = abs(np.linalg.det(jac)) > 1e-6
+        tau = np.full(2, math.nan)
+        if ok:  # eq 5 (Ĵ = J): τ = Ĥ J⁻¹ (u − J̇q̇) + ĥ − Jᵀ F
+            qdd = np.linalg.solve(jac, out.u - drift)
+            tau = self.model.inertia(q) @ qdd + self.model.bias(q, qd) - jac.T @ force
+        self._force_mode = bool(out.force_control.any())
+        internals: dict[str, float | int | bool | str] = {"k_hat_n_m": out.k_hat}
+        for i in range(2):
+            n = i + 1
+            internals |= {
+                f"x_r_{n}_m": float(x_r[i]),
+                f"x_{n}_m": float(x[i]),
+                f"xd_{n}_m_s": float(xd[i]),
+                f"x_d_{n}_m": float(out.x_d[i]),
+                f"force_{n}_n": float(force[i]),
+                f"u_{n}_m_s2": float(out.u[i]),
+                f"s_{n}": float(out.s[i]),
+                f"boundary_{n}": float(out.boundary[i]),
+                f"kp_{n}": float(out.kp[i]),
+                f"gate_{n}": float(out.gate[i]),
+                f"force_control_{n}": bool(out.force_control[i]),
+                f"tau_{n}_n_m": float(tau[i]),
+            }
+        internals["adapting"] = out.adapting
+        return AppOutput(
+            command={"Torque1": float(tau[0]), "Torque2": float(tau[1])} if ok else None,
+            ok=ok,
+            internals=internals,
+        )
+
+
+def _plant_value(scenario: Scenario, name: str) -> float:
+    from plant_fmu import load_plant
+
+    if name in scenario.plant_parameters:
+        return float(scenario.plant_parameters[name])
+    var = next(v for v in load_plant(scenario.run.plant).variables if v.name == name)
+    return float(var.start)
+
+
+def make_app(scenario: Scenario) -> ArmApp:
+    """The arm's control program for ``scenario``.
+
+    The compliance frame (where the surfaces are) and the arm's tilt are the
+    task's: read from the scenario's ``[plant]`` values (or the plant's
+    defaults), as the paper's controller knows where the environment is (§4.1).
+    """
+    params = scenario.controller
+    assert isinstance(params, SlidingModeParams)
+    frame = TaskFrame(
+        origin_m=(_plant_value(scenario, "surface_x_m"), _plant_value(scenario, "surface_y_m")),
+        angle_rad=_plant_value(scenario, "surface_angle_rad"),
+    )
+    two_surfaces = bool(_plant_value(scenario, "surface_2_enabled"))
+    law = AdaptiveSlidingMode(params, environment=[True, two_surfaces])
+    trajectory = make_arm_trajectory(scenario.trajectory, scenario.dt_s, scenario.n_ticks)
+    model = ArmModel(lumped=True, tilt_rad=_plant_value(scenario, "tilt_rad"))
+    return ArmApp(law, trajectory, model, frame)
+
+
+# --------------------------------------------------------------------------- run figures
+
+#: A contact phase's force counts as settled this long after contact begins, s.
+SETTLE_S = 0.5
+
+
+def run_metrics(reader: TraceReader) -> dict[str, object]:
+    """The §5/§6.2 figures of a recorded arm run, from its trace.
+
+    Per axis with contact: the free-motion tracking error (samples in pure
+    trajectory tracking: gate off and α̂ = 0, out of contact), and per contact
+    phase the force overshoot at impact and the largest deviation from F_d once
+    settled (``SETTLE_S`` after contact begins, while force control is on);
+    the final k̂ against the plant's k.
+    """
+    from can_bridge.trace import INTERNALS_TOPIC, TRUTH_TOPIC
+
+    t_truth, _ = reader.series(TRUTH_TOPIC, "x_1_m")
+    t_int, k_hat = reader.series(INTERNALS_TOPIC, "k_hat_n_m")
+    common, i_truth, i_int = np.intersect1d(t_truth, t_int, return_indices=True)
+    if not len(common):
+        return {}
+    dt = float(np.median(np.diff(common))) if len(common) > 1 else math.nan  # s
+    f_d = float(json_value(reader, "scenario", "controller.f_d_n", -3.0))
+    out: dict[str, object] = {}
+    axes = {}
+    free = np.ones(len(common), dtype=bool)  # the whole arm in pure trajectory tracking
+    for n in (1, 2):
+        x = reader.series(TRUTH_TOPIC, f"x_{n}_m")[1][i_truth]
+        force = reader.series(TRUTH_TOPIC, f"F_{n}_N")[1][i_truth]
+        x_r = reader.series(INTERNALS_TOPIC, f"x_r_{n}_m")[1][i_int]
+        x_d = reader.series(INTERNALS_TOPIC, f"x_d_{n}_m")[1][i_int]
+        gate = reader.series(INTERNALS_TOPIC, f"gate_{n}")[1][i_int]
+        on = reader.series(INTERNALS_TOPIC, f"force_control_{n}")[1][i_int] > 0.5
+        axes[n] = (x, force, x_r, on)
+        free &= (gate < 1e-6) & (np.abs(x_d - x_r) < 1e-6) & (force == 0.0)
+    for n, (x, force, x_r, on) in axes.items():
+        if free.any():
+            out[f"axis {n} free-motion tracking max |x-x_r| mm"] = round(
+                1e3 * float(np.max(np.abs(x - x_r)[free])), 4
+            )
+        if not on.any():
+            continue  # no environment on this axis, or never in force control
+        contact = x >= 0.0
+        edges = np.flatnonzero(np.diff(np.r_[0, contact.astype(int), 0]))
+        phases = []
+        for start, stop in zip(edges[::2], edges[1::2], strict=True):
+            if (stop - start) * dt < 2 * SETTLE_S:
+                continue
+            seg = force[start:stop]
+            settled = (np.arange(stop - start) * dt >= SETTLE_S) & on[start:stop]
+            phase = {
+                "t_s": round(float(start * dt), 3),
+                "impact overshoot %": round(100 * (float(seg.min()) - f_d) / f_d, 2),
+            }
+            if settled.any():
+                dev = np.abs(seg[settled] - f_d) / abs(f_d)
+                phase["settled max |F-F_d|/|F_d| %"] = round(100 * float(dev.max()), 3)
+                phase["settled rms |F-F_d|/|F_d| %"] = round(
+                    100 * float(np.sqrt(np.mean(dev**2))), 3
+                )
+                phase["settled mean |F|-|F_d| %"] = round(
+                    100 * (abs(float(np.mean(seg[settled]))) - abs(f_d)) / abs(f_d), 3
+                )
+            phases.append(phase)
+        if phases:
+            out[f"axis {n} contacts"] = phases
+    k = float(json_value(reader, "plant_parameters", "k_env_N_m", math.nan))
+    out["k_hat end N/m"] = round(float(k_hat[-1]), 1)
+    out["k_hat end error %"] = round(100 * (float(k_hat[-1]) - k) / k, 2)
+    return out
+
+
+def json_value(reader: TraceReader, record: str, key: str, default: float) -> float:
+    """A number from a metadata record (stored as JSON or repr text)."""
+    try:
+        return float(reader.metadata()[record][key])
+    except (KeyError, ValueError):
+        return default

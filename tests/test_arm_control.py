@@ -77,7 +77,7 @@ def test_circle_has_its_diameter_on_the_surface() -> None:
 
 def test_arm_scenario_problems_name_file_and_line(tmp_path: Path) -> None:
     text = load_scenario("arm_circle").source_text
-    bad = text.replace("rho_1_s = 30.0", "rho_1_s = 90.0").replace(
+    bad = text.replace("rho_1_s = 20.0", "rho_1_s = 90.0").replace(
         "radius_m = 0.07", "radius_m = 0.07\nradius = 3.0"
     )
     path = tmp_path / "bad.toml"
@@ -156,6 +156,9 @@ def test_circle_follows_the_semicircle_and_regulates_the_force(circle_run, tmp_p
     for contact in contacts:
         assert abs(contact["settled mean |F|-|F_d| %"]) <= 10.0
         assert contact["settled rms |F-F_d|/|F_d| %"] <= 10.0
+        # the 250 Hz force term rings: single samples go past 10 % (README), not far past
+        assert contact["settled max |F-F_d|/|F_d| %"] <= 15.0
+        assert contact["impact overshoot %"] <= 20.0
     # it slides: while in contact the tip moves along the surface by most of the diameter
     reader = TraceReader(trace)
     _, x1 = reader.series("/plant/truth", "x_1_m")

@@ -648,3 +648,33 @@ def test_controller_answers_a_valid_set_and_neutral_after_one_bit_flip(plant: st
                 assert active or plant != "stick_cylinder"
                 assert result.signals["Mode"] == modes["ACTIVE" if active else "NEUTRAL"]
         assert dict(node.stats.drops) == {RxStatus.WRONG_CRC.value: 3}
+
+
+def test_a_late_sibling_after_a_corrupt_frame_is_not_answered_twice() -> None:
+    """A corrupt sensor frame ends its cycle with a neutral answer; the valid sibling
+    arriving after it, and a second corrupt frame, must not answer that cycle again (each
+    repeat used to advance the controller's clock by 256 ticks)."""
+    proto = protocol("stick_cylinder")
+    with can.Bus(interface="virtual", channel=f"late-{time.monotonic_ns()}") as bus:
+        node = make_controller("stick_cylinder", bus, None)
+        sensors, pressures = proto.sender("StickSensors"), proto.sender("StickPressures")
+        good = {"SensorStatus": 3, "Cycle": 7, "Extension": 0.4, "LoadPinForce": 0.0}
+        node._on_frame(to_can_message(*sensors.encode(good)))
+        arb_id, data = pressures.encode(
+            {"SensorStatus": 3, "Cycle": 7, "PressureA": 1e6, "PressureB": 1e6}
+        )
+        node._on_frame(to_can_message(arb_id, flip(data, 30)))  # corrupt: cycle 7 answered
+        assert (node.stats.cycles, node.tick) == (1, 0)
+        node._on_frame(to_can_message(arb_id, data))  # the valid sibling, late
+        node._on_frame(to_can_message(arb_id, flip(data, 31)))  # another corrupt one
+        assert (node.stats.cycles, node.tick) == (1, 0)
+        good["Cycle"] = 8
+        node._on_frame(to_can_message(*sensors.encode(good)))
+        node._on_frame(
+            to_can_message(
+                *pressures.encode(
+                    {"SensorStatus": 3, "Cycle": 8, "PressureA": 1e6, "PressureB": 1e6}
+                )
+            )
+        )
+        assert (node.stats.cycles, node.tick) == (2, 1)

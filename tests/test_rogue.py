@@ -11,6 +11,7 @@ import subprocess
 import sys
 import textwrap
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -68,8 +69,13 @@ class Bench:
         self.sent.append(frames[-1])
         for arb_id, data in frames:
             self.wire.send(to_can_message(arb_id, data))
+        # the rogue thread has taken every frame off its queue, then its answers come within
+        # a generous quiet period (a loaded machine can hold a thread back for tens of ms)
+        deadline = time.monotonic() + 5.0
+        while not self.rogue_bus.queue.empty() and time.monotonic() < deadline:
+            time.sleep(0.001)
         got = []
-        while (msg := self.wire.recv(timeout=0.05)) is not None:
+        while (msg := self.wire.recv(timeout=0.25 if not got else 0.1)) is not None:
             frame = from_can_message(msg)
             assert frame is not None
             got.append(frame)

@@ -68,13 +68,18 @@ import os, signal, sys, threading, time, runpy
 import can
 path, channel = sys.argv[1], sys.argv[2]
 def feed():
+    # can.logger opens the bus, then the writer (our plugin, imported then), then loops:
+    # wait for the writer's file, so that the SIGINT cannot land while it is being set up
     from can.interfaces import virtual
-    while channel not in virtual.channels:
+    def ready():
+        return channel in virtual.channels and os.path.exists(path) and os.path.getsize(path) > 0
+    while not ready():
         time.sleep(0.01)
+    time.sleep(0.2)
     with can.Bus(interface="virtual", channel=channel) as bus:
         for k in range(25):
             bus.send(can.Message(arbitration_id=0x18FF0100 + k, data=bytes([k, 7])))
-    time.sleep(0.5)
+    time.sleep(1.0)
     os.kill(os.getpid(), signal.SIGINT)
 threading.Thread(target=feed, daemon=True).start()
 sys.argv = ["can.logger", "-i", "virtual", "-c", channel, "-f", path]

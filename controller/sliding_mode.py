@@ -57,6 +57,28 @@ Discretisation: the linear filters (Φ, φ, Ω̄, α̂, the gate filter) are
 integrated exactly over a sample with their input held (zero-order hold), so
 the stiff φ (rate k̂, ~1e4 1/s against a 4 ms sample) stays stable; the
 integrals ∫x̃ and ∫F̃ by the rectangle rule.
+
+The second departure, also a matter of sampling: **the force term's gain inside
+its boundary layer.** Inside the layer the force term is −k̂p itself, which
+passes through ẍ_d into u with gain one; its F̃̇ = −k̂ẋ part is a velocity
+feedback of gain k̂ (and 2λF̃ = −2λk x̃ a position feedback of gain 2λk). In
+continuous time that only adds a fast pole near −k̂ to the designed double pole
+at −λ; sampled at 250 Hz, with k̂·dt ≈ 20, each sample overshoots by a factor
+k̂·dt − 1 and the loop chatters at the Nyquist rate between the layer's edges
+±k̂φ (u alternating by ~3 m/s² every 4 ms; measured on the §6.2 scenario:
+the settled force 12–13 % off F_d at its peaks, the impact overshoot 14–15 %).
+So the layer is widened until the gain inside it is the sampled equivalent of
+the continuous one: ``sat(β(−k̂p)/(k̂φ))`` with ``β = (1 − e^{−k̂dt})/(k̂dt)``
+makes the sampled velocity loop decay by ``e^{−k̂dt}`` per sample, as the
+continuous one does, instead of by ``1 − k̂dt``; divided further by V_ii
+(the plant turns u into up to V_ii·u, eq 8) it does not overshoot for any plant
+gain the bounds allow: ``β = (1 − e^{−k̂dt})/(V_ii k̂dt)``. The authority k̂φ
+is unchanged, the slow dynamics (−k̂p → 0: eq 57's F̃ dynamics) are unchanged,
+and β → 1/V_ii as dt → 0 (0.15–0.3 at the §5 scenario's 2 kHz, 0.04 at
+250 Hz). This is Slotine and Li's rule that the bandwidth inside a boundary
+layer must respect the sampling rate (1991, ch. 7). Measured on §6.2: the
+settled force within 5.4 % of F_d, the impact overshoot under 0.6 %, and u
+smooth (``sampled_force_gain = False`` gives eq 53 as printed).
 """
 
 from __future__ import annotations
@@ -116,6 +138,11 @@ class SlidingModeParams:
     adaptation : str
         What multiplies Ω̄ in eq 55: ``"sliding"`` — the force term
         ``(k̂φ) sat(−k̂p/(k̂φ))`` of eq 53; ``"force_error"`` — F̃, as printed.
+    sampled_force_gain : bool
+        Widen the force term's boundary layer so that its gain inside is
+        ``β = (1 − e^{−k̂dt})/(V_ii k̂dt)``, the sampled equivalent of the
+        continuous one for the largest plant gain the bounds allow (see the
+        module notes); ``False`` gives eq 53 as printed.
     """
 
     dt_s: float = 0.004
@@ -137,6 +164,7 @@ class SlidingModeParams:
     k_hat_max_n_m: float = 1e8
     adapt_after_s: float = 0.2
     adaptation: str = "sliding"
+    sampled_force_gain: bool = True
 
     def problems(self) -> list[tuple[str, str]]:
         """Problems of these parameters as ``(field, what is wrong)``; empty if valid."""
@@ -249,6 +277,13 @@ class AdaptiveSlidingMode:
         self.contact_time = np.zeros(n)  # time in contact and in force control, s
         self._started = False
 
+    def force_gain(self, k_hat: float) -> float:
+        """β, the force term's gain inside its boundary layer (1 as printed)."""
+        if not self.p.sampled_force_gain:
+            return 1.0
+        k_dt = k_hat * self.p.dt_s
+        return -math.expm1(-k_dt) / (self.p.v_diag * k_dt)
+
     @property
     def k_hat(self) -> float:
         """The stiffness estimate k̂ = 1/θ̂, N/m."""
@@ -316,7 +351,7 @@ class AdaptiveSlidingMode:
         big_phi = np.maximum(self.boundary, 1e-12)
         k_phi = np.maximum(k_hat * self.phi, 1e-12)
         tracking_term = (lam * big_phi / p.v_diag) * _sat(s / big_phi)
-        force_term = k_phi * _sat(kp / k_phi)
+        force_term = k_phi * _sat(self.force_gain(k_hat) * kp / k_phi)
 
         # adaptation (eq 54, 55): only in contact and in force control
         self.contact_time = np.where(contact & gate, self.contact_time + dt, 0.0)

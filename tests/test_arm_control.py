@@ -14,6 +14,7 @@ from can_bridge.scenario import load_scenario
 from can_bridge.trace import TraceReader
 from can_bridge.trace.plots import PRESET_FOR_SCENARIO, preset, save_png
 from controller.arm_trajectory import CircleSpec, LanzonS5Spec
+from controller.sliding_mode import AdaptiveSlidingMode, SlidingModeParams
 from controller.two_link_arm import ArmModel, TaskFrame, run_metrics
 from hilcan import launcher
 from hilcan.errors import ConfigError
@@ -92,10 +93,10 @@ def test_arm_scenario_problems_name_file_and_line(tmp_path: Path) -> None:
     assert f"{path}:{radius_line}: [trajectory] radius: unknown key" in problems
 
 
-def _run(name: str, tmp_path: Path) -> tuple[Path, dict[str, object]]:
+def _run(name: str | Path, tmp_path: Path) -> tuple[Path, dict[str, object]]:
     scenario = load_scenario(name)
-    out = tmp_path / f"{name}.mcap"
-    config = BusConfig(interface="virtual", channel=f"hilcan-test-{name}")
+    out = tmp_path / f"{scenario.name}.mcap"
+    config = BusConfig(interface="virtual", channel=f"hilcan-test-{scenario.name}")
     result = launcher.run(scenario, config, out, show_progress=False, say=lambda _: None)
     return result.trace, run_metrics(TraceReader(result.trace))
 
@@ -154,11 +155,8 @@ def test_circle_follows_the_semicircle_and_regulates_the_force(circle_run, tmp_p
     contacts = m["axis 1 contacts"]
     assert len(contacts) == 2  # two turns reach the surface in 10 s
     for contact in contacts:
-        assert abs(contact["settled mean |F|-|F_d| %"]) <= 10.0
-        assert contact["settled rms |F-F_d|/|F_d| %"] <= 10.0
-        # the 250 Hz force term rings: single samples go past 10 % (README), not far past
-        assert contact["settled max |F-F_d|/|F_d| %"] <= 15.0
-        assert contact["impact overshoot %"] <= 20.0
+        assert contact["settled max |F-F_d|/|F_d| %"] <= 10.0
+        assert contact["impact overshoot %"] <= 10.0
     # it slides: while in contact the tip moves along the surface by most of the diameter
     reader = TraceReader(trace)
     _, x1 = reader.series("/plant/truth", "x_1_m")
@@ -168,6 +166,75 @@ def test_circle_follows_the_semicircle_and_regulates_the_force(circle_run, tmp_p
     assert x1[on_surface].max() < 1e-3  # it stays at the surface, never 7 cm inside
     png = save_png(preset(PRESET_FOR_SCENARIO["arm_circle"], reader), tmp_path / "circle.png")
     assert png.stat().st_size > 10_000
+
+
+def test_force_term_as_printed_chatters_at_250_hz(circle_run, tmp_path) -> None:
+    """Why the force term's boundary layer is widened to the sampled gain β
+    (controller/sliding_mode.py): with eq 53's gain of one inside it, the 250 Hz loop
+    chatters at the Nyquist rate and the first contact's force leaves the 10 % band
+    that the shipped law keeps, with a smooth u."""
+    text = load_scenario("arm_circle").source_text
+    text = text.replace('name = "arm_circle"', 'name = "arm_circle_printed"')
+    text = text.replace("duration_s = 10.0", "duration_s = 4.0")
+    text = text.replace("adapt_after_s = 0.2", "adapt_after_s = 0.2\nsampled_force_gain = false")
+    path = tmp_path / "printed.toml"
+    path.write_text(text)
+    trace, m = _run(path, tmp_path)
+    (printed,) = m["axis 1 contacts"]
+    shipped = circle_run[1]["axis 1 contacts"][0]
+    assert printed["settled max |F-F_d|/|F_d| %"] > 10.0
+    assert printed["settled rms |F-F_d|/|F_d| %"] > 2 * shipped["settled rms |F-F_d|/|F_d| %"]
+    # the chatter: u's sample-to-sample alternation in force control, m/s²
+    assert _nyquist_u(trace) > 1.0
+    assert _nyquist_u(circle_run[0]) < 0.1
+
+
+def _push_into_a_spring(sampled: bool, dt: float = 0.004) -> tuple[float, float]:
+    """The law alone on one axis: ẍ = 1.3u (the plant's g_ii above the nominal one) against
+    a surface of k = 1e4 N/m, the reference 2 cm into it; k̂ = 5e3 held. Returns the peak
+    |F − F_d|/|F_d| and the median of u's sample-to-sample alternation over the last second."""
+    params = SlidingModeParams(
+        dt_s=dt, lambda_rad_s=20.0, gamma=1e-12, sampled_force_gain=sampled, u_m_s2=0.7
+    )
+    law = AdaptiveSlidingMode(params, environment=[True])
+    x, v, w = -0.02, 0.0, math.pi / 2
+    us, fs = [], []
+    for n in range(int(4.0 / dt)):
+        t = min(n * dt, 2.0)  # a half-cosine from −2 cm to +2 cm, then held
+        ref = ([-0.02 + 0.02 * (1 - math.cos(w * t))], [0.02 * w * math.sin(w * t)])
+        acc = [0.02 * w * w * math.cos(w * t) if n * dt < 2.0 else 0.0]
+        force = -1e4 * x if x >= 0.0 else 0.0
+        u = float(law.update([x], [v], [force], *ref, acc).u[0])
+        a = 1.3 * u
+        x, v = x + v * dt + 0.5 * a * dt * dt, v + a * dt
+        us.append(u)
+        fs.append(force)
+    tail = slice(int(3.0 / dt), None)
+    u_arr = np.array(us)
+    alternation = np.abs(u_arr[1:-1] - 0.5 * (u_arr[:-2] + u_arr[2:]))[tail]
+    return float(np.abs(np.array(fs)[tail] + 3.0).max() / 3.0), float(np.median(alternation))
+
+
+def test_sampled_force_gain_settles_where_the_printed_one_chatters() -> None:
+    """The same departure on the law alone, with no bus and no arm: at 250 Hz the
+    sampled β settles F on F_d with a smooth u; eq 53's gain of one does not."""
+    error, alternation = _push_into_a_spring(sampled=True)
+    assert error < 1e-3
+    assert alternation < 1e-3
+    error, alternation = _push_into_a_spring(sampled=False)
+    assert error > 0.05
+    assert alternation > 1.0
+    # sampled fast enough (k̂·dt = 1 at 5 kHz), the printed law settles too
+    assert _push_into_a_spring(sampled=False, dt=2e-4)[0] < 1e-3
+
+
+def _nyquist_u(trace: Path) -> float:
+    """Median of |u_n − (u_(n−1) + u_(n+1))/2| on axis 1 in force control, m/s²."""
+    reader = TraceReader(trace)
+    _, u = reader.series("/controller/internals", "u_1_m_s2")
+    _, on = reader.series("/controller/internals", "force_control_1")
+    u = u[on > 0.5]
+    return float(np.median(np.abs(u[1:-1] - 0.5 * (u[:-2] + u[2:]))))
 
 
 def _direct_k_hat(adaptation: str, duration_s: float, folder: Path) -> tuple[float, float]:

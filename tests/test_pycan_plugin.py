@@ -66,6 +66,9 @@ def test_reader_yields_each_bus_frame_of_a_run_once(run_trace: Path) -> None:
 _LOGGER = """
 import os, signal, sys, threading, time, runpy
 import can
+# a shell that starts a job in the background without job control ignores SIGINT in it,
+# and Python then leaves SIGINT ignored: put back the handler that raises KeyboardInterrupt
+signal.signal(signal.SIGINT, signal.default_int_handler)
 path, channel = sys.argv[1], sys.argv[2]
 def feed():
     # can.logger opens the bus, then the writer (our plugin, imported then), then loops:

@@ -9,11 +9,15 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import sys
 from pathlib import Path
 
-from can_bridge.bus import add_bus_arguments, config_from_args, default_config
+from can_bridge.bus import (
+    add_bus_arguments,
+    config_from_args,
+    default_config,
+    stop_on_sigterm,
+)
 from can_bridge.progress import Progress
 from can_bridge.runner import prepare, run_bridge
 from can_bridge.scenario import add_scenario_arguments, scenario_from_args
@@ -65,17 +69,7 @@ def run(args: argparse.Namespace) -> int:
         progress = Progress("bridge", scenario.dt_s)
     else:
         progress = None
-    stop = {}
-
-    def on_ready(bridge) -> None:
-        stop["bridge"] = bridge
-        print("ready", flush=True) if args.progress == "machine" else None
-
-    def on_signal(signum: int, frame: object) -> None:
-        if "bridge" in stop:
-            stop["bridge"].stop()
-
-    signal.signal(signal.SIGTERM, on_signal)
+    on_ready = stop_on_sigterm(say_ready=args.progress == "machine")
     try:
         stats = run_bridge(
             scenario,

@@ -13,10 +13,12 @@ import argparse
 import configparser
 import logging
 import os
+import signal
 import socket
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import can
 
@@ -182,6 +184,25 @@ def config_from_args(args: argparse.Namespace) -> BusConfig:
     return BusConfig(
         interface=args.interface, channel=args.channel, bitrate=args.bitrate, context=args.context
     )
+
+
+def stop_on_sigterm(say_ready: bool) -> Callable[[Any], None]:
+    """A node CLI's ``on_ready`` callback: it keeps the node it is given, prints
+    ``ready`` when ``say_ready`` (the launcher waits for that line), and from then
+    on SIGTERM stops the node, which finishes its trace."""
+    nodes: list[Any] = []
+
+    def on_signal(signum: int, frame: object) -> None:
+        for node in nodes:
+            node.stop()
+
+    def on_ready(node: Any) -> None:
+        nodes.append(node)
+        if say_ready:
+            print("ready", flush=True)
+
+    signal.signal(signal.SIGTERM, on_signal)
+    return on_ready
 
 
 def close_node_io(

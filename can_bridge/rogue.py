@@ -37,7 +37,6 @@ import argparse
 import collections
 import json
 import logging
-import signal
 import sys
 import threading
 import time
@@ -49,7 +48,14 @@ from typing import Any
 import can
 import e2e.p01
 
-from can_bridge.bus import BusConfig, add_bus_arguments, close_node_io, config_from_args, open_bus
+from can_bridge.bus import (
+    BusConfig,
+    add_bus_arguments,
+    close_node_io,
+    config_from_args,
+    open_bus,
+    stop_on_sigterm,
+)
 from can_bridge.faults import RogueSpec
 from can_bridge.node import tick_ns
 from can_bridge.protocol import Protocol, RxResult
@@ -523,18 +529,7 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.DEBUG if args.debug else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",
     )
-    holder: dict[str, RogueNode] = {}
-
-    def on_ready(node: RogueNode) -> None:
-        holder["node"] = node
-        if args.ready:
-            print("ready", flush=True)
-
-    def on_signal(signum: int, frame: object) -> None:
-        if "node" in holder:
-            holder["node"].stop()
-
-    signal.signal(signal.SIGTERM, on_signal)
+    on_ready = stop_on_sigterm(say_ready=args.ready)
     try:
         scenario = scenario_from_args(args)
         if not needs_rogue(scenario):

@@ -10,10 +10,9 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 
-from can_bridge.bus import add_bus_arguments, config_from_args
+from can_bridge.bus import add_bus_arguments, config_from_args, stop_on_sigterm
 from can_bridge.scenario import add_scenario_arguments, scenario_from_args
 from controller.runner import run_controller
 from hilcan.errors import HilcanError
@@ -48,18 +47,7 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.DEBUG if args.debug else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",
     )
-    holder = {}
-
-    def on_ready(node) -> None:
-        holder["node"] = node
-        if args.ready:
-            print("ready", flush=True)
-
-    def on_signal(signum: int, frame: object) -> None:
-        if "node" in holder:
-            holder["node"].stop()
-
-    signal.signal(signal.SIGTERM, on_signal)
+    on_ready = stop_on_sigterm(say_ready=args.ready)
     try:
         scenario = scenario_from_args(args)
         stats = run_controller(

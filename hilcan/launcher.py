@@ -110,27 +110,16 @@ def run(
                 "no SocketCAN vcan0 here: running bridge and controller in one process "
                 "on python-can's virtual bus"
             )
-            result = _run_embedded(
-                scenario,
-                config,
-                bridge_trace,
-                controller_trace,
-                lockstep_wait_s,
-                show_progress,
-                rt_priority,
-                rogue_trace=rogue_trace,
-            )
-        else:
-            result = _run_processes(
-                scenario,
-                config,
-                bridge_trace,
-                controller_trace,
-                lockstep_wait_s,
-                show_progress,
-                rt_priority,
-                rogue_trace=rogue_trace,
-            )
+        result = (_run_embedded if embedded else _run_processes)(
+            scenario,
+            config,
+            bridge_trace,
+            controller_trace,
+            lockstep_wait_s,
+            show_progress,
+            rt_priority,
+            rogue_trace=rogue_trace,
+        )
     except HilcanError:  # a node failed mid-run (e.g. the FMU): keep the trace up to there
         inputs = [p for p in (bridge_trace, controller_trace, rogue_trace) if p and p.exists()]
         meta = _run_metadata(scenario, config.describe(), embedded)

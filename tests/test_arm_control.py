@@ -209,10 +209,9 @@ def _push_into_a_spring(sampled: bool, dt: float = 0.004) -> tuple[float, float]
         x, v = x + v * dt + 0.5 * a * dt * dt, v + a * dt
         us.append(u)
         fs.append(force)
-    tail = slice(int(3.0 / dt), None)
-    u_arr = np.array(us)
-    alternation = np.abs(u_arr[1:-1] - 0.5 * (u_arr[:-2] + u_arr[2:]))[tail]
-    return float(np.abs(np.array(fs)[tail] + 3.0).max() / 3.0), float(np.median(alternation))
+    last_second = int(3.0 / dt)
+    error = float(np.abs(np.array(fs)[last_second:] + 3.0).max() / 3.0)
+    return error, _alternation(np.array(us[last_second:]))
 
 
 def test_sampled_force_gain_settles_where_the_printed_one_chatters() -> None:
@@ -228,13 +227,17 @@ def test_sampled_force_gain_settles_where_the_printed_one_chatters() -> None:
     assert _push_into_a_spring(sampled=False, dt=2e-4)[0] < 1e-3
 
 
+def _alternation(u: np.ndarray) -> float:
+    """Median of |u_n − (u_(n−1) + u_(n+1))/2|: u's sample-to-sample chatter, m/s²."""
+    return float(np.median(np.abs(u[1:-1] - 0.5 * (u[:-2] + u[2:]))))
+
+
 def _nyquist_u(trace: Path) -> float:
-    """Median of |u_n − (u_(n−1) + u_(n+1))/2| on axis 1 in force control, m/s²."""
+    """u's alternation on axis 1 in force control, m/s²."""
     reader = TraceReader(trace)
     _, u = reader.series("/controller/internals", "u_1_m_s2")
     _, on = reader.series("/controller/internals", "force_control_1")
-    u = u[on > 0.5]
-    return float(np.median(np.abs(u[1:-1] - 0.5 * (u[:-2] + u[2:]))))
+    return _alternation(u[on > 0.5])
 
 
 def _direct_k_hat(adaptation: str, duration_s: float, folder: Path) -> tuple[float, float]:

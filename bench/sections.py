@@ -25,7 +25,7 @@ from can_bridge.protocol import available_protocols, bus_load, load_protocol
 from can_bridge.protocol.frames import to_can_message
 from can_bridge.scenario import load_scenario, with_overrides
 from can_bridge.trace import TraceReader, TraceWriter
-from controller.runner import make_law
+from controller.plants.stick_cylinder import make_law
 from hilcan import launcher
 from plant_fmu import fmu_path
 from plant_fmu.runtime import PlantInstance

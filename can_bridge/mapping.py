@@ -1,6 +1,6 @@
 """The binding between a plant FMU's variables and its DBC signals.
 
-One TOML file per plant (``can_bridge/mappings/<plant>.toml``). It is checked
+One TOML file per machine (``can_bridge/machines/<plant>/mapping.toml``). It is checked
 completely against the FMU's model description and the protocol at start-up,
 so that a mapping error stops the run before the first frame, with every
 problem listed.
@@ -14,11 +14,10 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
+from can_bridge.machines import mapping_file
 from can_bridge.protocol import Protocol
 from hilcan.errors import ConfigError
 from plant_fmu.runtime import read_description
-
-MAPPING_DIR = Path(__file__).parent / "mappings"
 
 #: FMU unit -> DBC unit spellings accepted as the same unit.
 _SAME_UNIT = {"m3/s": {"m3/s", "m^3/s"}, "N.s/m": {"N.s/m", "Ns/m"}}
@@ -59,7 +58,7 @@ def mapping_path(name_or_path: str | os.PathLike[str]) -> Path:
     p = Path(name_or_path)
     if p.suffix == ".toml" or p.exists():
         return p
-    return MAPPING_DIR / f"{name_or_path}.toml"
+    return mapping_file(str(name_or_path))
 
 
 def _line_of(text: str, key: str) -> int:

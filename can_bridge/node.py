@@ -33,7 +33,7 @@ import can
 
 from can_bridge.mapping import Mapping
 from can_bridge.protocol import Protocol, RxStatus
-from can_bridge.protocol.frames import from_can_message, to_can_message
+from can_bridge.protocol.frames import SENSORS_VALID, from_can_message, to_can_message
 from can_bridge.trace import TraceWriter
 from plant_fmu.runtime import PlantInstance
 
@@ -41,9 +41,6 @@ log = logging.getLogger(__name__)
 
 #: ValveStatus is broadcast every this many cycles (and at once on a change).
 STATUS_EVERY_S = 0.1
-#: All sensor-valid flags set (SensorStatus bits 0 and 1: each sensor message
-#: carries two measured signals, one flag each).
-SENSORS_VALID = 0b0011
 
 
 class Mode(enum.StrEnum):

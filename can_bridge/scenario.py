@@ -61,7 +61,7 @@ import json
 import math
 import re
 import tomllib
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
@@ -69,27 +69,26 @@ from typing import Any
 
 import hilcan
 from can_bridge.faults import COUNTER_POLICIES, ROGUE_KINDS, SILENT_NODES, RogueSpec, RxFaults
-from controller.arm_trajectory import ARM_KINDS, make_arm_trajectory
-from controller.laws import ControlMode, ImpedanceParams, PositionLoopParams
-from controller.sliding_mode import SlidingModeParams
-from controller.trajectory import (
-    KINDS,
-    Trajectory,
-    TrajectorySpec,
-    make_trajectory,
-    trajectory_problems,
+from can_bridge.tomlcheck import (
+    REQUIRED,
+    TOML_ERROR_RE,
+    Checker,
+    Key,
+    ge0,
+    gt0,
+    one_of,
+    probability,
+    toml_type,
+    type_problem,
 )
+from controller.app import control_plants, plant_module
 from hilcan.errors import BuildError, ConfigError
 from plant_fmu import PLANTS, load_plant
-
-#: One of :data:`controller.arm_trajectory.ARM_KINDS`' classes.
-ArmTrajectorySpec = Any
 
 __all__ = [
     "DEFAULT_SCENARIO",
     "SCENARIO_DIR",
     "BridgeSpec",
-    "ControllerSpec",
     "FaultSpec",
     "RunMode",
     "RunSpec",
@@ -148,25 +147,6 @@ class RunSpec:
     def n_ticks(self) -> int:
         """Number of ticks of the run; the last tick is ``n_ticks`` (``t = duration_s``)."""
         return round(self.duration_s * self.rate_hz)
-
-
-@dataclass(frozen=True)
-class ControllerSpec:
-    """``[controller]``: the law and its parameters (``dt_s`` of both is ``1 / rate_hz``).
-
-    Attributes
-    ----------
-    mode : ControlMode
-        ``POSITION`` (``l_d = l₀``) or ``IMPEDANCE`` (eq 38).
-    impedance : ImpedanceParams
-        ``M_D``, ``B_D``, ``K_D`` (eq 39–41) and ``τ`` of ``P̂⁻¹`` (eq 36).
-    position : PositionLoopParams
-        Gains, deadband compensation and saturation of the position loop (eq 33–34).
-    """
-
-    mode: ControlMode = ControlMode.IMPEDANCE
-    impedance: ImpedanceParams = field(default_factory=ImpedanceParams)
-    position: PositionLoopParams = field(default_factory=PositionLoopParams)
 
 
 @dataclass(frozen=True)
@@ -255,10 +235,11 @@ class Scenario:
     plant_parameters : Mapping[str, float | int | bool]
         FMU parameter start values that differ from ``plant.toml``'s, by FMI
         variable name (read-only).
-    controller : ControllerSpec
-        Control law and parameters.
-    trajectory : TrajectorySpec
-        Nominal extension ``l₀(t)``.
+    controller : object
+        The control program's configuration, as the plant's module
+        (``controller/plants/<plant>.py``) parsed ``[controller]``.
+    trajectory : object
+        The nominal trajectory's spec, as the plant's module parsed ``[trajectory]``.
     faults : FaultSpec
         Faults to inject.
     bridge : BridgeSpec
@@ -268,6 +249,9 @@ class Scenario:
     fault_args : tuple of str
         ``[faults]`` lines added on the command line (:func:`with_faults`), passed on
         to node processes.
+    presets : tuple of str
+        The plot presets of the plant that show what this scenario is about
+        (``hilcan run --plot``, ``hilcan trace plot`` with no option).
     """
 
     name: str
@@ -276,12 +260,13 @@ class Scenario:
     source_text: str = field(repr=False)
     run: RunSpec
     plant_parameters: Mapping[str, float | int | bool]
-    controller: ControllerSpec | SlidingModeParams
-    trajectory: TrajectorySpec | ArmTrajectorySpec
+    controller: Any
+    trajectory: Any
     faults: FaultSpec
     bridge: BridgeSpec
     security: SecuritySpec = field(default_factory=SecuritySpec)
     fault_args: tuple[str, ...] = ()
+    presets: tuple[str, ...] = ()
 
     @property
     def dt_s(self) -> float:
@@ -293,17 +278,17 @@ class Scenario:
         """Number of ticks of the run."""
         return self.run.n_ticks
 
-    def make_trajectory(self) -> Trajectory:
+    def make_trajectory(self) -> Any:
         """The nominal trajectory at this scenario's tick period and duration.
 
         Returns
         -------
         Trajectory
-            ``l₀`` by tick, m.
+            The reference by tick, as the plant's module makes it.
         """
-        if isinstance(self.trajectory, tuple(ARM_KINDS.values())):
-            return make_arm_trajectory(self.trajectory, self.dt_s, self.n_ticks)  # type: ignore[return-value]
-        return make_trajectory(self.trajectory, self.dt_s, self.n_ticks)
+        return plant_module(self.run.plant).make_trajectory(
+            self.trajectory, self.dt_s, self.n_ticks
+        )
 
     def to_dict(self) -> dict[str, Any]:
         """Everything the scenario sets, defaults included, as JSON-ready data.
@@ -314,18 +299,11 @@ class Scenario:
             ``name``, ``description``, ``path`` and one entry per section
             (``run`` also gives ``dt_s`` and ``n_ticks``); enums as their values.
         """
-        if isinstance(self.controller, SlidingModeParams):
-            controller = dataclasses.asdict(self.controller)
-            controller.pop("dt_s")
-        else:
-            impedance = dataclasses.asdict(self.controller.impedance)
-            position = dataclasses.asdict(self.controller.position)
-            impedance.pop("dt_s")
-            position.pop("dt_s")
-            controller = {"mode": self.controller.mode.value, **impedance, **position}
+        controller = plant_module(self.run.plant).controller_to_dict(self.controller)
         return {
             "name": self.name,
             "description": self.description,
+            "presets": list(self.presets),
             "path": str(self.path),
             "run": {
                 "plant": self.run.plant,
@@ -408,177 +386,33 @@ def scenario_path(path_or_name: str | Path) -> Path:
     return path
 
 
-# --------------------------------------------------------------------------- line numbers
-
-_BARE_OR_QUOTED = r"""(?:[A-Za-z0-9_-]+|"[^"]*"|'[^']*')"""
-_DOTTED = rf"{_BARE_OR_QUOTED}(?:\s*\.\s*{_BARE_OR_QUOTED})*"
-_HEADER_RE = re.compile(rf"^\s*\[\[?\s*({_DOTTED})\s*\]")
-_KEY_RE = re.compile(rf"^\s*({_DOTTED})\s*=")
-_PART_RE = re.compile(_BARE_OR_QUOTED)
-_TOML_ERROR_RE = re.compile(r"\(at line (\d+), column (\d+)\)")
+def _plants() -> list[str]:
+    """Plants that can run: an FMU folder and a control program of the same name."""
+    return [p for p in PLANTS if p in control_plants()]
 
 
-def _key_parts(dotted: str) -> tuple[str, ...]:
-    return tuple(p.strip("\"'") for p in _PART_RE.findall(dotted))
-
-
-class _Lines:
-    """Line of each table header and key in a TOML text (tomllib gives no positions)."""
-
-    def __init__(self, text: str) -> None:
-        self._lines: dict[tuple[str, ...], int] = {}
-        table: tuple[str, ...] = ()
-        indexed: tuple[str, ...] | None = None  # an [[array]] table: (*table, "[n]")
-        arrays: dict[tuple[str, ...], int] = {}
-        in_multiline: str | None = None
-        for number, line in enumerate(text.splitlines(), start=1):
-            if in_multiline is None:
-                header = _HEADER_RE.match(line)
-                key = None if header else _KEY_RE.match(line)
-                if header:
-                    table = _key_parts(header.group(1))
-                    self._lines.setdefault(table, number)
-                    indexed = None
-                    if line.lstrip().startswith("[["):
-                        arrays[table] = arrays.get(table, -1) + 1
-                        indexed = (*table, f"[{arrays[table]}]")
-                        self._lines.setdefault(indexed, number)
-                elif key:
-                    self._lines.setdefault((*table, *_key_parts(key.group(1))), number)
-                    if indexed is not None:
-                        self._lines.setdefault((*indexed, *_key_parts(key.group(1))), number)
-            for quote in ('"""', "'''"):
-                if in_multiline in (None, quote) and line.count(quote) % 2 == 1:
-                    in_multiline = quote if in_multiline is None else None
-        self.last: int = max(1, len(text.splitlines()))
-
-    def of(self, *path: str) -> int:
-        """Line of ``path`` (section, key), else of its section, else 1."""
-        for n in range(len(path), 0, -1):
-            if path[:n] in self._lines:
-                return self._lines[path[:n]]
-        return 1
-
-
-# --------------------------------------------------------------------------- checking
-
-
-_TOML_TYPE = {
-    str: "a string",
-    int: "an integer",
-    float: "a float",
-    bool: "a boolean",
-    list: "an array",
-    dict: "a table",
-}
-
-
-def _toml_type(value: object) -> str:
-    if isinstance(value, dict):
-        return "a table"
-    if isinstance(value, list):
-        return "an array"
-    return _TOML_TYPE.get(type(value), type(value).__name__)
-
-
-def _type_problem(value: object, want: type) -> str | None:
-    """Why ``value`` (from tomllib) is not a ``want`` (float accepts integers), or None."""
-    if want is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            return f"must be a number, got {_toml_type(value)} {value!r}"
-        if not math.isfinite(value):
-            return f"must be finite, got {value!r}"
-        return None
-    if want is int and isinstance(value, bool):
-        return f"must be an integer, got a boolean {value!r}"
-    if not isinstance(value, want):
-        return f"must be {_TOML_TYPE[want]}, got {_toml_type(value)} {value!r}"
-    return None
-
-
-Check = Callable[[Any], str | None]
-
-
-def _gt0(v: float) -> str | None:
-    return None if v > 0.0 else f"must be > 0, got {v!r}"
-
-
-def _ge0(v: float) -> str | None:
-    return None if v >= 0.0 else f"must be >= 0, got {v!r}"
-
-
-def _le0(v: float) -> str | None:
-    return None if v <= 0.0 else f"must be <= 0, got {v!r}"
-
-
-def _probability(v: float) -> str | None:
-    return None if 0.0 <= v <= 1.0 else f"must be a probability in 0..1, got {v!r}"
-
-
-def _one_of(*choices: str) -> Check:
-    def check(v: str) -> str | None:
-        return None if v in choices else f"must be one of {', '.join(choices)}; got {v!r}"
-
-    return check
-
-
-@dataclass(frozen=True)
-class _Key:
-    """One key of a section: its type, default (``_REQUIRED`` if none) and range check."""
-
-    type: type
-    default: Any
-    check: Check | None = None
-
-
-_REQUIRED = object()
-
-_RUN_KEYS: dict[str, _Key] = {
-    "plant": _Key(
+_RUN_KEYS: dict[str, Key] = {
+    "plant": Key(
         str,
         RunSpec.plant,
-        lambda v: None if v in PLANTS else f"unknown plant {v!r}; known: {', '.join(PLANTS)}",
+        lambda v: None if v in _plants() else f"unknown plant {v!r}; known: {', '.join(_plants())}",
     ),
-    "duration_s": _Key(float, RunSpec.duration_s, _gt0),
-    "rate_hz": _Key(float, RunSpec.rate_hz, _gt0),
-    "mode": _Key(str, RunSpec.mode.value, _one_of(*(m.value for m in RunMode))),
+    "duration_s": Key(float, RunSpec.duration_s, gt0),
+    "rate_hz": Key(float, RunSpec.rate_hz, gt0),
+    "mode": Key(str, RunSpec.mode.value, one_of(*(m.value for m in RunMode))),
 }
 
-_IMPEDANCE_DEFAULTS = ImpedanceParams()
-_POSITION_DEFAULTS = PositionLoopParams()
-_IMPEDANCE_KEYS: dict[str, _Key] = {
-    "m_d_kg": _Key(float, _IMPEDANCE_DEFAULTS.m_d_kg, _gt0),
-    "b_d_n_s_per_m": _Key(float, _IMPEDANCE_DEFAULTS.b_d_n_s_per_m, _ge0),
-    "k_d_n_per_m": _Key(float, _IMPEDANCE_DEFAULTS.k_d_n_per_m, _gt0),
-    "tau_s": _Key(float, _IMPEDANCE_DEFAULTS.tau_s, _ge0),
-}
-_POSITION_KEYS: dict[str, _Key] = {
-    "kp_v_per_m": _Key(float, _POSITION_DEFAULTS.kp_v_per_m, _ge0),
-    "kv_v_s_per_m": _Key(float, _POSITION_DEFAULTS.kv_v_s_per_m, _ge0),
-    "us_extend_v": _Key(float, _POSITION_DEFAULTS.us_extend_v, _ge0),
-    "us_retract_v": _Key(float, _POSITION_DEFAULTS.us_retract_v, _le0),
-    "u_limit_v": _Key(float, _POSITION_DEFAULTS.u_limit_v, _gt0),
-}
-_CONTROLLER_KEYS: dict[str, _Key] = {
-    "mode": _Key(
-        str,
-        ControllerSpec.mode.value,
-        _one_of(ControlMode.POSITION.value, ControlMode.IMPEDANCE.value),
-    ),
-    **_IMPEDANCE_KEYS,
-    **_POSITION_KEYS,
-}
 _RX_RULES = ("bridge_rx", "controller_rx")
-_FAULT_KEYS: dict[str, _Key] = {
-    "kill_controller_at_s": _Key(float, None, _ge0),
-    **{name: _Key(dict, ()) for name in _RX_RULES},  # checked by _check_rx_rules
-    "rogue": _Key(list, ()),  # checked by _check_rogue
+_FAULT_KEYS: dict[str, Key] = {
+    "kill_controller_at_s": Key(float, None, ge0),
+    **{name: Key(dict, ()) for name in _RX_RULES},  # checked by _check_rx_rules
+    "rogue": Key(list, ()),  # checked by _check_rogue
 }
 _ROGUE_COMMON = ("kind", "start_s", "stop_s")
 
 
 def _rate(v: object) -> str | None:
-    return _type_problem(v, float) or _gt0(v)  # type: ignore[arg-type]
+    return type_problem(v, float) or gt0(v)  # type: ignore[arg-type]
 
 
 def _flood_rate(v: object) -> str | None:
@@ -597,58 +431,56 @@ _ROGUE_KIND_KEYS: dict[str, tuple[str, ...]] = {
     "silence": ("node",),
 }
 _ROGUE_DEFAULTS = RogueSpec(kind="insert")
-_ROGUE_KEYS: dict[str, _Key] = {
-    "kind": _Key(str, _REQUIRED, _one_of(*ROGUE_KINDS)),
-    "start_s": _Key(float, _ROGUE_DEFAULTS.start_s, _ge0),
-    "rate_hz": _Key(object, _ROGUE_DEFAULTS.rate_hz, _rate),
-    "stop_s": _Key(float, _ROGUE_DEFAULTS.stop_s, _ge0),
-    "message": _Key(str, _ROGUE_DEFAULTS.message),
-    "source_address": _Key(
+_ROGUE_KEYS: dict[str, Key] = {
+    "kind": Key(str, REQUIRED, one_of(*ROGUE_KINDS)),
+    "start_s": Key(float, _ROGUE_DEFAULTS.start_s, ge0),
+    "rate_hz": Key(object, _ROGUE_DEFAULTS.rate_hz, _rate),
+    "stop_s": Key(float, _ROGUE_DEFAULTS.stop_s, ge0),
+    "message": Key(str, _ROGUE_DEFAULTS.message),
+    "source_address": Key(
         int,
         _ROGUE_DEFAULTS.source_address,
         lambda v: None if 0 <= v <= 0xFF else f"must be a J1939 source address 0..255, got {v!r}",
     ),
-    "signals": _Key(dict, {}),
-    "data_id": _Key(
+    "signals": Key(dict, {}),
+    "data_id": Key(
         int,
         _ROGUE_DEFAULTS.data_id,
         lambda v: None if 0 <= v <= 0xFFFF else f"must be a 16-bit data ID 0..65535, got {v!r}",
     ),
-    "counter": _Key(str, _ROGUE_DEFAULTS.counter, _one_of(*COUNTER_POLICIES)),
-    "replay_from_s": _Key(float, _ROGUE_DEFAULTS.replay_from_s, _ge0),
-    "id": _Key(
+    "counter": Key(str, _ROGUE_DEFAULTS.counter, one_of(*COUNTER_POLICIES)),
+    "replay_from_s": Key(float, _ROGUE_DEFAULTS.replay_from_s, ge0),
+    "id": Key(
         int,
         _ROGUE_DEFAULTS.id,
         lambda v: None if 0 <= v <= 0x1FFFFFFF else f"{v:#x} is not a 29-bit identifier",
     ),
-    "dlc": _Key(
+    "dlc": Key(
         int,
         _ROGUE_DEFAULTS.dlc,
         lambda v: None if 0 <= v <= 8 else f"must be 0..8 data bytes, got {v!r}",
     ),
-    "node": _Key(str, _ROGUE_DEFAULTS.node, _one_of(*SILENT_NODES)),
+    "node": Key(str, _ROGUE_DEFAULTS.node, one_of(*SILENT_NODES)),
 }
 _RX_DEFAULTS = RxFaults()
-_RX_KEYS: dict[str, _Key] = {
-    "drop_p": _Key(float, _RX_DEFAULTS.drop_p, _probability),
-    "burst_n": _Key(int, _RX_DEFAULTS.burst_n, _ge0),
-    "burst_every": _Key(int, _RX_DEFAULTS.burst_every, _ge0),
-    "delay_s": _Key(float, _RX_DEFAULTS.delay_s, _ge0),
-    "delay_p": _Key(float, _RX_DEFAULTS.delay_p, _probability),
-    "repeat_p": _Key(float, _RX_DEFAULTS.repeat_p, _probability),
-    "duplicate_p": _Key(float, _RX_DEFAULTS.duplicate_p, _probability),
-    "reorder_p": _Key(float, _RX_DEFAULTS.reorder_p, _probability),
-    "bitflip_p": _Key(float, _RX_DEFAULTS.bitflip_p, _probability),
-    "bitflip_bits": _Key(int, _RX_DEFAULTS.bitflip_bits, _gt0),
-    "ids": _Key(list, _RX_DEFAULTS.ids),
-    "start_s": _Key(float, _RX_DEFAULTS.start_s, _ge0),
-    "stop_s": _Key(float, _RX_DEFAULTS.stop_s, _ge0),
-    "seed": _Key(int, _RX_DEFAULTS.seed),
+_RX_KEYS: dict[str, Key] = {
+    "drop_p": Key(float, _RX_DEFAULTS.drop_p, probability),
+    "burst_n": Key(int, _RX_DEFAULTS.burst_n, ge0),
+    "burst_every": Key(int, _RX_DEFAULTS.burst_every, ge0),
+    "delay_s": Key(float, _RX_DEFAULTS.delay_s, ge0),
+    "delay_p": Key(float, _RX_DEFAULTS.delay_p, probability),
+    "repeat_p": Key(float, _RX_DEFAULTS.repeat_p, probability),
+    "duplicate_p": Key(float, _RX_DEFAULTS.duplicate_p, probability),
+    "reorder_p": Key(float, _RX_DEFAULTS.reorder_p, probability),
+    "bitflip_p": Key(float, _RX_DEFAULTS.bitflip_p, probability),
+    "bitflip_bits": Key(int, _RX_DEFAULTS.bitflip_bits, gt0),
+    "ids": Key(list, _RX_DEFAULTS.ids),
+    "start_s": Key(float, _RX_DEFAULTS.start_s, ge0),
+    "stop_s": Key(float, _RX_DEFAULTS.stop_s, ge0),
+    "seed": Key(int, _RX_DEFAULTS.seed),
 }
 _MAX_EXTENDED_ID = 0x1FFFFFFF
-_BRIDGE_KEYS: dict[str, _Key] = {
-    "command_timeout_s": _Key(float, BridgeSpec.command_timeout_s, _gt0)
-}
+_BRIDGE_KEYS: dict[str, Key] = {"command_timeout_s": Key(float, BridgeSpec.command_timeout_s, gt0)}
 
 
 def _window(v: int) -> str | None:
@@ -659,93 +491,21 @@ def _window(v: int) -> str | None:
     return f"must be 1..{MAX_FRESHNESS_WINDOW} frames, got {v!r}"
 
 
-_SECURITY_KEYS: dict[str, _Key] = {
-    "command_key_file": _Key(str, None),
-    "command_key_env": _Key(str, None),
-    "freshness_window": _Key(int, SecuritySpec.freshness_window, _window),
+_SECURITY_KEYS: dict[str, Key] = {
+    "command_key_file": Key(str, None),
+    "command_key_env": Key(str, None),
+    "freshness_window": Key(int, SecuritySpec.freshness_window, _window),
 }
-_TOP_KEYS: dict[str, _Key] = {"name": _Key(str, None), "description": _Key(str, "")}
-#: Plants whose scenarios configure the adaptive sliding-mode law
-#: (:class:`~controller.sliding_mode.SlidingModeParams`) on a task-space reference
-#: (:data:`~controller.arm_trajectory.ARM_KINDS`).
-_ARM_PLANTS = ("two_link_arm",)
-
+_TOP_KEYS: dict[str, Key] = {
+    "name": Key(str, None),
+    "description": Key(str, ""),
+    "presets": Key(list, ()),
+}
 _SECTIONS = ("run", "plant", "controller", "trajectory", "faults", "bridge", "security")
 
 
-class _Checker:
-    """Collects the problems of one scenario file, each with its line."""
-
-    def __init__(self, path: Path, text: str) -> None:
-        self.path = path
-        self.lines = _Lines(text)
-        self.problems: list[tuple[int, str]] = []  # (line, problem)
-
-    def add(self, section: str | None, key: str | None, what: str, line: int | None = None) -> None:
-        # a key may be a dotted path into a sub-table, e.g. "bridge_rx[1].drop_p": the
-        # line of that key of the second [[faults.bridge_rx]] table, else of its table
-        parts = () if key is None else tuple(re.sub(r"\[(\d+)\]", r".[\1]", key).split("."))
-        where = self.lines.of(*(p for p in (section, *parts) if p is not None))
-        if section is None:
-            label = key or ""
-        else:
-            label = f"[{section}]" if key is None else f"[{section}] {key}"
-        self.problems.append((line or where, f"{self.path}:{line or where}: {label}: {what}"))
-
-    def table(self, data: dict[str, Any], section: str | None) -> dict[str, Any]:
-        """``data[section]`` if it is a table (or absent: empty); a problem otherwise."""
-        if section is None:
-            return data
-        raw = data.get(section, {})
-        if not isinstance(raw, dict):
-            self.add(None, section, f"must be a table [{section}], got {_toml_type(raw)}")
-            return {}
-        return raw
-
-    def keys(
-        self,
-        raw: dict[str, Any],
-        section: str | None,
-        schema: Mapping[str, _Key],
-        ignore: tuple[str, ...] = (),
-        what: str = "",
-        prefix: str = "",
-    ) -> dict[str, Any]:
-        """Check ``raw`` against ``schema``; return the valid values, defaults filled in.
-
-        A key with a problem is left out of the result, so that cross-checks
-        that need it can see that it is not available.
-        """
-        out: dict[str, Any] = {}
-        for key, value in raw.items():
-            if key in ignore:
-                continue
-            spec = schema.get(key)
-            if spec is None:
-                close = difflib.get_close_matches(key, list(schema), n=1)
-                hint = f"; did you mean {close[0]!r}?" if close else ""
-                known = ", ".join(schema) or "none"
-                self.add(section, prefix + key, f"unknown key{what} (known: {known}){hint}")
-                continue
-            problem = _type_problem(value, spec.type)
-            if problem is None and spec.check is not None:
-                problem = spec.check(value)
-            if problem is not None:
-                self.add(section, prefix + key, problem)
-                continue
-            out[key] = float(value) if spec.type is float else value
-        for key, spec in schema.items():
-            if key in out or key in raw:
-                continue
-            if spec.default is _REQUIRED:
-                self.add(section, prefix + key, f"missing{what}: this key is required")
-            else:
-                out[key] = spec.default
-        return out
-
-
 def _check_plant_parameters(
-    checker: _Checker, raw: dict[str, Any], plant_name: str | None
+    checker: Checker, raw: dict[str, Any], plant_name: str | None
 ) -> dict[str, float | int | bool]:
     """``[plant]``: each key must be a parameter of the plant, of its type, within min/max."""
     if plant_name is None:  # the plant itself is wrong: that problem is already listed
@@ -776,7 +536,7 @@ def _check_plant_parameters(
             )
             continue
         want = {"Real": float, "Integer": int, "Boolean": bool}[var.type]
-        problem = _type_problem(value, want)
+        problem = type_problem(value, want)
         if problem is None and want is not bool:
             if var.min is not None and value < var.min:
                 problem = f"{value!r} is below the minimum {var.min!r} of {where}"
@@ -789,68 +549,8 @@ def _check_plant_parameters(
     return out
 
 
-def _schema_of(cls: type, exclude: tuple[str, ...] = ()) -> dict[str, _Key]:
-    """A section schema from a dataclass's fields (types and defaults)."""
-    return {
-        f.name: _Key(
-            {"float": float, "int": int, "str": str, "bool": bool}[str(f.type)],
-            _REQUIRED if f.default is dataclasses.MISSING else f.default,
-        )
-        for f in dataclasses.fields(cls)
-        if f.name not in exclude
-    }
-
-
-def _check_arm_controller(
-    checker: _Checker, raw: dict[str, Any], dt_s: float | None
-) -> SlidingModeParams | None:
-    """``[controller]`` of an arm: the fields of :class:`SlidingModeParams` but ``dt_s``."""
-    schema = _schema_of(SlidingModeParams, exclude=("dt_s",))
-    values = checker.keys(raw, "controller", schema)
-    if set(values) != set(schema) or dt_s is None:
-        return None
-    spec = SlidingModeParams(dt_s=dt_s, **values)
-    for key, what in spec.problems():
-        checker.add("controller", key, what)
-    return spec
-
-
-def _check_trajectory(
-    checker: _Checker,
-    raw: dict[str, Any] | None,
-    dt_s: float | None,
-    kinds: Mapping[str, type] = KINDS,
-) -> TrajectorySpec | ArmTrajectorySpec | None:
-    """``[trajectory]``: ``kind`` selects the spec class; its fields are the keys."""
-    if raw is None:
-        checker.add("trajectory", None, "missing: every scenario needs a nominal trajectory")
-        return None
-    kind = raw.get("kind")
-    if kind is None:
-        checker.add("trajectory", "kind", f"missing: must be one of {', '.join(kinds)}")
-        return None
-    problem = _type_problem(kind, str) or _one_of(*kinds)(kind)
-    if problem is not None:
-        checker.add("trajectory", "kind", problem)
-        return None
-    cls = kinds[kind]
-    schema = _schema_of(cls)
-    values = checker.keys(raw, "trajectory", schema, ignore=("kind",), what=f" for kind {kind!r}")
-    if set(values) != set(schema):
-        return None
-    spec = cls(**values)
-    problems = (
-        spec.problems()
-        if kinds is ARM_KINDS
-        else trajectory_problems(spec, dt_s if dt_s is not None else math.inf)
-    )
-    for key, what in problems:
-        checker.add("trajectory", key, what)
-    return spec
-
-
 def _check_security(
-    checker: _Checker, raw: dict[str, Any], folder: Path, plant_name: str | None
+    checker: Checker, raw: dict[str, Any], folder: Path, plant_name: str | None
 ) -> SecuritySpec:
     """``[security]``: one key source that yields a 128-bit key, for a plant with a layout."""
     values = checker.keys(raw, "security", _SECURITY_KEYS)
@@ -904,7 +604,7 @@ def _message_names(plant_name: str | None) -> set[str] | None:
 
 
 def _check_window(
-    checker: _Checker, label: str, values: dict[str, Any], duration_s: float | None
+    checker: Checker, label: str, values: dict[str, Any], duration_s: float | None
 ) -> None:
     """A fault's ``start_s``/``stop_s``: stop after start, start before the end of the run."""
     start_s, stop_s = values.get("start_s"), values.get("stop_s")
@@ -921,7 +621,7 @@ def _check_window(
 
 
 def _check_rx_rules(
-    checker: _Checker,
+    checker: Checker,
     name: str,
     raw: object,
     plant_name: str | None,
@@ -933,12 +633,12 @@ def _check_rx_rules(
     elif isinstance(raw, list):
         tables, labels = raw, [f"{name}[{n}]" for n in range(len(raw))]
     else:
-        checker.add("faults", name, f"must be a table or an array of tables, got {_toml_type(raw)}")
+        checker.add("faults", name, f"must be a table or an array of tables, got {toml_type(raw)}")
         return ()
     rules: list[RxFaults] = []
     for table, label in zip(tables, labels, strict=True):
         if not isinstance(table, dict):
-            checker.add("faults", label, f"must be a table, got {_toml_type(table)}")
+            checker.add("faults", label, f"must be a table, got {toml_type(table)}")
             continue
         before = len(checker.problems)
         values = checker.keys(
@@ -960,7 +660,7 @@ def _check_rx_rules(
                     checker.add(
                         "faults",
                         f"{label}.ids",
-                        f"must hold message names or integer IDs, got {_toml_type(item)} {item!r}",
+                        f"must hold message names or integer IDs, got {toml_type(item)} {item!r}",
                     )
                 elif not 0 <= item <= _MAX_EXTENDED_ID:
                     checker.add("faults", f"{label}.ids", f"{item:#x} is not a 29-bit identifier")
@@ -998,32 +698,32 @@ def _protocol_message(plant_name: str | None, name: str | None) -> Any:
 
 
 def _check_rogue(
-    checker: _Checker, raw: object, plant_name: str | None, duration_s: float | None
+    checker: Checker, raw: object, plant_name: str | None, duration_s: float | None
 ) -> tuple[RogueSpec, ...]:
     """``[faults] rogue``: an array of tables, each checked for the keys of its kind."""
     if isinstance(raw, dict):
         raw = [raw]
     if not isinstance(raw, list):
-        checker.add("faults", "rogue", f"must be an array of tables, got {_toml_type(raw)}")
+        checker.add("faults", "rogue", f"must be an array of tables, got {toml_type(raw)}")
         return ()
     entries: list[RogueSpec] = []
     for n, table in enumerate(raw):
         label = f"rogue[{n}]"
         if not isinstance(table, dict):
-            checker.add("faults", label, f"must be a table, got {_toml_type(table)}")
+            checker.add("faults", label, f"must be a table, got {toml_type(table)}")
             continue
         kind = table.get("kind")
         if kind is None:
             checker.add("faults", f"{label}.kind", f"missing: one of {', '.join(ROGUE_KINDS)}")
             continue
-        problem = _type_problem(kind, str) or _one_of(*ROGUE_KINDS)(kind)
+        problem = type_problem(kind, str) or one_of(*ROGUE_KINDS)(kind)
         if problem is not None:
             checker.add("faults", f"{label}.kind", problem)
             continue
         before = len(checker.problems)
         schema = {k: _ROGUE_KEYS[k] for k in (*_ROGUE_COMMON, *_ROGUE_KIND_KEYS[kind])}
         if kind == "flood":
-            schema["rate_hz"] = _Key(object, None, _flood_rate)
+            schema["rate_hz"] = Key(object, None, _flood_rate)
         article = "an" if kind[0] in "aeiou" else "a"
         values = checker.keys(
             table, "faults", schema, what=f" of {article} {kind} entry", prefix=f"{label}."
@@ -1073,7 +773,7 @@ def _signal_problem(spec: Any, name: str, value: object) -> str | None:
         if value not in choices.values():
             return f"{name} = {value!r} is not in its value table ({', '.join(choices.values())})"
         return None
-    problem = _type_problem(value, float)
+    problem = type_problem(value, float)
     if problem is not None:
         return f"{name} {problem}"
     lo, hi, unit = spec.signal_range(name)
@@ -1083,7 +783,7 @@ def _signal_problem(spec: Any, name: str, value: object) -> str | None:
 
 
 def _check_faults(
-    checker: _Checker, raw_faults: dict[str, Any], plant_name: str | None, duration_s: float | None
+    checker: Checker, raw_faults: dict[str, Any], plant_name: str | None, duration_s: float | None
 ) -> dict[str, Any]:
     """``[faults]``: the section's keys, rules and rogue entries, as FaultSpec fields."""
     faults = checker.keys(raw_faults, "faults", _FAULT_KEYS, ignore=(*_RX_RULES, "rogue"))
@@ -1103,13 +803,13 @@ def _check_faults(
 
 
 def _parse(path: Path, text: str) -> Scenario:
-    checker = _Checker(path, text)
+    checker = Checker(path, text)
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        found = _TOML_ERROR_RE.search(str(exc))
+        found = TOML_ERROR_RE.search(str(exc))
         line = int(found.group(1)) if found else checker.lines.last
-        message = _TOML_ERROR_RE.sub("", str(exc)).strip()
+        message = TOML_ERROR_RE.sub("", str(exc)).strip()
         column = f" (column {found.group(2)})" if found else ""
         raise ConfigError(
             f"{path}: invalid TOML", [f"{path}:{line}: TOML syntax error: {message}{column}"]
@@ -1142,17 +842,27 @@ def _parse(path: Path, text: str) -> Scenario:
     plant_parameters = _check_plant_parameters(
         checker, checker.table(data, "plant"), run.get("plant")
     )
-    arm = run.get("plant") in _ARM_PLANTS
-    if arm:
-        arm_controller = _check_arm_controller(checker, checker.table(data, "controller"), dt_s)
-    else:
-        controller = checker.keys(checker.table(data, "controller"), "controller", _CONTROLLER_KEYS)
-    trajectory = _check_trajectory(
-        checker,
-        checker.table(data, "trajectory") if "trajectory" in data else None,
-        dt_s,
-        ARM_KINDS if arm else KINDS,
-    )
+    # the plant's own control program checks its [controller] and [trajectory] sections
+    # (an unknown plant is already a problem; its sections are checked as the default
+    # plant's, so that a file's other mistakes are still all reported at once)
+    controller = trajectory = None
+    plant = run.get("plant", RunSpec.plant)
+    if plant is not None:
+        module = plant_module(plant)
+        controller = module.parse_controller(checker, checker.table(data, "controller"), dt_s)
+        if "trajectory" in data:
+            trajectory = module.parse_trajectory(checker, checker.table(data, "trajectory"), dt_s)
+        else:
+            checker.add("trajectory", None, "missing: every scenario needs a nominal trajectory")
+        known = getattr(module, "PRESETS", {})
+        for name in top.get("presets", ()):
+            if name not in known:
+                checker.add(
+                    None,
+                    "presets",
+                    f"{name!r} is not a preset of plant {plant!r} (its presets: "
+                    f"{', '.join(known) or 'none'})",
+                )
     faults = _check_faults(
         checker, checker.table(data, "faults"), run.get("plant"), run.get("duration_s")
     )
@@ -1176,9 +886,11 @@ def _parse(path: Path, text: str) -> Scenario:
         raise ConfigError(f"{path}: {n} problem{'s' if n > 1 else ''}", problems)
     assert dt_s is not None
     assert trajectory is not None
+    assert controller is not None
     return Scenario(
         name=top["name"] if top["name"] is not None else path.stem,
         description=top["description"],
+        presets=tuple(top["presets"]),
         path=path,
         source_text=text,
         run=RunSpec(
@@ -1188,13 +900,7 @@ def _parse(path: Path, text: str) -> Scenario:
             mode=RunMode(run["mode"]),
         ),
         plant_parameters=MappingProxyType(dict(plant_parameters)),
-        controller=arm_controller
-        if arm
-        else ControllerSpec(
-            mode=ControlMode(controller["mode"]),
-            impedance=ImpedanceParams(**{k: controller[k] for k in _IMPEDANCE_KEYS}, dt_s=dt_s),
-            position=PositionLoopParams(**{k: controller[k] for k in _POSITION_KEYS}, dt_s=dt_s),
-        ),
+        controller=controller,
         trajectory=trajectory,
         faults=FaultSpec(**faults),
         bridge=BridgeSpec(**bridge),
@@ -1253,11 +959,7 @@ def with_overrides(
         if not (rate_hz > 0 and math.isfinite(rate_hz)):
             raise ConfigError(f"--rate {rate_hz}: must be a positive number of Hz")
         run = dataclasses.replace(run, rate_hz=float(rate_hz))
-        controller = dataclasses.replace(
-            controller,
-            impedance=dataclasses.replace(controller.impedance, dt_s=1.0 / rate_hz),
-            position=dataclasses.replace(controller.position, dt_s=1.0 / rate_hz),
-        )
+        controller = plant_module(run.plant).with_period(controller, 1.0 / rate_hz)
     if mode is not None:
         run = dataclasses.replace(run, mode=RunMode(mode))
     if duration_s is not None:
@@ -1289,11 +991,11 @@ def with_faults(scenario: Scenario, lines: list[str] | tuple[str, ...]) -> Scena
     merged = scenario.faults
     problems: list[str] = []
     for number, line in enumerate(lines, start=1):
-        checker = _Checker(Path(f"--fault {number}"), f"[faults]\n{line}")
+        checker = Checker(Path(f"--fault {number}"), f"[faults]\n{line}")
         try:
             raw = tomllib.loads(line)
         except tomllib.TOMLDecodeError as exc:
-            message = _TOML_ERROR_RE.sub("", str(exc)).strip()
+            message = TOML_ERROR_RE.sub("", str(exc)).strip()
             problems.append(f"--fault {number}: {line!r} is not a TOML key = value: {message}")
             continue
         faults = _check_faults(checker, raw, scenario.run.plant, scenario.run.duration_s)

@@ -29,15 +29,13 @@ import can
 
 from can_bridge.node import tick_ns
 from can_bridge.protocol import Protocol
-from can_bridge.protocol.frames import from_can_message, to_can_message
+from can_bridge.protocol.frames import SENSORS_VALID, from_can_message, to_can_message
 from can_bridge.trace import INTERNALS_TOPIC, TraceWriter
 from controller.app import ControlApp
 
 log = logging.getLogger(__name__)
 
 STATUS_EVERY_S = 0.1
-#: SensorStatus validity flags of a sensor message: bit0 and bit1, one per measured signal.
-SENSORS_VALID = 0b11
 
 
 class Status(enum.StrEnum):

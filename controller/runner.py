@@ -19,10 +19,9 @@ from can_bridge.scenario import Scenario
 from can_bridge.trace import TraceWriter
 from controller.app import make_app
 from controller.node import ControllerNode, ControllerStats
-from controller.stick_cylinder import make_law
 from hilcan import __version__
 
-__all__ = ["SensorCycleClock", "make_law", "run_controller"]
+__all__ = ["SensorCycleClock", "run_controller"]
 
 
 class SensorCycleClock:

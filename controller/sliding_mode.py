@@ -5,7 +5,7 @@ Pure code: no bus, no clock. One :meth:`AdaptiveSlidingMode.update` per sample
 takes the end effector's position, velocity and the measured contact force in
 the compliance frame and the reference ``x_r, ẋ_r, ẍ_r``, and returns the new
 input ``u`` (an acceleration, m/s²) that eq 5 turns into joint torques
-(:mod:`controller.two_link_arm`). Axis ``i`` of every array is compliance axis
+(the two-link arm's control program). Axis ``i`` of every array is compliance axis
 ``x_{i+1}``; an environment occupies ``x_i ≥ 0`` on the axes marked in
 ``environment``.
 

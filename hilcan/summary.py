@@ -4,7 +4,6 @@ an embedded run, a two-process run, or a trace someone sends you)."""
 from __future__ import annotations
 
 import collections
-import importlib
 import json
 from pathlib import Path
 
@@ -40,13 +39,13 @@ def summarise(path: Path) -> dict[str, object]:
 
 def _plant_metrics(reader: TraceReader, meta: dict[str, dict[str, str]]) -> dict[str, object]:
     """The figures of the plant's own control program (``run_metrics`` of
-    ``controller/<plant>.py``), when the trace says which plant it ran."""
-    from controller.app import APPS
+    ``controller/plants/<plant>.py``), when the trace says which plant it ran."""
+    from controller.app import control_plants, plant_module
 
     plant = meta.get("scenario", {}).get("run.plant", "stick_cylinder")
-    if plant not in APPS or not reader.topics().get(TRUTH_TOPIC):
+    if plant not in control_plants() or not reader.topics().get(TRUTH_TOPIC):
         return {}
-    return importlib.import_module(APPS[plant]).run_metrics(reader)
+    return plant_module(plant).run_metrics(reader)
 
 
 def _dt(reader: TraceReader) -> float:

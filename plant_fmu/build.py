@@ -30,8 +30,11 @@ HERE = Path(__file__).parent
 FMI_DIR = HERE / "fmi"
 BUILD_DIR = HERE / "_build"
 
-#: The plants, by folder name. A new plant adds its folder and one entry here.
-PLANTS: tuple[str, ...] = ("stick_cylinder", "two_link_arm")
+#: The plants, by folder name: every folder here that holds a ``plant.toml`` (nothing else
+#: lists plants; a new plant is a new folder).
+PLANTS: tuple[str, ...] = tuple(
+    sorted(p.name for p in HERE.iterdir() if p.is_dir() and (p / "plant.toml").is_file())
+)
 
 _CAUSALITIES = ("parameter", "input", "output")
 _TYPES = ("Real", "Integer", "Boolean")

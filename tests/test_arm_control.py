@@ -12,17 +12,21 @@ import pytest
 from can_bridge.bus import BusConfig
 from can_bridge.scenario import load_scenario
 from can_bridge.trace import TraceReader
-from can_bridge.trace.plots import PRESET_FOR_SCENARIO, preset, save_png
+from can_bridge.trace.plots import save_png
 from controller.arm_trajectory import CircleSpec, LanzonS5Spec
+from controller.plants.two_link_arm import ArmModel, TaskFrame, run_metrics
 from controller.sliding_mode import AdaptiveSlidingMode, SlidingModeParams
-from controller.two_link_arm import ArmModel, TaskFrame, run_metrics
 from hilcan import launcher
 from hilcan.errors import ConfigError
+from hilcan.figures import draw
+
+#: The arm's URDF: the plant's own, which the shipped scenarios name as the nominal model.
+URDF = Path(__file__).parent.parent / "plant_fmu" / "two_link_arm" / "two_link_arm.urdf"
 
 
 def test_lumped_model_is_point_masses_at_the_link_ends() -> None:
     """Ĥ from the URDF with the masses moved: the textbook point-mass inertia (§6.2)."""
-    model = ArmModel(lumped=True)
+    model = ArmModel(URDF, lumped=True)
     m1, m2 = model.masses
     l1, l2 = 0.3, 0.27  # §6.1's link lengths
     assert (m1, m2) == pytest.approx((0.484, 0.260))
@@ -35,12 +39,12 @@ def test_lumped_model_is_point_masses_at_the_link_ends() -> None:
         np.testing.assert_allclose(model.inertia(q), expected, atol=1e-12)
     # the plant's distributed masses differ from it: the paper's model uncertainty
     q = np.array([0.3, 1.2])
-    assert np.abs(ArmModel(lumped=False).inertia(q) - model.inertia(q)).max() > 1e-3
+    assert np.abs(ArmModel(URDF, lumped=False).inertia(q) - model.inertia(q)).max() > 1e-3
 
 
 def test_kinematics_place_the_tip_in_the_compliance_frame() -> None:
     """The default start (q = −0.88, 1.91) puts the tip 7 cm outside the wall x = 0.4 m."""
-    x, xd, jac, _ = ArmModel().kinematics(np.array([-0.88, 1.91]), np.zeros(2), TaskFrame())
+    x, xd, jac, _ = ArmModel(URDF).kinematics(np.array([-0.88, 1.91]), np.zeros(2), TaskFrame())
     assert x == pytest.approx([-0.07, 0.0], abs=2e-3)
     assert xd == pytest.approx([0.0, 0.0])
     assert abs(np.linalg.det(jac)) > 1e-3
@@ -134,7 +138,7 @@ def test_s5_stiffness_estimate_ends_within_ten_percent(s5_run) -> None:
 def test_s5_impact_overshoot_is_in_the_run_summary(s5_run, tmp_path) -> None:
     trace, m = s5_run
     png = save_png(
-        preset(PRESET_FOR_SCENARIO["arm_s5_corner"], TraceReader(trace)), tmp_path / "a.png"
+        draw(load_scenario("arm_s5_corner").presets[0], TraceReader(trace)), tmp_path / "a.png"
     )
     assert png.stat().st_size > 10_000
     lines = launcher.summary_lines(
@@ -164,7 +168,7 @@ def test_circle_follows_the_semicircle_and_regulates_the_force(circle_run, tmp_p
     on_surface = x1 >= 0.0
     assert np.ptp(x2[on_surface]) > 0.1
     assert x1[on_surface].max() < 1e-3  # it stays at the surface, never 7 cm inside
-    png = save_png(preset(PRESET_FOR_SCENARIO["arm_circle"], reader), tmp_path / "circle.png")
+    png = save_png(draw(load_scenario("arm_circle").presets[0], reader), tmp_path / "circle.png")
     assert png.stat().st_size > 10_000
 
 
@@ -301,7 +305,11 @@ def test_uncertainty_of_the_lumped_model_over_the_task_region() -> None:
     models over the scenarios' region (10 cm around the surface, |ẋ| ≤ 1 m/s):
     1.3 ≤ g_ii ≤ 2.0, |g_ij| ≤ 0.4; |f| ≤ 0.47 m/s² from the rigid-body mismatch,
     ≤ 2.4 m/s² with the joint friction the nominal model leaves out."""
-    plant, nominal, frame = ArmModel(lumped=False), ArmModel(lumped=True), TaskFrame((0.4, 0.05))
+    plant, nominal, frame = (
+        ArmModel(URDF, lumped=False),
+        ArmModel(URDF, lumped=True),
+        TaskFrame((0.4, 0.05)),
+    )
     rng = np.random.default_rng(1)
     g_diag, g_off, f_rigid, f_all = [], [], [], []
     coulomb, viscous = np.array([0.03, 0.015]), np.array([0.02, 0.01])  # the URDF's
@@ -326,4 +334,4 @@ def test_uncertainty_of_the_lumped_model_over_the_task_region() -> None:
     assert 0.3 < max(f_rigid) < 0.5
     assert 1.5 < max(f_all) < 2.5
     # the scenarios' V_ii = 1.35 is therefore not a worst-case bound (README: why)
-    assert load_scenario("arm_circle").controller.v_diag < max(g_diag)
+    assert load_scenario("arm_circle").controller.law.v_diag < max(g_diag)

@@ -264,10 +264,10 @@ def test_scenario_problems_through_the_controller_entry_point(tmp_path) -> None:
 
 @pytest.fixture
 def mapping_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
-    """A folder standing in for can_bridge/mappings (the plant's mapping is found by name)."""
+    """A folder standing in for the machines' mappings (a plant's mapping is found by name)."""
     folder = tmp_path / "mappings"
     folder.mkdir()
-    monkeypatch.setattr(can_bridge.mapping, "MAPPING_DIR", folder)
+    monkeypatch.setattr(can_bridge.mapping, "mapping_file", lambda name: folder / f"{name}.toml")
     return folder
 
 

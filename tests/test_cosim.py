@@ -25,7 +25,8 @@ from can_bridge.runner import run_bridge
 from can_bridge.scenario import load_scenario, with_overrides
 from can_bridge.trace import EVENTS_TOPIC, INTERNALS_TOPIC, TRUTH_TOPIC, TraceReader
 from controller.design import steady_state_ratio
-from controller.runner import make_law, run_controller
+from controller.plants.stick_cylinder import make_law
+from controller.runner import run_controller
 from hilcan import launcher
 from plant_fmu import fmu_path
 from plant_fmu.runtime import PlantInstance

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import contextlib
 import functools
-import importlib.util
 import itertools
 import time
 from collections.abc import Iterator
@@ -38,7 +37,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from can_bridge.mapping import MAPPING_DIR, load_mapping
+from can_bridge.machines import mapping_file
+from can_bridge.mapping import load_mapping
 from can_bridge.node import Bridge
 from can_bridge.protocol import (
     MessageSpec,
@@ -58,7 +58,7 @@ from can_bridge.protocol.frames import from_can_message, to_can_message
 from can_bridge.protocol.j1939 import MAX_EXTENDED_ID, PDU2_THRESHOLD, make_id, split_id
 from can_bridge.scenario import Scenario, list_scenarios, load_scenario
 from can_bridge.trace import TraceWriter
-from controller.app import APPS, make_app
+from controller.app import control_plants, make_app
 from controller.node import ControllerNode, Status
 from hilcan.errors import HilcanError
 from plant_fmu import fmu_path, load_plant
@@ -70,7 +70,7 @@ HEAVY = settings(max_examples=60, deadline=None, database=None)
 
 PLANTS = available_protocols()
 #: Plants whose bridge can be built: a protocol and a mapping.
-BRIDGE_PLANTS = [p for p in PLANTS if (MAPPING_DIR / f"{p}.toml").is_file()]
+BRIDGE_PLANTS = [p for p in PLANTS if mapping_file(p).is_file()]
 NOT_A_DATA_FRAME = "not_a_29bit_data_frame"
 
 
@@ -87,7 +87,7 @@ def _controller_scenarios() -> dict[str, str]:
             plant = load_scenario(name).run.plant
         except HilcanError:
             continue  # a broken scenario is test_scenario's business
-        if plant in PLANTS and plant in APPS and importlib.util.find_spec(APPS[plant]):
+        if plant in PLANTS and plant in control_plants():
             found.setdefault(plant, name)
     return found
 

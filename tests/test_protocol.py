@@ -12,19 +12,20 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from can_bridge.machines import protocol_file
 from can_bridge.protocol import (
     RxStatus,
     available_protocols,
     load_protocol,
     validate_dbc,
 )
-from can_bridge.protocol.codec import PROTOCOL_DIR, Receiver
+from can_bridge.protocol.codec import Receiver
 from can_bridge.protocol.frames import from_can_message, to_can_message
 from can_bridge.protocol.j1939 import make_id, split_id
 from hilcan.errors import ConfigError, ProtocolError
 
 PROTO = load_protocol("stick_cylinder")
-DBC = PROTOCOL_DIR / "stick_cylinder.dbc"
+DBC = protocol_file("stick_cylinder")
 
 # The contract of the brief: (name, priority, PGN, SA, DLC, period µs, payload signals).
 CONTRACT = [

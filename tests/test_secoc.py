@@ -335,7 +335,7 @@ def test_an_overlay_that_strays_from_the_plain_message_is_refused(
     bad = bad.replace("[0|16777215]", "[0|65535]")
     assert bad != text
     (tmp_path / "stick_cylinder.dbc").write_text(bad, encoding="cp1252")
-    monkeypatch.setattr(secoc, "SECOC_DIR", tmp_path)
+    monkeypatch.setattr(secoc, "secoc_file", lambda name: tmp_path / f"{name}.dbc")
     with pytest.raises(ConfigError) as err:
         secured()
     problems = "\n".join(err.value.problems)
@@ -346,7 +346,7 @@ def test_an_overlay_that_strays_from_the_plain_message_is_refused(
 def test_a_plant_without_an_overlay_cannot_turn_the_profile_on(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(secoc, "SECOC_DIR", tmp_path)
+    monkeypatch.setattr(secoc, "secoc_file", lambda name: tmp_path / f"{name}.dbc")
     with pytest.raises(ConfigError, match="no authenticated command layout"):
         secured()
 

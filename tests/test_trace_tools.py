@@ -21,6 +21,7 @@ from hilcan import cli, launcher
 from hilcan.commands.record import record
 from hilcan.commands.replay import replay
 from hilcan.errors import TraceError
+from hilcan.figures import draw
 
 A_PAPER = 4.55  # eq 35 of Salcudean et al.: the position loop's pole, 1/s
 RUNS = {  # name -> (scenario, duration s)
@@ -120,7 +121,7 @@ def test_presets_plot_the_trace_series(runs) -> None:
     def series(key: str, topic: str, field: str) -> tuple[np.ndarray, np.ndarray]:
         return TraceReader(runs[key]).series(topic, field)
 
-    fig = plots.preset("fig3", TraceReader(runs["position"]))
+    fig = draw("fig3", TraceReader(runs["position"]))
     (x0, y0), (_x1, y1) = _lines(fig)
     t, ld = series("position", INTERNALS_TOPIC, "l_d_m")
     _, l = series("position", INTERNALS_TOPIC, "l_m")
@@ -130,7 +131,7 @@ def test_presets_plot_the_trace_series(runs) -> None:
     assert fig.axes[0].get_ylabel() == "extension (m)"
     assert fig.axes[0].get_xlabel() == "time (s)"
 
-    ((x, y),) = _lines(plots.preset("fig5", TraceReader(runs["environment"])))
+    ((x, y),) = _lines(draw("fig5", TraceReader(runs["environment"])))
     _, ext = series("environment", TRUTH_TOPIC, "extension_m")
     _, f = series("environment", TRUTH_TOPIC, "load_pin_force_N")
     _, c = series("environment", TRUTH_TOPIC, "contact")
@@ -138,28 +139,26 @@ def test_presets_plot_the_trace_series(runs) -> None:
     np.testing.assert_array_equal(y, f[c > 0.5])
     assert x.size > 100
 
-    lines = _lines(plots.preset("fig6", TraceReader(runs["sinusoid"])))
+    lines = _lines(draw("fig6", TraceReader(runs["sinusoid"])))
     for (_, y), field in zip(lines, ("l0_m", "l_d_m", "l_m"), strict=True):
         np.testing.assert_array_equal(y, series("sinusoid", INTERNALS_TOPIC, field)[1])
 
-    (_, diff), (_, hf) = _lines(plots.preset("fig7", TraceReader(runs["sinusoid"])))
+    (_, diff), (_, hf) = _lines(draw("fig7", TraceReader(runs["sinusoid"])))
     l0 = series("sinusoid", INTERNALS_TOPIC, "l0_m")[1]
     np.testing.assert_array_equal(diff, l0 - series("sinusoid", INTERNALS_TOPIC, "l_m")[1])
     np.testing.assert_array_equal(hf, series("sinusoid", INTERNALS_TOPIC, "hf_m")[1])
 
-    fig = plots.preset("fig8", TraceReader(runs["pulsed"]))
+    fig = draw("fig8", TraceReader(runs["pulsed"]))
     *_, (_, force) = _lines(fig)
     np.testing.assert_array_equal(force, series("pulsed", TRUTH_TOPIC, "load_pin_force_N")[1])
     assert fig.axes[1].get_ylabel() == "force (N)"
 
 
 def test_plot_command_writes_pngs(runs, tmp_path) -> None:
-    for scenario, preset in plots.PRESET_FOR_SCENARIO.items():
-        if scenario.startswith("arm_"):
-            continue  # the two-link arm's presets: tests/test_arm_control.py
-        key = next(k for k, (name, _) in RUNS.items() if name == scenario)
-        out = tmp_path / f"{preset}.png"
-        assert hilcan("trace", "plot", runs[key], "--preset", preset, "-o", out) == 0
+    for key, (scenario, _) in RUNS.items():
+        for preset in load_scenario(scenario).presets:
+            out = tmp_path / f"{preset}.png"
+            assert hilcan("trace", "plot", runs[key], "--preset", preset, "-o", out) == 0
         assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert out.stat().st_size > 10_000
     out = tmp_path / "signals.png"

@@ -45,11 +45,10 @@ import e2e.p01
 from cantools.database.can import Database, Message
 from cantools.database.errors import DecodeError, EncodeError
 
+from can_bridge.machines import machines, protocol_file
 from can_bridge.protocol.j1939 import MAX_EXTENDED_ID, split_id
 from hilcan.errors import ConfigError, ProtocolError
 
-#: Folder holding one ``<plant>.dbc`` per machine; the registry is its contents.
-PROTOCOL_DIR = Path(__file__).parent
 #: The plant whose protocol is used when none is named.
 DEFAULT_PROTOCOL = "stick_cylinder"
 
@@ -652,8 +651,8 @@ def _value_problem(spec: MessageSpec, name: str, value: Any) -> str | None:
 
 
 def available_protocols() -> list[str]:
-    """Plant names with a protocol, i.e. the ``*.dbc`` files next to this module."""
-    return sorted(p.stem for p in PROTOCOL_DIR.glob("*.dbc"))
+    """Plant names with a protocol: the machines of :mod:`can_bridge.machines`."""
+    return machines()
 
 
 def protocol_path(name_or_path: str | os.PathLike[str]) -> Path:
@@ -666,7 +665,7 @@ def protocol_path(name_or_path: str | os.PathLike[str]) -> Path:
     """
     text = os.fspath(name_or_path)
     if _PLANT_NAME.match(text):
-        path = PROTOCOL_DIR / f"{text}.dbc"
+        path = protocol_file(text)
         if not path.is_file():
             raise ConfigError(
                 f"no protocol for plant {text!r}; known: {', '.join(available_protocols())}"

@@ -10,6 +10,11 @@ import can
 
 from can_bridge.protocol.j1939 import MAX_EXTENDED_ID
 
+#: A sensor message's ``SensorStatus`` with every validity flag set (bits 0 and 1: each
+#: sensor message carries two measured signals, one flag each). Sensor ECU and controller
+#: both use this one definition.
+SENSORS_VALID = 0b0011
+
 #: Data bytes a classic CAN frame carries at most.
 CLASSIC_MAX_DLC = 8
 

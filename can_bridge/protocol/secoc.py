@@ -10,7 +10,7 @@ the controller and the valve ECU hold, over
     data ID (16 bit, big-endian) ‖ the plain frame without its CRC byte ‖
     full freshness value (64 bit, big-endian)
 
-The layout lives in a DBC overlay, ``secoc/<plant>.dbc`` next to the plant's
+The layout lives in a DBC overlay, ``can_bridge/machines/<plant>/secoc.dbc`` next to the plant's
 protocol: each message listed there replaces the plant's message of that name.
 A secured message is its plain frame (same identifier, same signals at the same
 bits) followed by the ``Authenticator`` signal, which fills the rest of the 8
@@ -54,11 +54,11 @@ from typing import TYPE_CHECKING
 
 import e2e.p01
 
+from can_bridge.machines import machines, secoc_file
 from can_bridge.protocol.codec import (
     COUNTER_SIGNAL,
     P01_COUNTER_MODULUS,
     P01_DATA_ID_MODE,
-    PROTOCOL_DIR,
     MessageSpec,
     Protocol,
     Receiver,
@@ -75,8 +75,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-#: Folder of the overlays: ``secoc/<plant>.dbc`` holds the plant's secured messages.
-SECOC_DIR = PROTOCOL_DIR / "secoc"
 #: The signal that carries the truncated MAC in a secured message.
 AUTHENTICATOR_SIGNAL = "Authenticator"
 #: AES-128: the key is 16 bytes.
@@ -250,12 +248,12 @@ class AuthLayout:
 
 def overlay_path(plant: str) -> Path:
     """The overlay DBC of ``plant`` (it need not exist)."""
-    return SECOC_DIR / f"{plant}.dbc"
+    return secoc_file(plant)
 
 
 def secured_plants() -> list[str]:
-    """Plants with an authenticated command layout (an overlay in :data:`SECOC_DIR`)."""
-    return sorted(p.stem for p in SECOC_DIR.glob("*.dbc"))
+    """Plants with an authenticated command layout (``secoc.dbc`` in its machine folder)."""
+    return [name for name in machines() if secoc_file(name).is_file()]
 
 
 _SAME_SIGNAL = (

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from can_bridge.bus import add_bus_arguments, config_from_args
@@ -82,11 +83,14 @@ def run(args: argparse.Namespace) -> int:
     )
     if args.plot:
         from can_bridge.trace import TraceReader
-        from can_bridge.trace.plots import PRESET_FOR_SCENARIO, preset, save_png
+        from can_bridge.trace.plots import save_png
+        from hilcan.figures import draw
 
-        name = PRESET_FOR_SCENARIO.get(scenario.name, "fig8")
-        png = save_png(preset(name, TraceReader(result.trace)), result.trace.with_suffix(".png"))
-        print(f"plot: {png} ({name})")
+        reader = TraceReader(result.trace)
+        for name in scenario.presets:
+            png = result.trace.with_name(f"{result.trace.stem}-{name}.png")
+            save_png(draw(name, reader), png)
+            print(f"plot: {png} ({name})", file=sys.stderr if args.json else sys.stdout)
     if args.json:
         print(launcher.dump_json(result))
     else:

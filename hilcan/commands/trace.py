@@ -42,7 +42,11 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         metavar="TOPIC:FIELD",
         help="signal to plot, e.g. /plant/truth:extension_m (repeatable)",
     )
-    plot.add_argument("--preset", help="fig3, fig5, fig6, fig7 or fig8")
+    plot.add_argument(
+        "--preset",
+        help="a figure of the plant's paper (stick cylinder: fig3 fig5 fig6 fig7 fig8; two-link "
+        "arm: lanzon_fig7 lanzon_fig24); default: the presets the trace's scenario names",
+    )
     plot.add_argument("-o", "--out", type=Path, help="PNG file (default: TRACE-<preset>.png)")
     plot.add_argument("--dpi", type=int, default=120)
 
@@ -235,21 +239,32 @@ def _info(args: argparse.Namespace) -> int:
 
 def _plot(args: argparse.Namespace) -> int:
     from can_bridge.trace import plots
+    from hilcan import figures
 
-    if not args.signal and not args.preset:
-        raise ConfigError(f"give --signal TOPIC:FIELD or --preset ({', '.join(plots.PRESETS)})")
     if args.signal and args.preset:
         raise ConfigError("give either --signal or --preset, not both")
-    if args.preset and args.preset not in plots.PRESETS:
-        raise plots.PlotError(
-            f"unknown preset {args.preset!r}; presets: {', '.join(plots.PRESETS)}"
-        )
     signals = [plots.Signal.parse(s) for s in args.signal]
     reader = open_trace(args.trace)
-    fig = plots.preset(args.preset, reader) if args.preset else plots.plot_signals(reader, signals)
-    out = args.out or args.trace.with_name(f"{args.trace.stem}-{args.preset or 'signals'}.png")
-    plots.save_png(fig, out, dpi=args.dpi)
-    print(f"wrote {out}")
+    if signals:
+        out = args.out or args.trace.with_name(f"{args.trace.stem}-signals.png")
+        plots.save_png(plots.plot_signals(reader, signals), out, dpi=args.dpi)
+        print(f"wrote {out}")
+        return 0
+    # no option: the presets the trace's own scenario names
+    names = (args.preset,) if args.preset else figures.scenario_presets(reader)
+    if not names:
+        plant = figures.plant_of(reader)
+        known = figures.presets_of(plant) if plant else figures.all_presets()
+        raise ConfigError(
+            f"{args.trace}: its scenario names no preset; give --signal TOPIC:FIELD or "
+            f"--preset ({', '.join(known)})"
+        )
+    if args.out is not None and len(names) > 1:
+        raise ConfigError(f"the scenario names {len(names)} presets; -o takes one: give --preset")
+    for name in names:
+        out = args.out or args.trace.with_name(f"{args.trace.stem}-{name}.png")
+        plots.save_png(figures.draw(name, reader), out, dpi=args.dpi)
+        print(f"wrote {out}")
     return 0
 
 

@@ -4,12 +4,13 @@ around the adaptive sliding-mode law (:mod:`controller.sliding_mode`), on the
 
 The nominal model is the paper's *lumped* one (§5, §6.2): each link's mass a
 point at its far end, no inertia about it. It is built with pinocchio's Python
-bindings from the plant's own URDF (`plant_fmu/two_link_arm/two_link_arm.urdf`):
-the geometry (joint placements, the ``end_effector`` frame) and the link
-masses come from that file, only the mass distribution is replaced. So the
-plant (distributed masses, joint friction, torque limits, strain-gauge
-dynamics) and the controller differ exactly as the paper's model uncertainty
-does: Ĥ ≠ H, ĥ ≠ h, Ĵ = J (the kinematics are known).
+bindings from the URDF its ``[controller] nominal_urdf`` names (the shipped
+scenarios name the plant's own, `plant_fmu/two_link_arm/two_link_arm.urdf`;
+against a real arm, name the arm's): the geometry (joint placements, the
+``end_effector`` frame) and the link masses come from that file, only the mass
+distribution is replaced. So the plant (distributed masses, joint friction,
+torque limits, strain-gauge dynamics) and the controller differ exactly as the
+paper's model uncertainty does: Ĥ ≠ H, ĥ ≠ h, Ĵ = J (the kinematics are known).
 
 Per sample (eq 4, 5):
 
@@ -20,42 +21,41 @@ Per sample (eq 4, 5):
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
+from can_bridge.tomlcheck import REQUIRED, Checker, Key, check_kind_table, schema_of
+from can_bridge.trace.plots import Signal, new_figure, numeric
+from can_bridge.trace.writer import INTERNALS_TOPIC, TRUTH_TOPIC
 from controller.app import AppOutput
-from controller.arm_trajectory import ArmTrajectory, make_arm_trajectory
+from controller.arm_trajectory import ARM_KINDS, ArmTrajectory, make_arm_trajectory
 from controller.sliding_mode import AdaptiveSlidingMode, SlidingModeParams
 
 if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
     from can_bridge.scenario import Scenario
     from can_bridge.trace import TraceReader
 
 __all__ = [
     "SENSOR_MESSAGES",
     "ArmApp",
+    "ArmControllerSpec",
     "ArmModel",
     "TaskFrame",
     "make_app",
-    "urdf_path",
 ]
 
 SENSOR_MESSAGES = ("ArmAngles", "ArmSpeeds", "ArmForces")
-
-
-def urdf_path() -> Path:
-    """The arm's URDF, shipped in its plant folder."""
-    import plant_fmu
-
-    return Path(plant_fmu.__file__).parent / "two_link_arm" / "two_link_arm.urdf"
 
 
 @dataclass(frozen=True)
@@ -90,10 +90,12 @@ class ArmModel:
         ``False``: the URDF as it is (the plant's model).
     tilt_rad:
         The arm plane's tilt from horizontal about the base x axis (gravity).
+    urdf:
+        The arm's description (joints, ``end_effector`` frame, link masses).
     """
 
-    def __init__(self, *, lumped: bool = True, tilt_rad: float = 0.0, urdf: Path | None = None):
-        model = pin.buildModelFromUrdf(str(urdf or urdf_path()))
+    def __init__(self, urdf: Path, *, lumped: bool = True, tilt_rad: float = 0.0) -> None:
+        model = pin.buildModelFromUrdf(str(urdf))
         self.ee = model.getFrameId("end_effector")
         if lumped:
             # link 1's mass at the elbow, link 2's at the end effector, no inertia about them
@@ -204,33 +206,111 @@ class ArmApp:
         )
 
 
-def _plant_value(scenario: Scenario, name: str) -> float:
-    from plant_fmu import load_plant
+@dataclass(frozen=True)
+class ArmControllerSpec:
+    """``[controller]``: the law's parameters and what the controller knows of the task.
 
-    if name in scenario.plant_parameters:
-        return float(scenario.plant_parameters[name])
-    var = next(v for v in load_plant(scenario.run.plant).variables if v.name == name)
-    return float(var.start)
+    Attributes
+    ----------
+    law : SlidingModeParams
+        The adaptive sliding-mode law (eq 49–57); its keys are its fields but ``dt_s``.
+    nominal_urdf : Path
+        The URDF of the nominal model (geometry and link masses; made lumped).
+    surface_x_m, surface_y_m : float
+        A point of surface 1 (and of surface 2, at the corner), base frame, m.
+    surface_angle_rad : float
+        Angle from the base x axis to compliance axis x₁ (into the environment).
+    two_surfaces : bool
+        Whether axis 2 also meets a surface (the §5 corner).
+    tilt_rad : float
+        The arm plane's tilt from horizontal about the base x axis (gravity).
+    """
+
+    law: SlidingModeParams
+    nominal_urdf: Path
+    surface_x_m: float = 0.4
+    surface_y_m: float = 0.0
+    surface_angle_rad: float = 0.0
+    two_surfaces: bool = False
+    tilt_rad: float = 0.0
+
+    @property
+    def frame(self) -> TaskFrame:
+        """The compliance frame in the base frame."""
+        return TaskFrame((self.surface_x_m, self.surface_y_m), self.surface_angle_rad)
+
+
+_TASK_KEYS: dict[str, Key] = {
+    "nominal_urdf": Key(str, REQUIRED),
+    **schema_of(ArmControllerSpec, exclude=("law", "nominal_urdf")),
+}
+
+
+def parse_controller(
+    checker: Checker, raw: dict[str, Any], dt_s: float | None
+) -> ArmControllerSpec | None:
+    """``[controller]``: the fields of :class:`SlidingModeParams` but ``dt_s``, and the task's.
+
+    ``nominal_urdf`` is resolved against the scenario's folder and must exist.
+    """
+    law_schema = schema_of(SlidingModeParams, exclude=("dt_s",))
+    schema = {**law_schema, **_TASK_KEYS}
+    values = checker.keys(raw, "controller", schema)
+    if set(values) != set(schema) or dt_s is None:
+        return None
+    urdf = checker.path.parent / Path(values["nominal_urdf"]).expanduser()
+    if not urdf.is_file():
+        checker.add("controller", "nominal_urdf", f"no such file: {urdf}")
+        return None
+    law = SlidingModeParams(dt_s=dt_s, **{k: values[k] for k in law_schema})
+    for key, what in law.problems():
+        checker.add("controller", key, what)
+    task = {k: values[k] for k in _TASK_KEYS if k != "nominal_urdf"}
+    return ArmControllerSpec(law=law, nominal_urdf=urdf.resolve(), **task)
+
+
+def parse_trajectory(checker: Checker, raw: dict[str, Any], dt_s: float | None) -> Any:
+    """``[trajectory]``: ``kind`` selects the spec of :data:`ARM_KINDS`."""
+    spec = check_kind_table(checker, "trajectory", raw, ARM_KINDS)
+    if spec is not None:
+        for key, what in spec.problems():
+            checker.add("trajectory", key, what)
+    return spec
+
+
+def with_period(controller: ArmControllerSpec, dt_s: float) -> ArmControllerSpec:
+    """The configuration at control period ``dt_s``."""
+    return dataclasses.replace(controller, law=dataclasses.replace(controller.law, dt_s=dt_s))
+
+
+def controller_to_dict(controller: ArmControllerSpec) -> dict[str, Any]:
+    """``[controller]`` as its keys (``dt_s`` is the run's, not a key)."""
+    law = dataclasses.asdict(controller.law)
+    law.pop("dt_s")
+    task = {f.name: getattr(controller, f.name) for f in dataclasses.fields(controller)}
+    task.pop("law")
+    task["nominal_urdf"] = str(controller.nominal_urdf)
+    return {**law, **task}
+
+
+def make_trajectory(spec: Any, dt_s: float, n_ticks: int) -> ArmTrajectory:
+    """The task-space reference by tick."""
+    return make_arm_trajectory(spec, dt_s, n_ticks)
 
 
 def make_app(scenario: Scenario) -> ArmApp:
     """The arm's control program for ``scenario``.
 
-    The compliance frame (where the surfaces are) and the arm's tilt are the
-    task's: read from the scenario's ``[plant]`` values (or the plant's
-    defaults), as the paper's controller knows where the environment is (§4.1).
+    Everything it knows of the machine and the task comes from ``[controller]``:
+    where the surfaces are (as the paper's controller knows, §4.1), the arm's
+    tilt and its nominal URDF — never from the simulated plant.
     """
-    params = scenario.controller
-    assert isinstance(params, SlidingModeParams)
-    frame = TaskFrame(
-        origin_m=(_plant_value(scenario, "surface_x_m"), _plant_value(scenario, "surface_y_m")),
-        angle_rad=_plant_value(scenario, "surface_angle_rad"),
-    )
-    two_surfaces = bool(_plant_value(scenario, "surface_2_enabled"))
-    law = AdaptiveSlidingMode(params, environment=[True, two_surfaces])
-    trajectory = make_arm_trajectory(scenario.trajectory, scenario.dt_s, scenario.n_ticks)
-    model = ArmModel(lumped=True, tilt_rad=_plant_value(scenario, "tilt_rad"))
-    return ArmApp(law, trajectory, model, frame)
+    spec = scenario.controller
+    assert isinstance(spec, ArmControllerSpec)
+    law = AdaptiveSlidingMode(spec.law, environment=[True, spec.two_surfaces])
+    trajectory = make_trajectory(scenario.trajectory, scenario.dt_s, scenario.n_ticks)
+    model = ArmModel(spec.nominal_urdf, lumped=True, tilt_rad=spec.tilt_rad)
+    return ArmApp(law, trajectory, model, spec.frame)
 
 
 # --------------------------------------------------------------------------- run figures
@@ -312,3 +392,44 @@ def json_value(reader: TraceReader, record: str, key: str, default: float) -> fl
         return float(reader.metadata()[record][key])
     except (KeyError, ValueError):
         return default
+
+
+# --------------------------------------------------------------------------- figures
+
+
+def _arm_portrait(reader: TraceReader, title: str) -> Figure:
+    """Two-link arm: the x₁-x₂ portrait of x_r and x (top), the contact forces (bottom)."""
+    fig, (top, bottom) = new_figure(2, sharex=False)
+    _, xr1 = numeric(reader, Signal(INTERNALS_TOPIC, "x_r_1_m"))
+    _, xr2 = numeric(reader, Signal(INTERNALS_TOPIC, "x_r_2_m"))
+    _, x1 = numeric(reader, Signal(TRUTH_TOPIC, "x_1_m"))
+    _, x2 = numeric(reader, Signal(TRUTH_TOPIC, "x_2_m"))
+    top.plot(1e3 * xr1, 1e3 * xr2, "--", label="reference $x_r$")
+    top.plot(1e3 * x1, 1e3 * x2, label="end effector $x$")
+    top.axvline(0.0, color="k", lw=0.8)
+    top.set(xlabel="$x_1$ (mm)", ylabel="$x_2$ (mm)", title=title, aspect="equal")
+    top.legend(loc="best")
+    for n in (1, 2):
+        t, f = numeric(reader, Signal(TRUTH_TOPIC, f"F_{n}_N"))
+        if np.any(f != 0.0):
+            bottom.plot(t, f, label=f"contact force $F_{n}$")
+    bottom.set(xlabel="time (s)", ylabel="force (N)")
+    bottom.legend(loc="best")
+    return fig
+
+
+def lanzon_fig7(reader: TraceReader) -> Figure:
+    """Lanzon and Richards Fig 7 and 15: trajectory portrait in the corner and reaction forces."""
+    return _arm_portrait(reader, "Lanzon & Richards Fig 7/15: corner, portrait and forces")
+
+
+def lanzon_fig24(reader: TraceReader) -> Figure:
+    """Lanzon and Richards Fig 24 and 27: end-effector motion in the x₁-x₂ plane, reaction force."""
+    return _arm_portrait(reader, "Lanzon & Richards Fig 24/27: circle, motion and force")
+
+
+#: The figures of Lanzon and Richards this plant's runs redraw (``hilcan trace plot --preset``).
+PRESETS: dict[str, Callable[[TraceReader], Figure]] = {
+    "lanzon_fig7": lanzon_fig7,
+    "lanzon_fig24": lanzon_fig24,
+}

@@ -1,0 +1,71 @@
+"""The figure presets of every plant, and which ones a trace's scenario asks for.
+
+Each plant's control program (``controller/plants/<plant>.py``) owns its presets
+(``PRESETS``: name -> function drawing a matplotlib figure from a trace); a
+scenario names the ones that show what it is about (``presets = [...]``), and its
+trace carries that list in its ``scenario`` metadata. This module looks both up
+for ``hilcan run --plot`` and ``hilcan trace plot``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+from controller.app import control_plants, plant_module
+from hilcan.errors import ConfigError
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+    from can_bridge.trace import TraceReader
+
+__all__ = ["all_presets", "draw", "plant_of", "presets_of", "scenario_presets"]
+
+
+def presets_of(plant: str) -> dict[str, Callable[[TraceReader], Figure]]:
+    """The presets of one plant."""
+    return dict(getattr(plant_module(plant), "PRESETS", {}))
+
+
+def all_presets() -> dict[str, Callable[[TraceReader], Figure]]:
+    """Every plant's presets by name (preset names are unique across plants)."""
+    out: dict[str, Callable[[TraceReader], Figure]] = {}
+    for plant in control_plants():
+        out.update(presets_of(plant))
+    return out
+
+
+def plant_of(reader: TraceReader) -> str | None:
+    """The plant a trace's run was of, from its ``scenario`` metadata (None if absent)."""
+    plant = reader.metadata().get("scenario", {}).get("run.plant")
+    return plant if plant in control_plants() else None
+
+
+def scenario_presets(reader: TraceReader) -> tuple[str, ...]:
+    """The presets the trace's scenario names (empty if it names none)."""
+    raw = reader.metadata().get("scenario", {}).get("presets")
+    if raw is None:
+        return ()
+    try:
+        names = json.loads(raw)
+    except ValueError:
+        return ()
+    return tuple(str(n) for n in names) if isinstance(names, list) else ()
+
+
+def draw(name: str, reader: TraceReader) -> Figure:
+    """Draw preset ``name`` from the trace.
+
+    Raises
+    ------
+    ConfigError
+        Unknown preset (the message lists the presets of the trace's plant, or all).
+    """
+    plant = plant_of(reader)
+    known = presets_of(plant) if plant is not None else all_presets()
+    if name not in known:
+        where = f" of plant {plant!r}" if plant is not None else ""
+        raise ConfigError(f"unknown preset {name!r}; presets{where}: {', '.join(known)}")
+    return known[name](reader)

@@ -28,6 +28,7 @@ from controller.design import steady_state_ratio
 from controller.plants.stick_cylinder import make_law
 from controller.runner import run_controller
 from hilcan import launcher
+from hilcan.summary import summarise
 from plant_fmu import fmu_path
 from plant_fmu.runtime import PlantInstance
 
@@ -131,6 +132,19 @@ def test_pulsed_scenario_steady_state_follows_eq12(tmp_path: Path) -> None:
     ratio, k_e, k_d = pulse_ratio(trace)
     expected = steady_state_ratio(k_e, k_d)
     assert ratio == pytest.approx(expected, rel=0.03)
+    # the run summary states the same figure of merit, and the time in contact (all of it)
+    summary = summarise(trace.path)
+    assert summary["Fig 8 dl/dl0"] == pytest.approx(ratio, rel=0.02)
+    assert summary["Fig 8 K_e = df/dl N/m"] == pytest.approx(k_e, rel=0.03)
+    assert summary["eq 12 dl/dl0 = 1/(1 + K_e/K_D)"] == pytest.approx(expected, rel=0.03)
+    assert summary["time in contact s"] > 0.95 * 8.0
+
+
+def test_sinusoid_summary_gives_the_fig7_agreement_and_contact_share(tmp_path: Path) -> None:
+    trace = TraceReader(run_embedded(short("sinusoid_contact", 6.0), tmp_path))
+    summary = summarise(trace.path)
+    assert 20.0 < summary["share of time in contact %"] < 90.0  # the sine leaves the rope
+    assert summary["Fig 7 NRMSE of l0-l against H(s)f in contact %"] < 10.0
 
 
 # ---- safe state -----------------------------------------------------------------------
@@ -320,7 +334,7 @@ def test_hilcan_run_embedded_default_says_so_and_summarises(tmp_path: Path) -> N
     proc = cli("run", "--duration", "1", "--no-progress", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert "virtual bus" in proc.stdout
-    for word in ("cycles: 300", "deadline misses", "peak contact force", "tracking RMS"):
+    for word in ("cycles: 300", "deadline misses", "peak contact force", "time in contact"):
         assert word in proc.stdout
     traces = list((tmp_path / "runs").glob("pulsed-*.mcap"))
     assert len(traces) == 1

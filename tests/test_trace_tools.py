@@ -154,6 +154,21 @@ def test_presets_plot_the_trace_series(runs) -> None:
     assert fig.axes[1].get_ylabel() == "force (N)"
 
 
+def test_plot_with_no_option_draws_the_scenarios_own_presets(runs, tmp_path, capsys) -> None:
+    for key in ("sinusoid", "pulsed"):
+        trace = tmp_path / f"{key}.mcap"
+        trace.write_bytes(Path(runs[key]).read_bytes())
+        assert hilcan("trace", "plot", trace) == 0
+        wrote = sorted(p.name for p in tmp_path.glob(f"{key}-*.png"))
+        want = [f"{key}-{p}.png" for p in load_scenario(RUNS[key][0]).presets]
+        assert wrote == sorted(want)
+        assert all((tmp_path / w).stat().st_size > 1000 for w in want)
+    # a preset of another plant is refused, naming this plant's
+    capsys.readouterr()
+    assert hilcan("trace", "plot", runs["pulsed"], "--preset", "lanzon_fig7") == 1
+    assert "fig8" in capsys.readouterr().err
+
+
 def test_plot_command_writes_pngs(runs, tmp_path) -> None:
     for key, (scenario, _) in RUNS.items():
         for preset in load_scenario(scenario).presets:

@@ -176,33 +176,99 @@ def make_app(scenario: Scenario) -> StickCylinderApp:
     return StickCylinderApp(make_law(scenario), scenario.make_trajectory())
 
 
+#: In contact with the rope when the load-pin force exceeds this, N (the rope pulls; the
+#: unloaded pin reads friction and noise well below it).
+CONTACT_FORCE_N = 50.0
+
+
 def run_metrics(reader: TraceReader) -> dict[str, object]:
-    """Peak contact force, time in contact and tracking errors of a recorded run."""
-    import numpy as np
+    """The figures of merit of a recorded run: contact, and what the scenario showed.
 
-    from can_bridge.trace import INTERNALS_TOPIC, TRUTH_TOPIC
-
+    Time in contact is computed from the load-pin force (> :data:`CONTACT_FORCE_N`). A
+    pulsed run (Fig 8) gives δl/δl₀ at its edges, K_e = δf/δl and the eq 12 prediction
+    1/(1 + K_e/K_D); a run in contact gives the Fig 7 agreement of l₀ − l with H(s)f
+    (NRMSE over the samples in contact). A run without internals (a recorded machine)
+    gives the contact figures only.
+    """
     out: dict[str, object] = {}
     topics = reader.topics()
     t, force = reader.series(TRUTH_TOPIC, "load_pin_force_N")
-    _, contact = reader.series(TRUTH_TOPIC, "contact")
-    in_contact = contact > 0.5
-    dt = float(np.median(np.diff(t))) / 1e9 if len(t) > 1 else float("nan")
+    in_contact = np.abs(force) > CONTACT_FORCE_N
+    dt = float(np.median(np.diff(t))) if len(t) > 1 else float("nan")  # series: s
     peak = float(np.max(np.abs(force[in_contact]))) if in_contact.any() else 0.0
     out["peak contact force N"] = round(peak, 1)
     out["time in contact s"] = round(float(in_contact.sum()) * dt, 3)
-    if topics.get(INTERNALS_TOPIC):
-        _, l0 = reader.series(INTERNALS_TOPIC, "l0_m")
-        _, ld = reader.series(INTERNALS_TOPIC, "l_d_m")
-        _, l = reader.series(INTERNALS_TOPIC, "l_m")
-        ok = np.isfinite(l0) & np.isfinite(l) & np.isfinite(ld)
-        if ok.any():
-            out["tracking RMS l0-l mm"] = round(1e3 * float(np.sqrt(np.mean((l0 - l)[ok] ** 2))), 3)
-            out["tracking RMS l_d-l mm"] = round(
-                1e3 * float(np.sqrt(np.mean((ld - l)[ok] ** 2))), 3
+    out["share of time in contact %"] = round(100.0 * float(in_contact.mean()), 1)
+    if not topics.get(INTERNALS_TOPIC):
+        return out
+    ti, l0 = reader.series(INTERNALS_TOPIC, "l0_m")
+    _, l = reader.series(INTERNALS_TOPIC, "l_m")
+    _, hf = reader.series(INTERNALS_TOPIC, "hf_m")
+    _, f_int = reader.series(INTERNALS_TOPIC, "force_n")
+    ok = np.isfinite(l0) & np.isfinite(l) & np.isfinite(hf)
+    contact_i = ok & (np.abs(f_int) > CONTACT_FORCE_N)
+    if contact_i.sum() > 10:  # Fig 7: l0 - l = H(s) f in contact (eq 38)
+        err = (l0 - l - hf)[contact_i]
+        spread = float(np.ptp(hf[contact_i]))
+        if spread > 0:
+            out["Fig 7 NRMSE of l0-l against H(s)f in contact %"] = round(
+                100.0 * float(np.sqrt(np.mean(err**2))) / spread, 2
             )
-            out["tracking max |l0-l| mm"] = round(1e3 * float(np.max(np.abs(l0 - l)[ok])), 3)
+    meta = reader.metadata().get("scenario", {})
+    if meta.get("trajectory.kind") == "pulse":
+        out |= _pulse_figures(meta, t, force, ti, l0, l)
     return out
+
+
+def _pulse_figures(
+    meta: Mapping[str, str],
+    t_s: np.ndarray,
+    force_n: np.ndarray,
+    ti_s: np.ndarray,
+    l0_m: np.ndarray,
+    l_m: np.ndarray,
+) -> dict[str, object]:
+    """Fig 8: the settled steps δl and δf at each edge of l₀, K_e and eq 12."""
+    import json
+
+    def number(key: str) -> float:
+        return float(json.loads(meta[key]))
+
+    try:
+        start, period, duty = (number(f"trajectory.{k}") for k in ("start_s", "period_s", "duty"))
+        k_d = number("controller.k_d_n_per_m")
+    except (KeyError, ValueError):
+        return {}
+    edges = sorted(
+        e
+        for n in range(int((ti_s[-1] - start) // period) + 2)
+        for e in (start + n * period, start + (n + duty) * period)
+        if ti_s[0] + 0.3 < e < ti_s[-1]
+    )
+    rows = []
+    for a, b in zip([ti_s[0], *edges], [*edges, ti_s[-1] + 1e-9], strict=True):
+        window = (ti_s > b - 0.2) & (ti_s < b - 0.01)  # settled: the last 0.2 s of a level
+        if window.sum() < 3 or b - a < 0.4:
+            return {}
+        fw = (t_s > b - 0.2) & (t_s < b - 0.01)
+        rows.append((np.mean(l0_m[window]), np.mean(l_m[window]), np.mean(force_n[fw])))
+    if len(rows) < 2:
+        return {}
+    levels = np.array(rows)
+    d = np.abs(np.diff(levels, axis=0))
+    d = d[d[:, 0] > 1e-4]  # edges where l0 moved
+    if not len(d):
+        return {}
+    dl0, dl, df = (float(np.mean(d[:, k])) for k in range(3))
+    k_e = df / dl if dl > 0 else float("nan")
+    return {
+        "Fig 8 dl0 mm": round(1e3 * dl0, 2),
+        "Fig 8 dl mm": round(1e3 * dl, 2),
+        "Fig 8 df N": round(df, 1),
+        "Fig 8 dl/dl0": round(dl / dl0, 3),
+        "Fig 8 K_e = df/dl N/m": round(k_e, -2),
+        "eq 12 dl/dl0 = 1/(1 + K_e/K_D)": round(1.0 / (1.0 + k_e / k_d), 3),
+    }
 
 
 # --------------------------------------------------------------------------- figures

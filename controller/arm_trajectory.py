@@ -23,29 +23,22 @@ from typing import ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.interpolate import BPoly
 
 Piece = Callable[[NDArray], tuple[NDArray, ...]]
 
 __all__ = ["ARM_KINDS", "ArmTrajectory", "CircleSpec", "LanzonS5Spec", "make_arm_trajectory"]
 
 
-def _quintic(t: NDArray, t0: float, t1: float, a: tuple, b: tuple) -> tuple[NDArray, ...]:
-    """Quintic from state ``a = (x, v, acc)`` at t0 to ``b`` at t1: x, ẋ, ẍ at t."""
-    h = t1 - t0
-    x0, v0, a0 = a
-    x1, v1, a1 = b
-    c0, c1, c2 = x0, v0 * h, a0 * h * h / 2.0
-    d = x1 - c0 - c1 - c2
-    e = v1 * h - c1 - 2.0 * c2
-    f = a1 * h * h - 2.0 * c2
-    c3 = 10.0 * d - 4.0 * e + f / 2.0
-    c4 = -15.0 * d + 7.0 * e - f
-    c5 = 6.0 * d - 3.0 * e + f / 2.0
-    s = (t - t0) / h
-    x = c0 + s * (c1 + s * (c2 + s * (c3 + s * (c4 + s * c5))))
-    v = (c1 + s * (2 * c2 + s * (3 * c3 + s * (4 * c4 + s * 5 * c5)))) / h
-    acc = (2 * c2 + s * (6 * c3 + s * (12 * c4 + s * 20 * c5))) / (h * h)
-    return x, v, acc
+def _quintic(t0: float, t1: float, a: tuple, b: tuple) -> Piece:
+    """The quintic from state ``a = (x, ẋ, ẍ)`` at ``t0`` to state ``b`` at ``t1``.
+
+    Returns the function of t giving x, ẋ, ẍ (scipy's Bernstein form,
+    ``BPoly.from_derivatives``: two ends with three derivatives each make a quintic).
+    """
+    x = BPoly.from_derivatives([t0, t1], [list(a), list(b)])
+    v, acc = x.derivative(1), x.derivative(2)
+    return lambda tt: (x(tt), v(tt), acc(tt))
 
 
 def _problems(spec: object) -> list[tuple[str, str]]:
@@ -136,8 +129,7 @@ class LanzonS5Spec:
 
             return f
 
-        def spline(t0: float, t1: float, a: tuple, b: tuple) -> Piece:
-            return lambda tt: _quintic(tt, t0, t1, a, b)
+        spline = _quintic
 
         pieces: list[tuple[float, float, Piece]] = []
         t0 = 0.0
@@ -217,14 +209,13 @@ class CircleSpec:
         """(x_r, ẋ_r, ẍ_r), each of shape (len(t), 2)."""
         w = 2.0 * math.pi / self.period_s
         ts = self.spin_up_s
-        # θ̇ = w·S(t/ts) with the quintic smoothstep S, integrated in closed form
-        s = np.clip(t / ts, 0.0, 1.0)
-        smooth = s**3 * (10 - 15 * s + 6 * s * s)
-        smooth_rate = 30 * s**2 * (1 - s) ** 2 / ts
-        integral = ts * s**4 * (2.5 - 3 * s + s * s)  # ∫₀ᵗ S
-        theta = np.where(t < ts, w * integral, w * (ts * 0.5 + (t - ts)))
-        rate = w * smooth
-        acc = w * np.where(t < ts, smooth_rate, 0.0)
+        # θ̇: the quintic from rest to w over [0, ts] (zero θ̈ and θ⃛ at both ends), then w;
+        # θ is its integral from 0 (ts·w/2 at ts, by symmetry)
+        spin = BPoly.from_derivatives([0.0, ts], [[0.0, 0.0, 0.0], [w, 0.0, 0.0]])
+        during = np.clip(t, 0.0, ts)
+        theta = np.where(t < ts, spin.antiderivative()(during), w * (ts * 0.5 + (t - ts)))
+        rate = np.where(t < ts, spin(during), w)
+        acc = np.where(t < ts, spin.derivative()(during), 0.0)
         r = self.radius_m
         c, sn = np.cos(theta), np.sin(theta)
         x = np.stack([-r * c, r * sn], axis=1)

@@ -87,7 +87,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
+import scipy.signal
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = ["ADAPTATION_EVIDENCE", "AdaptiveSlidingMode", "SlidingModeOutput", "SlidingModeParams"]
@@ -219,10 +219,10 @@ def _sat(y: NDArray[np.float64]) -> NDArray[np.float64]:
 def _zoh(a: NDArray[np.float64], b: NDArray[np.float64], dt: float) -> tuple[NDArray, NDArray]:
     """Exact discretisation of ẋ = Ax + Bu with u held over dt."""
     n = a.shape[0]
-    block = np.zeros((n + 1, n + 1))
-    block[:n, :n], block[:n, n] = a, b
-    e = scipy.linalg.expm(block * dt)
-    return e[:n, :n], e[:n, n]
+    ad, bd, *_ = scipy.signal.cont2discrete(
+        (a, b.reshape(n, 1), np.zeros((1, n)), np.zeros((1, 1))), dt, method="zoh"
+    )
+    return ad, bd[:, 0]
 
 
 def _first_order(rate: NDArray[np.float64] | float, dt: float) -> NDArray[np.float64]:

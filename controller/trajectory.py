@@ -357,16 +357,12 @@ class _Ramp(Trajectory):
 
 
 def _butterworth2_lowpass(cutoff_hz: float, dt_s: float) -> tuple[NDArray, NDArray]:
-    """Coefficients ``(b, a)`` of a 2nd-order Butterworth low-pass, bilinear with prewarping."""
-    # analogue prototype H(s) = w² / (s² + √2 w s + w²), prewarped so that -3 dB is at cutoff_hz
-    w = (2.0 / dt_s) * math.tan(math.pi * cutoff_hz * dt_s)
-    c = 2.0 / dt_s  # s = c (z - 1)/(z + 1)
-    a0 = c * c + math.sqrt(2.0) * w * c + w * w
-    b = np.array([w * w, 2.0 * w * w, w * w]) / a0
-    a = np.array(
-        [1.0, (2.0 * w * w - 2.0 * c * c) / a0, (c * c - math.sqrt(2.0) * w * c + w * w) / a0]
-    )
-    return b, a
+    """Coefficients ``(b, a)`` of a 2nd-order Butterworth low-pass, bilinear with prewarping
+    (``scipy.signal.butter``: -3 dB at ``cutoff_hz``, Hz, at the sample period ``dt_s``, s)."""
+    from scipy.signal import butter  # only the noise kind needs scipy
+
+    b, a = butter(2, cutoff_hz, btype="low", fs=1.0 / dt_s)
+    return np.asarray(b, dtype=np.float64), np.asarray(a, dtype=np.float64)
 
 
 class _Noise(Trajectory):

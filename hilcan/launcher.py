@@ -41,6 +41,18 @@ from hilcan.errors import HilcanError
 READY_TIMEOUT_S = 30.0
 
 
+def notice(text: str) -> None:
+    """Write a one-line notice on stderr, so that stdout carries a command's output alone.
+
+    Parameters
+    ----------
+    text : str
+        The notice, without its newline.
+    """
+    sys.stderr.write(text + "\n")
+    sys.stderr.flush()
+
+
 @dataclass
 class RunResult:
     """What a run produced."""
@@ -82,15 +94,15 @@ def run(
     *,
     lockstep_wait_s: float = 1.0,
     show_progress: bool = True,
-    say: Callable[[str], object] = print,
+    say: Callable[[str], object] = notice,
     record: bool = True,
     rt_priority: int | None = None,
 ) -> RunResult:
     """Run one co-simulation; returns where the trace is and the node summaries.
 
-    ``say`` prints the one-line notices; ``record=False`` runs without any trace
-    (to measure what recording costs); ``rt_priority`` asks for SCHED_FIFO in
-    realtime mode.
+    ``say`` reports the one-line notices (default :func:`notice`, on stderr);
+    ``record=False`` runs without any trace (to measure what recording costs);
+    ``rt_priority`` asks for SCHED_FIFO in realtime mode.
     """
     prepare(scenario)  # every FMU / DBC / mapping problem before any bus is opened
     config = bus if bus is not None and bus.kwargs() else default_config()

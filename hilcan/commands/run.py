@@ -86,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
 
         name = PRESET_FOR_SCENARIO.get(scenario.name, "fig8")
         png = save_png(preset(name, TraceReader(result.trace)), result.trace.with_suffix(".png"))
-        print(f"plot: {png} ({name})")
+        launcher.notice(f"plot: {png} ({name})")
     if args.json:
         print(launcher.dump_json(result))
     else:

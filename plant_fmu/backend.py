@@ -1,11 +1,17 @@
 """In-tree PEP 517 build backend: builds every plant FMU into
 ``plant_fmu/_build/`` and then delegates to setuptools, which packages the
 FMUs as package data. Both ``pip install .`` and ``pip install -e .`` go
-through here, so an install always carries freshly built FMUs.
+through here, so an install always carries freshly built FMUs. An FMU already
+built from the present sources is kept (``plant_fmu.build.fmu_is_current``).
+
+The wheel holds the FMUs' shared libraries, so it is tagged for the platform
+that built it (``py3-none-linux_x86_64``), not ``any``. The sdist holds sources
+only (MANIFEST.in prunes ``_build``): a wheel made from it compiles the FMUs.
 """
 
 from __future__ import annotations
 
+import sysconfig
 import tomllib
 from pathlib import Path
 
@@ -31,9 +37,23 @@ def _build_fmus() -> None:
         print(f"hilcan: built {path}", flush=True)
 
 
+def _platform_tagged(config_settings: dict | None) -> dict:
+    """``config_settings`` with bdist_wheel's ``--plat-name`` set to this platform (the
+    FMUs' binaries are this platform's), unless the caller already chose one."""
+    settings = dict(config_settings or {})
+    options = settings.get("--build-option", [])
+    options = options.split() if isinstance(options, str) else list(options)
+    if not any(o.startswith("--plat-name") for o in options):
+        options += ["--plat-name", sysconfig.get_platform().replace("-", "_").replace(".", "_")]
+    settings["--build-option"] = options
+    return settings
+
+
 def build_wheel(wheel_directory, config_settings=None, metadata_directory=None):
     _build_fmus()
-    return _setuptools.build_wheel(wheel_directory, config_settings, metadata_directory)
+    return _setuptools.build_wheel(
+        wheel_directory, _platform_tagged(config_settings), metadata_directory
+    )
 
 
 def build_editable(wheel_directory, config_settings=None, metadata_directory=None):

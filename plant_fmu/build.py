@@ -9,6 +9,7 @@ before any dependency is present.
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 import platform
 import shutil
@@ -25,6 +26,8 @@ from pathlib import Path
 
 from hilcan.errors import BuildError
 from plant_fmu import urdf_cxx
+
+_log = logging.getLogger(__name__)
 
 HERE = Path(__file__).parent
 FMI_DIR = HERE / "fmi"
@@ -392,11 +395,27 @@ def pinocchio_include_dirs() -> list[Path]:
     )
 
 
+#: Set to 1 to turn compiler warnings into errors (CI does; users' builds only warn).
+WERROR_ENV = "HILCAN_WERROR"
+
+
+def warning_flags() -> list[str]:
+    """The compilers' warning flags: every warning, as an error only when
+    ``$HILCAN_WERROR`` is ``1`` (CI), so that a newer compiler on a user's
+    machine warns instead of failing the install."""
+    flags = ["-Wall", "-Wextra"]
+    if os.environ.get(WERROR_ENV, "").strip() == "1":
+        flags.append("-Werror")
+    return flags
+
+
 def _run(cmd: list[str], what: str) -> None:
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         tail = (proc.stderr or proc.stdout).strip().splitlines()[-40:]
         raise BuildError(f"{what} failed (exit {proc.returncode}):\n  " + "\n  ".join(tail))
+    if proc.stderr.strip():  # warnings (errors only under $HILCAN_WERROR): shown, not lost
+        _log.warning("%s: compiler warnings:\n%s", what, proc.stderr.strip())
 
 
 def compile_cxx_check(source: str, include_dirs: list[Path], out_dir: Path) -> Path:
@@ -406,7 +425,7 @@ def compile_cxx_check(source: str, include_dirs: list[Path], out_dir: Path) -> P
     src = out_dir / "check.cpp"
     src.write_text(source)
     lib = out_dir / "check.so"
-    cmd = [cxx, "-std=c++17", "-O1", "-fPIC", "-shared", "-Wall", "-Wextra", "-Werror"]
+    cmd = [cxx, "-std=c++17", "-O1", "-fPIC", "-shared", *warning_flags()]
     cmd += [*PINOCCHIO_DEFINES, *[f"-isystem{d}" for d in include_dirs], str(src), "-o", str(lib)]
     _run(cmd, f"compiling {src.name}")
     return lib
@@ -456,7 +475,7 @@ def build_fmu(
         shutil.copy2(HERE.parent / "LICENSE", src / "LICENSE.txt")
         lib = work / f"{plant.name}.so"
         cc = find_compiler(cxx=False)
-        warn = ["-Wall", "-Wextra", "-Werror"]
+        warn = warning_flags()
         objs = []
         plumbing = src / "hc_fmi2.c"
         obj = work / "hc_fmi2.o"

@@ -62,8 +62,7 @@ def test_every_shipped_scenario_runs_across_two_processes(name: str, tmp_path: P
     ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    start = proc.stdout.index("{")  # the JSON summary (notices may come before it)
-    summary = json.loads(proc.stdout[start:])
+    summary = json.loads(proc.stdout)  # stdout carries the JSON alone
     assert summary["trace"] == str(out)
     trace = TraceReader(out)
     nodes = {d["node"] for _, _, d in trace.messages([FRAMES_TOPIC])}

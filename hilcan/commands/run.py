@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 from can_bridge.bus import add_bus_arguments, config_from_args
@@ -90,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
         for name in scenario.presets:
             png = result.trace.with_name(f"{result.trace.stem}-{name}.png")
             save_png(draw(name, reader), png)
-            print(f"plot: {png} ({name})", file=sys.stderr if args.json else sys.stdout)
+            launcher.notice(f"plot: {png} ({name})")
     if args.json:
         print(launcher.dump_json(result))
     else:

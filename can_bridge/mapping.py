@@ -8,6 +8,7 @@ problem listed.
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import tomllib
@@ -44,6 +45,9 @@ class Mapping:
     command_signals: tuple[tuple[str, str], ...]  # (DBC signal, FMU input)
     neutral: dict[str, float]
     applied: tuple[tuple[str, str], ...] = ()  # (status DBC signal, FMU input it reports)
+    #: What the user is told but not stopped for: a DBC signal whose range does not cover
+    #: the mapped variable's declared range (values outside it cannot be carried).
+    warnings: tuple[str, ...] = ()
 
     @property
     def fmu_inputs(self) -> list[str]:
@@ -97,7 +101,11 @@ def load_mapping(
     def where(key: str) -> str:
         return f"{path}:{_line_of(text, key)}"
 
-    def check_fmu(var: str, causality: str, signal_unit: str, key: str) -> None:
+    warnings: list[str] = []
+
+    def check_fmu(
+        var: str, causality: str, signal_unit: str, key: str, span: tuple[float, float]
+    ) -> None:
         v = fmu_vars.get(var)
         if v is None:
             problems.append(f"{where(key)}: FMU {Path(fmu).name} has no variable {var!r}")
@@ -105,6 +113,20 @@ def load_mapping(
         if v.causality != causality:
             problems.append(
                 f"{where(key)}: FMU variable {var!r} is an {v.causality}, not an {causality}"
+            )
+        kinds = ("Real", "Boolean") if causality == "output" else ("Real",)
+        if v.type not in kinds:
+            problems.append(
+                f"{where(key)}: FMU variable {var!r} is {v.type}; a mapped {causality} must be "
+                f"{' or '.join(kinds)}"
+            )
+        low, high = _number(v.min), _number(v.max)
+        if (low is not None and low < span[0]) or (high is not None and high > span[1]):
+            declared = f"[{'-inf' if low is None else f'{low:g}'}, "
+            declared += f"{'inf' if high is None else f'{high:g}'}]"
+            warnings.append(
+                f"{where(key)}: FMU {causality} {var!r} is declared in {declared} but DBC signal "
+                f"{key} carries only [{span[0]:g}, {span[1]:g}]: values outside it are lost"
             )
         unit = v.unit or ""
         if signal_unit and unit and signal_unit not in _SAME_UNIT.get(unit, {unit}):
@@ -153,7 +175,8 @@ def load_mapping(
             if sig not in spec.payload_signals:
                 problems.append(f"{where(sig)}: message {msg_name} has no signal {sig!r}")
                 continue
-            check_fmu(str(var), "output", spec.signal_range(sig)[2], sig)
+            low, high, unit = spec.signal_range(sig)
+            check_fmu(str(var), "output", unit, sig, (low, high))
             pairs.append((sig, str(var)))
         sensors.append(SensorBinding(msg_name, tuple(pairs)))
     valve = table(data, "valve_ecu", "valve_ecu")
@@ -170,8 +193,10 @@ def load_mapping(
         if cmd_spec is not None and sig not in cmd_spec.payload_signals:
             problems.append(f"{where(sig)}: message {command} has no signal {sig!r}")
             continue
-        unit = cmd_spec.signal_range(sig)[2] if cmd_spec is not None else ""
-        check_fmu(str(var), "input", unit, sig)
+        low, high, unit = (
+            cmd_spec.signal_range(sig) if cmd_spec is not None else (-math.inf, math.inf, "")
+        )
+        check_fmu(str(var), "input", unit, sig, (low, high))
         cmd_pairs.append((sig, str(var)))
     neutral = {}
     for var, value in table(valve, "neutral", "valve_ecu.neutral").items():
@@ -207,7 +232,15 @@ def load_mapping(
         command_signals=tuple(cmd_pairs),
         neutral=neutral,
         applied=tuple(applied),
+        warnings=tuple(warnings),
     )
+
+
+def _number(value: object) -> float | None:
+    try:
+        return None if value is None else float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return None
 
 
 def _names(protocol: Protocol) -> set[str]:

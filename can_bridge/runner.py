@@ -22,17 +22,34 @@ from can_bridge.trace import TraceWriter
 from hilcan import __version__
 from hilcan.errors import FmuError
 from plant_fmu import fmu_path, load_plant
-from plant_fmu.runtime import PlantInstance
+from plant_fmu.runtime import PlantInstance, fmu_variables
 
 log = logging.getLogger(__name__)
 
 
 def prepare(scenario: Scenario, fmu: str | Path | None = None) -> tuple[Path, Protocol, Mapping]:
-    """Everything checkable before a bus is opened: FMU, DBC, mapping."""
+    """Everything checkable before a bus is opened: FMU, DBC, mapping (the shipped plant's,
+    or the user's machine folder's)."""
+    machine = scenario.machine
+    if machine is not None:
+        fmu_file = Path(fmu) if fmu else machine.fmu
+        protocol = secure_protocol(load_protocol(machine.protocol), scenario.security)
+        mapping = load_mapping(machine.mapping, protocol, fmu_file)
+        for warning in mapping.warnings:
+            log.warning("%s", warning)
+        return fmu_file, protocol, mapping
     fmu_file = Path(fmu) if fmu else fmu_path(scenario.run.plant)
     protocol = secure_protocol(load_protocol(scenario.run.plant), scenario.security)
     mapping = load_mapping(scenario.run.plant, protocol, fmu_file)
     return fmu_file, protocol, mapping
+
+
+def _variables(scenario: Scenario, fmu_file: Path, causality: str) -> list[str]:
+    """The plant's variables of one causality: from ``plant.toml``, or the user's FMU."""
+    if scenario.machine is None:
+        return [v.name for v in load_plant(scenario.run.plant).by_causality(causality)]
+    kinds = ("Real", "Boolean") if causality == "output" else ("Real",)
+    return [v.name for v in fmu_variables(fmu_file) if v.causality == causality and v.type in kinds]
 
 
 def run_bridge(
@@ -49,7 +66,7 @@ def run_bridge(
 ) -> BridgeStats:
     """Run the bridge for the scenario (``n_cycles`` defaults to its duration)."""
     fmu_file, protocol, mapping = prepare(scenario, fmu)
-    outputs = [v.name for v in load_plant(scenario.run.plant).by_causality("output")]
+    outputs = _variables(scenario, fmu_file, "output")
     owns_bus = isinstance(bus, BusConfig)
     the_bus = open_bus(bus) if isinstance(bus, BusConfig) else bus
     trace = TraceWriter(trace_path, profile="hilcan") if trace_path else None
@@ -96,8 +113,8 @@ def run_bridge(
                     },
                 )
                 params = {
-                    v.name: repr(plant.get(v.name))
-                    for v in load_plant(scenario.run.plant).by_causality("parameter")
+                    name: repr(plant.get(name))
+                    for name in _variables(scenario, fmu_file, "parameter")
                 }
                 trace.metadata("plant_parameters", params)
                 trace.attach(protocol.path.name, protocol.path.read_bytes(), "text/x-dbc")

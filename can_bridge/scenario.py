@@ -69,6 +69,7 @@ from typing import Any
 
 import hilcan
 from can_bridge.faults import COUNTER_POLICIES, ROGUE_KINDS, SILENT_NODES, RogueSpec, RxFaults
+from can_bridge.machines import NAME_RE, Machine, load_machine
 from can_bridge.tomlcheck import (
     REQUIRED,
     TOML_ERROR_RE,
@@ -81,9 +82,10 @@ from can_bridge.tomlcheck import (
     toml_type,
     type_problem,
 )
-from controller.app import control_plants, plant_module
-from hilcan.errors import BuildError, ConfigError
+from controller.app import plant_module
+from hilcan.errors import BuildError, ConfigError, FmuError
 from plant_fmu import PLANTS, load_plant
+from plant_fmu.runtime import fmu_variables
 
 __all__ = [
     "DEFAULT_SCENARIO",
@@ -131,12 +133,20 @@ class RunSpec:
         Control and bus rate, Hz; one tick is ``1 / rate_hz``.
     mode : RunMode
         Lockstep or real time.
+    app : str or None
+        The user's own control program, ``module`` or ``module:attribute`` (see
+        :func:`controller.app.load_program`), instead of the plant's shipped one.
+    machine : Path or None
+        The user's own machine folder (FMU, DBC, mapping: :func:`can_bridge.machines.load_machine`)
+        instead of the shipped plant's.
     """
 
     plant: str = "stick_cylinder"
     duration_s: float = 10.0
     rate_hz: float = 300.0
     mode: RunMode = RunMode.LOCKSTEP
+    app: str | None = None
+    machine: Path | None = None
 
     @property
     def dt_s(self) -> float:
@@ -278,6 +288,23 @@ class Scenario:
         """Number of ticks of the run."""
         return self.run.n_ticks
 
+    @property
+    def machine(self) -> Machine | None:
+        """The user's own machine (``[run] machine``), or None for the shipped plant."""
+        return None if self.run.machine is None else load_machine(self.run.machine)
+
+    @property
+    def protocol_source(self) -> str:
+        """What :func:`~can_bridge.protocol.load_protocol` takes: the plant's name, or the
+        user's machine's DBC."""
+        machine = self.machine
+        return self.run.plant if machine is None else str(machine.protocol)
+
+    @property
+    def program(self) -> Any:
+        """The control program: the plant's (``controller/plants/<plant>.py``) or ``[run] app``."""
+        return plant_module(self.run.plant, self.run.app, self.path.parent)
+
     def make_trajectory(self) -> Any:
         """The nominal trajectory at this scenario's tick period and duration.
 
@@ -286,9 +313,7 @@ class Scenario:
         Trajectory
             The reference by tick, as the plant's module makes it.
         """
-        return plant_module(self.run.plant).make_trajectory(
-            self.trajectory, self.dt_s, self.n_ticks
-        )
+        return self.program.make_trajectory(self.trajectory, self.dt_s, self.n_ticks)
 
     def to_dict(self) -> dict[str, Any]:
         """Everything the scenario sets, defaults included, as JSON-ready data.
@@ -299,7 +324,7 @@ class Scenario:
             ``name``, ``description``, ``path`` and one entry per section
             (``run`` also gives ``dt_s`` and ``n_ticks``); enums as their values.
         """
-        controller = plant_module(self.run.plant).controller_to_dict(self.controller)
+        controller = self.program.controller_to_dict(self.controller)
         return {
             "name": self.name,
             "description": self.description,
@@ -310,6 +335,8 @@ class Scenario:
                 "duration_s": self.run.duration_s,
                 "rate_hz": self.run.rate_hz,
                 "mode": self.run.mode.value,
+                "app": self.run.app,
+                "machine": None if self.run.machine is None else str(self.run.machine),
                 "dt_s": self.dt_s,
                 "n_ticks": self.n_ticks,
             },
@@ -386,20 +413,17 @@ def scenario_path(path_or_name: str | Path) -> Path:
     return path
 
 
-def _plants() -> list[str]:
-    """Plants that can run: an FMU folder and a control program of the same name."""
-    return [p for p in PLANTS if p in control_plants()]
-
-
 _RUN_KEYS: dict[str, Key] = {
     "plant": Key(
         str,
         RunSpec.plant,
-        lambda v: None if v in _plants() else f"unknown plant {v!r}; known: {', '.join(_plants())}",
+        lambda v: None if NAME_RE.match(v) else f"{v!r} is not a plant name (letters, digits, _)",
     ),
     "duration_s": Key(float, RunSpec.duration_s, gt0),
     "rate_hz": Key(float, RunSpec.rate_hz, gt0),
     "mode": Key(str, RunSpec.mode.value, one_of(*(m.value for m in RunMode))),
+    "app": Key(str, None),
+    "machine": Key(str, None),
 }
 
 _RX_RULES = ("bridge_rx", "controller_rx")
@@ -505,19 +529,26 @@ _SECTIONS = ("run", "plant", "controller", "trajectory", "faults", "bridge", "se
 
 
 def _check_plant_parameters(
-    checker: Checker, raw: dict[str, Any], plant_name: str | None
+    checker: Checker, raw: dict[str, Any], plant_name: str | None, machine: Machine | None
 ) -> dict[str, float | int | bool]:
-    """``[plant]``: each key must be a parameter of the plant, of its type, within min/max."""
-    if plant_name is None:  # the plant itself is wrong: that problem is already listed
+    """``[plant]``: each key must be a parameter of the plant, of its type, within min/max
+    (as the plant's ``plant.toml`` declares, or the user's FMU's model description)."""
+    if plant_name is None and machine is None:  # the plant is wrong: already listed
         return {}
     try:
-        plant = load_plant(plant_name)
-    except BuildError as exc:
-        checker.add("run", "plant", f"cannot read the plant declaration: {exc}")
+        if machine is not None:
+            variables = fmu_variables(machine.fmu)
+            where = str(machine.fmu)
+            plant_name = machine.name
+        else:
+            assert plant_name is not None
+            variables = load_plant(plant_name).variables
+            where = f"plant_fmu/{plant_name}/plant.toml"
+    except (BuildError, FmuError, ConfigError) as exc:
+        checker.add("run", "machine" if machine else "plant", f"cannot read the plant: {exc}")
         return {}
-    declared = {v.name: v for v in plant.variables}
-    parameters = [v.name for v in plant.variables if v.causality == "parameter"]
-    where = f"plant_fmu/{plant_name}/plant.toml"
+    declared = {v.name: v for v in variables}
+    parameters = [v.name for v in variables if v.causality == "parameter"]
     out: dict[str, float | int | bool] = {}
     for key, value in raw.items():
         var = declared.get(key)
@@ -535,7 +566,10 @@ def _check_plant_parameters(
                 f"is an {var.causality} of {plant_name!r}, not a parameter: it cannot be set here",
             )
             continue
-        want = {"Real": float, "Integer": int, "Boolean": bool}[var.type]
+        want = {"Real": float, "Integer": int, "Boolean": bool}.get(var.type)
+        if want is None:
+            checker.add("plant", key, f"is a {var.type} parameter: hilcan sets only numbers")
+            continue
         problem = type_problem(value, want)
         if problem is None and want is not bool:
             if var.min is not None and value < var.min:
@@ -802,7 +836,9 @@ def _check_faults(
     return faults
 
 
-def _parse(path: Path, text: str) -> Scenario:
+def _parse(
+    path: Path, text: str, app: str | None = None, machine: str | Path | None = None
+) -> Scenario:
     checker = Checker(path, text)
     try:
         data = tomllib.loads(text)
@@ -828,6 +864,26 @@ def _parse(path: Path, text: str) -> Scenario:
     top = checker.keys({k: v for k, v in data.items() if k in _TOP_KEYS}, None, _TOP_KEYS)
 
     run = checker.keys(checker.table(data, "run"), "run", _RUN_KEYS)
+    if app is not None:  # --app: the user's control program instead of the file's
+        run["app"] = app
+    if machine is not None:  # --machine: the user's machine folder
+        run["machine"] = str(Path(machine).resolve())
+    own: Machine | None = None
+    if run.get("machine") is not None:
+        try:
+            own = load_machine(path.parent / Path(run["machine"]).expanduser())
+        except ConfigError as exc:
+            checker.add("run", "machine", "; ".join([str(exc), *exc.problems]))
+            run.pop("machine")
+    elif run.get("plant") is not None and run["plant"] not in PLANTS:
+        checker.add(
+            "run",
+            "plant",
+            f"unknown plant {run['plant']!r}; known: {', '.join(PLANTS)} (or give [run] machine, "
+            "a folder with your FMU, DBC and mapping)",
+        )
+        run.pop("plant")
+    protocol_source = str(own.protocol) if own is not None else run.get("plant")
     dt_s: float | None = 1.0 / run["rate_hz"] if "rate_hz" in run else None
     if dt_s is not None and "duration_s" in run:
         ticks = run["duration_s"] * run["rate_hz"]
@@ -840,7 +896,7 @@ def _parse(path: Path, text: str) -> Scenario:
             )
 
     plant_parameters = _check_plant_parameters(
-        checker, checker.table(data, "plant"), run.get("plant")
+        checker, checker.table(data, "plant"), run.get("plant"), own
     )
     # the plant's own control program checks its [controller] and [trajectory] sections
     # (an unknown plant is already a problem; its sections are checked as the default
@@ -848,7 +904,11 @@ def _parse(path: Path, text: str) -> Scenario:
     controller = trajectory = None
     plant = run.get("plant", RunSpec.plant)
     if plant is not None:
-        module = plant_module(plant)
+        try:
+            module = plant_module(plant, run.get("app"), path.parent)
+        except ConfigError as exc:
+            checker.add("run", "app" if run.get("app") else "plant", str(exc))
+            module = plant_module(RunSpec.plant)
         controller = module.parse_controller(checker, checker.table(data, "controller"), dt_s)
         if "trajectory" in data:
             trajectory = module.parse_trajectory(checker, checker.table(data, "trajectory"), dt_s)
@@ -864,7 +924,7 @@ def _parse(path: Path, text: str) -> Scenario:
                     f"{', '.join(known) or 'none'})",
                 )
     faults = _check_faults(
-        checker, checker.table(data, "faults"), run.get("plant"), run.get("duration_s")
+        checker, checker.table(data, "faults"), protocol_source, run.get("duration_s")
     )
     bridge = checker.keys(checker.table(data, "bridge"), "bridge", _BRIDGE_KEYS)
     security = _check_security(
@@ -898,6 +958,8 @@ def _parse(path: Path, text: str) -> Scenario:
             duration_s=run["duration_s"],
             rate_hz=run["rate_hz"],
             mode=RunMode(run["mode"]),
+            app=run["app"],
+            machine=None if own is None else own.folder,
         ),
         plant_parameters=MappingProxyType(dict(plant_parameters)),
         controller=controller,
@@ -908,7 +970,11 @@ def _parse(path: Path, text: str) -> Scenario:
     )
 
 
-def load_scenario(path_or_name: str | Path = DEFAULT_SCENARIO) -> Scenario:
+def load_scenario(
+    path_or_name: str | Path = DEFAULT_SCENARIO,
+    app: str | None = None,
+    machine: str | Path | None = None,
+) -> Scenario:
     """Read and check a scenario; every problem of the file is reported at once.
 
     Parameters
@@ -916,6 +982,10 @@ def load_scenario(path_or_name: str | Path = DEFAULT_SCENARIO) -> Scenario:
     path_or_name : str or Path, optional
         A file, or the name of a shipped scenario (see :func:`scenario_path`);
         :data:`DEFAULT_SCENARIO` by default.
+    app : str, optional
+        A control program (``module`` or ``module:attribute``) replacing ``[run] app``.
+    machine : str or Path, optional
+        A machine folder replacing ``[run] machine``.
 
     Returns
     -------
@@ -934,7 +1004,7 @@ def load_scenario(path_or_name: str | Path = DEFAULT_SCENARIO) -> Scenario:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: cannot read the scenario: {exc}") from exc
-    return _parse(path, text)
+    return _parse(path, text, app, machine)
 
 
 def with_overrides(
@@ -959,7 +1029,7 @@ def with_overrides(
         if not (rate_hz > 0 and math.isfinite(rate_hz)):
             raise ConfigError(f"--rate {rate_hz}: must be a positive number of Hz")
         run = dataclasses.replace(run, rate_hz=float(rate_hz))
-        controller = plant_module(run.plant).with_period(controller, 1.0 / rate_hz)
+        controller = scenario.program.with_period(controller, 1.0 / rate_hz)
     if mode is not None:
         run = dataclasses.replace(run, mode=RunMode(mode))
     if duration_s is not None:
@@ -998,7 +1068,7 @@ def with_faults(scenario: Scenario, lines: list[str] | tuple[str, ...]) -> Scena
             message = TOML_ERROR_RE.sub("", str(exc)).strip()
             problems.append(f"--fault {number}: {line!r} is not a TOML key = value: {message}")
             continue
-        faults = _check_faults(checker, raw, scenario.run.plant, scenario.run.duration_s)
+        faults = _check_faults(checker, raw, scenario.protocol_source, scenario.run.duration_s)
         # "--fault 1:2: [faults] ..." -> "--fault 1: [faults] ...": the line is the flag
         problems += [re.sub(r"^(--fault \d+):\d+:", r"\1:", t) for _, t in checker.problems]
         kill_s = merged.kill_controller_at_s
@@ -1020,11 +1090,26 @@ def add_scenario_arguments(
     parser: argparse.ArgumentParser, scenario_help: str = "scenario name or TOML file"
 ) -> None:
     """The node CLIs' scenario flags: ``--scenario``, ``--trace``, ``--duration``,
-    ``--rate`` and the repeatable ``--fault``; :func:`scenario_from_args` reads them."""
+    ``--rate``, ``--app`` and the repeatable ``--fault``; :func:`scenario_from_args` reads
+    them."""
     parser.add_argument("--scenario", default=DEFAULT_SCENARIO, help=scenario_help)
     parser.add_argument("--trace", type=Path, help="write this node's MCAP trace here")
     parser.add_argument("--duration", type=float, help="override the scenario's duration, s")
     parser.add_argument("--rate", type=float, help="override the scenario's rate, Hz")
+    parser.add_argument(
+        "--app",
+        metavar="MODULE[:ATTR]",
+        help="your own control program instead of the plant's (a module, or an object or "
+        "class in it, with controller.app.ControlPlant's functions; a MODULE.py next to the "
+        "scenario is found there)",
+    )
+    parser.add_argument(
+        "--machine",
+        metavar="DIR",
+        type=Path,
+        help="your own machine instead of the plant's: a folder with its FMU (any FMI 2.0 "
+        "co-simulation FMU), its DBC and mapping.toml",
+    )
     parser.add_argument(
         "--fault",
         action="append",
@@ -1037,5 +1122,8 @@ def add_scenario_arguments(
 
 def scenario_from_args(args: argparse.Namespace, mode: str | None = None) -> Scenario:
     """The scenario the flags of :func:`add_scenario_arguments` designate, overrides applied."""
-    scenario = with_overrides(load_scenario(args.scenario), mode, args.duration, args.rate)
+    scenario = load_scenario(
+        args.scenario, getattr(args, "app", None), getattr(args, "machine", None)
+    )
+    scenario = with_overrides(scenario, mode, args.duration, args.rate)
     return with_faults(scenario, args.fault)

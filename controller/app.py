@@ -17,11 +17,13 @@ plot presets. :func:`plant_module` finds it by the scenario's plant.
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import pkgutil
 import re
+import sys
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from types import ModuleType
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
 from hilcan.errors import ConfigError
@@ -131,20 +133,131 @@ class ControlPlant(Protocol):
         ...
 
 
+class ControlProgram:
+    """A base for a user's own control program (``[run] app = "my_law:Program"``).
+
+    It provides every :class:`ControlPlant` function but :meth:`make_app`, with what a
+    program without a schema needs: ``[controller]`` and ``[trajectory]`` are handed over
+    as plain tables (``scenario.controller``, ``scenario.trajectory``: dicts), no plot
+    presets, no run figures. Override what your program checks or reports.
+    """
+
+    SENSOR_MESSAGES: tuple[str, ...] = ()
+    PRESETS: Mapping[str, Any] = {}
+
+    def parse_controller(self, checker: Checker, raw: dict[str, Any], dt_s: float | None) -> Any:
+        """``[controller]`` as it is (a dict)."""
+        return dict(raw)
+
+    def parse_trajectory(self, checker: Checker, raw: dict[str, Any], dt_s: float | None) -> Any:
+        """``[trajectory]`` as it is (a dict)."""
+        return dict(raw)
+
+    def with_period(self, controller: Any, dt_s: float) -> Any:
+        """The configuration does not depend on the period."""
+        return controller
+
+    def controller_to_dict(self, controller: Any) -> dict[str, Any]:
+        """The configuration as JSON-ready data."""
+        return dict(controller) if isinstance(controller, Mapping) else {"value": str(controller)}
+
+    def make_trajectory(self, spec: Any, dt_s: float, n_ticks: int) -> Any:
+        """No trajectory object: the app reads ``scenario.trajectory`` itself."""
+        return None
+
+    def make_app(self, scenario: Scenario) -> ControlApp:
+        """The control program's app; a subclass must say."""
+        raise NotImplementedError(f"{type(self).__name__}.make_app")
+
+    def default_presets(self, scenario_name: str) -> tuple[str, ...]:
+        """None."""
+        return ()
+
+    def run_metrics(self, reader: TraceReader) -> dict[str, object]:
+        """None."""
+        return {}
+
+
+#: What a control program must provide (the rest :class:`ControlProgram` can give).
+_REQUIRED_FUNCTIONS = (
+    "parse_controller",
+    "parse_trajectory",
+    "with_period",
+    "controller_to_dict",
+    "make_trajectory",
+    "make_app",
+)
+
+
+def load_program(spec: str, folder: Path | None = None) -> Any:
+    """A user's control program named ``module`` or ``module:attribute``.
+
+    ``module`` is a file ``<folder>/<module>.py`` (next to the scenario) or
+    ``./<module>.py`` when there is one, else an importable module; ``attribute`` names an
+    object or a class (instantiated) with the functions of :class:`ControlPlant` (subclass
+    :class:`ControlProgram` to get the defaults). Without ``attribute`` the module itself
+    is the program.
+
+    Raises
+    ------
+    ConfigError
+        The module cannot be imported, has no such attribute, or lacks a function.
+    """
+    module_name, _, attribute = spec.partition(":")
+    if not module_name or not all(part.isidentifier() for part in module_name.split(".")):
+        raise ConfigError(f"app {spec!r}: must be 'module' or 'module:attribute'")
+    files = [d / f"{module_name.replace('.', '/')}.py" for d in (folder, Path.cwd()) if d]
+    local = next((f for f in files if f.is_file()), None)
+    try:
+        if local is not None:
+            name = f"hilcan_app_{abs(hash(str(local.resolve())))}_{module_name.replace('.', '_')}"
+            module = sys.modules.get(name)
+            if module is None:
+                loader_spec = importlib.util.spec_from_file_location(name, local)
+                assert loader_spec is not None
+                assert loader_spec.loader is not None
+                module = importlib.util.module_from_spec(loader_spec)
+                sys.modules[name] = module
+                loader_spec.loader.exec_module(module)
+        else:
+            module = importlib.import_module(module_name)
+    except (ImportError, SyntaxError) as exc:
+        where = f" (nor a file {' or '.join(map(str, files))})" if local is None else ""
+        raise ConfigError(f"app {spec!r}: cannot import {module_name!r}{where}: {exc}") from exc
+    program: Any = module
+    if attribute:
+        try:
+            program = getattr(module, attribute)
+        except AttributeError:
+            raise ConfigError(f"app {spec!r}: {module_name} has no {attribute!r}") from None
+        if isinstance(program, type):
+            program = program()
+    missing = [f for f in _REQUIRED_FUNCTIONS if not callable(getattr(program, f, None))]
+    if missing:
+        raise ConfigError(
+            f"app {spec!r}: lacks {', '.join(missing)} (subclass controller.app.ControlProgram "
+            "for the defaults)"
+        )
+    return program
+
+
 def control_plants() -> list[str]:
     """Plants with a control program: the modules of ``controller/plants/``."""
     package = importlib.import_module(PLANTS_PACKAGE)
     return sorted(m.name for m in pkgutil.iter_modules(package.__path__) if not m.ispkg)
 
 
-def plant_module(plant: str) -> ModuleType:
-    """The control-program module of ``plant`` (``controller/plants/<plant>.py``).
+def plant_module(plant: str, app: str | None = None, folder: Path | None = None) -> Any:
+    """The control program of ``plant``: the user's ``app`` if given (see
+    :func:`load_program`; ``folder`` is the scenario's), else ``controller/plants/<plant>.py``.
 
     Raises
     ------
     ConfigError
         If there is none.
     """
+    if app is not None:
+        return load_program(app, folder)
     if not _NAME_RE.match(plant) or plant not in control_plants():
         raise ConfigError(
             f"plant {plant!r} has no control program (controller/plants/{plant}.py); "
@@ -155,7 +268,7 @@ def plant_module(plant: str) -> ModuleType:
 
 def make_app(scenario: Scenario) -> ControlApp:
     """The control program for the scenario's plant, built from the scenario."""
-    return plant_module(scenario.run.plant).make_app(scenario)
+    return scenario.program.make_app(scenario)
 
 
 def sensor_messages(plant: str) -> tuple[str, ...]:

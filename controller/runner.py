@@ -71,7 +71,7 @@ def run_controller(
     on_ready: Callable[[ControllerNode], None] | None = None,
 ) -> ControllerStats:
     """Serve the loop until ``max_cycles`` cycles, a stop, or ``idle_exit_s`` of silence."""
-    protocol = secure_protocol(load_protocol(scenario.run.plant), scenario.security)
+    protocol = secure_protocol(load_protocol(scenario.protocol_source), scenario.security)
     owns_bus = isinstance(bus, BusConfig)
     the_bus = open_bus(bus) if isinstance(bus, BusConfig) else bus
     trace = TraceWriter(trace_path, profile="hilcan") if trace_path else None

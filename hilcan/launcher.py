@@ -293,6 +293,7 @@ def _run_processes(
         repr(scenario.run.duration_s),
         "--rate",
         repr(scenario.run.rate_hz),
+        *(["--app", scenario.run.app] if scenario.run.app else []),
         *[flag for line in scenario.fault_args for flag in ("--fault", line)],
     ]
     flags = _bus_flags(config)

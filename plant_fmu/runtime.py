@@ -18,6 +18,7 @@ import logging
 import shutil
 import zipfile
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 
@@ -81,6 +82,56 @@ def read_description(fmu: str | Path) -> ModelDescription:
             function="load",
         )
     return md
+
+
+@dataclass(frozen=True)
+class FmuVariable:
+    """One scalar variable of an FMU's model description, with numbers as numbers.
+
+    Attributes
+    ----------
+    name, causality, type, unit : str
+        As the model description says (``type``: Real, Integer, Boolean, String...).
+    start : float, int, bool or None
+        Its start value, if declared.
+    min, max : float or None
+        Its declared range, if any.
+    """
+
+    name: str
+    causality: str
+    type: str
+    unit: str = ""
+    start: float | int | bool | None = None
+    min: float | None = None
+    max: float | None = None
+
+
+def fmu_variables(fmu: str | Path) -> list[FmuVariable]:
+    """The scalar variables of any FMI 2.0 Co-Simulation FMU (see :func:`read_description`)."""
+
+    def number(value: object) -> float | None:
+        try:
+            return None if value is None else float(value)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            return None
+
+    out = []
+    for v in read_description(fmu).modelVariables:
+        start: float | int | bool | None = None
+        if v.start is not None:
+            if v.type == "Boolean":
+                start = str(v.start).lower() in ("true", "1")
+            elif v.type in ("Integer", "Enumeration"):
+                start = int(float(v.start))
+            elif v.type == "Real":
+                start = float(v.start)
+        out.append(
+            FmuVariable(
+                v.name, v.causality, v.type, v.unit or "", start, number(v.min), number(v.max)
+            )
+        )
+    return out
 
 
 class PlantInstance:

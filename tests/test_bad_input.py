@@ -502,7 +502,7 @@ def test_an_fmu_error_mid_run_is_one_error_naming_the_call(failed_run) -> None:
     err = one_error(proc.returncode, proc.stderr)
     assert "stick_cylinder.fmu: fmi2DoStep returned Error" in err
     assert "became non-finite at t = 0.26" in err  # the FMU's own reason
-    assert f"trace up to the failure: {out}" in proc.stdout
+    assert f"trace up to the failure: {out}" in proc.stderr  # a notice: stderr
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]  # no parts left
 
 

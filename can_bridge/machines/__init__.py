@@ -8,15 +8,25 @@ A machine is the CAN side of a plant, as the bus sees it::
         mapping.toml    FMU variables <-> DBC signals (see :mod:`can_bridge.mapping`)
 
 Nothing else lists machines: :func:`machines` is the folders that hold a protocol.
+
+A user's own machine is a folder of the same shape that also holds its FMU (any FMI 2.0
+co-simulation FMU, from any tool): ``<name>.dbc`` (or the one DBC there), ``mapping.toml``
+and one ``*.fmu``; :func:`load_machine` finds them (``hilcan bridge --machine DIR``,
+``[run] machine = "DIR"``).
 """
 
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 from pathlib import Path
+
+from hilcan.errors import ConfigError
 
 __all__ = [
     "MACHINES_DIR",
+    "Machine",
+    "load_machine",
     "machine_dir",
     "machines",
     "mapping_file",
@@ -59,3 +69,63 @@ def machines(root: Path | None = None) -> list[str]:
         for p in folder.iterdir()
         if p.is_dir() and NAME_RE.match(p.name) and protocol_file(p.name, folder).is_file()
     )
+
+
+@dataclass(frozen=True)
+class Machine:
+    """A user's machine folder: its FMU, protocol DBC and mapping.
+
+    Attributes
+    ----------
+    name : str
+        The folder's name.
+    folder : Path
+        The folder.
+    fmu : Path
+        Its FMU.
+    protocol : Path
+        Its protocol DBC.
+    mapping : Path
+        Its FMU <-> DBC mapping.
+    """
+
+    name: str
+    folder: Path
+    fmu: Path
+    protocol: Path
+    mapping: Path
+
+
+def load_machine(folder: str | Path) -> Machine:
+    """The machine in ``folder``: one ``*.fmu``, its protocol DBC and ``mapping.toml``.
+
+    The protocol is ``<folder name>.dbc``, or else the one ``*.dbc`` that is not
+    ``secoc.dbc``.
+
+    Raises
+    ------
+    ConfigError
+        Every file that is missing or ambiguous, named.
+    """
+    path = Path(folder).expanduser()
+    if not path.is_dir():
+        raise ConfigError(f"{path}: no such machine folder")
+    problems: list[str] = []
+    fmus = sorted(path.glob("*.fmu"))
+    if len(fmus) != 1:
+        found = ", ".join(p.name for p in fmus) or "none"
+        problems.append(f"{path}: needs exactly one *.fmu (found: {found})")
+    dbc = path / f"{path.name}.dbc"
+    if not dbc.is_file():
+        dbcs = [p for p in sorted(path.glob("*.dbc")) if p.name != "secoc.dbc"]
+        if len(dbcs) == 1:
+            dbc = dbcs[0]
+        else:
+            found = ", ".join(p.name for p in dbcs) or "none"
+            problems.append(f"{path}: needs its protocol {dbc.name} or one *.dbc (found: {found})")
+    mapping = path / "mapping.toml"
+    if not mapping.is_file():
+        problems.append(f"{path}: needs mapping.toml (FMU variables <-> DBC signals)")
+    if problems:
+        raise ConfigError(f"{path}: not a machine folder", problems)
+    return Machine(path.name, path.resolve(), fmus[0].resolve(), dbc.resolve(), mapping.resolve())

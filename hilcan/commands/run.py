@@ -24,6 +24,11 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         f"python-can's virtual bus. Shipped scenarios: {', '.join(list_scenarios())}.",
     )
     p.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario name or TOML file")
+    p.add_argument(
+        "--app",
+        metavar="MODULE[:ATTR]",
+        help="your own control program instead of the plant's (see docs/own-machine.md)",
+    )
     p.add_argument("--plant", help="check that the scenario runs this plant")
     p.add_argument("--mode", choices=["lockstep", "realtime"], help="override the scenario's mode")
     p.add_argument("--duration", type=float, help="override the scenario's duration, s")
@@ -66,7 +71,8 @@ def run(args: argparse.Namespace) -> int:
     from hilcan import launcher
     from hilcan.errors import ConfigError
 
-    scenario = with_overrides(load_scenario(args.scenario), args.mode, args.duration, args.rate)
+    scenario = load_scenario(args.scenario, args.app)
+    scenario = with_overrides(scenario, args.mode, args.duration, args.rate)
     scenario = with_faults(scenario, args.fault)
     if args.plant and args.plant != scenario.run.plant:
         raise ConfigError(

@@ -61,7 +61,7 @@ import json
 import math
 import re
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
@@ -528,6 +528,27 @@ _TOP_KEYS: dict[str, Key] = {
 _SECTIONS = ("run", "plant", "controller", "trajectory", "faults", "bridge", "security")
 
 
+def _check_reference(
+    checker: Checker,
+    check: Callable[..., None],
+    trajectory: Any,
+    protocol_source: str | None,
+    dt_s: float,
+    run: dict[str, Any],
+) -> None:
+    """The control program checks its reference against the machine's protocol."""
+    from can_bridge.protocol import load_protocol
+    from hilcan.errors import HilcanError
+
+    if protocol_source is None or "duration_s" not in run:
+        return
+    try:
+        protocol = load_protocol(protocol_source)
+    except HilcanError:
+        return  # a broken protocol is reported where the run opens it
+    check(checker, trajectory, protocol, dt_s, round(run["duration_s"] / dt_s))
+
+
 def _check_plant_parameters(
     checker: Checker, raw: dict[str, Any], plant_name: str | None, machine: Machine | None
 ) -> dict[str, float | int | bool]:
@@ -914,6 +935,9 @@ def _parse(
             trajectory = module.parse_trajectory(checker, checker.table(data, "trajectory"), dt_s)
         else:
             checker.add("trajectory", None, "missing: every scenario needs a nominal trajectory")
+        check_reference = getattr(module, "check_reference", None)
+        if trajectory is not None and check_reference is not None and dt_s is not None:
+            _check_reference(checker, check_reference, trajectory, protocol_source, dt_s, run)
         known = getattr(module, "PRESETS", {})
         for name in top.get("presets", ()):
             if name not in known:

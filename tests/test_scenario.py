@@ -448,3 +448,37 @@ def test_invalid_trajectories_raise_config_error() -> None:
         make_trajectory(NoiseSpec(0.3, 0.01, 150.0), DT_S, 10)
     with pytest.raises(TypeError, match="integers"):
         make_trajectory(ConstantSpec(0.3), DT_S).values_m(np.array([0.5]))
+
+
+@pytest.mark.parametrize(
+    ("trajectory", "line", "key"),
+    [
+        ('kind = "pulse"\nbase_m = 0.47\namplitude_m = 5.0\nperiod_s = 4.0', 7, "amplitude_m"),
+        ('kind = "constant"\nvalue_m = -0.1', 6, "value_m"),
+        ('kind = "sine"\noffset_m = 1.2\namplitude_m = 0.01\nfrequency_hz = 0.5', 6, "offset_m"),
+    ],
+)
+def test_a_trajectory_outside_the_measured_range_names_the_key_and_range(
+    tmp_path: Path, trajectory: str, line: int, key: str
+) -> None:
+    text = '[run]\nplant = "stick_cylinder"\nduration_s = 3.0\n[trajectory]\n' + trajectory
+    path = tmp_path / "s.toml"
+    path.write_text(text)
+    problem = one_problem(path, line, f"[trajectory] {key}")
+    # the range is the DBC's: the extension the sensor ECU can report
+    from can_bridge.protocol import load_protocol
+
+    low, high, unit = (
+        load_protocol("stick_cylinder").message("StickSensors").signal_range("Extension")
+    )
+    assert f"{low:g}..{high:g} {unit}" in problem
+    assert "outside the range the machine measures" in problem
+
+
+def test_a_trajectory_inside_the_range_is_accepted(tmp_path: Path) -> None:
+    path = tmp_path / "s.toml"
+    path.write_text(
+        '[run]\nplant = "stick_cylinder"\nduration_s = 3.0\n[trajectory]\n'
+        'kind = "pulse"\nbase_m = 0.47\namplitude_m = 0.02\nperiod_s = 4.0\n'
+    )
+    assert load_scenario(path).trajectory.amplitude_m == 0.02

@@ -25,7 +25,7 @@ from controller import trajectory as _trajectory
 from controller.app import AppOutput
 from controller.laws import ControlMode, ImpedanceController, ImpedanceParams, PositionLoopParams
 from controller.trajectory import KINDS, Trajectory, TrajectorySpec, trajectory_problems
-from hilcan.errors import TraceError
+from hilcan.errors import ConfigError, TraceError
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -104,6 +104,46 @@ def parse_trajectory(
         for key, what in trajectory_problems(spec, dt_s if dt_s is not None else math.inf):
             checker.add("trajectory", key, what)
     return spec
+
+
+#: The key that sets each trajectory kind's level, and its swing (the one to name when
+#: the nominal extension leaves the measured range).
+_LEVEL_KEYS = {
+    "constant": ("value_m", None),
+    "pulse": ("base_m", "amplitude_m"),
+    "sine": ("offset_m", "amplitude_m"),
+    "noise": ("offset_m", "std_m"),
+    "ramp": ("start_m", "end_m"),
+}
+
+
+def check_reference(
+    checker: Checker, spec: TrajectorySpec, protocol: Any, dt_s: float, n_ticks: int
+) -> None:
+    """The nominal extension must stay within what the machine measures: the range of
+    ``StickSensors.Extension`` in its DBC (the cylinder's stroke)."""
+    try:
+        low, high, unit = protocol.message("StickSensors").signal_range("Extension")
+    except Exception:  # not this protocol (a user's machine): nothing to check against
+        return
+    try:
+        l0 = make_trajectory(spec, dt_s, n_ticks).values_m(np.arange(n_ticks + 1))
+    except ConfigError:  # the spec's own problems are already listed
+        return
+    outside = np.flatnonzero((l0 < low) | (l0 > high))
+    if not len(outside):
+        return
+    k = int(outside[0])
+    level, swing = _LEVEL_KEYS.get(spec.kind, (None, None))
+    base = getattr(spec, level, None) if level else None
+    key = level if base is not None and not low <= base <= high else (swing or level)
+    checker.add(
+        "trajectory",
+        key,
+        f"the nominal extension reaches {l0[k]:.4g} {unit} at t = {k * dt_s:.4g} s, outside "
+        f"the range the machine measures, {low:g}..{high:g} {unit} "
+        f"(StickSensors.Extension of {protocol.path.name})",
+    )
 
 
 def with_period(controller: ControllerSpec, dt_s: float) -> ControllerSpec:

@@ -4,7 +4,9 @@
 2. Closed-loop lockstep throughput: direct calls vs one process vs two processes,
    and where one cycle's time goes (each operation alone).
 3. What the MCAP trace costs (two processes, with and without).
-4. Realtime mode at 300 Hz and 1 kHz: lateness, latency, deadline misses.
+4. Realtime mode at 300 Hz and 1 kHz: lateness, latency, deadline misses, each beside
+   the machine's floor (cyclictest, when rt-tests is installed) measured in the same run,
+   and our lateness p99 as a ratio to cyclictest's p99.
 5. Bus load of each shipped DBC, and the frame rate of a recorded run.
 6. Growth of the cycle cost with the number of frames per cycle.
 
@@ -25,7 +27,7 @@ import sys
 import time
 from pathlib import Path
 
-from bench import fmu_step, loop, sections
+from bench import floor, fmu_step, loop, sections
 from bench.common import write
 from can_bridge.scenario import load_scenario, with_overrides
 
@@ -61,10 +63,16 @@ def run(quick: bool, rt_priority: int | None = None) -> dict[str, object]:
     results["hot_path_us"] = sections.hot_path(calls, repeats)
     say("3/6 recording overhead ...")
     results["recording"] = sections.recording_overhead(duration)
-    say("4/6 realtime at 300 Hz and 1 kHz ...")
-    results["realtime"] = [
-        sections.realtime(rate, rt_duration, rt_priority) for rate in (300.0, 1000.0)
-    ]
+    say("4/6 realtime at 300 Hz and 1 kHz, each beside the machine's floor (cyclictest) ...")
+    results["realtime"] = []
+    for rate in (300.0, 1000.0):
+        rt = sections.realtime(rate, rt_duration, rt_priority)
+        rt["cyclictest"] = base_floor = floor.cyclictest(round(1e6 / rate), rt_duration)
+        p99 = rt.get("lateness_p99")
+        if "p99_us" in base_floor and isinstance(p99, float) and math.isfinite(p99):
+            floor_p99_s = base_floor["p99_us"] / 1e6  # type: ignore[operator]
+            rt["lateness_p99_to_cyclictest_p99"] = p99 / rate / max(floor_p99_s, 1e-6)
+        results["realtime"].append(rt)
     say("5/6 bus load ...")
     results["bus_load"] = sections.bus_loads(2.0 if quick else 10.0)
     say("6/6 growth with frames per cycle ...")
@@ -95,7 +103,15 @@ def print_table(r: dict) -> None:
     print("  " + ", ".join(f"{k} {_fmt(v)}" for k, v in r["recording"].items()))
     print("\n== realtime (fractions of the period)")
     for rt in r["realtime"]:
-        print("  " + ", ".join(f"{k} {_fmt(v)}" for k, v in rt.items()))
+        base = rt.get("cyclictest", {})
+        print("  " + ", ".join(f"{k} {_fmt(v)}" for k, v in rt.items() if k != "cyclictest"))
+        if "p99_us" in base:
+            print(
+                f"    floor (cyclictest {base['command']}): p50 {base['p50_us']} µs, "
+                f"p99 {base['p99_us']} µs, p99.9 {base['p999_us']} µs, max {base['max_us']} µs"
+            )
+        else:
+            print(f"    floor: {base.get('skipped', 'not measured')}")
     print("\n== bus load (worst-case stuffing)")
     for name, loads in r["bus_load"]["load"].items():
         print(f"  {name:16} " + "  ".join(f"{b} {v:6.1%}" for b, v in loads.items()))

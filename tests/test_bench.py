@@ -81,3 +81,36 @@ def test_soak_figures_are_produced_and_finite() -> None:
     assert r["merged"]["bytes"] > 0
     assert isinstance(r["rss_flat"], bool)
     assert isinstance(r["fds_flat"], bool)
+
+
+def test_cyclictest_histogram_percentiles_are_read_from_its_output() -> None:
+    from bench.floor import HIST_MAX_US, parse_histogram
+
+    # 90 samples at 10 µs, 9 at 50 µs, 1 overflow past the histogram (max 30 ms)
+    lines = ["# Histogram", "000010 000090", "000050 000009", "# Total: 000000099"]
+    text = "\n".join([*lines, "# Max Latencies: 30000", "# Histogram Overflows: 00001"])
+    r = parse_histogram(text)
+    assert r["samples"] == 100
+    assert r["p50_us"] == 10
+    assert r["p99_us"] == 50
+    assert r["p999_us"] == HIST_MAX_US  # the overflow: above the histogram's range
+    assert r["max_us"] == 30000
+    assert r["overflows"] == 1
+    with pytest.raises(ValueError, match="no histogram"):
+        parse_histogram("T: 0 ( 1) P:80 I:1000 C: 0")
+
+
+def test_cyclictest_floor_runs_here_or_says_why() -> None:
+    import shutil
+
+    from bench.floor import cyclictest
+
+    r = cyclictest(1000, 0.5)
+    if shutil.which("cyclictest") is None:
+        assert "rt-tests" in r["skipped"]
+        return
+    if "skipped" in r:  # installed but refused (e.g. no SCHED_FIFO): the reason is given
+        assert r["skipped"].startswith("cyclictest")
+        return
+    assert r["samples"] == 500
+    assert 0 <= r["p50_us"] <= r["p99_us"] <= r["p999_us"] <= max(r["max_us"], r["p999_us"])

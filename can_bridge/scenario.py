@@ -325,6 +325,10 @@ class Scenario:
             (``run`` also gives ``dt_s`` and ``n_ticks``); enums as their values.
         """
         controller = self.program.controller_to_dict(self.controller)
+        if isinstance(self.trajectory, Mapping):  # a user's program: [trajectory] as it is
+            trajectory = dict(self.trajectory)
+        else:
+            trajectory = {"kind": self.trajectory.kind, **dataclasses.asdict(self.trajectory)}
         return {
             "name": self.name,
             "description": self.description,
@@ -342,7 +346,7 @@ class Scenario:
             },
             "plant": dict(self.plant_parameters),
             "controller": controller,
-            "trajectory": {"kind": self.trajectory.kind, **dataclasses.asdict(self.trajectory)},
+            "trajectory": trajectory,
             "faults": dataclasses.asdict(self.faults),
             "bridge": dataclasses.asdict(self.bridge),
             "security": dataclasses.asdict(self.security),

@@ -1,0 +1,377 @@
+"""The worked example of docs/own-machine.md: a user's own plant and own law.
+
+The test builds ``dc_motor.fmu`` from the sources in docs/own-machine (a copy in a temporary
+folder, as a user would run ``build.py``), checks it is a clean FMI 2.0 Co-Simulation FMU, and
+runs ``scenario.toml`` (the FMU, ``dc_motor.dbc`` and ``mapping.toml`` as ``[run] machine``,
+``my_law.py`` as ``[run] app``) in one process and across two. The oracles come from the
+motor's own parameters, read from the trace: the closed loop of the PI law on the linear
+motor model (its response and settling time), the setpoint as the steady state (the
+integrator), and the open-loop coast-down pole once the drive ECU falls to 0 V.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+import itertools
+import json
+import re
+import shutil
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+from fmpy import read_model_description
+from fmpy.validation import validate_fmu
+from scipy import signal
+
+from can_bridge.bus import BusConfig
+from can_bridge.protocol import load_protocol
+from can_bridge.runner import run_bridge
+from can_bridge.scenario import load_scenario
+from can_bridge.trace import EVENTS_TOPIC, FRAMES_TOPIC, INTERNALS_TOPIC, TRUTH_TOPIC, TraceReader
+from hilcan import launcher
+from hilcan.errors import ConfigError
+
+ROOT = Path(__file__).parent.parent
+EXAMPLE = ROOT / "docs" / "own-machine"
+FMI_HEADER = ROOT / "plant_fmu" / "fmi" / "include" / "fmi2Functions.h"
+
+
+def build_example(folder: Path) -> Path:
+    """Copy docs/own-machine to ``folder`` and build its FMU there, as a user would."""
+    shutil.copytree(EXAMPLE, folder, ignore=shutil.ignore_patterns("*.fmu", "__pycache__"))
+    done = subprocess.run(
+        [sys.executable, str(folder / "build.py")], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stderr
+    fmu = folder / "dc_motor.fmu"
+    assert done.stdout.strip() == str(fmu)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def example(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A built copy of the example folder, shared by this module's tests."""
+    return build_example(tmp_path_factory.mktemp("own") / "own-machine")
+
+
+# ---- the FMU -------------------------------------------------------------------------
+
+
+def test_the_fmu_is_a_clean_fmi2_cosimulation_fmu(example: Path, tmp_path: Path) -> None:
+    fmu = example / "dc_motor.fmu"
+    assert validate_fmu(str(fmu)) == []  # what `python -m fmpy validate` reports
+    md = read_model_description(str(fmu))
+    assert md.fmiVersion == "2.0"
+    assert md.coSimulation is not None
+    assert md.modelExchange is None
+    causality = {v.name: v.causality for v in md.modelVariables}
+    assert causality["u_V"] == "input"
+    assert {n for n, c in causality.items() if c == "output"} == {"speed_rad_s", "current_A"}
+    assert {n for n, c in causality.items() if c == "parameter"} == {
+        "R_Ohm",
+        "L_H",
+        "k_t_N_m_per_A",
+        "J_kg_m2",
+        "b_N_m_s_per_rad",
+    }
+    with zipfile.ZipFile(fmu) as z:
+        names = set(z.namelist())
+        z.extractall(tmp_path)
+    assert {"sources/dc_motor.c", "sources/fmi2Functions.h"} <= names  # fmpy compile rebuilds
+    # every function the standard declares is exported (importers bind them all)
+    standard = re.findall(r"FMI2_Export\s+\w+TYPE\s+(fmi2\w+);", FMI_HEADER.read_text())
+    assert len(standard) == 44
+    lib = ctypes.CDLL(str(tmp_path / "binaries" / "linux64" / "dc_motor.so"))
+    missing = [name for name in standard if not hasattr(lib, name)]
+    assert missing == []
+
+
+# ---- the oracles from the motor's parameters -------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Motor:
+    """The run's motor parameters (SI) and PI gains, as its trace records them."""
+
+    R: float
+    L: float
+    k: float
+    J: float
+    b: float
+    kp: float
+    ki: float
+    steps: list[list[float]]
+
+    @classmethod
+    def of(cls, trace: TraceReader) -> Motor:
+        meta = trace.metadata()
+        p = {k: float(v) for k, v in meta["plant_parameters"].items()}
+        s = meta["scenario"]
+        return cls(
+            p["R_Ohm"],
+            p["L_H"],
+            p["k_t_N_m_per_A"],
+            p["J_kg_m2"],
+            p["b_N_m_s_per_rad"],
+            float(json.loads(s["controller.kp_v_s_per_rad"])),
+            float(json.loads(s["controller.ki_v_per_rad"])),
+            json.loads(s["trajectory.steps"]),
+        )
+
+    def open_loop(self) -> np.ndarray:
+        """x = (i, w) at u = 0: L di/dt = -R i - k w, J dw/dt = k i - b w."""
+        return np.array([[-self.R / self.L, -self.k / self.L], [self.k / self.J, -self.b / self.J]])
+
+    def closed_loop(self) -> np.ndarray:
+        """x = (i, w, ∫e) under u = kp e + ki ∫e, e = ref - w (with ref = 0)."""
+        a = np.zeros((3, 3))
+        a[:2, :2] = self.open_loop()
+        a[0, 1] -= self.kp / self.L
+        a[0, 2] = self.ki / self.L
+        a[2, 1] = -1.0
+        return a
+
+    def closed_loop_speed(self, t_s: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        """Speed of the continuous closed loop for the reference ``ref`` at ``t_s``."""
+        a = self.closed_loop()
+        b = np.array([[self.kp / self.L], [0.0], [1.0]])
+        c = np.array([[0.0, 1.0, 0.0]])
+        _, y, _ = signal.lsim((a, b, c, np.zeros((1, 1))), ref, t_s)
+        return np.asarray(y)
+
+    def reference(self, t_s: np.ndarray) -> np.ndarray:
+        ref = np.zeros_like(t_s)
+        for t_step, speed in sorted(self.steps):
+            ref[t_s >= t_step - 1e-9] = speed
+        return ref
+
+
+def settling_time_s(
+    t_s: np.ndarray, w: np.ndarray, t0: float, t1: float, before: float, target: float
+) -> float:
+    """Time after ``t0`` from which ``w`` stays within 2 % of the step to ``target``."""
+    window = (t_s >= t0) & (t_s < t1)
+    outside = np.nonzero(np.abs(w[window] - target) > 0.02 * abs(target - before))[0]
+    assert len(outside) > 0  # it left the band...
+    assert outside[-1] + 1 < window.sum()  # ... and came back into it for good
+    return float(t_s[window][outside[-1] + 1] - t0)
+
+
+def check_speed_tracking(trace: TraceReader) -> None:
+    """The speed settles to each setpoint, as the PI loop on this motor predicts."""
+    motor = Motor.of(trace)
+    t, w = trace.series(TRUTH_TOPIC, "speed_rad_s")
+    ti, ref_law = trace.series(INTERNALS_TOPIC, "setpoint_rad_s")
+    ref = motor.reference(t)
+    np.testing.assert_array_equal(ref_law, motor.reference(ti))  # the law read [trajectory]
+    predicted = motor.closed_loop_speed(t, ref)
+    levels = [0.0, *(speed for _, speed in sorted(motor.steps))]
+    edges = [*(t_step for t_step, _ in sorted(motor.steps)), float(t[-1]) + 1e-9]
+    # the motor's dominant closed-loop pole bounds the settling; the last 0.1 s of each
+    # level is many of its time constants later
+    slow = min(abs(np.linalg.eigvals(motor.closed_loop()).real))
+    assert min(np.diff(edges)) > 0.1 + 4.0 / slow
+    for n, (t0, t1) in enumerate(itertools.pairwise(edges)):
+        before, target = levels[n], levels[n + 1]
+        settled = (t > t1 - 0.1) & (t < t1)
+        # steady state: the integrator leaves no error (within the DBC's quantization)
+        assert abs(float(np.mean(w[settled])) - target) < 0.05, (target, np.mean(w[settled]))
+        measured = settling_time_s(t, w, t0, t1, before, target)
+        expected = settling_time_s(t, predicted, t0, t1, before, target)
+        assert measured == pytest.approx(expected, rel=0.1), (target, measured, expected)
+    step = max(abs(np.diff(levels)))
+    assert float(np.sqrt(np.mean((w - predicted) ** 2))) < 0.01 * step
+
+
+# ---- the runs -------------------------------------------------------------------------------
+
+
+def netns() -> list[str]:
+    """A private network namespace with multicast on loopback (DESIGN: udp_multicast only there)."""
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        pytest.fail("unshare and ip (util-linux, iproute2) are needed; .ci/run installs them")
+    return [
+        "unshare",
+        "-rn",
+        "sh",
+        "-c",
+        'ip link set lo up multicast on && ip route add 224.0.0.0/4 dev lo && exec "$@"',
+        "netns",
+    ]
+
+
+def hilcan_run_two_processes(scenario: Path, out: Path, *extra: str) -> dict[str, object]:
+    cmd = [
+        *netns(),
+        sys.executable,
+        "-m",
+        "hilcan",
+        "run",
+        "--scenario",
+        str(scenario),
+        "--interface",
+        "udp_multicast",
+        "--no-progress",
+        "--json",
+        "--out",
+        str(out),
+        *extra,
+    ]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=out.parent)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return json.loads(done.stdout)
+
+
+def test_own_plant_and_law_settle_to_the_setpoint_embedded(example: Path, tmp_path: Path) -> None:
+    scenario = load_scenario(example / "scenario.toml")
+    assert scenario.machine is not None
+    assert scenario.machine.fmu == (example / "dc_motor.fmu").resolve()
+    out = tmp_path / "embedded.mcap"
+    result = launcher.run(
+        scenario, BusConfig(interface="virtual"), out, show_progress=False, say=lambda *a: None
+    )
+    assert result.embedded
+    assert result.bridge["cycles"] == scenario.n_ticks
+    assert result.bridge["commands_accepted"] == scenario.n_ticks  # every cycle answered
+    assert result.bridge["safe_state_entries"] == 0
+    check_speed_tracking(TraceReader(out))
+
+
+@pytest.mark.slow
+def test_own_plant_and_law_settle_to_the_setpoint_two_processes(
+    example: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "two.mcap"
+    summary = hilcan_run_two_processes(example / "scenario.toml", out)
+    assert summary["safe-state entries"] == 0
+    trace = TraceReader(out)
+    nodes = {d["node"] for _, _, d in trace.messages([FRAMES_TOPIC])}
+    assert nodes == {"bridge", "controller"}  # two processes, each recorded its frames
+    check_speed_tracking(trace)
+
+
+# ---- a mapping error ---------------------------------------------------------------------------
+
+
+def test_a_misspelt_fmu_variable_stops_the_run_before_the_first_frame(
+    example: Path, tmp_path: Path
+) -> None:
+    folder = tmp_path / "own-machine"
+    shutil.copytree(example, folder)
+    mapping = folder / "mapping.toml"
+    text = mapping.read_text().replace('Speed = "speed_rad_s"', 'Speed = "speed_rads"')
+    mapping.write_text(text)
+    line = text.splitlines().index('Speed = "speed_rads"') + 1
+    where = f"{mapping.resolve()}:{line}:"
+    # on the command line: one clear error naming the file and line, exit 1, no trace
+    out = tmp_path / "never.mcap"
+    cmd = [sys.executable, "-m", "hilcan", "run", "--scenario", str(folder / "scenario.toml")]
+    done = subprocess.run(
+        [*cmd, "--out", str(out), "--no-progress"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
+    assert done.returncode == 1
+    assert where in done.stderr, done.stderr
+    assert "'speed_rads'" in done.stderr
+    assert "Traceback" not in done.stderr
+    assert not out.exists()
+    # in the bridge itself: the error comes before it sends anything on its bus
+    scenario = load_scenario(folder / "scenario.toml")
+    channel = f"own-machine-mapping-{tmp_path.name}"
+    with (
+        can.Bus(interface="virtual", channel=channel) as bus,
+        can.Bus(interface="virtual", channel=channel) as listener,
+    ):
+        with pytest.raises(ConfigError) as error:
+            run_bridge(scenario, bus, tmp_path / "bridge.mcap")
+        assert listener.recv(timeout=0.2) is None
+    assert any(p.startswith(where) and "speed_rads" in p for p in error.value.problems)
+    assert not (tmp_path / "bridge.mcap").exists()
+
+
+# ---- the drive ECU's safe state ------------------------------------------------------------------
+
+
+def check_safe_state(trace: TraceReader, dbc: Path, kill_at_s: float, timeout_s: float) -> None:
+    """Commands stop at the kill; the drive ECU falls to 0 V after its timeout, says so on
+    the bus, and the motor coasts down with its open-loop pole (R, L, k_t, J, b)."""
+    events = [d for _, _, d in trace.messages([EVENTS_TOPIC])]
+    entered = [e["detail"] for e in events if e["kind"] == "safe_state_entered"]
+    assert len(entered) == 1, entered
+    assert entered[0]["reason"] == "TIMEOUT"
+    t_safe = float(entered[0]["t_s"])
+    t_cmd, _ = trace.series("/can/decoded/DriveCommand", "VoltageCommand")
+    last_cmd = float(t_cmd.max())
+    # the launcher kills the controller once the bridge reports the kill's cycle: in two
+    # processes that report reaches it a few cycles late
+    assert kill_at_s - 0.01 <= last_cmd <= kill_at_s + 0.1
+    assert 0.0 < t_safe - last_cmd <= timeout_s + 1e-6
+    # the drive ECU's own status frames: FAULT_DISABLED and 0 V applied from then on
+    protocol = load_protocol(dbc)
+    status_id = protocol.message("DriveStatus").arbitration_id
+    after = []
+    for _, _, frame in trace.messages([FRAMES_TOPIC]):
+        t_s = frame["timestamp"]["sec"] + frame["timestamp"]["nsec"] * 1e-9
+        if frame["id"] == status_id and frame["node"] == "bridge" and t_s >= t_safe - 1e-9:
+            decoded = protocol.decode(frame["id"], bytes(frame["data"]))
+            assert decoded.ok
+            after.append((int(decoded.signals["State"]), float(decoded.signals["AppliedVoltage"])))
+    assert after
+    assert all(state == 2 and volts == 0.0 for state, volts in after), after  # FAULT_DISABLED
+    # at 0 V the motor is the open loop: the speed decays with its slow eigenvalue
+    motor = Motor.of(trace)
+    pole = max(np.linalg.eigvals(motor.open_loop()).real)  # the slow one, 1/s (negative)
+    t, w = trace.series(TRUTH_TOPIC, "speed_rad_s")
+    fast = -min(np.linalg.eigvals(motor.open_loop()).real)
+    window = (t > t_safe + 10.0 / fast) & (t < t_safe + 2.0 / -pole)
+    assert window.sum() > 20
+    assert np.all(w[window] > 0.0)
+    slope = np.polyfit(t[window], np.log(w[window]), 1)[0]
+    assert slope == pytest.approx(pole, rel=0.02)
+
+
+KILL_AT_S = 0.7  # once the second step has settled
+
+
+def test_the_drive_ecu_goes_to_its_safe_state_when_commands_stop_embedded(
+    example: Path, tmp_path: Path
+) -> None:
+    scenario = load_scenario(example / "scenario.toml")
+    scenario = dataclasses.replace(
+        scenario, faults=dataclasses.replace(scenario.faults, kill_controller_at_s=KILL_AT_S)
+    )
+    out = tmp_path / "kill.mcap"
+    result = launcher.run(
+        scenario,
+        BusConfig(interface="virtual"),
+        out,
+        show_progress=False,
+        lockstep_wait_s=0.2,
+        say=lambda *a: None,
+    )
+    assert result.bridge["cycles"] == scenario.n_ticks  # the bridge ran on to the end
+    dbc = example / "dc_motor.dbc"
+    check_safe_state(TraceReader(out), dbc, KILL_AT_S, scenario.bridge.command_timeout_s)
+
+
+@pytest.mark.slow
+def test_the_drive_ecu_goes_to_its_safe_state_when_the_controller_process_dies(
+    example: Path, tmp_path: Path
+) -> None:
+    text = (example / "scenario.toml").read_text()
+    scenario = example / f"kill-{tmp_path.name}.toml"  # next to my_law.py and the machine
+    scenario.write_text(f"{text}\n[faults]\nkill_controller_at_s = {KILL_AT_S}\n")
+    out = tmp_path / "kill.mcap"
+    summary = hilcan_run_two_processes(scenario, out, "--lockstep-wait", "0.3")
+    assert summary["safe-state entries"] == 1
+    timeout_s = load_scenario(scenario).bridge.command_timeout_s
+    check_safe_state(TraceReader(out), example / "dc_motor.dbc", KILL_AT_S, timeout_s)

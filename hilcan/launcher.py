@@ -294,6 +294,7 @@ def _run_processes(
         "--rate",
         repr(scenario.run.rate_hz),
         *(["--app", scenario.run.app] if scenario.run.app else []),
+        *(["--machine", str(scenario.run.machine)] if scenario.run.machine else []),
         *[flag for line in scenario.fault_args for flag in ("--fault", line)],
     ]
     flags = _bus_flags(config)

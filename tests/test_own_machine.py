@@ -367,11 +367,17 @@ def test_the_drive_ecu_goes_to_its_safe_state_when_commands_stop_embedded(
 def test_the_drive_ecu_goes_to_its_safe_state_when_the_controller_process_dies(
     example: Path, tmp_path: Path
 ) -> None:
-    text = (example / "scenario.toml").read_text()
-    scenario = example / f"kill-{tmp_path.name}.toml"  # next to my_law.py and the machine
+    # the machine from the command line this time (hilcan run --machine: both node
+    # processes get it)
+    text = re.sub(r"(?m)^machine = .*\n", "", (example / "scenario.toml").read_text())
+    scenario = example / f"kill-{tmp_path.name}.toml"  # next to my_law.py
     scenario.write_text(f"{text}\n[faults]\nkill_controller_at_s = {KILL_AT_S}\n")
+    with pytest.raises(ConfigError) as error:  # without it, dc_motor is no shipped plant
+        load_scenario(scenario)
+    assert any("unknown plant 'dc_motor'" in p for p in error.value.problems), error.value
     out = tmp_path / "kill.mcap"
-    summary = hilcan_run_two_processes(scenario, out, "--lockstep-wait", "0.3")
+    flags = ["--machine", str(example), "--lockstep-wait", "0.3"]
+    summary = hilcan_run_two_processes(scenario, out, *flags)
     assert summary["safe-state entries"] == 1
-    timeout_s = load_scenario(scenario).bridge.command_timeout_s
+    timeout_s = load_scenario(scenario, machine=example).bridge.command_timeout_s
     check_safe_state(TraceReader(out), example / "dc_motor.dbc", KILL_AT_S, timeout_s)

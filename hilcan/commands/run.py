@@ -29,6 +29,13 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         metavar="MODULE[:ATTR]",
         help="your own control program instead of the plant's (see docs/own-machine.md)",
     )
+    p.add_argument(
+        "--machine",
+        metavar="DIR",
+        type=Path,
+        help="your own machine instead of the plant's: a folder with its FMU, DBC and "
+        "mapping.toml (see docs/own-machine.md)",
+    )
     p.add_argument("--plant", help="check that the scenario runs this plant")
     p.add_argument("--mode", choices=["lockstep", "realtime"], help="override the scenario's mode")
     p.add_argument("--duration", type=float, help="override the scenario's duration, s")
@@ -71,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
     from hilcan import launcher
     from hilcan.errors import ConfigError
 
-    scenario = load_scenario(args.scenario, args.app)
+    scenario = load_scenario(args.scenario, args.app, args.machine)
     scenario = with_overrides(scenario, args.mode, args.duration, args.rate)
     scenario = with_faults(scenario, args.fault)
     if args.plant and args.plant != scenario.run.plant:

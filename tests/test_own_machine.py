@@ -19,6 +19,7 @@ import re
 import shutil
 import subprocess
 import sys
+import tomllib
 import zipfile
 from pathlib import Path
 
@@ -381,3 +382,56 @@ def test_the_drive_ecu_goes_to_its_safe_state_when_the_controller_process_dies(
     assert summary["safe-state entries"] == 1
     timeout_s = load_scenario(scenario, machine=example).bridge.command_timeout_s
     check_safe_state(TraceReader(out), example / "dc_motor.dbc", KILL_AT_S, timeout_s)
+
+
+# ---- the page ------------------------------------------------------------------------------------
+
+
+def _blocks(language: str) -> list[str]:
+    text = (ROOT / "docs" / "own-machine.md").read_text(encoding="utf-8")
+    return re.findall(rf"```{language}\n(.*?)```", text, flags=re.DOTALL)
+
+
+def test_the_page_shows_the_law_and_the_scenario_as_they_are() -> None:
+    assert (EXAMPLE / "my_law.py").read_text(encoding="utf-8") in _blocks("python")
+    shown = [tomllib.loads(b) for b in _blocks("toml")]
+    files = {
+        "run": tomllib.loads((EXAMPLE / "scenario.toml").read_text(encoding="utf-8")),
+        "plant": tomllib.loads((EXAMPLE / "mapping.toml").read_text(encoding="utf-8")),
+    }
+    for block in shown:  # each block is the scenario's or the mapping's, unchanged
+        whole = files["run" if "run" in block else "plant"]
+        for key, value in block.items():
+            assert whole[key] == value, key
+
+
+def test_the_scenario_gains_are_the_pole_cancelling_design_it_states(example: Path) -> None:
+    """ki/kp = 1/tau_m and tau_m/(kp K) = 20 ms, from the FMU's parameters and [plant]."""
+    scenario = load_scenario(example / "scenario.toml")
+    md = read_model_description(str(example / "dc_motor.fmu"))
+    p = {v.name: float(v.start) for v in md.modelVariables if v.causality == "parameter"}
+    p |= dict(scenario.plant_parameters)
+    r, k_t, j, b = p["R_Ohm"], p["k_t_N_m_per_A"], p["J_kg_m2"], p["b_N_m_s_per_rad"]
+    gain = k_t / (b * r + k_t**2)  # rad/s per V
+    tau_m = j * r / (b * r + k_t**2)  # s
+    kp, ki = scenario.controller["kp_v_s_per_rad"], scenario.controller["ki_v_per_rad"]
+    assert ki / kp == pytest.approx(1.0 / tau_m, rel=0.01)
+    assert tau_m / (kp * gain) == pytest.approx(0.020, rel=0.01)
+
+
+def test_the_law_reports_a_missing_gain_with_its_line(example: Path, tmp_path: Path) -> None:
+    folder = tmp_path / "own-machine"
+    shutil.copytree(example, folder)
+    scenario = folder / "scenario.toml"
+    text = (
+        scenario.read_text()
+        .replace("ki_v_per_rad = 2.6\n", "")
+        .replace("kp_v_s_per_rad = 0.15", "kp_v_s_per_rad = -0.15")
+    )
+    scenario.write_text(text)
+    line = text.splitlines().index("kp_v_s_per_rad = -0.15") + 1
+    with pytest.raises(ConfigError) as error:
+        load_scenario(scenario)
+    problems = error.value.problems
+    assert any(p.startswith(f"{scenario}:{line}: [controller] kp_v_s_per_rad") for p in problems)
+    assert any("ki_v_per_rad" in p for p in problems), problems  # both, at once

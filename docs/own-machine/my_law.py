@@ -10,6 +10,13 @@ from typing import Any
 from can_bridge.tomlcheck import REQUIRED, Checker, Key, ge0, gt0
 from controller.app import AppOutput, ControlProgram
 
+#: ``[controller]``: type, default (or required) and check of each key.
+GAINS = {
+    "kp_v_s_per_rad": Key(float, REQUIRED, gt0),
+    "ki_v_per_rad": Key(float, REQUIRED, ge0),
+    "u_max_v": Key(float, 24.0, gt0),
+}
+
 
 class SpeedPI:
     """The per-cycle app (a :class:`controller.app.ControlApp`): MotorSensors in, DriveCommand out.
@@ -46,14 +53,9 @@ class Program(ControlProgram):
     """The control program: checks ``[controller]``, makes a :class:`SpeedPI` for each run."""
 
     SENSOR_MESSAGES = SpeedPI.sensor_messages
-    KEYS = {  # noqa: RUF012
-        "kp_v_s_per_rad": Key(float, REQUIRED, gt0),
-        "ki_v_per_rad": Key(float, REQUIRED, ge0),
-        "u_max_v": Key(float, 24.0, gt0),
-    }
 
     def parse_controller(self, checker: Checker, raw: dict[str, Any], dt_s: float | None) -> Any:
-        return checker.keys(raw, "controller", self.KEYS)  # problems go to the list, with lines
+        return checker.keys(raw, "controller", GAINS)  # problems go to the list, with lines
 
     def parse_trajectory(self, checker: Checker, raw: dict[str, Any], dt_s: float | None) -> Any:
         return checker.keys(raw, "trajectory", {"steps": Key(list, REQUIRED)})

@@ -313,8 +313,8 @@ def check_safe_state(trace: TraceReader, dbc: Path, kill_at_s: float, timeout_s:
     t_cmd, _ = trace.series("/can/decoded/DriveCommand", "VoltageCommand")
     last_cmd = float(t_cmd.max())
     # the launcher kills the controller once the bridge reports the kill's cycle: in two
-    # processes that report reaches it a few cycles late
-    assert kill_at_s - 0.01 <= last_cmd <= kill_at_s + 0.1
+    # processes the bridge reports every 30 cycles (60 ms here), and the report takes a while
+    assert kill_at_s - 0.01 <= last_cmd <= kill_at_s + 0.15
     assert 0.0 < t_safe - last_cmd <= timeout_s + 1e-6
     # the drive ECU's own status frames: FAULT_DISABLED and 0 V applied from then on
     protocol = load_protocol(dbc)

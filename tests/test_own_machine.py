@@ -24,6 +24,7 @@ import zipfile
 from pathlib import Path
 
 import can
+import fmpy
 import numpy as np
 import pytest
 from fmpy import read_model_description
@@ -91,6 +92,41 @@ def test_the_fmu_is_a_clean_fmi2_cosimulation_fmu(example: Path, tmp_path: Path)
     lib = ctypes.CDLL(str(tmp_path / "binaries" / "linux64" / "dc_motor.so"))
     missing = [name for name in standard if not hasattr(lib, name)]
     assert missing == []
+
+
+def test_fmpy_rebuilds_it_from_its_sources_and_it_is_the_motor(
+    example: Path, tmp_path: Path
+) -> None:
+    """``fmpy compile`` (sources inside the FMU), then an open-loop step of the rebuilt FMU:
+    the speed reaches ``k_t u / (b R + k_t²)`` with the slow pole of the motor's model."""
+    fmu = tmp_path / "dc_motor.fmu"
+    shutil.copy(example / "dc_motor.fmu", fmu)
+    done = subprocess.run(
+        [sys.executable, "-m", "fmpy", "compile", str(fmu)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert validate_fmu(str(fmu)) == []
+    u_v = 10.0
+    result = fmpy.simulate_fmu(
+        str(fmu), stop_time=1.0, output_interval=1e-3, start_values={"u_V": u_v}
+    )
+    md = read_model_description(str(fmu))
+    p = {v.name: float(v.start) for v in md.modelVariables if v.causality == "parameter"}
+    r, k_t, b = p["R_Ohm"], p["k_t_N_m_per_A"], p["b_N_m_s_per_rad"]
+    motor = Motor(r, p["L_H"], k_t, p["J_kg_m2"], b, 0.0, 0.0, [])
+    w_final = k_t * u_v / (b * r + k_t**2)
+    assert result["speed_rad_s"][-1] == pytest.approx(w_final, rel=1e-6)
+    assert result["current_A"][-1] == pytest.approx(b * w_final / k_t, rel=1e-6)
+    # the approach to w_final: the slow eigenvalue of the open loop
+    t, w = result["time"], result["speed_rad_s"]
+    pole = max(np.linalg.eigvals(motor.open_loop()).real)
+    window = (t > 0.02) & (t < 3.0 / -pole)
+    slope = np.polyfit(t[window], np.log(w_final - w[window]), 1)[0]
+    assert slope == pytest.approx(pole, rel=0.01)
 
 
 # ---- the oracles from the motor's parameters -------------------------------------------

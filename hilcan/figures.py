@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from controller.app import control_plants, plant_module
 from hilcan.errors import ConfigError
@@ -21,11 +22,11 @@ if TYPE_CHECKING:
 
     from can_bridge.trace import TraceReader
 
-__all__ = ["all_presets", "draw", "plant_of", "presets_of", "scenario_presets"]
+__all__ = ["all_presets", "draw", "plant_of", "presets_of", "program_of", "scenario_presets"]
 
 
 def presets_of(plant: str) -> dict[str, Callable[[TraceReader], Figure]]:
-    """The presets of one plant."""
+    """The presets of one plant's shipped control program."""
     return dict(getattr(plant_module(plant), "PRESETS", {}))
 
 
@@ -41,6 +42,24 @@ def plant_of(reader: TraceReader) -> str | None:
     """The plant a trace's run was of, from its ``scenario`` metadata (None if absent)."""
     plant = reader.metadata().get("scenario", {}).get("run.plant")
     return plant if plant in control_plants() else None
+
+
+def program_of(reader: TraceReader) -> Any:
+    """The control program a trace's run used (the plant's, or the user's ``[run] app`` found
+    again next to the run's scenario file), or None if the trace does not say or it is gone."""
+    meta = reader.metadata().get("scenario", {})
+    try:
+        app = json.loads(meta["run.app"]) if "run.app" in meta else None
+    except ValueError:
+        app = meta.get("run.app")
+    plant = meta.get("run.plant")
+    if plant is None:
+        return None
+    folder = Path(meta["path"]).parent if meta.get("path") else None
+    try:
+        return plant_module(plant, app if isinstance(app, str) else None, folder)
+    except ConfigError:
+        return None
 
 
 def scenario_presets(reader: TraceReader) -> tuple[str, ...]:
@@ -64,7 +83,11 @@ def draw(name: str, reader: TraceReader) -> Figure:
         Unknown preset (the message lists the presets of the trace's plant, or all).
     """
     plant = plant_of(reader)
-    known = presets_of(plant) if plant is not None else all_presets()
+    program = program_of(reader)
+    if program is not None and getattr(program, "PRESETS", None):
+        known = dict(program.PRESETS)
+    else:
+        known = presets_of(plant) if plant is not None else all_presets()
     if name not in known:
         where = f" of plant {plant!r}" if plant is not None else ""
         raise ConfigError(f"unknown preset {name!r}; presets{where}: {', '.join(known)}")

@@ -38,14 +38,15 @@ def summarise(path: Path) -> dict[str, object]:
 
 
 def _plant_metrics(reader: TraceReader, meta: dict[str, dict[str, str]]) -> dict[str, object]:
-    """The figures of the plant's own control program (``run_metrics`` of
-    ``controller/plants/<plant>.py``), when the trace says which plant it ran."""
-    from controller.app import control_plants, plant_module
+    """The figures of the run's control program (``run_metrics`` of
+    ``controller/plants/<plant>.py``, or of the user's ``[run] app``), when the trace says
+    which it ran."""
+    from hilcan.figures import program_of
 
-    plant = meta.get("scenario", {}).get("run.plant", "stick_cylinder")
-    if plant not in control_plants() or not reader.topics().get(TRUTH_TOPIC):
+    program = program_of(reader)
+    if program is None or not reader.topics().get(TRUTH_TOPIC):
         return {}
-    return plant_module(plant).run_metrics(reader)
+    return dict(program.run_metrics(reader))
 
 
 def _dt(reader: TraceReader) -> float:

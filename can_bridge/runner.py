@@ -52,7 +52,11 @@ def run_bridge(
     outputs = [v.name for v in load_plant(scenario.run.plant).by_causality("output")]
     owns_bus = isinstance(bus, BusConfig)
     the_bus = open_bus(bus) if isinstance(bus, BusConfig) else bus
-    trace = TraceWriter(trace_path, profile="hilcan") if trace_path else None
+    trace = (
+        TraceWriter.for_mode(trace_path, scenario.run.mode.value, profile="hilcan")
+        if trace_path
+        else None
+    )
     nodes: list[Bridge] = []  # the bridge, once built: the fault clock and time stamps
 
     def on_fault(kind: str, detail: dict[str, object]) -> None:

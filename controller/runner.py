@@ -75,7 +75,11 @@ def run_controller(
     protocol = secure_protocol(load_protocol(scenario.run.plant), scenario.security)
     owns_bus = isinstance(bus, BusConfig)
     the_bus = open_bus(bus) if isinstance(bus, BusConfig) else bus
-    trace = TraceWriter(trace_path, profile="hilcan") if trace_path else None
+    trace = (
+        TraceWriter.for_mode(trace_path, scenario.run.mode.value, profile="hilcan")
+        if trace_path
+        else None
+    )
     app = make_app(scenario)
     clock = SensorCycleClock(protocol, scenario.dt_s, app.sensor_messages)
 

@@ -17,6 +17,7 @@ import pytest
 from mcap.reader import make_reader
 
 from can_bridge.trace import (
+    CLOCK_METADATA,
     DEFAULT_FLUSH_INTERVAL_S,
     EVENTS_TOPIC,
     FRAMES_TOPIC,
@@ -145,7 +146,12 @@ def test_round_trip_through_trace_reader(sample: Path) -> None:
     assert event["kind"] == "safe_state"
     assert event["detail"] == {"reason": "timeout", "missed": 3}
 
-    assert trace.metadata() == {"run": {"scenario": "dig", "fmu_guid": "{1234}"}}
+    metadata = trace.metadata()
+    clock = metadata.pop(CLOCK_METADATA)
+    assert metadata == {"run": {"scenario": "dig", "fmu_guid": "{1234}"}}
+    assert clock["log_time"] == "plant" and clock["publish_time"] == "plant"
+    assert trace.clock is not None and trace.clock.anchor_ns == int(clock["anchor_ns"])
+    assert clock["anchor_utc"].startswith(str(time.gmtime(trace.clock.anchor_ns / 1e9).tm_year))
     attachments = trace.attachments()
     assert attachments["excavator.dbc"].data == DBC_TEXT
     assert attachments["dig.toml"].media_type == "application/toml"
@@ -168,8 +174,11 @@ def test_plain_mcap_reader_sees_valid_json_with_schemas(sample: Path) -> None:
         assert {c.message_encoding for c in summary.channels.values()} == {"json"}
         assert {s.encoding for s in summary.schemas.values()} == {"jsonschema"}
         assert len(summary.attachment_indexes) == 2
-        assert len(summary.metadata_indexes) == 1
+        assert len(summary.metadata_indexes) == 2  # "run" and the clock
         assert reader.get_header().library.startswith("hilcan ")
+        (clock,) = (m for m in reader.iter_metadata() if m.name == CLOCK_METADATA)
+        anchor = int(clock.metadata["anchor_ns"])
+        assert abs(anchor - time.time_ns()) < 600e9, "the anchor is the wall clock at start"
         count = 0
         validators: dict[int, Any] = {}
         for schema, channel, message in reader.iter_messages():
@@ -184,11 +193,12 @@ def test_plain_mcap_reader_sees_valid_json_with_schemas(sample: Path) -> None:
                     )
                 validators[schema.id].validate(decoded)
             stamp = decoded["timestamp"]
-            assert stamp["sec"] * 1_000_000_000 + stamp["nsec"] == message.log_time
-            assert message.publish_time == message.log_time
+            # plant time in the payload and the publish time; log time = anchor + plant time
+            assert stamp["sec"] * 1_000_000_000 + stamp["nsec"] == message.publish_time
+            assert message.log_time == anchor + message.publish_time
             count += 1
         assert count == 5 * N + 1
-        assert {m.name for m in reader.iter_metadata()} == {"run"}
+        assert {m.name for m in reader.iter_metadata()} == {"run", CLOCK_METADATA}
         assert {a.name for a in reader.iter_attachments()} == {"excavator.dbc", "dig.toml"}
 
 
@@ -213,8 +223,12 @@ def test_records_keep_their_schema_and_drop_non_finite(tmp_path: Path) -> None:
         trace.record(1, TRUTH_TOPIC, {"x": float("nan"), "n": np.int64(3)})
         with pytest.raises(TraceError, match="missing"):
             trace.record(2, TRUTH_TOPIC, {"x": 1.0})
+        # A value of the wrong type is rejected on the writer thread, never raised into the
+        # loop; flush() reports it.
+        trace.record(3, TRUTH_TOPIC, {"x": 1.0, "n": 2.5})
         with pytest.raises(TraceError, match="declared integer"):
-            trace.record(3, TRUTH_TOPIC, {"x": 1.0, "n": 2.5})
+            trace.flush()
+        assert trace.rejected == {TRUTH_TOPIC: 1}
         with pytest.raises(TraceError, match="list"):
             trace.record(4, "/other", {"q": [1.0, 2.0]})
         with pytest.raises(TraceError, match="reserved"):
@@ -277,7 +291,7 @@ def test_sigkilled_writer_leaves_a_recoverable_file(tmp_path: Path) -> None:
     report = recover(path, tmp_path / "recovered.mcap")
     assert not report.complete
     assert report.output.exists()
-    assert report.metadata_kept == 1
+    assert report.metadata_kept == 2  # "run" and the clock
     trace = TraceReader(report.output)
     frames = list(trace.messages([FRAMES_TOPIC]))
     assert len(frames) == report.messages_kept
@@ -286,8 +300,12 @@ def test_sigkilled_writer_leaves_a_recoverable_file(tmp_path: Path) -> None:
     assert counters == list(range(len(counters))), "the kept messages are not a prefix"
     loss_ns = t_kill - frames[-1][1]
     assert loss_ns < LOSS_BOUND_NS, f"lost the last {loss_ns / 1e6:.1f} ms: {report}"
-    assert report.last_log_time_ns == frames[-1][1]
-    assert trace.metadata() == {"run": {"node": "child"}}
+    assert report.last_publish_time_ns == frames[-1][1]
+    assert trace.clock is not None
+    assert report.last_log_time_ns == trace.clock.anchor_ns + frames[-1][1]
+    assert {k: v for k, v in trace.metadata().items() if k != CLOCK_METADATA} == {
+        "run": {"node": "child"}
+    }
 
 
 def test_recover_at_every_cut_keeps_every_complete_chunk(tmp_path: Path) -> None:
@@ -352,7 +370,7 @@ def test_merge_interleaves_by_time_and_deduplicates(tmp_path: Path) -> None:
     topics = [c.topic for c in summary.channels.values()]
     assert sorted(topics) == sorted(set(topics)), "one channel per topic"
     assert len(summary.schemas) == len({s.data for s in summary.schemas.values()})
-    assert set(trace.metadata()) == {"run", "controller", "launcher"}
+    assert set(trace.metadata()) == {"run", "controller", "launcher", CLOCK_METADATA}
     assert set(trace.attachments()) == {"excavator.dbc", "dig.toml"}
 
 

@@ -1,7 +1,9 @@
 """MCAP traces of hilcan runs: write, read, recover after a crash, merge per run.
 
 Topics (JSON messages on JSON-schema channels, every message with a Foxglove
-``timestamp: {sec, nsec}`` equal to its log time):
+``timestamp: {sec, nsec}`` equal to its publish time, which is plant time; the log time is a
+wall-clock anchor plus plant time in lockstep, the receive time in realtime, as the
+``hilcan.clock`` metadata record says):
 
 ``/can/frames``
     raw frames: ``id``, ``extended``, ``dlc``, ``data`` (byte values), ``direction``
@@ -14,29 +16,36 @@ Topics (JSON messages on JSON-schema channels, every message with a Foxglove
     ``kind`` and free-form ``detail``.
 """
 
-from .reader import TraceAttachment, TraceReader
+from ._schema import CLOCK_METADATA
+from .reader import TraceAttachment, TraceClock, TraceReader
 from .repair import MergedInput, MergeReport, RecoveryReport, merge, recover
 from .writer import (
+    DEFAULT_BUFFER_RECORDS,
     DECODED_PREFIX,
     DEFAULT_FLUSH_INTERVAL_S,
     EVENTS_TOPIC,
     FRAMES_TOPIC,
     INTERNALS_TOPIC,
+    TRACE_METADATA,
     TRUTH_TOPIC,
     TraceWriter,
 )
 
 __all__ = [
+    "CLOCK_METADATA",
+    "DEFAULT_BUFFER_RECORDS",
     "DECODED_PREFIX",
     "DEFAULT_FLUSH_INTERVAL_S",
     "EVENTS_TOPIC",
     "FRAMES_TOPIC",
     "INTERNALS_TOPIC",
+    "TRACE_METADATA",
     "TRUTH_TOPIC",
     "MergeReport",
     "MergedInput",
     "RecoveryReport",
     "TraceAttachment",
+    "TraceClock",
     "TraceReader",
     "TraceWriter",
     "merge",

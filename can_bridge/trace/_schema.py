@@ -9,6 +9,7 @@ as missing (:meth:`TraceReader.series` gives NaN there).
 
 from __future__ import annotations
 
+import datetime
 import json
 import math
 from collections.abc import Mapping
@@ -17,6 +18,12 @@ from typing import Any, Literal
 import numpy as np
 
 from hilcan.errors import TraceError
+
+CLOCK_METADATA = "hilcan.clock"
+"""Name of the metadata record that says what log time means in a trace."""
+
+Clock = Literal["plant", "receive", "absolute"]
+"""What a trace's log time is (see :class:`~can_bridge.trace.TraceWriter`)."""
 
 FieldType = Literal["number", "integer", "boolean", "string"]
 """The JSON type of one field of a flat record."""
@@ -225,6 +232,34 @@ def jsonable(value: Any) -> Any:
     return str(value)
 
 
+_ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False)
+
+
 def encode(message: Mapping[str, Any]) -> bytes:
     """Compact JSON bytes of one message (raises on NaN rather than writing invalid JSON)."""
-    return json.dumps(message, separators=(",", ":"), allow_nan=False).encode()
+    return _ENCODER.encode(message).encode()
+
+
+def clock_metadata(clock: Clock, anchor_ns: int) -> dict[str, str]:
+    """The ``hilcan.clock`` metadata record of a trace.
+
+    Parameters
+    ----------
+    clock
+        ``"plant"``, ``"receive"`` or ``"absolute"``.
+    anchor_ns
+        Wall-clock anchor, Unix ns (log time = anchor + plant time for a plant clock).
+
+    Returns
+    -------
+    dict
+        ``log_time`` (the clock), ``publish_time`` (``"plant"``), ``anchor_ns`` and
+        ``anchor_utc`` (ISO 8601).
+    """
+    utc = datetime.datetime.fromtimestamp(anchor_ns / 1e9, tz=datetime.timezone.utc)
+    return {
+        "log_time": clock,
+        "publish_time": "plant",
+        "anchor_ns": str(anchor_ns),
+        "anchor_utc": utc.isoformat(timespec="microseconds"),
+    }

@@ -26,6 +26,7 @@ import numpy as np
 
 from hilcan.errors import ConfigError, HilcanError, ProtocolError, TraceError
 
+from ._schema import CLOCK_METADATA
 from .reader import TraceReader
 from .writer import DECODED_PREFIX, EVENTS_TOPIC, FRAMES_TOPIC, TraceWriter
 
@@ -474,9 +475,18 @@ def redecode_to_mcap(
     decoded = iter(redecode(reader, decoder, direction, node, progress))
     pending = next(decoded, None)
     schemas = _record_fields(reader)
-    with TraceWriter(out, profile="hilcan", flush_interval_s=0) as trace:
+    clock = reader.clock  # the copy keeps the source's anchor (a "receive" clock becomes a
+    # plant clock on the same anchor: the copy's log times are anchor + plant time)
+    with TraceWriter(
+        out,
+        profile="hilcan",
+        flush_interval_s=0,
+        clock="absolute" if clock is None or clock.log_time == "absolute" else "plant",
+        anchor_ns=clock.anchor_ns if clock is not None else None,
+    ) as trace:
         for name, data in reader.metadata().items():
-            trace.metadata(name, data)
+            if name != CLOCK_METADATA:
+                trace.metadata(name, data)
         for attachment in reader.attachments().values():
             trace.attach(
                 attachment.name,

@@ -55,7 +55,9 @@ class McapWriter(MessageWriter):
         self.node = str(node)
         self.skipped = 0
         self._t0_ns: int | None = None
-        self._trace = TraceWriter(self.path, profile="hilcan", library="hilcan python-can")
+        self._trace = TraceWriter(
+            self.path, profile="hilcan", library="hilcan python-can", clock="absolute"
+        )
         self._trace.metadata("logger", {"writer": "can_bridge.trace.pycan.McapWriter"})
 
     def on_message_received(self, msg: can.Message) -> None:

@@ -1,4 +1,11 @@
-"""Read hilcan MCAP traces (or any MCAP file with JSON messages)."""
+"""Read hilcan MCAP traces (or any MCAP file with JSON messages).
+
+Times: a hilcan trace says in its ``hilcan.clock`` metadata record what its log time is (a
+wall-clock anchor plus plant time, or the receive time); its publish time is plant time. The
+reader gives plant time (the publish time) for such a file, and the log time for any other
+MCAP file (older hilcan traces, whose log time was plant time, included), so that two runs
+of one scenario compare equal whatever their anchors.
+"""
 
 from __future__ import annotations
 
@@ -18,6 +25,7 @@ from mcap.reader import SeekingReader
 from hilcan.errors import TraceError
 
 from ._mcapfile import inspect
+from ._schema import CLOCK_METADATA
 
 #: What damaged bytes surface as while mcap reads: its own errors, a failed decompression
 #: (lz4 raises RuntimeError, zstandard ZstdError), bad UTF-8 in a record, an unknown channel
@@ -38,6 +46,16 @@ with contextlib.suppress(ImportError):  # zstandard is optional
 
 _PATH = re.compile(r"[^.\[\]]+(?:\.[^.\[\]]+|\[\d+\])*")
 _PATH_PART = re.compile(r"([^.\[\]]+)|\[(\d+)\]")
+
+
+@dataclass(frozen=True)
+class TraceClock:
+    """What the times of a trace mean (its ``hilcan.clock`` metadata record)."""
+
+    log_time: str
+    """``"plant"`` (anchor + plant time), ``"receive"`` (wall clock) or ``"absolute"``."""
+    anchor_ns: int
+    """Wall-clock anchor, Unix ns."""
 
 
 @dataclass(frozen=True)
@@ -78,6 +96,8 @@ class TraceReader:
             )
         with self._open() as reader:
             self._summary = reader.get_summary()
+            self.clock = _clock(reader) if self._has_clock() else None
+        self._publish = self.clock is not None
 
     def topics(self) -> dict[str, int]:
         """Message count per topic, sorted by topic."""
@@ -95,7 +115,7 @@ class TraceReader:
     def messages(
         self, topics: Iterable[str] | None = None
     ) -> Iterator[tuple[str, int, dict[str, Any]]]:
-        """Messages in log-time order, decoded from JSON.
+        """Messages in log-time order, decoded from JSON, with their plant time.
 
         Parameters
         ----------
@@ -105,7 +125,8 @@ class TraceReader:
         Yields
         ------
         tuple
-            ``(topic, log_time_ns, message)``.
+            ``(topic, t_ns, message)``: ``t_ns`` is plant time (the publish time) in a trace
+            with a ``hilcan.clock`` record, else the log time.
         """
         for topic, log_time, data in self._raw_messages(topics):
             try:
@@ -130,7 +151,8 @@ class TraceReader:
         Returns
         -------
         t_s : numpy.ndarray
-            Log time of each message in seconds (float64, computed from integer ns).
+            Time of each message (as :meth:`messages` gives it) in seconds (float64,
+            computed from integer ns).
         values : numpy.ndarray
             float64 (booleans as 0/1, missing or null as NaN) when the field is numeric,
             else the values as numpy makes them (e.g. strings).
@@ -179,6 +201,11 @@ class TraceReader:
 
     # -- internals -------------------------------------------------------------------------
 
+    def _has_clock(self) -> bool:
+        if self._summary is None:
+            return False
+        return any(i.name == CLOCK_METADATA for i in self._summary.metadata_indexes)
+
     def _declared(self, topic: str, name: str | int) -> bool:
         """True when a JSON schema of ``topic`` declares the top-level field ``name``."""
         if self._summary is None:
@@ -197,9 +224,11 @@ class TraceReader:
 
     def _raw_messages(self, topics: Iterable[str] | None) -> Iterator[tuple[str, int, bytes]]:
         wanted = None if topics is None else list(topics)
+        publish = self._publish
         with self._open() as reader:
             for _, channel, message in reader.iter_messages(topics=wanted, log_time_order=True):
-                yield channel.topic, message.log_time, message.data
+                t = message.publish_time if publish else message.log_time
+                yield channel.topic, t, message.data
 
     def _open(self) -> contextlib.AbstractContextManager[SeekingReader]:
         return _open(self.path)
@@ -213,6 +242,18 @@ def _open(path: Path) -> Iterator[SeekingReader]:
             yield SeekingReader(stream)
         except _DAMAGED as exc:
             raise TraceError(f"{path}: damaged MCAP file: {type(exc).__name__}: {exc}") from exc
+
+
+def _clock(reader: SeekingReader) -> TraceClock | None:
+    for record in reader.iter_metadata():
+        if record.name == CLOCK_METADATA:
+            try:
+                return TraceClock(
+                    record.metadata.get("log_time", ""), int(record.metadata.get("anchor_ns", 0))
+                )
+            except ValueError:
+                return None
+    return None
 
 
 def _parse_path(field: str, where: str) -> list[str | int]:

@@ -22,6 +22,7 @@ from hilcan import __version__
 from hilcan.errors import TraceError
 
 from ._mcapfile import Compression, Scanner, compression_type, inspect
+from ._schema import CLOCK_METADATA, clock_metadata
 
 
 @dataclass(frozen=True)
@@ -44,6 +45,8 @@ class RecoveryReport:
     """Latest log time among the kept messages; None when none was kept."""
     messages_skipped: int = 0
     """Messages on a channel whose definition was lost (normally 0)."""
+    last_publish_time_ns: int | None = None
+    """Publish time (plant time in a hilcan trace) of the message with the latest log time."""
 
     def __str__(self) -> str:
         kept = f"kept {self.messages_kept} messages"
@@ -126,10 +129,10 @@ class _Copy:
             )
         return self._channels[key]
 
-    def message(self, channel_id: int, message: Message) -> None:
+    def message(self, channel_id: int, message: Message, log_time: int | None = None) -> None:
         self.writer.add_message(
             channel_id,
-            log_time=message.log_time,
+            log_time=message.log_time if log_time is None else log_time,
             data=bytes(message.data),
             publish_time=message.publish_time,
             sequence=message.sequence,
@@ -216,6 +219,7 @@ def recover(
     channels: dict[int, int] = {}
     skipped = 0
     last: int | None = None
+    last_publish: int | None = None
     with open(source, "rb") as stream, _atomic_output(output) as out:
         scanner = Scanner(stream, size)
         items = iter(scanner)
@@ -239,7 +243,8 @@ def recover(
                     skipped += 1
                     continue
                 copy.message(channel_id, item)
-                last = item.log_time if last is None else max(last, item.log_time)
+                if last is None or item.log_time >= last:
+                    last, last_publish = item.log_time, item.publish_time
             elif isinstance(item, Metadata):
                 copy.metadata(item.name, item.metadata)
             elif isinstance(item, Attachment):
@@ -259,6 +264,7 @@ def recover(
         reason=end.reason,
         last_log_time_ns=last,
         messages_skipped=skipped,
+        last_publish_time_ns=last_publish,
     )
 
 
@@ -272,7 +278,10 @@ def merge(
     """Merge the traces the processes of one run recorded into one file.
 
     Messages come out in log-time order; messages with equal log times keep the order of
-    ``inputs``, then their order within their file. Schemas and channels are deduplicated
+    ``inputs``, then their order within their file. Inputs whose ``hilcan.clock`` says log
+    time = anchor + plant time (lockstep) are put on one anchor, the earliest of theirs, so
+    that their messages interleave by plant time; the merged file has one ``hilcan.clock``
+    record. Schemas and channels are deduplicated
     (one channel per topic when the inputs agree on its schema); metadata and attachments
     of all inputs are kept (identical ones once). A truncated input is merged as far as
     :func:`recover` can read it, and the report says so.
@@ -325,24 +334,39 @@ def merge(
             profile=headers[0].profile if headers else "", library=f"hilcan {__version__} merge"
         )
         counts = [0] * len(paths)
+        clocks = [_clock_of(reader) for reader in readers]
+        anchors = [int(c["anchor_ns"]) for c in clocks if c and c.get("log_time") == "plant"]
+        common = min(anchors) if anchors else 0
+        rebase = [bool(c) and c.get("log_time") == "plant" for c in clocks]
         with _atomic_output(out_path) as out:
             copy = _Copy(out, header, compression, out_path)
+            kinds = sorted({c.get("log_time", "") for c in clocks if c})
+            if kinds:
+                merged = dict(next(c for c in clocks if c))
+                merged["log_time"] = kinds[0] if len(kinds) == 1 else "mixed: " + ", ".join(kinds)
+                if anchors:
+                    merged.update(_anchor_fields(common))
+                copy.metadata(CLOCK_METADATA, merged)
             for reader in readers:
                 for record in reader.iter_metadata():
-                    copy.metadata(record.name, record.metadata)
+                    if record.name != CLOCK_METADATA:
+                        copy.metadata(record.name, record.metadata)
                 for attachment in reader.iter_attachments():
                     copy.attachment(attachment)
             for name, data in (extra_metadata or {}).items():
                 copy.metadata(name, data)
             channel_ids: dict[tuple[int, int], int] = {}
-            streams = [_tagged(index, reader) for index, reader in enumerate(readers)]
-            for index, schema, channel, message in heapq.merge(
-                *streams, key=lambda item: item[3].log_time
+            streams = [
+                _tagged(index, reader, common if rebase[index] else None)
+                for index, reader in enumerate(readers)
+            ]
+            for index, schema, channel, message, log_time in heapq.merge(
+                *streams, key=lambda item: item[4]
             ):
                 key = (index, channel.id)
                 if key not in channel_ids:
                     channel_ids[key] = copy.channel(channel, copy.schema(schema), str(paths[index]))
-                copy.message(channel_ids[key], message)
+                copy.message(channel_ids[key], message, log_time)
                 counts[index] += 1
             copy.writer.finish()
     return MergeReport(
@@ -357,10 +381,33 @@ def merge(
 
 
 def _tagged(
-    index: int, reader: McapReader
-) -> Iterator[tuple[int, Schema | None, Channel, Message]]:
+    index: int, reader: McapReader, anchor_ns: int | None
+) -> Iterator[tuple[int, Schema | None, Channel, Message, int]]:
+    """Messages of one input with their log time in the merged file (re-anchored when
+    ``anchor_ns`` is given: anchor + publish time, i.e. + plant time)."""
     for schema, channel, message in reader.iter_messages(log_time_order=True):
-        yield index, schema, channel, message
+        t = message.log_time if anchor_ns is None else anchor_ns + message.publish_time
+        yield index, schema, channel, message, t
+
+
+def _clock_of(reader: McapReader) -> dict[str, str] | None:
+    """The ``hilcan.clock`` metadata of a trace, if it has a usable one."""
+    for record in reader.iter_metadata():
+        if record.name == CLOCK_METADATA:
+            data = dict(record.metadata)
+            if data.get("log_time") != "plant":
+                return data
+            try:
+                int(data.get("anchor_ns", ""))
+            except ValueError:
+                return None
+            return data
+    return None
+
+
+def _anchor_fields(anchor_ns: int) -> dict[str, str]:
+    fields = clock_metadata("plant", anchor_ns)
+    return {"anchor_ns": fields["anchor_ns"], "anchor_utc": fields["anchor_utc"]}
 
 
 def _summary_ok(path: Path) -> bool:

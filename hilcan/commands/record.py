@@ -122,7 +122,7 @@ def record(
     decoder = FrameDecoder(dbc_path)
     stats = RecordStats()
     t0 = time.monotonic()
-    with TraceWriter(out, profile="hilcan") as trace:
+    with TraceWriter(out, profile="hilcan", clock="absolute") as trace:  # Unix time stamps
         trace.attach(dbc_path.name, dbc_path.read_bytes(), "text/plain")
         trace.metadata(
             "record",

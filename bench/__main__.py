@@ -13,7 +13,9 @@ these machines are shared and noisy, so read ratios first.
 
 Not in the default run, each alone with ``--only``: ``fuzz`` (10^6 random frames into a
 running bridge and controller, every bad frame counted; ``bench/fuzz.py``) and ``soak``
-(10^6 lockstep cycles with recording, memory and file descriptors; ``bench/soak.py``).
+(10^6 lockstep cycles with recording, memory and file descriptors; ``bench/soak.py``);
+``trace`` and ``trace-soak`` (what the trace costs the loop, and a recorded hour's memory;
+``bench/trace.py``).
 """
 
 from __future__ import annotations
@@ -143,25 +145,42 @@ def add_only_arguments(parser: argparse.ArgumentParser) -> None:
         "--only",
         choices=ONLY,
         help="run one long benchmark not in the default set: fuzz (random frames into a "
-        "running loop) or soak (lockstep cycles with recording; memory and descriptors)",
+        "running loop), soak (lockstep cycles with recording; memory and descriptors), trace "
+        "(trace cost per call on the loop, before/after, and lockstep slowdown) or trace-soak "
+        "(one recorded hour at 300 Hz; memory)",
     )
     parser.add_argument(
         "--frames", type=int, metavar="N", help="--only fuzz: random frames (default 10^6)"
     )
     parser.add_argument(
-        "--cycles", type=int, metavar="N", help="--only soak: lockstep cycles (default 10^6)"
+        "--cycles",
+        type=int,
+        metavar="N",
+        help="--only soak: lockstep cycles (default 10^6); --only trace-soak: recorded cycles "
+        "(default 1.08 M, an hour at 300 Hz)",
     )
 
 
 #: The benchmarks ``--only`` runs, none of them part of the default run.
-ONLY = ("fuzz", "soak")
+ONLY = ("fuzz", "soak", "trace", "trace-soak")
 
 
 def run_only(args: argparse.Namespace) -> int:
     """One of :data:`ONLY`: its report, ``<name>.json``; non-zero when it failed."""
     say = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
     size = 10_000 if args.quick else 1_000_000
-    if args.only == "fuzz":
+    if args.only in ("trace", "trace-soak"):
+        from bench import trace
+
+        if args.only == "trace":
+            r = trace.run_trace(args.quick)
+            trace.print_trace(r)
+            ok = True
+        else:
+            r = trace.hour_soak(args.cycles or trace.HOUR_CYCLES, say=say)
+            trace.print_soak(r)
+            ok = r["flat"]
+    elif args.only == "fuzz":
         from bench import fuzz
 
         r = fuzz.run_fuzz(args.frames or size, say=say)

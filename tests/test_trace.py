@@ -149,8 +149,10 @@ def test_round_trip_through_trace_reader(sample: Path) -> None:
     metadata = trace.metadata()
     clock = metadata.pop(CLOCK_METADATA)
     assert metadata == {"run": {"scenario": "dig", "fmu_guid": "{1234}"}}
-    assert clock["log_time"] == "plant" and clock["publish_time"] == "plant"
-    assert trace.clock is not None and trace.clock.anchor_ns == int(clock["anchor_ns"])
+    assert clock["log_time"] == "plant"
+    assert clock["publish_time"] == "plant"
+    assert trace.clock is not None
+    assert trace.clock.anchor_ns == int(clock["anchor_ns"])
     assert clock["anchor_utc"].startswith(str(time.gmtime(trace.clock.anchor_ns / 1e9).tm_year))
     attachments = trace.attachments()
     assert attachments["excavator.dbc"].data == DBC_TEXT

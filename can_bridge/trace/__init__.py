@@ -20,8 +20,8 @@ from ._schema import CLOCK_METADATA
 from .reader import TraceAttachment, TraceClock, TraceReader
 from .repair import MergedInput, MergeReport, RecoveryReport, merge, recover
 from .writer import (
-    DEFAULT_BUFFER_RECORDS,
     DECODED_PREFIX,
+    DEFAULT_BUFFER_RECORDS,
     DEFAULT_FLUSH_INTERVAL_S,
     EVENTS_TOPIC,
     FRAMES_TOPIC,
@@ -33,8 +33,8 @@ from .writer import (
 
 __all__ = [
     "CLOCK_METADATA",
-    "DEFAULT_BUFFER_RECORDS",
     "DECODED_PREFIX",
+    "DEFAULT_BUFFER_RECORDS",
     "DEFAULT_FLUSH_INTERVAL_S",
     "EVENTS_TOPIC",
     "FRAMES_TOPIC",

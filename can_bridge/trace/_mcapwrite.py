@@ -83,7 +83,9 @@ class McapStream:
         self._start_time = 0
         self._end_time = 0
         self._chunk_count = 0
-        self._index_spill = tempfile.TemporaryFile(dir=path.parent, prefix=f".{path.name}.idx-")
+        self._index_spill = tempfile.TemporaryFile(  # noqa: SIM115 - closed in finish()
+            dir=path.parent, prefix=f".{path.name}.idx-"
+        )
         self._index_bytes = 0
         self._reset_chunk()
 

@@ -256,7 +256,7 @@ def clock_metadata(clock: Clock, anchor_ns: int) -> dict[str, str]:
         ``log_time`` (the clock), ``publish_time`` (``"plant"``), ``anchor_ns`` and
         ``anchor_utc`` (ISO 8601).
     """
-    utc = datetime.datetime.fromtimestamp(anchor_ns / 1e9, tz=datetime.timezone.utc)
+    utc = datetime.datetime.fromtimestamp(anchor_ns / 1e9, tz=datetime.UTC)
     return {
         "log_time": clock,
         "publish_time": "plant",

@@ -127,8 +127,8 @@ def export(
     tick = _ticker(progress, total)
     rows: dict[str, list[dict[str, Any]]] = {t: [] for t in chosen}
     columns: dict[str, dict[str, None]] = {t: {"t_s": None} for t in chosen}
-    for done, (topic, log_time, message) in enumerate(reader.messages(chosen), start=1):
-        row = {"t_s": log_time / 1e9}
+    for done, (topic, t_ns, message) in enumerate(reader.messages(chosen), start=1):
+        row = {"t_s": t_ns / 1e9}
         row.update(flatten(message))
         columns[topic].update(dict.fromkeys(row))
         rows[topic].append(row)
@@ -215,10 +215,11 @@ def compare(
 ) -> tuple[list[SignalDiff], list[str]]:
     """Per-signal max and RMS difference of every numeric field both traces have.
 
-    Alignment: when both series have the same log times, sample by sample; else at the log
-    times both have (a repeated time keeps its first sample) when those are at least 90 % of
-    the first trace's; else the second trace is interpolated linearly at the first's times
-    inside the span both cover. ``/can/frames`` and ``/events`` are not compared (their
+    Alignment (in plant time, so two runs compare whatever their wall-clock anchors): when
+    both series have the same times, sample by sample; else at the times both have (a
+    repeated time keeps its first sample) when those are at least 90 % of the first trace's;
+    else the second trace is interpolated linearly at the first's times inside the span both
+    cover. ``/can/frames`` and ``/events`` are not compared (their
     content is not a time series); compare their decoded topics instead.
 
     Returns
@@ -259,8 +260,8 @@ def _columns(reader: TraceReader, topic: str) -> dict[str, tuple[np.ndarray, np.
     """Field -> (t_ns, float values or None when not numeric) of one topic, one pass."""
     times: list[int] = []
     raw: dict[str, list[Any]] = {}
-    for n, (_, log_time, message) in enumerate(reader.messages([topic])):
-        times.append(log_time)
+    for n, (_, t_ns, message) in enumerate(reader.messages([topic])):
+        times.append(t_ns)
         for key, value in message.items():
             if key == "timestamp":
                 continue
@@ -318,7 +319,7 @@ def _diff(
 def iter_frames(
     reader: TraceReader, direction: Direction = "auto", node: str | None = None
 ) -> Iterator[tuple[int, dict[str, Any]]]:
-    """The raw frames of a trace, ``(log_time_ns, frame)``, filtered by direction and node.
+    """The raw frames of a trace, ``(t_ns, frame)`` (plant time), filtered by direction and node.
 
     Parameters
     ----------
@@ -339,12 +340,12 @@ def iter_frames(
             if frame.get("direction") == "tx" and (node is None or frame.get("node") == node):
                 direction = "tx"
                 break
-    for _, log_time, frame in reader.messages([FRAMES_TOPIC]):
+    for _, t_ns, frame in reader.messages([FRAMES_TOPIC]):
         if direction != "any" and frame.get("direction") != direction:
             continue
         if node is not None and frame.get("node") != node:
             continue
-        yield log_time, frame
+        yield t_ns, frame
 
 
 def frame_nodes(reader: TraceReader) -> dict[tuple[str, str], int]:
@@ -504,15 +505,15 @@ def redecode_to_mcap(
                 "note": decoder.note,
             },
         )
-        for topic, log_time, message in reader.messages(
+        for topic, t_ns, message in reader.messages(
             t for t in reader.topics() if not t.startswith(DECODED_PREFIX)
         ):
-            while pending is not None and pending.t_ns <= log_time:
+            while pending is not None and pending.t_ns <= t_ns:
                 _write_decoded(trace, pending, counts)
                 pending = next(decoded, None)
             if topic == FRAMES_TOPIC:
                 trace.frame(
-                    log_time,
+                    t_ns,
                     int(message["id"]),
                     bytes(message["data"]),
                     message["direction"],
@@ -520,13 +521,13 @@ def redecode_to_mcap(
                     bool(message.get("extended", True)),
                 )
             elif topic == EVENTS_TOPIC:
-                trace.event(log_time, str(message.get("kind")), message.get("detail") or {})
+                trace.event(t_ns, str(message.get("kind")), message.get("detail") or {})
             else:
                 fields = schemas.get(topic)
                 values = {k: v for k, v in message.items() if k != "timestamp"}
                 if fields is not None:
                     values = {k: values.get(k, math.nan) for k in fields}
-                trace.record(log_time, topic, values, fields)
+                trace.record(t_ns, topic, values, fields)
         while pending is not None:
             _write_decoded(trace, pending, counts)
             pending = next(decoded, None)

@@ -88,7 +88,7 @@ TRACE_METADATA = "hilcan.trace"
 
 DEFAULT_FLUSH_INTERVAL_S = 0.05
 DEFAULT_CHUNK_SIZE = 256 * 1024
-DEFAULT_BUFFER_RECORDS = 1 << 16
+DEFAULT_BUFFER_RECORDS = 8192
 
 Overflow = Literal["block", "drop"]
 
@@ -102,7 +102,8 @@ _POLL_S = 0.005
 _BLOCK_POLL_S = 0.0002
 #: In "drop" mode the writer thread lets go of the GIL after this many records, so that the
 #: realtime loop, when it wakes, does not wait for a long batch.
-_YIELD_EVERY = 32
+_YIELD_EVERY = 8
+_YIELD_S = 1e-5
 
 #: Value types a record's fast path accepts as they are (numpy scalars take the full check).
 _PLAIN = frozenset((float, int, bool, str))
@@ -705,7 +706,7 @@ class TraceWriter:
         dumps = _schema.encode
         nodes = self._node_json
         count = 0
-        pause = _YIELD_EVERY if self._drop and self._thread is not None else 0
+        pause = _YIELD_EVERY if self._thread is not None else 0
         while queue:
             item = queue.popleft()
             count += 1
@@ -758,7 +759,7 @@ class TraceWriter:
             self._last_times = (t, log_t)
             self._dirty = True
             if pause and count % pause == 0:
-                time.sleep(0)  # let a waiting loop thread take the GIL
+                time.sleep(_YIELD_S)  # let a waiting loop thread take the GIL
         return count
 
     def _reject(self, topic: str, exc: TraceError) -> None:

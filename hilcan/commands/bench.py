@@ -24,9 +24,10 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--only",
-        choices=("fuzz", "soak"),
-        help="run one long benchmark not in the default set: fuzz (random frames into a "
-        "running loop) or soak (lockstep cycles with recording; memory and descriptors)",
+        choices=("fuzz", "soak", "trace", "trace-soak"),
+        help="run one benchmark not in the default set: fuzz (random frames into a running "
+        "loop), soak (lockstep cycles with recording; memory and descriptors), trace (trace "
+        "cost on the loop, before/after; lockstep slowdown), trace-soak (a recorded hour)",
     )
     p.add_argument("--frames", type=int, metavar="N", help="--only fuzz: random frames (10^6)")
     p.add_argument("--cycles", type=int, metavar="N", help="--only soak: lockstep cycles (10^6)")

@@ -147,6 +147,9 @@ def trace_info(path: Path) -> dict[str, Any]:
     start = stats.message_start_time if stats is not None else 0
     end = stats.message_end_time if stats is not None else 0
     duration_s = (end - start) / 1e9
+    clock = reader.clock
+    if clock is not None and clock.log_time == "plant":
+        start -= clock.anchor_ns  # log time = anchor + plant time: report plant time
     channels: dict[str, dict[str, Any]] = {}
     for topic, count in counts.items():
         rate = (count - 1) / duration_s if duration_s > 0 and count > 1 else 0.0

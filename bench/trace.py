@@ -1,0 +1,281 @@
+"""What the trace costs the loop, and whether its memory stays flat over a recorded hour.
+
+``hilcan bench --only trace`` (or ``python -m bench.trace``) measures, in one run:
+
+1. **Per-record cost on the loop**: µs per :meth:`TraceWriter.frame` and per 16-field
+   :meth:`TraceWriter.record` call, for (a) the writer as the nodes use it (the call hands a
+   tuple to the buffer; the writer thread, running at the same time, encodes and writes),
+   (b) the same writer without its thread (``flush_interval_s=0``: the call encodes and
+   writes itself, i.e. the whole CPU cost of a record) and (c) the synchronous writer this
+   work replaced, loaded from commit :data:`BASELINE_COMMIT` with ``git show`` (skipped when
+   the checkout has no git history).
+2. **Lockstep slowdown**: cycles per second of bridge + controller in one process over the
+   ``virtual`` bus (``bench/loop.py``'s (b)), untraced, traced, and traced with the baseline
+   writer, alternated ``repeats`` times; the median of each.
+
+``hilcan bench --only trace-soak [--cycles N]`` records the equivalent of one hour at 300 Hz
+(1.08 M cycles; as fast as the writer goes, not in real time) with two records per cycle (a
+sensor frame and an 8-field ground-truth record: fewer than a bridge cycle makes, to keep the
+run near a minute here; the writer's memory depends on its chunks, not on what they hold) on
+a ``"receive"`` clock, closing a chunk every ~15 cycles (50 ms of plant time, so about as many
+chunks as a real hour), and samples this process's resident memory at the start
+(after the first 1 % of cycles), the middle and the end. Growth is ``end / start - 1``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import types
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from bench.common import per_call_us, write
+from bench.soak import rss_kb
+from can_bridge.trace import TraceWriter
+
+#: The last commit whose writer encoded and wrote on the caller's thread (the "before").
+BASELINE_COMMIT = "85882ded6ba4353e1c9e4974d87370aac718ad24"
+#: An hour at 300 Hz.
+HOUR_CYCLES = 1_080_000
+#: Chunk size of the soak, bytes: the writer closes a chunk every 50 ms, 15 cycles at 300 Hz;
+#: the soak, faster than real time, closes one per ~15 cycles' worth of records (about 400 B
+#: a cycle), so it writes about as many chunks (72,000) and chunk indexes as a real hour.
+SOAK_CHUNK_BYTES = 6000
+#: Growth of the resident set over the soak that still counts as flat.
+FLAT_GROWTH = 0.05
+
+_FRAME_ID, _FRAME_DATA = 0x18FF0102, bytes(range(8))
+
+
+def baseline_writer() -> type | None:
+    """The ``TraceWriter`` class of :data:`BASELINE_COMMIT`, or None without git history."""
+    repo = Path(__file__).resolve().parents[1]
+    try:
+        source = subprocess.run(
+            ["git", "-C", str(repo), "show", f"{BASELINE_COMMIT}:can_bridge/trace/writer.py"],
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=30,
+        ).stdout
+    except (OSError, subprocess.SubprocessError):
+        return None
+    name = "can_bridge.trace._baseline_writer"
+    module = types.ModuleType(name)
+    module.__package__ = "can_bridge.trace"  # its relative imports: today's _schema, _mcapfile
+    sys.modules[name] = module
+    exec(compile(source, f"{BASELINE_COMMIT[:7]}:writer.py", "exec"), module.__dict__)
+    return module.TraceWriter  # type: ignore[no-any-return]
+
+
+def _costs(make: Callable[[Path], Any], calls: int, repeats: int) -> dict[str, Any]:
+    with tempfile.TemporaryDirectory() as tmp:
+        writer = make(Path(tmp) / "t.mcap")
+        t = [0]
+
+        def frame() -> None:
+            t[0] += 1000
+            writer.frame(t[0], _FRAME_ID, _FRAME_DATA, "tx", "bench")
+
+        truth = {f"x{k}": 0.1 * k + 1e-7 for k in range(16)}
+
+        def record() -> None:
+            t[0] += 1000
+            writer.record(t[0], "/plant/truth", truth)
+
+        out = {
+            "frame": per_call_us(frame, calls, repeats),
+            "16-field record": per_call_us(record, calls, repeats),
+        }
+        t0 = time.perf_counter()
+        writer.close()
+        out["close_s"] = time.perf_counter() - t0
+    return out
+
+
+def loop_cost(calls: int, repeats: int) -> dict[str, Any]:
+    """µs per trace call on the caller's thread: threaded writer, synchronous, baseline."""
+    out: dict[str, Any] = {
+        "writer thread (as the nodes use it)": _costs(
+            lambda p: TraceWriter.for_mode(p, "realtime"), calls, repeats
+        ),
+        "no thread (call encodes + writes)": _costs(
+            lambda p: TraceWriter(p, flush_interval_s=0), calls, repeats
+        ),
+    }
+    old = baseline_writer()
+    if old is None:
+        out["baseline"] = {"skipped": "no git history to load the baseline writer from"}
+    else:
+        out[f"baseline {BASELINE_COMMIT[:7]} (synchronous)"] = _costs(old, calls, repeats)
+    return out
+
+
+@contextmanager
+def _runners_use(writer: type) -> Iterator[None]:
+    """Make the runners open their traces with ``writer`` (the baseline has no for_mode)."""
+    import can_bridge.runner
+    import controller.runner
+
+    class Adapter:
+        @classmethod
+        def for_mode(cls, path: Path, mode: str, **kwargs: Any) -> Any:
+            return writer(path, **kwargs)
+
+    saved = can_bridge.runner.TraceWriter, controller.runner.TraceWriter
+    can_bridge.runner.TraceWriter = controller.runner.TraceWriter = Adapter  # type: ignore[misc,assignment]
+    try:
+        yield
+    finally:
+        can_bridge.runner.TraceWriter, controller.runner.TraceWriter = saved  # type: ignore[misc]
+
+
+def lockstep_slowdown(duration_s: float, repeats: int) -> dict[str, Any]:
+    """One-process lockstep cycles/s: untraced, traced, traced with the baseline writer."""
+    from bench.loop import one_process_rate
+    from can_bridge.scenario import load_scenario, with_overrides
+
+    scenario = with_overrides(load_scenario("pulsed"), duration_s=duration_s)
+    old = baseline_writer()
+    rates: dict[str, list[float]] = {"untraced": [], "traced": [], "traced_baseline": []}
+    for _ in range(repeats):
+        rates["untraced"].append(one_process_rate(scenario, traced=False))
+        rates["traced"].append(one_process_rate(scenario, traced=True))
+        if old is not None:
+            with _runners_use(old):
+                rates["traced_baseline"].append(one_process_rate(scenario, traced=True))
+    median = {k: statistics.median(v) for k, v in rates.items() if v}
+    out: dict[str, Any] = {
+        "cycles": scenario.n_ticks,
+        "repeats": repeats,
+        "cycles_per_s": median,
+        "samples": rates,
+        "slowdown_traced": median["untraced"] / median["traced"] - 1.0,
+    }
+    if "traced_baseline" in median:
+        out["slowdown_traced_baseline"] = median["untraced"] / median["traced_baseline"] - 1.0
+    return out
+
+
+def hour_soak(cycles: int = HOUR_CYCLES, say: Callable[[str], None] = lambda s: None) -> dict:
+    """Record ``cycles`` bridge cycles as fast as the writer goes; RSS start/middle/end."""
+    dt_ns = 1_000_000_000 // 300
+    truth_fields = [f"q{k}" for k in range(8)]
+    samples: dict[str, int] = {}
+    backlogs: dict[str, int] = {}
+    marks = {max(1, cycles // 100): "start", cycles // 2: "middle"}
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "hour.mcap"
+        samples["before_writer"] = rss_kb()
+        t0 = time.perf_counter()
+        with TraceWriter(
+            path, clock="receive", overflow="block", chunk_size=SOAK_CHUNK_BYTES
+        ) as trace:
+            for k in range(cycles):
+                t = k * dt_ns
+                data = (k & 0xFFFF).to_bytes(2, "little") + _FRAME_DATA[:6]
+                trace.frame(t, 0x18FF0102, data, "tx", "bridge")
+                trace.record(t, "/plant/truth", dict.fromkeys(truth_fields, 1e-3 * (k % 1000)))
+                mark = marks.get(k + 1)
+                if mark is not None:
+                    samples[mark] = rss_kb()
+                    backlogs[mark] = trace.backlog
+                    say(f"trace-soak: {k + 1} cycles, RSS {samples[mark] / 1024:.1f} MB")
+            samples["end"] = rss_kb()
+            backlog = trace.backlog
+            dropped = trace.dropped_total
+        wall_s = time.perf_counter() - t0
+        size = path.stat().st_size
+        from bench.soak import chunk_count
+
+        chunks = chunk_count(path)
+    growth = samples["end"] / samples["start"] - 1.0
+    return {
+        "cycles": cycles,
+        "records_per_cycle": 2,
+        "equivalent_hours_at_300_hz": cycles / 300 / 3600,
+        "wall_s": wall_s,
+        "records_per_s": 2 * cycles / wall_s,
+        "rss_kb": samples,
+        "rss_growth": growth,
+        "flat": growth <= FLAT_GROWTH,
+        "flat_limit": FLAT_GROWTH,
+        "backlog_records": {**backlogs, "end": backlog},
+        "dropped": dropped,
+        "file_mb": size / 1e6,
+        "chunks": chunks,
+    }
+
+
+def run_trace(quick: bool) -> dict[str, Any]:
+    """Sections 1 and 2 (``--only trace``)."""
+    calls, repeats = (2000, 5) if quick else (10_000, 9)
+    return {
+        "loop_cost_us": loop_cost(calls, repeats),
+        "lockstep": lockstep_slowdown(2.0 if quick else 6.0, 3 if quick else 5),
+    }
+
+
+def print_trace(r: dict[str, Any]) -> None:
+    """The figures of :func:`run_trace` as a table."""
+    print("trace cost on the loop (µs per call, median)")
+    for name, costs in r["loop_cost_us"].items():
+        if "skipped" in costs:
+            print(f"  {name}: skipped ({costs['skipped']})")
+            continue
+        f, rec = costs["frame"]["median_us"], costs["16-field record"]["median_us"]
+        print(f"  {name:<42} frame {f:7.2f}   16-field record {rec:7.2f}")
+    ls = r["lockstep"]
+    rates = ls["cycles_per_s"]
+    print(f"lockstep, one process, {ls['cycles']} cycles, median of {ls['repeats']}:")
+    for name, rate in rates.items():
+        print(f"  {name:<16} {rate:8.0f} cycles/s")
+    print(f"  slowdown with trace: {100 * ls['slowdown_traced']:.1f} % (target <= 10 %)")
+    if "slowdown_traced_baseline" in ls:
+        print(f"  slowdown with the baseline writer: {100 * ls['slowdown_traced_baseline']:.1f} %")
+
+
+def print_soak(r: dict[str, Any]) -> None:
+    """The figures of :func:`hour_soak`."""
+    rss = r["rss_kb"]
+    print(
+        f"trace soak: {r['cycles']} cycles x {r['records_per_cycle']} records "
+        f"({r['equivalent_hours_at_300_hz']:.2f} h at 300 Hz) in {r['wall_s']:.1f} s "
+        f"({r['records_per_s']:.0f} records/s), {r['chunks']} chunks, {r['file_mb']:.0f} MB"
+    )
+    print(
+        f"  RSS start {rss['start'] / 1024:.1f} MB, middle {rss['middle'] / 1024:.1f} MB, "
+        f"end {rss['end'] / 1024:.1f} MB: growth {100 * r['rss_growth']:+.2f} % "
+        f"({'flat' if r['flat'] else 'NOT flat'}, limit {100 * r['flat_limit']:.0f} %)"
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m bench.trace [--soak] [--cycles N] [--quick]``."""
+    parser = argparse.ArgumentParser(prog="python -m bench.trace", description=__doc__)
+    parser.add_argument("--soak", action="store_true", help="the recorded-hour memory soak")
+    parser.add_argument("--cycles", type=int, default=HOUR_CYCLES)
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--out", type=Path, default=None)
+    args = parser.parse_args(argv)
+    say = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
+    if args.soak:
+        r = hour_soak(args.cycles, say)
+        print_soak(r)
+        print(f"wrote {write('trace-soak', r, args.out)}")
+        return 0 if r["flat"] else 1
+    r = run_trace(args.quick)
+    print_trace(r)
+    print(f"wrote {write('trace', r, args.out)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -130,7 +130,8 @@ def run_bridge(
                     trace.event(bridge.now_ns(), "fmu_error", detail)
                 raise
             if trace is not None:
-                trace.metadata("bridge_summary", {"json": json.dumps(stats.as_dict())})
+                summary = {**stats.as_dict(), "trace_dropped": trace.dropped}
+                trace.metadata("bridge_summary", {"json": json.dumps(summary)})
             return stats
     finally:
         close_node_io(trace, node_bus, the_bus, owns_bus)

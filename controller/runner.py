@@ -122,7 +122,8 @@ def run_controller(
             on_ready(node)
         stats = node.run()
         if trace is not None:
-            trace.metadata("controller_summary", {"json": json.dumps(stats.as_dict())})
+            summary = {**stats.as_dict(), "trace_dropped": trace.dropped}
+            trace.metadata("controller_summary", {"json": json.dumps(summary)})
         return stats
     finally:
         close_node_io(trace, node_bus, the_bus, owns_bus)

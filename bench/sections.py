@@ -135,7 +135,13 @@ def hot_path(calls: int, repeats: int) -> dict[str, dict[str, float]]:
             fmu.outputs()
 
         out["FMU setReal + doStep + getReal"] = per_call_us(fmu_step, calls, repeats)
-        with tempfile.TemporaryDirectory() as tmp, TraceWriter(Path(tmp) / "t.mcap") as w:
+        # The loop's side of the trace: the call hands a tuple to the writer thread's buffer
+        # (sized here to hold every call, so the figure is the hand-over, never a wait);
+        # `hilcan bench --only trace` sets it beside the synchronous writer it replaced.
+        with (
+            tempfile.TemporaryDirectory() as tmp,
+            TraceWriter(Path(tmp) / "t.mcap", buffer_records=2 * calls * repeats + 16) as w,
+        ):
             t = [0]
 
             def trace_frame() -> None:

@@ -28,6 +28,7 @@ from can_bridge.trace import (
 from can_bridge.trace._mcapwrite import McapStream
 from can_bridge.trace.export import compare
 from hilcan import launcher
+from hilcan.errors import TraceError
 
 
 @pytest.fixture
@@ -85,6 +86,12 @@ def test_a_full_buffer_blocks_in_lockstep_and_keeps_every_record(tmp_path: Path,
     _, ks = TraceReader(path).series(TRUTH_TOPIC, "k")
     assert list(ks) == list(range(n))
     assert TRACE_METADATA not in TraceReader(path).metadata()
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
+def test_a_full_disk_is_a_trace_error_naming_the_file() -> None:
+    with pytest.raises(TraceError, match="/dev/full: cannot write trace file"):
+        TraceWriter("/dev/full")
 
 
 def test_the_loop_side_copies_what_it_is_given(tmp_path: Path) -> None:

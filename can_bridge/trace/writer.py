@@ -54,6 +54,7 @@ Memory does not grow with the recording: see :mod:`can_bridge.trace._mcapwrite`.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import operator
 import threading
@@ -200,9 +201,15 @@ class TraceWriter:
         self._offset = anchor if clock == "plant" else 0
         self._receive = clock == "receive"
         self._stream = McapStream(self._file, self.path, kind, chunk_size)
-        self._stream.start(profile=profile, library=library)
-        self._stream.metadata(CLOCK_METADATA, clock_metadata(clock, anchor))
-        self._file.flush()
+        try:
+            self._stream.start(profile=profile, library=library)
+            self._stream.metadata(CLOCK_METADATA, clock_metadata(clock, anchor))
+            self._file.flush()
+        except OSError as exc:
+            self._stream.discard()
+            with contextlib.suppress(OSError):  # closing flushes the same bytes again
+                self._file.close()
+            raise TraceError(f"{self.path}: cannot write trace file: {exc.strerror}") from exc
         # Caller side: topics (registered on first use), the buffer, drop counts.
         self._topics: dict[str, _Topic] = {}
         self._schemas: dict[bytes, int] = {}
@@ -561,11 +568,9 @@ class TraceWriter:
 
     def _put(self, entry: _Topic, item: tuple[Any, ...]) -> None:
         queue = self._queue
-        if len(queue) >= self._capacity:
-            if self._drop:
-                self._dropped[entry.topic] = self._dropped.get(entry.topic, 0) + 1
-                return
-            self._wait_for_room()
+        if len(queue) >= self._capacity and (self._drop or not self._wait_for_room()):
+            self._dropped[entry.topic] = self._dropped.get(entry.topic, 0) + 1
+            return
         if self._closed:
             raise TraceError(f"{self.path}: trace writer is closed")
         queue.append(item)
@@ -594,11 +599,15 @@ class TraceWriter:
         if self._thread is None:
             self._drain_sync()
 
-    def _wait_for_room(self) -> None:
+    def _wait_for_room(self) -> bool:
+        """Block until the buffer has room; False when the writer has stopped (failed or
+        closing), so nothing will make room: the record is then dropped and counted."""
         while len(self._queue) >= self._capacity:
-            if self._thread is None or not self._thread.is_alive() or self._failure is not None:
-                return  # nothing will make room; the record is kept (the buffer grows)
+            thread = self._thread
+            if thread is None or not thread.is_alive() or self._failure is not None:
+                return False
             time.sleep(_BLOCK_POLL_S)
+        return True
 
     def _bad_frame(self, arb_id: object, data: bytes, limit: int) -> None:
         where = f"{self.path}: {FRAMES_TOPIC}"

@@ -11,7 +11,7 @@
    the checkout has no git history).
 2. **Lockstep slowdown**: cycles per second of bridge + controller in one process over the
    ``virtual`` bus (``bench/loop.py``'s (b)), untraced, traced, and traced with the baseline
-   writer, alternated ``repeats`` times; the median of each.
+   writer, alternated ``repeats`` times (the order rotated each time); the median of each.
 
 ``hilcan bench --only trace-soak [--cycles N]`` records the equivalent of one hour at 300 Hz
 (1.08 M cycles; as fast as the writer goes, not in real time) with two records per cycle (a
@@ -149,22 +149,30 @@ def lockstep_slowdown(duration_s: float, repeats: int) -> dict[str, Any]:
     scenario = with_overrides(load_scenario("pulsed"), duration_s=duration_s)
     old = baseline_writer()
     rates: dict[str, list[float]] = {"untraced": [], "traced": [], "traced_baseline": []}
-    for _ in range(repeats):
-        rates["untraced"].append(one_process_rate(scenario, traced=False))
-        rates["traced"].append(one_process_rate(scenario, traced=True))
-        if old is not None:
-            with _runners_use(old):
-                rates["traced_baseline"].append(one_process_rate(scenario, traced=True))
+    kinds = ["untraced", "traced"] + (["traced_baseline"] if old is not None else [])
+    for i in range(repeats):
+        for kind in kinds[i % len(kinds) :] + kinds[: i % len(kinds)]:  # rotate: no position bias
+            if kind == "traced_baseline":
+                with _runners_use(old):
+                    rates[kind].append(one_process_rate(scenario, traced=True))
+            else:
+                rates[kind].append(one_process_rate(scenario, traced=kind == "traced"))
     median = {k: statistics.median(v) for k, v in rates.items() if v}
+    best = {k: max(v) for k, v in rates.items() if v}
     out: dict[str, Any] = {
         "cycles": scenario.n_ticks,
         "repeats": repeats,
         "cycles_per_s": median,
         "samples": rates,
         "slowdown_traced": median["untraced"] / median["traced"] - 1.0,
+        # the best run of each: the least disturbed by other load on a shared machine
+        "best_cycles_per_s": best,
+        "slowdown_traced_best": best["untraced"] / best["traced"] - 1.0,
+        "trace_cost_us_per_cycle_best": 1e6 / best["traced"] - 1e6 / best["untraced"],
     }
     if "traced_baseline" in median:
         out["slowdown_traced_baseline"] = median["untraced"] / median["traced_baseline"] - 1.0
+        out["slowdown_traced_baseline_best"] = best["untraced"] / best["traced_baseline"] - 1.0
     return out
 
 
@@ -270,9 +278,16 @@ def print_trace(r: dict[str, Any]) -> None:
     print(f"lockstep, one process, {ls['cycles']} cycles, median of {ls['repeats']}:")
     for name, rate in rates.items():
         print(f"  {name:<16} {rate:8.0f} cycles/s")
-    print(f"  slowdown with trace: {100 * ls['slowdown_traced']:.1f} % (target <= 10 %)")
+    print(
+        f"  slowdown with trace: {100 * ls['slowdown_traced']:.1f} % of medians, "
+        f"{100 * ls['slowdown_traced_best']:.1f} % of best runs "
+        f"({ls['trace_cost_us_per_cycle_best']:.0f} µs a cycle; target <= 10 %)"
+    )
     if "slowdown_traced_baseline" in ls:
-        print(f"  slowdown with the baseline writer: {100 * ls['slowdown_traced_baseline']:.1f} %")
+        print(
+            f"  slowdown with the baseline writer: {100 * ls['slowdown_traced_baseline']:.1f} % "
+            f"of medians, {100 * ls['slowdown_traced_baseline_best']:.1f} % of best runs"
+        )
 
 
 def print_soak(r: dict[str, Any]) -> None:

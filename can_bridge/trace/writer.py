@@ -231,6 +231,11 @@ class TraceWriter:
         self._dirty = False
         self._node_json: dict[str, str] = {}
         self.flush_interval_s = flush_interval_s
+        # Realtime ("drop"): the writer wakes every 5 ms and lets go of the GIL every few
+        # records, so a waking loop thread never waits long for it. Lockstep ("block"): it
+        # wakes once per flush interval and drains in one burst: fewer hand-overs of the GIL
+        # between the loop's threads and the writer, which is what costs throughput.
+        self._poll_s = _POLL_S if self._drop else max(flush_interval_s, _POLL_S)
         self._sync_lock = threading.Lock()  # the synchronous path's writer (no thread)
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -690,7 +695,7 @@ class TraceWriter:
                 if stopping and not self._queue:
                     return
                 if not wrote:
-                    self._wake.wait(min(_POLL_S, max(next_flush - now, 0.0)))
+                    self._wake.wait(min(self._poll_s, max(next_flush - now, 0.0)))
                     self._wake.clear()
         except (OSError, ValueError) as exc:  # disk full, file closed under us, ...
             self._failure = exc
@@ -715,7 +720,7 @@ class TraceWriter:
         dumps = _schema.encode
         nodes = self._node_json
         count = 0
-        pause = _YIELD_EVERY if self._thread is not None else 0
+        pause = _YIELD_EVERY if self._drop and self._thread is not None else 0
         while queue:
             item = queue.popleft()
             count += 1

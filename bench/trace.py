@@ -10,8 +10,11 @@
    work replaced, loaded from commit :data:`BASELINE_COMMIT` with ``git show`` (skipped when
    the checkout has no git history).
 2. **Lockstep slowdown**: cycles per second of bridge + controller in one process over the
-   ``virtual`` bus (``bench/loop.py``'s (b)), untraced, traced, and traced with the baseline
-   writer, alternated ``repeats`` times (the order rotated each time); the median of each.
+   ``virtual`` bus (``bench/loop.py``'s (b)), untraced, traced (writer process), traced with
+   the writer on a thread, and traced with the baseline writer, alternated ``repeats``
+   times (the order rotated each time); the median of each, the best run of each, and the
+   CPU time of this process per cycle (the writer process's is not in it: on a machine with
+   a free core it runs there), which other load disturbs less.
 
 ``hilcan bench --only trace-soak [--cycles N]`` records the equivalent of one hour at 300 Hz
 (1.08 M cycles; as fast as the writer goes, not in real time) with two records per cycle (a
@@ -105,7 +108,12 @@ def loop_cost(calls: int, repeats: int) -> dict[str, Any]:
     out: dict[str, Any] = {
         # the buffer holds every call, so the figure is the hand-over itself (with the writer
         # thread running beside it), never a drop or a wait
-        "writer thread (as the nodes use it)": _costs(
+        "writer process (as the nodes use it)": _costs(
+            lambda p: TraceWriter(p, writer="process", buffer_records=2 * calls * repeats + 16),
+            calls,
+            repeats,
+        ),
+        "writer thread": _costs(
             lambda p: TraceWriter(p, buffer_records=2 * calls * repeats + 16), calls, repeats
         ),
         "no thread (call encodes + writes)": _costs(
@@ -121,14 +129,17 @@ def loop_cost(calls: int, repeats: int) -> dict[str, Any]:
 
 
 @contextmanager
-def _runners_use(writer: type) -> Iterator[None]:
-    """Make the runners open their traces with ``writer`` (the baseline has no for_mode)."""
+def _runners_use(writer: type | None) -> Iterator[None]:
+    """Make the runners open their traces with ``writer`` (the baseline has no for_mode), or,
+    for None, with today's writer on a thread instead of a process."""
     import can_bridge.runner
     import controller.runner
 
     class Adapter:
         @classmethod
         def for_mode(cls, path: Path, mode: str, **kwargs: Any) -> Any:
+            if writer is None:
+                return TraceWriter.for_mode(path, mode, writer="thread", **kwargs)
             trace = writer(path, **kwargs)
             trace.dropped = {}  # the runners' summary reads it; the baseline never dropped
             return trace
@@ -148,17 +159,27 @@ def lockstep_slowdown(duration_s: float, repeats: int) -> dict[str, Any]:
 
     scenario = with_overrides(load_scenario("pulsed"), duration_s=duration_s)
     old = baseline_writer()
-    rates: dict[str, list[float]] = {"untraced": [], "traced": [], "traced_baseline": []}
-    kinds = ["untraced", "traced"] + (["traced_baseline"] if old is not None else [])
+    rates: dict[str, list[float]] = {
+        "untraced": [],
+        "traced": [],
+        "traced_thread": [],
+        "traced_baseline": [],
+    }
+    cpu: dict[str, list[float]] = {k: [] for k in rates}
+    kinds = ["untraced", "traced", "traced_thread"]
+    kinds += ["traced_baseline"] if old is not None else []
     for i in range(repeats):
         for kind in kinds[i % len(kinds) :] + kinds[: i % len(kinds)]:  # rotate: no position bias
-            if kind == "traced_baseline":
-                with _runners_use(old):
+            c0 = time.process_time()
+            if kind in ("traced_baseline", "traced_thread"):
+                with _runners_use(old if kind == "traced_baseline" else None):
                     rates[kind].append(one_process_rate(scenario, traced=True))
             else:
                 rates[kind].append(one_process_rate(scenario, traced=kind == "traced"))
+            cpu[kind].append(1e6 * (time.process_time() - c0) / scenario.n_ticks)
     median = {k: statistics.median(v) for k, v in rates.items() if v}
     best = {k: max(v) for k, v in rates.items() if v}
+    cpu_median = {k: statistics.median(v) for k, v in cpu.items() if v}
     out: dict[str, Any] = {
         "cycles": scenario.n_ticks,
         "repeats": repeats,
@@ -169,10 +190,19 @@ def lockstep_slowdown(duration_s: float, repeats: int) -> dict[str, Any]:
         "best_cycles_per_s": best,
         "slowdown_traced_best": best["untraced"] / best["traced"] - 1.0,
         "trace_cost_us_per_cycle_best": 1e6 / best["traced"] - 1e6 / best["untraced"],
+        # CPU time of this process (both nodes' threads, the trace's thread; not the writer
+        # process) per cycle: what the trace costs the loop's process whatever else runs
+        "process_cpu_us_per_cycle": cpu_median,
+        "cpu_slowdown_traced": cpu_median["traced"] / cpu_median["untraced"] - 1.0,
+        "slowdown_traced_thread": median["untraced"] / median["traced_thread"] - 1.0,
+        "cpu_slowdown_traced_thread": cpu_median["traced_thread"] / cpu_median["untraced"] - 1.0,
     }
     if "traced_baseline" in median:
         out["slowdown_traced_baseline"] = median["untraced"] / median["traced_baseline"] - 1.0
         out["slowdown_traced_baseline_best"] = best["untraced"] / best["traced_baseline"] - 1.0
+        out["cpu_slowdown_traced_baseline"] = (
+            cpu_median["traced_baseline"] / cpu_median["untraced"] - 1.0
+        )
     return out
 
 
@@ -278,6 +308,7 @@ def print_trace(r: dict[str, Any]) -> None:
     print(f"lockstep, one process, {ls['cycles']} cycles, median of {ls['repeats']}:")
     for name, rate in rates.items():
         print(f"  {name:<16} {rate:8.0f} cycles/s")
+    print(f"  slowdown with the writer on a thread: {100 * ls['slowdown_traced_thread']:.1f} %")
     print(
         f"  slowdown with trace: {100 * ls['slowdown_traced']:.1f} % of medians, "
         f"{100 * ls['slowdown_traced_best']:.1f} % of best runs "
@@ -288,6 +319,18 @@ def print_trace(r: dict[str, Any]) -> None:
             f"  slowdown with the baseline writer: {100 * ls['slowdown_traced_baseline']:.1f} % "
             f"of medians, {100 * ls['slowdown_traced_baseline_best']:.1f} % of best runs"
         )
+    cpu = ls["process_cpu_us_per_cycle"]
+    print(
+        "  CPU of the loop's process per cycle: "
+        + ", ".join(f"{k} {v:.0f} µs" for k, v in cpu.items())
+        + f"; with trace +{100 * ls['cpu_slowdown_traced']:.1f} %"
+        + f", thread writer +{100 * ls['cpu_slowdown_traced_thread']:.1f} %"
+        + (
+            f", baseline +{100 * ls['cpu_slowdown_traced_baseline']:.1f} %"
+            if "cpu_slowdown_traced_baseline" in ls
+            else ""
+        )
+    )
 
 
 def print_soak(r: dict[str, Any]) -> None:

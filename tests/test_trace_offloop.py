@@ -228,3 +228,76 @@ def test_two_lockstep_runs_compare_identical_although_their_anchors_differ(
     with open(paths[0], "rb") as f:
         for _, _, message in make_reader(f).iter_messages():
             assert message.log_time == a.clock.anchor_ns + message.publish_time
+
+
+KILLED_NODE = """
+import sys, time
+from can_bridge.trace import TraceWriter
+trace = TraceWriter(sys.argv[1], writer="process")
+trace.metadata("run", {"node": "child"})
+for k in range(200):
+    trace.frame(k * 1000, 0x100, k.to_bytes(4, "little"), "tx", "child")
+trace.flush()
+print("ready", flush=True)
+k = 200
+while True:
+    trace.frame(k * 1000, 0x100, k.to_bytes(4, "little"), "tx", "child")
+    k += 1
+    time.sleep(0.0002)
+"""
+
+
+def test_a_killed_node_leaves_a_complete_trace_with_a_writer_process(tmp_path: Path) -> None:
+    """The writer process sees its input end and finishes the file: nothing to recover."""
+    path = tmp_path / "killed.mcap"
+    child = subprocess.Popen(
+        [sys.executable, "-c", KILLED_NODE, str(path)], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert child.stdout is not None
+        assert child.stdout.readline().strip() == "ready"
+        time.sleep(0.3)
+        child.kill()
+    finally:
+        child.wait(timeout=10)
+        if child.stdout is not None:
+            child.stdout.close()
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        try:
+            reader = TraceReader(path)  # raises while the writer process is still finishing
+            break
+        except TraceError:
+            time.sleep(0.1)
+    else:
+        pytest.fail("the writer process did not finish the file")
+    frames = [int.from_bytes(bytes(m["data"]), "little") for _, _, m in reader.messages()]
+    assert frames == list(range(len(frames)))
+    assert len(frames) > 200
+    assert reader.metadata()["run"] == {"node": "child"}
+
+
+def test_the_writer_process_writes_what_the_thread_writes(tmp_path: Path) -> None:
+    contents = []
+    for writer in ("thread", "process"):
+        path = tmp_path / f"{writer}.mcap"
+        with TraceWriter(path, writer=writer, anchor_ns=10**18) as trace:
+            trace.metadata("run", {"k": "v"})
+            trace.attach("a.txt", b"attached", "text/plain")
+            for k in range(500):
+                trace.frame(k, 0x18FF0102, bytes([k % 256, 1]), "rx", "bridge")
+                trace.record(k, TRUTH_TOPIC, {"x": 0.25 * k, "ok": k % 2 == 0, "s": "a"})
+                trace.signals(k, "Sensors", {"a": float(k), "b": k})
+                if k == 7:
+                    trace.event(k, "safe_state", {"why": float("nan")})
+            trace.record(600, TRUTH_TOPIC, {"x": 1.0, "ok": "no", "s": "a"})
+            with pytest.raises(TraceError, match="declared boolean"):
+                trace.flush()
+            assert trace.rejected == {TRUTH_TOPIC: 1}
+        reader = TraceReader(path)
+        with open(path, "rb") as f:
+            raw = [
+                (m.log_time, m.publish_time, m.data) for _, _, m in make_reader(f).iter_messages()
+            ]
+        contents.append((reader.topics(), reader.metadata(), raw, reader.attachments()))
+    assert contents[0] == contents[1]

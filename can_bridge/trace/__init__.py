@@ -17,6 +17,7 @@ wall-clock anchor plus plant time in lockstep, the receive time in realtime, as 
 """
 
 from ._schema import CLOCK_METADATA
+from ._sink import TRACE_METADATA
 from .reader import TraceAttachment, TraceClock, TraceReader
 from .repair import MergedInput, MergeReport, RecoveryReport, merge, recover
 from .writer import (
@@ -26,7 +27,6 @@ from .writer import (
     EVENTS_TOPIC,
     FRAMES_TOPIC,
     INTERNALS_TOPIC,
-    TRACE_METADATA,
     TRUTH_TOPIC,
     TraceWriter,
 )

@@ -55,26 +55,42 @@ Memory does not grow with the recording: see :mod:`can_bridge.trace._mcapwrite`.
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import operator
+import os
+import pickle
+import struct
+import subprocess
+import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Literal
 
-from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap.writer import CompressionType
 
 from hilcan import __version__
 from hilcan.errors import TraceError
 
 from . import _schema
 from ._mcapfile import Compression, compression_type
-from ._mcapwrite import McapStream
-from ._schema import CLOCK_METADATA, Clock, FieldType, clock_metadata
+from ._schema import Clock, FieldType
+from ._sink import (
+    ATTACH,
+    EVENT,
+    FLUSH,
+    FRAME,
+    METADATA,
+    NOTES,
+    RECORD,
+    REGISTER,
+    Sink,
+)
 
 log = logging.getLogger(__name__)
 
@@ -84,8 +100,6 @@ TRUTH_TOPIC = "/plant/truth"
 INTERNALS_TOPIC = "/controller/internals"
 EVENTS_TOPIC = "/events"
 
-TRACE_METADATA = "hilcan.trace"
-"""Name of the metadata record with the records a writer dropped or rejected (when any)."""
 
 DEFAULT_FLUSH_INTERVAL_S = 0.05
 DEFAULT_CHUNK_SIZE = 256 * 1024
@@ -110,7 +124,9 @@ _YIELD_S = 1e-5
 _PLAIN = frozenset((float, int, bool, str))
 
 # Kinds of buffer items (the first element of each tuple).
-_FRAME, _RECORD, _EVENT, _REGISTER, _METADATA, _ATTACH, _FLUSH = range(7)
+_LENGTH = struct.Struct("<I")
+#: How long close() waits for the writer process to finish the file (s).
+_PROCESS_EXIT_S = 120.0
 
 
 @dataclass
@@ -154,6 +170,13 @@ class TraceWriter:
         Capacity of the buffer between the caller and the writer thread, records.
     overflow
         ``"block"`` (wait for room; lockstep) or ``"drop"`` (drop and count; realtime).
+    writer
+        ``"thread"``: a writer thread of this process encodes and writes. ``"process"``: the
+        writer thread only pickles the buffered tuples and pipes them to a writer process
+        (``python -m can_bridge.trace._child``) that encodes, compresses and writes, so the
+        loop's process spends ~1 µs a record instead of ~20 (JSON's float formatting is most
+        of a record's cost, and a thread would take it from the loop under the GIL). The
+        process finishes the file when its input ends, even when this process is killed.
 
     Raises
     ------
@@ -180,8 +203,11 @@ class TraceWriter:
         anchor_ns: int | None = None,
         buffer_records: int = DEFAULT_BUFFER_RECORDS,
         overflow: Overflow = "block",
+        writer: Literal["thread", "process"] = "thread",
     ) -> None:
         self.path = Path(path)
+        if writer not in ("thread", "process"):
+            raise TraceError(f"{self.path}: writer must be 'thread' or 'process', got {writer!r}")
         if flush_interval_s < 0:
             raise TraceError(f"{self.path}: flush_interval_s must be >= 0, got {flush_interval_s}")
         if clock not in ("plant", "receive", "absolute"):
@@ -192,24 +218,19 @@ class TraceWriter:
             raise TraceError(f"{self.path}: buffer_records must be >= 1, got {buffer_records}")
         kind = compression_type(compression, self.path)
         anchor = time.time_ns() if anchor_ns is None else _check_time(anchor_ns, str(self.path))
-        try:
-            self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
-        except OSError as exc:
-            raise TraceError(f"{self.path}: cannot create trace file: {exc.strerror}") from exc
         self.clock: Clock = clock
         self.anchor_ns = anchor
         self._offset = anchor if clock == "plant" else 0
         self._receive = clock == "receive"
-        self._stream = McapStream(self._file, self.path, kind, chunk_size)
-        try:
-            self._stream.start(profile=profile, library=library)
-            self._stream.metadata(CLOCK_METADATA, clock_metadata(clock, anchor))
-            self._file.flush()
-        except OSError as exc:
-            self._stream.discard()
-            with contextlib.suppress(OSError):  # closing flushes the same bytes again
-                self._file.close()
-            raise TraceError(f"{self.path}: cannot write trace file: {exc.strerror}") from exc
+        self.flush_interval_s = flush_interval_s
+        self._process: subprocess.Popen[bytes] | None = None
+        self._sink: Sink | None = None
+        self._flushed: set[int] = set()
+        self._flush_lock = threading.Lock()
+        if writer == "process" and flush_interval_s > 0:
+            self._start_process(kind, chunk_size, profile, library)
+        else:
+            self._sink = self._open_sink(kind, chunk_size, profile, library)
         # Caller side: topics (registered on first use), the buffer, drop counts.
         self._topics: dict[str, _Topic] = {}
         self._schemas: dict[bytes, int] = {}
@@ -222,15 +243,11 @@ class TraceWriter:
         self.overflow: Overflow = overflow
         self._dropped: dict[str, int] = {}
         self._closed = False
-        # Writer side.
+        # Writer side (or what the writer process last reported).
         self._rejected: dict[str, int] = {}
-        self._errors: list[TraceError] = []
-        self._failure: BaseException | None = None
+        self._failure: str | None = None
         self._reported_drops: dict[str, int] = {}
         self._last_times = (0, self._offset)
-        self._dirty = False
-        self._node_json: dict[str, str] = {}
-        self.flush_interval_s = flush_interval_s
         # Realtime ("drop"): the writer wakes every 5 ms and lets go of the GIL every few
         # records, so a waking loop thread never waits long for it. Lockstep ("block"): it
         # wakes once per flush interval and drains in one burst: fewer hand-overs of the GIL
@@ -246,6 +263,62 @@ class TraceWriter:
             )
             self._thread.start()
 
+    def _open_sink(
+        self, kind: CompressionType, chunk_size: int, profile: str, library: str
+    ) -> Sink:
+        try:
+            file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        except OSError as exc:
+            raise TraceError(f"{self.path}: cannot create trace file: {exc.strerror}") from exc
+        self._file = file
+        try:
+            return Sink(
+                file,
+                self.path,
+                kind,
+                chunk_size,
+                profile=profile,
+                library=library,
+                clock=self.clock,
+                anchor_ns=self.anchor_ns,
+                on_flush=lambda event: event.set(),
+            )
+        except OSError as exc:
+            with contextlib.suppress(OSError):  # closing flushes the same bytes again
+                file.close()
+            raise TraceError(f"{self.path}: cannot write trace file: {exc.strerror}") from exc
+
+    def _start_process(
+        self, kind: CompressionType, chunk_size: int, profile: str, library: str
+    ) -> None:
+        try:
+            fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
+        except OSError as exc:
+            raise TraceError(f"{self.path}: cannot create trace file: {exc.strerror}") from exc
+        settings = {
+            "fd": fd,
+            "path": str(self.path),
+            "compression": kind.name,
+            "chunk_size": chunk_size,
+            "profile": profile,
+            "library": library,
+            "clock": self.clock,
+            "anchor_ns": self.anchor_ns,
+            "flush_interval_s": self.flush_interval_s,
+        }
+        try:
+            self._process = subprocess.Popen(
+                [sys.executable, "-m", "can_bridge.trace._child", json.dumps(settings)],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                pass_fds=(fd,),
+                start_new_session=True,  # a signal meant for the node leaves the file whole
+            )
+        except OSError as exc:
+            raise TraceError(f"{self.path}: cannot start the trace writer: {exc}") from exc
+        finally:
+            os.close(fd)
+
     @classmethod
     def for_mode(cls, path: str | Path, mode: str, **kwargs: Any) -> TraceWriter:
         """A writer set up for a run in ``mode``.
@@ -253,7 +326,8 @@ class TraceWriter:
         ``"lockstep"``: log time = anchor + plant time, a full buffer blocks (the trace is the
         run's deterministic record and must not lose a record). ``"realtime"``: log time = the
         wall clock when a record is handed over, a full buffer drops and counts (the loop never
-        waits on the trace).
+        waits on the trace). Both encode and write in a writer process (``writer="process"``)
+        unless ``writer`` says otherwise.
 
         Parameters
         ----------
@@ -269,6 +343,7 @@ class TraceWriter:
         TraceError
             An unknown mode, or what :class:`TraceWriter` raises.
         """
+        kwargs.setdefault("writer", "process")
         if mode == "lockstep":
             return cls(path, clock="plant", overflow="block", **kwargs)
         if mode == "realtime":
@@ -321,8 +396,8 @@ class TraceWriter:
         Raises
         ------
         TraceError
-            Writing failed on the writer thread (e.g. the disk is full); the file is closed
-            all the same, as complete as it could be made.
+            Writing failed (e.g. the disk is full); the file is closed all the same, as
+            complete as it could be made.
         """
         with self._register_lock:
             if self._closed:
@@ -333,29 +408,17 @@ class TraceWriter:
             self._wake.set()
             self._thread.join()
             self._thread = None
-        try:
-            with self._sync_lock:
-                if self._failure is None:
-                    self._drain()  # anything appended while the thread was stopping
-                    self._report_drops()
-                    self._drain()
-                    notes = self._trace_notes()
-                    if notes:
-                        self._stream.metadata(TRACE_METADATA, notes)
-                    self._stream.finish()
-        except (OSError, ValueError) as exc:
-            self._failure = exc
-        finally:
-            self._stream.discard()
-            self._file.close()
+        self._send_remaining()  # anything appended while the thread was stopping, the notes
+        if self._process is not None:
+            self._close_process()
+        else:
+            self._close_sink()
         for topic, count in self._rejected.items():
             log.warning(
                 "%s: %s: %d records did not fit the topic's schema", self.path, topic, count
             )
         if self._failure is not None:
-            raise TraceError(
-                f"{self.path}: writing the trace failed: {self._failure}"
-            ) from self._failure
+            raise TraceError(f"{self.path}: writing the trace failed: {self._failure}")
 
     def flush(self) -> None:
         """Write everything handed over so far, close the open chunk, flush to the kernel.
@@ -367,22 +430,36 @@ class TraceWriter:
             flush did not fit its topic's schema (the first such error).
         """
         self._check_open()
-        if self._thread is not None:
+        error: str | None = None
+        if self._process is not None:
+            with self._flush_lock:
+                token = len(self._flushed) + 1
+                self._flushed.add(token)
+                self._queue.append((FLUSH, token))
+                self._wake.set()
+                reply = self._read_reply(lambda m: m.get("flush") == token)
+                if reply is not None:
+                    error = reply.get("error")
+        elif self._thread is not None:
             done = threading.Event()
-            self._queue.append((_FLUSH, done))
+            self._queue.append((FLUSH, done))
             self._wake.set()
             while not done.wait(0.1):
                 if self._thread is None or not self._thread.is_alive():
                     break
         else:
             with self._sync_lock:
-                self._drain()
-                self._stream.flush()
+                self._write(self._take())
+                if self._failure is None and self._sink is not None:
+                    self._sink.flush()
+        if self._sink is not None:
+            self._rejected = dict(self._sink.rejected)
+            taken = self._sink.take_error()
+            error = str(taken) if taken is not None else None
         if self._failure is not None:
             raise TraceError(f"{self.path}: writing the trace failed: {self._failure}")
-        if self._errors:
-            error, self._errors = self._errors[0], []
-            raise error
+        if error is not None:
+            raise TraceError(error)
 
     # -- messages (the loop's side: check, hand over, return) ------------------------------
 
@@ -433,7 +510,8 @@ class TraceWriter:
         entry = self._frames or self._fixed(FRAMES_TOPIC)
         log_t = time.time_ns() if self._receive else t_ns + self._offset
         self._put(
-            entry, (_FRAME, entry, t_ns, log_t, arb_id, bool(extended), data, direction, node)
+            entry,
+            (FRAME, entry.channel_id, t_ns, log_t, arb_id, bool(extended), data, direction, node),
         )
 
     def signals(
@@ -536,7 +614,9 @@ class TraceWriter:
             raise TraceError(f"{self.path}: {EVENTS_TOPIC}: kind must be a non-empty string")
         entry = self._events or self._fixed(EVENTS_TOPIC)
         log_t = time.time_ns() if self._receive else t_ns + self._offset
-        self._put(entry, (_EVENT, entry, t_ns, log_t, kind, _schema.jsonable(detail or {})))
+        self._put(
+            entry, (EVENT, entry.channel_id, t_ns, log_t, kind, _schema.jsonable(detail or {}))
+        )
 
     # -- file-level records ----------------------------------------------------------------
 
@@ -550,7 +630,7 @@ class TraceWriter:
         """
         if not all(isinstance(k, str) and isinstance(v, str) for k, v in data.items()):
             raise TraceError(f"{self.path}: metadata {name!r} must map strings to strings")
-        self._put_always((_METADATA, str(name), dict(data)))
+        self._put_always((METADATA, str(name), dict(data)))
 
     def attach(self, name: str, data: bytes, media_type: str, *, log_time_ns: int = 0) -> None:
         """Attach a file (the DBC, the scenario) as an MCAP Attachment record.
@@ -567,7 +647,7 @@ class TraceWriter:
             Time stamp of the attachment in integer nanoseconds (as given: no anchor added).
         """
         t = _check_time(log_time_ns, f"{self.path}: attachment {name!r}")
-        self._put_always((_ATTACH, str(name), str(media_type), bytes(data), t))
+        self._put_always((ATTACH, str(name), str(media_type), bytes(data), t))
 
     # -- internals: the caller's side -------------------------------------------------------
 
@@ -580,7 +660,7 @@ class TraceWriter:
             raise TraceError(f"{self.path}: trace writer is closed")
         queue.append(item)
         if self._thread is None:
-            self._drain_sync()
+            self._write_sync()
 
     def _put_record(self, entry: _Topic, t_ns: int, values: Mapping[str, Any]) -> None:
         if type(t_ns) is not int or not 0 <= t_ns < _T_MAX:
@@ -595,14 +675,14 @@ class TraceWriter:
                 f"(missing {missing}, unexpected {extra})"
             )
         log_t = time.time_ns() if self._receive else t_ns + self._offset
-        self._put(entry, (_RECORD, entry, t_ns, log_t, dict(values)))
+        self._put(entry, (RECORD, entry.channel_id, t_ns, log_t, dict(values)))
 
     def _put_always(self, item: tuple[Any, ...]) -> None:
         """File-level and registration records: never dropped, never blocked."""
         self._check_open()
         self._queue.append(item)
         if self._thread is None:
-            self._drain_sync()
+            self._write_sync()
 
     def _wait_for_room(self) -> bool:
         """Block until the buffer has room; False when the writer has stopped (failed or
@@ -665,7 +745,15 @@ class TraceWriter:
                 schema_id = self._schemas[data] = len(self._schemas) + 1
             entry = _Topic(topic, len(self._topics) + 1, fields)
             self._queue.append(
-                (_REGISTER, entry, schema_name, data if new_schema else None, schema_id)
+                (
+                    REGISTER,
+                    topic,
+                    entry.channel_id,
+                    fields,
+                    schema_name,
+                    data if new_schema else None,
+                    schema_id,
+                )
             )
             self._topics[topic] = entry
         return entry
@@ -677,130 +765,129 @@ class TraceWriter:
     # -- internals: the writer's side -------------------------------------------------------
 
     def _run(self) -> None:
-        """The writer thread: drain the buffer, close a chunk every flush interval."""
+        """The writer thread: take what is buffered, write it (or send it to the writer
+        process), close a chunk every flush interval."""
         interval = self.flush_interval_s
         next_flush = time.monotonic() + interval
-        try:
-            while True:
-                stopping = self._stop.is_set()
-                wrote = self._drain()
-                if self._dropped != self._reported_drops and not self._queue:
-                    self._report_drops()  # caught up after an overflow: say so
-                now = time.monotonic()
-                if now >= next_flush:
-                    if self._dirty:
-                        self._stream.flush()
-                        self._dirty = False
-                    next_flush = now + interval
-                if stopping and not self._queue:
-                    return
-                if not wrote:
-                    self._wake.wait(min(self._poll_s, max(next_flush - now, 0.0)))
-                    self._wake.clear()
-        except (OSError, ValueError) as exc:  # disk full, file closed under us, ...
-            self._failure = exc
-            log.error("%s: trace writer stopped: %s", self.path, exc)
+        sink = self._sink
+        while True:
+            stopping = self._stop.is_set()
+            batch = self._take()
+            if batch:
+                self._write(batch)
+            if self._failure is not None:
+                return
+            if self._dropped != self._reported_drops and not self._queue:
+                self._report_drops()  # caught up after an overflow: say so
+            now = time.monotonic()
+            if now >= next_flush:
+                if sink is not None:
+                    try:
+                        sink.flush()
+                    except (OSError, ValueError) as exc:
+                        self._fail(exc)
+                        return
+                next_flush = now + interval
+            if stopping and not self._queue:
+                return
+            if not batch:
+                self._wake.wait(min(self._poll_s, max(next_flush - now, 0.0)))
+                self._wake.clear()
 
-    def _drain_sync(self) -> None:
+    def _take(self) -> list[tuple[Any, ...]]:
+        queue = self._queue
+        popleft = queue.popleft
+        return [popleft() for _ in range(len(queue))]
+
+    def _write(self, batch: list[tuple[Any, ...]]) -> None:
+        """Write a batch into the file (thread, synchronous) or send it to the process."""
+        if self._failure is not None or not batch:
+            return
+        last = batch[-1]
+        if last[0] in (FRAME, RECORD, EVENT):
+            self._last_times = (last[2], last[3])
+        try:
+            if self._process is not None:
+                data = pickle.dumps(batch, protocol=pickle.HIGHEST_PROTOCOL)
+                assert self._process.stdin is not None
+                self._process.stdin.write(_LENGTH.pack(len(data)) + data)
+                self._process.stdin.flush()
+            else:
+                assert self._sink is not None
+                pause = _pause if self._drop and self._thread is not None else None
+                self._sink.write(batch, pause)
+        except (OSError, ValueError) as exc:  # disk full, the writer process gone, ...
+            self._fail(exc)
+
+    def _write_sync(self) -> None:
         with self._sync_lock:
-            if self._failure is None:
-                try:
-                    self._drain()
-                except (OSError, ValueError) as exc:
-                    self._failure = exc
-                    raise TraceError(f"{self.path}: writing the trace failed: {exc}") from exc
-        if self._errors:
-            error, self._errors = self._errors[0], []
+            self._write(self._take())
+        if self._failure is not None:
+            raise TraceError(f"{self.path}: writing the trace failed: {self._failure}")
+        assert self._sink is not None
+        error = self._sink.take_error()
+        if error is not None:
+            self._rejected = dict(self._sink.rejected)
             raise error
 
-    def _drain(self) -> int:
-        """Write every buffered item; returns how many."""
-        queue = self._queue
-        stream = self._stream
-        dumps = _schema.encode
-        nodes = self._node_json
-        count = 0
-        pause = _YIELD_EVERY if self._drop and self._thread is not None else 0
-        while queue:
-            item = queue.popleft()
-            count += 1
-            kind = item[0]
-            if kind == _FRAME:
-                _, entry, t, log_t, arb_id, extended, data, direction, node = item
-                sec, nsec = divmod(t, 1_000_000_000)
-                name = nodes.get(node)
-                if name is None:
-                    name = nodes[node] = dumps(str(node)).decode()
-                payload = (
-                    f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"id":{arb_id},'
-                    f'"extended":{"true" if extended else "false"},"dlc":{len(data)},'
-                    f'"data":[{",".join(map(str, data))}],"direction":"{direction}",'
-                    f'"node":{name}}}'
-                ).encode()
-            elif kind == _RECORD:
-                _, entry, t, log_t, values = item
-                sec, nsec = divmod(t, 1_000_000_000)
-                message: dict[str, Any] = {"timestamp": {"sec": sec, "nsec": nsec}}
-                shape = (tuple(values), tuple(map(type, values.values())))
-                payload = b""
-                if shape == entry.shape:
-                    message.update(values)
-                    try:
-                        payload = dumps(message)
-                    except ValueError:  # a NaN: the full check below leaves it out
-                        message = {"timestamp": message["timestamp"]}
-                if not payload:
-                    try:
-                        message.update(
-                            _schema.conform(values, entry.fields, f"{self.path}: {entry.topic}")
-                        )
-                    except TraceError as exc:
-                        self._reject(entry.topic, exc)
-                        continue
-                    if all(kind in _PLAIN for kind in shape[1]):
-                        entry.shape = shape
-                    payload = dumps(message)
-            elif kind == _EVENT:
-                _, entry, t, log_t, event_kind, detail = item
-                sec, nsec = divmod(t, 1_000_000_000)
-                payload = dumps(
-                    {"timestamp": {"sec": sec, "nsec": nsec}, "kind": event_kind, "detail": detail}
-                )
-            else:
-                self._file_record(item)
-                continue
-            stream.message(entry.channel_id, log_t, t, payload)
-            self._last_times = (t, log_t)
-            self._dirty = True
-            if pause and count % pause == 0:
-                time.sleep(_YIELD_S)  # let a waiting loop thread take the GIL
-        return count
+    def _fail(self, exc: BaseException) -> None:
+        self._failure = f"{exc}"
+        log.error("%s: trace writer stopped: %s", self.path, exc)
 
-    def _reject(self, topic: str, exc: TraceError) -> None:
-        self._rejected[topic] = self._rejected.get(topic, 0) + 1
-        if self._rejected[topic] == 1:
-            log.warning("%s", exc)
-        if not self._errors:  # the first unreported one (bounded)
-            self._errors.append(exc)
+    def _send_remaining(self) -> None:
+        """At close: what is still buffered, a last overflow report, the notes."""
+        self._write(self._take())
+        self._report_drops()
+        self._queue.append((NOTES, dict(self._dropped), self._capacity, self.overflow))
+        self._write(self._take())
 
-    def _file_record(self, item: tuple[Any, ...]) -> None:
-        kind = item[0]
-        if kind == _REGISTER:
-            _, entry, schema_name, data, schema_id = item
-            if data is not None:
-                self._stream.schema(schema_id, schema_name, SchemaEncoding.JSONSchema, data)
-            self._stream.channel(entry.channel_id, entry.topic, MessageEncoding.JSON, schema_id)
-        elif kind == _METADATA:
-            self._stream.metadata(item[1], item[2])
-        elif kind == _ATTACH:
-            _, name, media_type, data, t = item
-            self._stream.attachment(name, media_type, data, t)
-        elif kind == _FLUSH:
-            self._stream.flush()
-            self._dirty = False
-            item[1].set()
-            return
-        self._dirty = True
+    def _close_sink(self) -> None:
+        sink = self._sink
+        assert sink is not None
+        try:
+            if self._failure is None:
+                sink.finish()
+        except (OSError, ValueError) as exc:
+            self._failure = f"{exc}"
+        finally:
+            sink.discard()
+            try:
+                self._file.close()
+            except OSError as exc:
+                self._failure = self._failure or f"{exc}"
+        self._rejected = dict(sink.rejected)
+
+    def _close_process(self) -> None:
+        process = self._process
+        assert process is not None
+        assert process.stdin is not None
+        with contextlib.suppress(OSError):
+            process.stdin.close()  # the writer process finishes the file at end of input
+        reply = self._read_reply(lambda m: bool(m.get("final")))
+        try:
+            process.wait(timeout=_PROCESS_EXIT_S)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+            self._failure = self._failure or "the writer process did not finish in time"
+        if process.stdout is not None:
+            process.stdout.close()
+        if reply is None:
+            self._failure = self._failure or f"the writer process ended ({process.returncode})"
+
+    def _read_reply(self, wanted: Callable[[dict[str, Any]], bool]) -> dict[str, Any] | None:
+        """Read the writer process's JSON lines until one is ``wanted`` (None at its end)."""
+        process = self._process
+        assert process is not None
+        assert process.stdout is not None
+        for line in process.stdout:
+            message = json.loads(line)
+            self._rejected = dict(message.get("rejected") or {})
+            if message.get("failure"):
+                self._failure = self._failure or str(message["failure"])
+            if wanted(message):
+                return message
+        return None
 
     def _report_drops(self) -> None:
         """Queue a ``trace_overflow`` event with the drops since the last report."""
@@ -813,20 +900,12 @@ class TraceWriter:
         entry = self._events or self._fixed(EVENTS_TOPIC, check=False)
         t, log_t = self._last_times
         detail = {"dropped": new, "dropped_total": sum(dropped.values())}
-        self._queue.append((_EVENT, entry, t, log_t, "trace_overflow", detail))
+        self._queue.append((EVENT, entry.channel_id, t, log_t, "trace_overflow", detail))
         log.warning("%s: trace buffer overflowed: dropped %s", self.path, new)
 
-    def _trace_notes(self) -> dict[str, str]:
-        notes: dict[str, str] = {}
-        if self._dropped:
-            notes["dropped_total"] = str(sum(self._dropped.values()))
-            notes.update({f"dropped {k}": str(v) for k, v in sorted(self._dropped.items())})
-        if self._rejected:
-            notes.update({f"rejected {k}": str(v) for k, v in sorted(self._rejected.items())})
-        if notes:
-            notes["buffer_records"] = str(self._capacity)
-            notes["overflow"] = self.overflow
-        return notes
+
+def _pause() -> None:
+    time.sleep(_YIELD_S)  # let a waking loop thread take the GIL
 
 
 def _check_time(t_ns: int, where: str) -> int:

@@ -1,0 +1,241 @@
+"""The writing side of a trace: buffer items in, JSON messages into an MCAP file out.
+
+:class:`Sink` runs on the trace's writer thread, or in its writer process
+(:mod:`can_bridge.trace._child`); :class:`~can_bridge.trace.TraceWriter` only builds the items.
+An item is a plain tuple (picklable: numbers, bytes, strings, dicts), its first element its
+kind:
+
+``(FRAME, channel_id, t, log_t, arb_id, extended, data, direction, node)``
+``(RECORD, channel_id, t, log_t, values)``
+``(EVENT, channel_id, t, log_t, kind, detail)``
+``(REGISTER, topic, channel_id, fields, schema_name, schema_data or None, schema_id)``
+``(METADATA, name, data)``, ``(ATTACH, name, media_type, data, t)``
+``(FLUSH, token)``: close the chunk, flush the file, then ``on_flush(token)``
+``(NOTES, dropped, capacity, overflow)``: what :meth:`Sink.finish` records as metadata
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any, BinaryIO
+
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap.writer import CompressionType
+
+from hilcan.errors import TraceError
+
+from . import _schema
+from ._mcapwrite import McapStream
+from ._schema import CLOCK_METADATA, FieldType, clock_metadata
+
+log = logging.getLogger("can_bridge.trace.writer")
+
+FRAME, RECORD, EVENT, REGISTER, METADATA, ATTACH, FLUSH, NOTES = range(8)
+
+TRACE_METADATA = "hilcan.trace"
+"""Name of the metadata record with the records a writer dropped or rejected (when any)."""
+
+#: Value types a record's fast path accepts as they are (numpy scalars take the full check).
+_PLAIN = frozenset((float, int, bool, str))
+
+
+class _Channel:
+    __slots__ = ("channel_id", "fields", "shape", "topic")
+
+    def __init__(self, topic: str, channel_id: int, fields: dict[str, FieldType] | None) -> None:
+        self.topic = topic
+        self.channel_id = channel_id
+        self.fields = fields
+        # Field names and value types of the last record that passed the full check: a
+        # record of the same shape needs no per-field check (the fast path).
+        self.shape: tuple[tuple[str, ...], tuple[type, ...]] | None = None
+
+
+class Sink:
+    """Encode buffer items and write them into a chunked, indexed MCAP file.
+
+    Parameters
+    ----------
+    stream
+        The file, opened for writing at its start.
+    path
+        Its path (spill directory, error messages).
+    compression
+        Chunk compression.
+    chunk_size
+        Uncompressed bytes per chunk at most.
+    profile, library
+        MCAP header fields.
+    clock, anchor_ns
+        The ``hilcan.clock`` metadata record written after the header.
+    on_flush
+        Called with the token of each FLUSH item once the file is flushed.
+    """
+
+    def __init__(
+        self,
+        stream: BinaryIO,
+        path: Path,
+        compression: CompressionType,
+        chunk_size: int,
+        *,
+        profile: str,
+        library: str,
+        clock: _schema.Clock,
+        anchor_ns: int,
+        on_flush: Callable[[Any], None],
+    ) -> None:
+        self.path = path
+        self.stream = McapStream(stream, path, compression, chunk_size)
+        self._file = stream
+        self._on_flush = on_flush
+        self._channels: dict[int, _Channel] = {}
+        self._node_json: dict[str, str] = {}
+        self.rejected: dict[str, int] = {}
+        self.errors: list[TraceError] = []  # the first unreported one
+        self.last_times = (0, 0)
+        self.dirty = False
+        self._notes: tuple[dict[str, int], int, str] | None = None
+        try:
+            self.stream.start(profile=profile, library=library)
+            self.stream.metadata(CLOCK_METADATA, clock_metadata(clock, anchor_ns))
+            self._file.flush()
+        except OSError:
+            self.stream.discard()
+            raise
+
+    def write(
+        self, items: Iterable[tuple[Any, ...]], pause: Callable[[], None] | None = None
+    ) -> int:
+        """Encode and write ``items``; returns how many. ``pause``, when given, is called
+        every few messages (the writer thread lets go of the GIL there)."""
+        stream = self.stream
+        channels = self._channels
+        dumps = _schema.encode
+        nodes = self._node_json
+        count = 0
+        for item in items:
+            count += 1
+            kind = item[0]
+            if kind == FRAME:
+                _, channel_id, t, log_t, arb_id, extended, data, direction, node = item
+                sec, nsec = divmod(t, 1_000_000_000)
+                name = nodes.get(node)
+                if name is None:
+                    name = nodes[node] = dumps(str(node)).decode()
+                payload = (
+                    f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"id":{arb_id},'
+                    f'"extended":{"true" if extended else "false"},"dlc":{len(data)},'
+                    f'"data":[{",".join(map(str, data))}],"direction":"{direction}",'
+                    f'"node":{name}}}'
+                ).encode()
+            elif kind == RECORD:
+                _, channel_id, t, log_t, values = item
+                entry = channels[channel_id]
+                sec, nsec = divmod(t, 1_000_000_000)
+                message: dict[str, Any] = {"timestamp": {"sec": sec, "nsec": nsec}}
+                shape = (tuple(values), tuple(map(type, values.values())))
+                payload = b""
+                if shape == entry.shape:
+                    message.update(values)
+                    try:
+                        payload = dumps(message)
+                    except ValueError:  # a NaN: the full check below leaves it out
+                        message = {"timestamp": message["timestamp"]}
+                if not payload:
+                    assert entry.fields is not None
+                    try:
+                        message.update(
+                            _schema.conform(values, entry.fields, f"{self.path}: {entry.topic}")
+                        )
+                    except TraceError as exc:
+                        self._reject(entry.topic, exc)
+                        continue
+                    if all(type_ in _PLAIN for type_ in shape[1]):
+                        entry.shape = shape
+                    payload = dumps(message)
+            elif kind == EVENT:
+                _, channel_id, t, log_t, event_kind, detail = item
+                sec, nsec = divmod(t, 1_000_000_000)
+                payload = dumps(
+                    {"timestamp": {"sec": sec, "nsec": nsec}, "kind": event_kind, "detail": detail}
+                )
+            else:
+                self._file_record(item)
+                continue
+            stream.message(channel_id, log_t, t, payload)
+            self.last_times = (t, log_t)
+            self.dirty = True
+            if pause is not None and count % 8 == 0:
+                pause()
+        return count
+
+    def flush(self) -> None:
+        """Close the open chunk and flush the file (when anything was written since)."""
+        if self.dirty:
+            self.stream.flush()
+            self.dirty = False
+
+    def finish(self) -> None:
+        """Write the ``hilcan.trace`` notes (when any), the summary and the footer."""
+        notes = self.notes()
+        if notes:
+            self.stream.metadata(TRACE_METADATA, notes)
+        self.stream.finish()
+
+    def discard(self) -> None:
+        """Drop the chunk-index spill without finishing."""
+        self.stream.discard()
+
+    def notes(self) -> dict[str, str]:
+        """The ``hilcan.trace`` metadata: drops (as the last NOTES item said) and rejections."""
+        notes: dict[str, str] = {}
+        dropped, capacity, overflow = self._notes or ({}, 0, "")
+        if dropped:
+            notes["dropped_total"] = str(sum(dropped.values()))
+            notes.update({f"dropped {k}": str(v) for k, v in sorted(dropped.items())})
+        if self.rejected:
+            notes.update({f"rejected {k}": str(v) for k, v in sorted(self.rejected.items())})
+        if notes and capacity:
+            notes["buffer_records"] = str(capacity)
+            notes["overflow"] = overflow
+        return notes
+
+    def take_error(self) -> TraceError | None:
+        """The first rejection not reported yet (then forgotten)."""
+        if not self.errors:
+            return None
+        error, self.errors = self.errors[0], []
+        return error
+
+    def _reject(self, topic: str, exc: TraceError) -> None:
+        self.rejected[topic] = self.rejected.get(topic, 0) + 1
+        if self.rejected[topic] == 1:
+            log.warning("%s", exc)
+        if not self.errors:
+            self.errors.append(exc)
+
+    def _file_record(self, item: tuple[Any, ...]) -> None:
+        kind = item[0]
+        if kind == REGISTER:
+            _, topic, channel_id, fields, schema_name, data, schema_id = item
+            if data is not None:
+                self.stream.schema(schema_id, schema_name, SchemaEncoding.JSONSchema, data)
+            self.stream.channel(channel_id, topic, MessageEncoding.JSON, schema_id)
+            self._channels[channel_id] = _Channel(topic, channel_id, fields)
+        elif kind == METADATA:
+            self.stream.metadata(item[1], item[2])
+        elif kind == ATTACH:
+            _, name, media_type, data, t = item
+            self.stream.attachment(name, media_type, data, t)
+        elif kind == FLUSH:
+            self.stream.flush()
+            self.dirty = False
+            self._on_flush(item[1])
+            return
+        elif kind == NOTES:
+            self._notes = (dict(item[1]), int(item[2]), str(item[3]))
+            return
+        self.dirty = True

@@ -4,9 +4,12 @@ The loop and the file
 ---------------------
 A call such as :meth:`TraceWriter.frame` checks its arguments, puts a tuple of the raw values
 (numbers, bytes, strings) on a bounded buffer (a ``collections.deque``: an append is O(1) and
-takes no lock) and returns. A writer thread takes the tuples off the buffer, builds the JSON
-messages, packs them into chunks, compresses and writes them: the loop never waits on the
-file, on the compressor or on a lock either of them holds.
+takes no lock) and returns. A writer thread takes the tuples off the buffer and either builds
+the JSON messages, packs them into chunks, compresses and writes them itself
+(``writer="thread"``), or pickles them to a writer process that does (``writer="process"``,
+what :meth:`TraceWriter.for_mode` gives the nodes: the encoding then takes no CPU time and no
+GIL from the loop's process). The loop never waits on the file, on the compressor or on a
+lock either of them holds.
 
 When the buffer is full (``buffer_records`` records), ``overflow`` decides:
 
@@ -19,12 +22,13 @@ When the buffer is full (``buffer_records`` records), ``overflow`` decides:
     deterministic record, so it must never lose a record; a lockstep loop has no deadline,
     so waiting costs throughput only, and only when the writer is slower than the loop.
 
-Values are checked against their topic's schema on the writer thread; a record that does
-not fit (a string in a number field, ...) is rejected and counted (:attr:`rejected`), never
-raised into the loop; :meth:`flush` raises the first such error. The checks that need
-nothing but the call's arguments (time stamps, identifiers, field names) still raise at the
-call. With ``flush_interval_s=0`` there is no thread: each call encodes and writes before it
-returns (the synchronous path, for tools that convert files and for comparison).
+Values are checked against their topic's schema by the writer (thread or process); a record
+that does not fit (a string in a number field, ...) is rejected and counted
+(:attr:`rejected`), never raised into the loop; :meth:`flush` raises the first such error.
+The checks that need nothing but the call's arguments (time stamps, identifiers, field
+names) still raise at the call. With ``flush_interval_s=0`` there is no thread: each call
+encodes and writes before it returns (the synchronous path, for tools that convert files
+and for comparison).
 
 Time
 ----
@@ -44,9 +48,11 @@ A ``hilcan.clock`` metadata record, written first, says which, with the anchor.
 
 Crash safety
 ------------
-Every ``flush_interval_s`` (50 ms by default) the writer thread closes the open chunk, writes
-it with its message indexes and flushes the file to the kernel, so a SIGKILL loses at most the
-last ``flush_interval_s`` of records plus what was still in the buffer (it sits in the page
+Every ``flush_interval_s`` (50 ms by default) the writer closes the open chunk, writes it
+with its message indexes and flushes the file to the kernel, so a SIGKILL loses at most the
+last ``flush_interval_s`` of records plus what was still in the buffer (with a writer
+process, a SIGKILL of the node loses only what was in the buffer: the process sees its input
+end and finishes the file; killing both leaves a file to recover) (it sits in the page
 cache: surviving power loss would take an ``fsync``, which this writer does not do).
 :func:`~can_bridge.trace.recover` turns the file a killed process left into a complete one.
 Memory does not grow with the recording: see :mod:`can_bridge.trace._mcapwrite`.
@@ -120,10 +126,7 @@ _BLOCK_POLL_S = 0.0002
 _YIELD_EVERY = 8
 _YIELD_S = 1e-5
 
-#: Value types a record's fast path accepts as they are (numpy scalars take the full check).
-_PLAIN = frozenset((float, int, bool, str))
-
-# Kinds of buffer items (the first element of each tuple).
+#: Frame header of a pickled batch sent to the writer process.
 _LENGTH = struct.Struct("<I")
 #: How long close() waits for the writer process to finish the file (s).
 _PROCESS_EXIT_S = 120.0
@@ -134,9 +137,6 @@ class _Topic:
     topic: str
     channel_id: int
     fields: dict[str, FieldType] | None  # None: a fixed schema (frames, events)
-    shape: tuple[tuple[str, ...], tuple[type, ...]] | None = None
-    """Field names and value types of the last record that passed the full check: a record
-    of the same shape needs no per-field check (the writer thread's fast path)."""
 
 
 class TraceWriter:

@@ -69,7 +69,11 @@ def run_bridge(
     outputs = _variables(scenario, fmu_file, "output")
     owns_bus = isinstance(bus, BusConfig)
     the_bus = open_bus(bus) if isinstance(bus, BusConfig) else bus
-    trace = TraceWriter(trace_path, profile="hilcan") if trace_path else None
+    trace = (
+        TraceWriter.for_mode(trace_path, scenario.run.mode.value, profile="hilcan")
+        if trace_path
+        else None
+    )
     nodes: list[Bridge] = []  # the bridge, once built: the fault clock and time stamps
 
     def on_fault(kind: str, detail: dict[str, object]) -> None:
@@ -143,7 +147,8 @@ def run_bridge(
                     trace.event(bridge.now_ns(), "fmu_error", detail)
                 raise
             if trace is not None:
-                trace.metadata("bridge_summary", {"json": json.dumps(stats.as_dict())})
+                summary = {**stats.as_dict(), "trace_dropped": trace.dropped}
+                trace.metadata("bridge_summary", {"json": json.dumps(summary)})
             return stats
     finally:
         close_node_io(trace, node_bus, the_bus, owns_bus)

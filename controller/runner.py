@@ -74,7 +74,11 @@ def run_controller(
     protocol = secure_protocol(load_protocol(scenario.protocol_source), scenario.security)
     owns_bus = isinstance(bus, BusConfig)
     the_bus = open_bus(bus) if isinstance(bus, BusConfig) else bus
-    trace = TraceWriter(trace_path, profile="hilcan") if trace_path else None
+    trace = (
+        TraceWriter.for_mode(trace_path, scenario.run.mode.value, profile="hilcan")
+        if trace_path
+        else None
+    )
     app = make_app(scenario)
     clock = SensorCycleClock(protocol, scenario.dt_s, app.sensor_messages)
 
@@ -117,7 +121,8 @@ def run_controller(
             on_ready(node)
         stats = node.run()
         if trace is not None:
-            trace.metadata("controller_summary", {"json": json.dumps(stats.as_dict())})
+            summary = {**stats.as_dict(), "trace_dropped": trace.dropped}
+            trace.metadata("controller_summary", {"json": json.dumps(summary)})
         return stats
     finally:
         close_node_io(trace, node_bus, the_bus, owns_bus)

@@ -514,3 +514,124 @@ def build_all(
 ) -> list[Path]:
     """Build every plant (or the ones named) that is not up to date; returns the FMU paths."""
     return [build_fmu(p, out_dir, version, force) for p in (plants or list(PLANTS))]
+
+
+# ---- the compiled codec (can_bridge/protocol/_ccodec) ----------------------------------
+
+#: Where the DBC files the codec is generated from live (every ``*.dbc`` below, recursively).
+CODEC_DBC_ROOT = HERE.parent / "can_bridge"
+#: The protocol package: its generator (``cgen.py``), hand-written C (``csrc/``), and
+#: where the extension module is written.
+CODEC_PACKAGE_DIR = CODEC_DBC_ROOT / "protocol"
+#: Compiler flags of the codec. No fast-math and no FMA contraction: the scaling must
+#: round exactly as cantools' Python arithmetic does (IEEE double, one rounding per op).
+CODEC_CFLAGS = (
+    "-std=c11",
+    "-O2",
+    "-fPIC",
+    "-fno-fast-math",
+    "-ffp-contract=off",
+    "-Wall",
+    "-Wextra",
+    "-Werror",
+)
+
+
+def _codec_generator():  # -> the can_bridge.protocol.cgen module
+    """Load ``can_bridge/protocol/cgen.py`` by path: importing the package would import
+    hilcan's run-time dependencies, which a build environment need not have."""
+    import importlib.util
+
+    path = CODEC_PACKAGE_DIR / "cgen.py"
+    spec = importlib.util.spec_from_file_location("_hilcan_codec_cgen", path)
+    if spec is None or spec.loader is None:
+        raise BuildError(f"cannot load the codec generator {path}")
+    module = importlib.util.module_from_spec(spec)
+    try:
+        spec.loader.exec_module(module)
+    except ImportError as exc:
+        raise BuildError(
+            f"the codec generator needs cantools ({exc}); it is in [build-system] requires "
+            "of pyproject.toml: install with pip, or pip install cantools==45.1.0 first"
+        ) from exc
+    return module
+
+
+def python_include_dir() -> Path:
+    """The folder with ``Python.h`` of the Python that runs the build.
+
+    Raises
+    ------
+    BuildError
+        If the headers are not installed.
+    """
+    include = Path(sysconfig.get_paths()["include"])
+    if not (include / "Python.h").is_file():
+        raise BuildError(
+            f"Python.h not found in {include}: the compiled codec is a CPython extension; "
+            f"install the Python {sys.version_info.major}.{sys.version_info.minor} headers "
+            "(Debian: apt-get install python3-dev)"
+        )
+    return include
+
+
+def build_codec(
+    out_dir: Path | None = None,
+    dbc_paths: list[Path] | None = None,
+    dbc_root: Path | None = None,
+    say=None,
+) -> Path:
+    """Generate the codec from the DBC files and compile it into a CPython extension.
+
+    cantools' C generator writes pack/unpack code for every message of every DBC,
+    ``cgen`` the tables over it, and the hand-written ``csrc/`` adds E2E Profile 1
+    and the module. There is no fallback: without a C compiler or Python's headers
+    this raises, and the install fails.
+
+    Parameters
+    ----------
+    out_dir : Path, optional
+        Where ``_ccodec<EXT_SUFFIX>`` goes (default: the protocol package).
+    dbc_paths : list of Path, optional
+        DBC files (default: every ``*.dbc`` under ``dbc_root``).
+    dbc_root : Path, optional
+        Folder the DBCs are named relative to (default: ``can_bridge/``).
+    say : callable, optional
+        Called with one line for every DBC message left to cantools.
+
+    Returns
+    -------
+    Path
+        The extension module.
+
+    Raises
+    ------
+    BuildError
+        No compiler, no Python headers, no cantools, or a failed compile.
+    """
+    cgen = _codec_generator()
+    root = CODEC_DBC_ROOT if dbc_root is None else dbc_root
+    paths = cgen.dbc_files(root) if dbc_paths is None else list(dbc_paths)
+    out_dir = CODEC_PACKAGE_DIR if out_dir is None else out_dir
+    include = python_include_dir()
+    cc = find_compiler(cxx=False)
+    suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
+    target = out_dir / f"{cgen.MODULE_NAME}{suffix}"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="hilcan-codec-") as tmp:
+        work = Path(tmp)
+        generated = work / "generated"
+        sources = cgen.generate_sources(paths, root, generated, say=say)
+        sources += [cgen.CSRC_DIR / "hc_e2e.c", cgen.CSRC_DIR / "hc_ccodec.c"]
+        objects = []
+        for n, source in enumerate(sources):
+            obj = work / f"{n}_{source.stem}.o"
+            cmd = [cc, *CODEC_CFLAGS, f"-I{cgen.CSRC_DIR}", f"-I{generated}", f"-I{include}"]
+            _run([*cmd, "-c", str(source), "-o", str(obj)], f"compiling {source.name} (codec)")
+            objects.append(obj)
+        lib = work / target.name
+        _run([cc, "-shared", "-o", str(lib), *map(str, objects), "-lm"], f"linking {lib.name}")
+        tmp_target = out_dir / f".{target.name}.tmp"
+        shutil.copyfile(lib, tmp_target)
+        os.replace(tmp_target, target)  # atomic: a running process keeps its mapped copy
+    return target

@@ -114,6 +114,10 @@ def unsupported(message: Message) -> str | None:
             or sig.offset != 0
         ):
             return f"no Profile 1 {name} signal at {start}|{length}@1+"
+    try:
+        message.refresh(strict=True)  # overlapping signals, signals beyond the frame
+    except cantools.database.Error as exc:
+        return str(exc)
     for sig in message.signals:
         if sig.conversion.is_float:
             return f"signal {sig.name} is an IEEE float"
@@ -174,7 +178,7 @@ def _signal_entry(message: Message, index: int, prefix: str) -> tuple[str, str |
         f".offset = {_c_double(sig.offset)}",
         f".minimum = {_c_double(sig.minimum)}",
         f".maximum = {_c_double(sig.maximum)}",
-        # codec.py's receive range: minimum - |scale|/2 .. maximum + |scale|/2, as Python computes it
+        # codec.py's receive range, min - |scale|/2 .. max + |scale|/2, as Python computes it
         f".rx_low = {_c_double(sig.minimum - half_lsb)}",
         f".rx_high = {_c_double(sig.maximum + half_lsb)}",
         f".raw_min = {raw_lo}LL",

@@ -25,6 +25,12 @@ Every message must carry, in the DBC:
 
 The bus bitrate is the database attribute ``Baudrate`` (cantools exposes it as
 ``Database.buses[0].baudrate``).
+
+cantools is the reference codec. On the hot path, a message whose layout was
+compiled at install time (:mod:`can_bridge.protocol.compiled`) is encoded and
+checked by generated C in one call per frame; whenever that code is not certain
+to agree (a value out of range, a frame failing a check), the cantools path
+answers, so results, errors and their messages are the reference's.
 """
 
 from __future__ import annotations
@@ -35,7 +41,7 @@ import math
 import os
 import re
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
@@ -45,6 +51,8 @@ import e2e.p01
 from cantools.database.can import Database, Message
 from cantools.database.errors import DecodeError, EncodeError
 
+from can_bridge.protocol import compiled
+from can_bridge.protocol.compiled import CompiledCodec
 from can_bridge.protocol.j1939 import MAX_EXTENDED_ID, split_id
 from hilcan.errors import ConfigError, ProtocolError
 
@@ -166,7 +174,11 @@ class MessageSpec:
     payload_signals : tuple[str, ...]
         Signals a caller supplies to :meth:`Sender.encode` (all but CRC and Counter).
     db_message : cantools.database.can.Message
-        The cantools message; all encoding and decoding goes through it.
+        The cantools message, the reference codec.
+    codec : CompiledCodec | None
+        The compiled codec of this layout, ``None`` when the message has none (or
+        the protocol was loaded with ``compiled=False``): then every frame goes
+        through ``db_message``.
     """
 
     name: str
@@ -182,6 +194,7 @@ class MessageSpec:
     receivers: tuple[str, ...]
     payload_signals: tuple[str, ...]
     db_message: Message = field(repr=False, compare=False)
+    codec: CompiledCodec | None = field(default=None, repr=False, compare=False)
 
     def choices(self, signal: str) -> dict[int, str]:
         """Value table of ``signal`` (``{}`` if it has none)."""
@@ -240,6 +253,8 @@ class Protocol:
         self._by_pgn = {m.pgn: m for m in self.messages}
         bus = database.buses[0]
         self.bitrate: int = int(bus.baudrate)
+        #: Whether any message uses the compiled codec.
+        self.compiled: bool = any(m.codec is not None for m in self.messages)
 
     def __repr__(self) -> str:
         return f"Protocol({self.name!r}, {len(self.messages)} messages, {self.bitrate} bit/s)"
@@ -296,6 +311,10 @@ class Protocol:
         if not match.source_ok:
             return _wrong_source(match)
         spec = match.spec
+        if spec.codec is not None:
+            decoded = spec.codec.check(arbitration_id, data)
+            if decoded is not None and decoded[2]:
+                return RxResult(RxStatus.OK, spec.name, MappingProxyType(decoded[0]), decoded[1])
         status, signals, detail = _inspect(spec, data)
         counter = _counter_of(signals)
         if status is not RxStatus.OK:
@@ -348,6 +367,16 @@ class Sender:
             On a missing, unknown or reserved signal name, or a value outside
             its DBC range or non-finite (the message names signal and range).
         """
+        codec = self.spec.codec
+        if codec is not None:
+            data = codec.encode(signals, self._counter)
+            if data is not None:
+                self._counter = (self._counter + 1) % P01_COUNTER_MODULUS
+                return self.spec.arbitration_id, data
+        return self._encode_reference(signals)
+
+    def _encode_reference(self, signals: Mapping[str, SignalValue]) -> tuple[int, bytes]:
+        """:meth:`encode` through cantools and autosar-e2e (what the compiled code matches)."""
         spec = self.spec
         given = set(signals)
         reserved = given & {CRC_SIGNAL, COUNTER_SIGNAL}
@@ -476,6 +505,19 @@ class Receiver:
         return None
 
     def _check(self, arbitration_id: int, data: bytes | bytearray | memoryview) -> RxResult:
+        codec = self.spec.codec
+        if codec is not None:
+            decoded = codec.check(arbitration_id, data)
+            if decoded is not None:
+                self._max_delta = min(self._max_delta + 1, P01_MAX_DELTA_COUNTER)
+                signals, counter, in_range = decoded
+                return self._sequence(data, signals, counter, in_range)
+        return self._check_reference(arbitration_id, data)
+
+    def _check_reference(
+        self, arbitration_id: int, data: bytes | bytearray | memoryview
+    ) -> RxResult:
+        """:meth:`check` through cantools and autosar-e2e (what the compiled code matches)."""
         spec = self.spec
         if not isinstance(arbitration_id, int) or not 0 <= arbitration_id <= MAX_EXTENDED_ID:
             return _unknown(arbitration_id)
@@ -495,7 +537,19 @@ class Receiver:
         if status is not RxStatus.OK:
             return RxResult(status, spec.name, counter=counter, detail=detail)
         assert counter is not None  # _inspect decoded the frame
-        rejected = self._authenticate(bytes(data), signals)
+        return self._sequence(data, signals, counter, None)
+
+    def _sequence(
+        self,
+        data: bytes | bytearray | memoryview,
+        signals: dict[str, SignalValue],
+        counter: int,
+        in_range: bool | None,
+    ) -> RxResult:
+        """After the stateless checks: authentication, the counter rule, the ranges
+        (``in_range`` already known, or ``None`` to check them here)."""
+        spec = self.spec
+        rejected = self._authenticate(data if type(data) is bytes else bytes(data), signals)
         if rejected is not None:
             return rejected
         lost = 0
@@ -516,9 +570,10 @@ class Receiver:
             lost = delta - 1
         self._last_counter = counter
         self._max_delta = self.max_delta_counter_init
-        status, detail = _check_ranges(spec, signals)
-        if status is not RxStatus.OK:
-            return RxResult(status, spec.name, counter=counter, detail=detail)
+        if not in_range:
+            status, detail = _check_ranges(spec, signals)
+            if status is not RxStatus.OK:
+                return RxResult(status, spec.name, counter=counter, detail=detail)
         return RxResult(RxStatus.OK, spec.name, MappingProxyType(signals), counter, lost)
 
 
@@ -675,8 +730,16 @@ def protocol_path(name_or_path: str | os.PathLike[str]) -> Path:
     return Path(text)
 
 
-def load_protocol(name_or_path: str | os.PathLike[str]) -> Protocol:
+def load_protocol(name_or_path: str | os.PathLike[str], *, compiled: bool = True) -> Protocol:
     """Load and validate the protocol of a plant (by name) or a DBC file (by path).
+
+    Parameters
+    ----------
+    name_or_path : str or path
+        Plant name or DBC file.
+    compiled : bool
+        Use the compiled codec for the messages that have one (default); ``False``
+        gives the cantools reference codec for every message.
 
     Raises
     ------
@@ -687,7 +750,14 @@ def load_protocol(name_or_path: str | os.PathLike[str]) -> Protocol:
     database, specs, problems = _load_and_validate(path)
     if problems or database is None:
         raise ConfigError(f"invalid protocol DBC {path}", problems)
+    if compiled:
+        specs = [replace(s, codec=compiled_codec_of(s)) for s in specs]
     return Protocol(database, path, specs)
+
+
+def compiled_codec_of(spec: MessageSpec) -> CompiledCodec | None:
+    """The compiled codec of ``spec``'s layout, ``None`` if it has none (or is not built)."""
+    return compiled.codec_for(spec.db_message)
 
 
 def validate_dbc(path: str | os.PathLike[str]) -> list[str]:

@@ -54,6 +54,7 @@ from typing import TYPE_CHECKING
 
 import e2e.p01
 
+from can_bridge.protocol import compiled
 from can_bridge.protocol.codec import (
     COUNTER_SIGNAL,
     P01_COUNTER_MODULUS,
@@ -339,7 +340,7 @@ def load_overlay(protocol: Protocol) -> dict[str, tuple[MessageSpec, AuthLayout]
             f"plant {protocol.name!r} has no authenticated command layout ({path} is missing; "
             f"plants with one: {known})"
         )
-    overlay = load_protocol(path)
+    overlay = load_protocol(path, compiled=protocol.compiled)
     problems = []
     if overlay.bitrate != protocol.bitrate:
         problems.append(f"{path}: bitrate {overlay.bitrate}, the plant's is {protocol.bitrate}")
@@ -537,13 +538,14 @@ class SecuredSender(Sender):
         frame[layout.mac_offset :] = self._key.authenticator(
             spec.data_id, frame[1 : layout.mac_offset], self._freshness, layout.mac_bytes
         )
-        e2e.p01.e2e_p01_protect(
-            frame,
-            spec.data_id,
-            data_id_mode=P01_DATA_ID_MODE,
-            length=spec.dlc,
-            increment_counter=False,
-        )
+        if spec.codec is None or not compiled.p01_protect(frame, spec.data_id):
+            e2e.p01.e2e_p01_protect(
+                frame,
+                spec.data_id,
+                data_id_mode=P01_DATA_ID_MODE,
+                length=spec.dlc,
+                increment_counter=False,
+            )
         self._freshness += 1
         self._counter = self._plain.counter
         return spec.arbitration_id, bytes(frame)

@@ -1,7 +1,8 @@
 """In-tree PEP 517 build backend: builds every plant FMU into
-``plant_fmu/_build/`` and then delegates to setuptools, which packages the
-FMUs as package data. Both ``pip install .`` and ``pip install -e .`` go
-through here, so an install always carries freshly built FMUs.
+``plant_fmu/_build/`` and the compiled codec into ``can_bridge/protocol/``
+(generated from every DBC file), then delegates to setuptools, which packages
+them as package data. Both ``pip install .`` and ``pip install -e .`` go
+through here, so an install always carries freshly built FMUs and codec.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from pathlib import Path
 
 from setuptools import build_meta as _setuptools
 
-from plant_fmu.build import build_all
+from plant_fmu.build import build_all, build_codec
 
 get_requires_for_build_wheel = _setuptools.get_requires_for_build_wheel
 get_requires_for_build_sdist = _setuptools.get_requires_for_build_sdist
@@ -31,11 +32,18 @@ def _build_fmus() -> None:
         print(f"hilcan: built {path}", flush=True)
 
 
+def _build_codec() -> None:
+    path = build_codec(say=lambda line: print(f"hilcan: {line}", flush=True))
+    print(f"hilcan: built {path}", flush=True)
+
+
 def build_wheel(wheel_directory, config_settings=None, metadata_directory=None):
     _build_fmus()
+    _build_codec()
     return _setuptools.build_wheel(wheel_directory, config_settings, metadata_directory)
 
 
 def build_editable(wheel_directory, config_settings=None, metadata_directory=None):
     _build_fmus()
+    _build_codec()
     return _setuptools.build_editable(wheel_directory, config_settings, metadata_directory)

@@ -7,6 +7,9 @@
 4. Realtime mode at 300 Hz and 1 kHz: lateness, latency, deadline misses.
 5. Bus load of each shipped DBC, and the frame rate of a recorded run.
 6. Growth of the cycle cost with the number of frames per cycle.
+7. The codec per frame, cantools against the compiled codec, every shipped message; and
+   the transport floor, a bare python-can ping-pong on the loop's buses, with the
+   realtime runs' command latency as a ratio to it (``bench/codec.py``).
 
 Figures are medians over repeats with the baseline measured in the same run;
 these machines are shared and noisy, so read ratios first.
@@ -25,7 +28,7 @@ import sys
 import time
 from pathlib import Path
 
-from bench import fmu_step, loop, sections
+from bench import codec, fmu_step, loop, sections
 from bench.common import write
 from can_bridge.scenario import load_scenario, with_overrides
 
@@ -43,9 +46,9 @@ def run(quick: bool, rt_priority: int | None = None) -> dict[str, object]:
     rt_duration = 5.0 if quick else 60.0
     say = lambda *a: print(*a, file=sys.stderr, flush=True)  # noqa: E731
     results: dict[str, object] = {"quick": quick}
-    say("1/6 FMU step cost ...")
+    say("1/7 FMU step cost ...")
     results["fmu_step"] = {p: fmu_step.bench_plant(p, calls, repeats) for p in fmu_step.PLANTS}
-    say("2/6 closed-loop throughput and hot path ...")
+    say("2/7 closed-loop throughput and hot path ...")
     scenario = with_overrides(load_scenario("pulsed"), duration_s=duration)
     rates = {
         "a_direct_calls": loop.direct(scenario),
@@ -59,16 +62,21 @@ def run(quick: bool, rt_priority: int | None = None) -> dict[str, object]:
         k: (None if v is None else base / v) for k, v in rates.items()
     }
     results["hot_path_us"] = sections.hot_path(calls, repeats)
-    say("3/6 recording overhead ...")
+    say("3/7 recording overhead ...")
     results["recording"] = sections.recording_overhead(duration)
-    say("4/6 realtime at 300 Hz and 1 kHz ...")
+    say("4/7 realtime at 300 Hz and 1 kHz ...")
     results["realtime"] = [
         sections.realtime(rate, rt_duration, rt_priority) for rate in (300.0, 1000.0)
     ]
-    say("5/6 bus load ...")
+    say("5/7 bus load ...")
     results["bus_load"] = sections.bus_loads(2.0 if quick else 10.0)
-    say("6/6 growth with frames per cycle ...")
+    say("6/7 growth with frames per cycle ...")
     results["growth"] = sections.growth(calls // 3, repeats)
+    say("7/7 codec per frame and transport floor ...")
+    results["codec"] = codec.codec_costs(calls, repeats)
+    floor = codec.transport_floor(500 if quick else 5000, ok)
+    floor["loop_latency_over_floor"] = codec.latency_ratios(results["realtime"], floor)
+    results["transport_floor"] = floor
     results["wall_s"] = time.monotonic() - t0
     if not ok:
         results["cross_process_skipped"] = why
@@ -112,6 +120,7 @@ def print_table(r: dict) -> None:
         f"linear: {g['linear']} (R² {g['r_squared']:.4f}, max residual "
         f"{g['max_relative_residual']:.1%})"
     )
+    codec.print_report(r["codec"], r["transport_floor"])
     print(f"\nwall time {r['wall_s']:.0f} s")
 
 

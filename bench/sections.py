@@ -73,13 +73,18 @@ def _run_in_netns(out: Path, overrides: str, run_kwargs: str, timeout_s: float) 
 
 
 def hot_path(calls: int, repeats: int) -> dict[str, dict[str, float]]:
-    """µs per operation of one cycle, each in isolation."""
+    """µs per operation of one cycle, each in isolation; the codec's operations both
+    through cantools (the reference) and through the compiled codec the nodes use."""
     import e2e.p01
 
-    proto = load_protocol("stick_cylinder")
+    proto = load_protocol("stick_cylinder", compiled=False)  # cantools, the reference
+    fast = load_protocol("stick_cylinder")  # the compiled codec, as the nodes use it
     sensors = proto.sender("StickSensors")
     command = proto.sender("ValveCommand")
     rx = proto.receiver("StickSensors", max_delta_counter_init=14)
+    fast_sensors = fast.sender("StickSensors")
+    fast_command = fast.sender("ValveCommand")
+    fast_rx = fast.receiver("StickSensors", max_delta_counter_init=14)
     values = {"SensorStatus": 3, "Cycle": 1, "Extension": 0.3, "LoadPinForce": 1500.0}
     arb, data = sensors.encode(values)
     frames = [sensors.encode(values) for _ in range(15)]
@@ -89,6 +94,11 @@ def hot_path(calls: int, repeats: int) -> dict[str, dict[str, float]]:
         a, d = frames[idx[0] % 15]
         idx[0] += 1
         rx.check(a, d)
+
+    def fast_decode_check() -> None:
+        a, d = frames[idx[0] % 15]
+        idx[0] += 1
+        fast_rx.check(a, d)
 
     buf = bytearray(data)
     spec = proto.message("StickSensors")
@@ -111,6 +121,12 @@ def hot_path(calls: int, repeats: int) -> dict[str, dict[str, float]]:
             lambda: e2e.p01.e2e_p01_protect(buf, spec.data_id, length=spec.dlc), calls, repeats
         )
         out["decode + E2E check + ranges"] = per_call_us(decode_check, calls, repeats)
+        out["encode, compiled codec (+ E2E protect)"] = per_call_us(
+            lambda: fast_sensors.encode(values), calls, repeats
+        )
+        out["decode + E2E check + ranges, compiled codec"] = per_call_us(
+            fast_decode_check, calls, repeats
+        )
         out["can.Message construction"] = per_call_us(
             lambda: to_can_message(arb, data), calls, repeats
         )
@@ -125,6 +141,11 @@ def hot_path(calls: int, repeats: int) -> dict[str, dict[str, float]]:
         )
         out["command encode"] = per_call_us(
             lambda: command.encode({"Mode": "ACTIVE", "CycleEcho": 1, "SpoolCommand": 1.0}),
+            calls,
+            repeats,
+        )
+        out["command encode, compiled codec"] = per_call_us(
+            lambda: fast_command.encode({"Mode": "ACTIVE", "CycleEcho": 1, "SpoolCommand": 1.0}),
             calls,
             repeats,
         )

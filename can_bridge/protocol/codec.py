@@ -112,6 +112,11 @@ class RxStatus(enum.StrEnum):
     AUTH_FAILED = "auth_failed"
 
 
+#: ``RxStatus.OK`` as a module constant: an enum member looked up on its class costs
+#: about as much as the rest of an accepted frame's bookkeeping.
+_OK = RxStatus.OK
+
+
 @dataclass(frozen=True, slots=True)
 class RxResult:
     """What a receiver made of one frame.
@@ -144,7 +149,7 @@ class RxResult:
     @property
     def ok(self) -> bool:
         """``True`` when the frame was accepted."""
-        return self.status is RxStatus.OK
+        return self.status is _OK
 
 
 @dataclass(frozen=True, slots=True)
@@ -314,7 +319,7 @@ class Protocol:
         if spec.codec is not None:
             decoded = spec.codec.check(arbitration_id, data)
             if decoded is not None and decoded[2]:
-                return RxResult(RxStatus.OK, spec.name, MappingProxyType(decoded[0]), decoded[1])
+                return RxResult(_OK, spec.name, MappingProxyType(decoded[0]), decoded[1])
         status, signals, detail = _inspect(spec, data)
         counter = _counter_of(signals)
         if status is not RxStatus.OK:
@@ -509,7 +514,8 @@ class Receiver:
         if codec is not None:
             decoded = codec.check(arbitration_id, data)
             if decoded is not None:
-                self._max_delta = min(self._max_delta + 1, P01_MAX_DELTA_COUNTER)
+                if self._max_delta < P01_MAX_DELTA_COUNTER:
+                    self._max_delta += 1
                 signals, counter, in_range = decoded
                 return self._sequence(data, signals, counter, in_range)
         return self._check_reference(arbitration_id, data)
@@ -572,9 +578,9 @@ class Receiver:
         self._max_delta = self.max_delta_counter_init
         if not in_range:
             status, detail = _check_ranges(spec, signals)
-            if status is not RxStatus.OK:
+            if status is not _OK:
                 return RxResult(status, spec.name, counter=counter, detail=detail)
-        return RxResult(RxStatus.OK, spec.name, MappingProxyType(signals), counter, lost)
+        return RxResult(_OK, spec.name, MappingProxyType(signals), counter, lost)
 
 
 class ReceiverSet:

@@ -272,7 +272,11 @@ static PyObject *Codec_check(CodecObject *self, PyObject *const *args, Py_ssize_
     if (signals == NULL) {
         return NULL;
     }
-    return Py_BuildValue("(NiO)", signals, (int)(data[1] & 0x0Fu), in_range ? Py_True : Py_False);
+    PyObject *counter = PyLong_FromLong(data[1] & 0x0Fu); /* a small int: never fails */
+    PyObject *out = PyTuple_Pack(3, signals, counter, in_range ? Py_True : Py_False);
+    Py_DECREF(signals);
+    Py_DECREF(counter);
+    return out;
 }
 
 PyDoc_STRVAR(Codec_unpack_doc,

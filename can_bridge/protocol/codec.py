@@ -51,7 +51,7 @@ import e2e.p01
 from cantools.database.can import Database, Message
 from cantools.database.errors import DecodeError, EncodeError
 
-from can_bridge.protocol import compiled
+from can_bridge.protocol import compiled as _compiled
 from can_bridge.protocol.compiled import CompiledCodec
 from can_bridge.protocol.j1939 import MAX_EXTENDED_ID, split_id
 from hilcan.errors import ConfigError, ProtocolError
@@ -763,7 +763,7 @@ def load_protocol(name_or_path: str | os.PathLike[str], *, compiled: bool = True
 
 def compiled_codec_of(spec: MessageSpec) -> CompiledCodec | None:
     """The compiled codec of ``spec``'s layout, ``None`` if it has none (or is not built)."""
-    return compiled.codec_for(spec.db_message)
+    return _compiled.codec_for(spec.db_message)
 
 
 def validate_dbc(path: str | os.PathLike[str]) -> list[str]:

@@ -11,7 +11,8 @@ cantools, the reference. Both give the same bytes and values
 from __future__ import annotations
 
 import logging
-from typing import TYPE_CHECKING, Any, Protocol
+import typing
+from typing import TYPE_CHECKING, Any
 
 from cantools.database.can import Message
 
@@ -38,7 +39,7 @@ REBUILD_HINT = (
 _warned = False
 
 
-class CompiledCodec(Protocol):
+class CompiledCodec(typing.Protocol):
     """The compiled codec of one message, as :func:`codec_for` returns it.
 
     Attributes

@@ -98,7 +98,10 @@ def codec_for(message: Message) -> CompiledCodec | None:
                 REBUILD_HINT,
             )
         return None
-    return _ccodec.lookup(message_key(message))
+    codec = _ccodec.lookup(message_key(message))
+    if codec is None:
+        log.debug("message %s has no compiled codec (not in the install's DBCs)", message.name)
+    return codec
 
 
 def p01_protect(frame: bytearray, data_id: int) -> bool:

@@ -400,3 +400,25 @@ def test_build_finds_dbcs_by_glob(tmp_path: Path) -> None:
     shipped = {p.resolve() for p in cgen.dbc_files(build.CODEC_DBC_ROOT)}
     for _, proto in PROTOCOLS.values():
         assert proto.path.resolve() in shipped
+
+
+def test_without_the_module_cantools_answers_and_says_so(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A checkout that was never built: one warning naming the fix, every frame on cantools,
+    and the frames are the same."""
+    monkeypatch.setattr(compiled_mod, "_ccodec", None)
+    monkeypatch.setattr(compiled_mod, "_warned", False)
+    plant = available_protocols()[0]
+    with caplog.at_level("WARNING", logger=compiled_mod.__name__):
+        proto = load_protocol(plant)
+        load_protocol(plant)
+    assert not proto.compiled
+    assert all(m.codec is None for m in proto.messages)
+    warnings = [r for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warnings) == 1
+    assert "pip install -e ." in warnings[0].getMessage()
+    spec = proto.messages[0]
+    values = {n: 0 for n in spec.payload_signals}
+    compiled_spec = PROTOCOLS[plant][0].message(spec.name)
+    assert Sender(spec).encode(values) == Sender(compiled_spec).encode(values)

@@ -209,7 +209,7 @@ def test_encode_rejects_what_the_reference_rejects(label: str, spec: MessageSpec
 
 
 def test_encode_advances_the_counter_like_the_reference() -> None:
-    spec = dict(SPECS)[f"{available_protocols()[0]}:{SPECS[0][1].name}"]
+    spec = SPECS[0][1]
     values = {n: 0 for n in spec.payload_signals}
     fast, ref = Sender(spec, 13), Sender(reference(spec), 13)
     for _ in range(20):

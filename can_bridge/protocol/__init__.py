@@ -1,7 +1,9 @@
 """Machine protocols: DBC files, the cantools + E2E Profile 1 codec, bus load.
 
 One ``<plant>.dbc`` per machine in this folder is the single source of truth
-for frame layouts; :func:`load_protocol` loads and validates it.
+for frame layouts; :func:`load_protocol` loads and validates it. The install
+generates a compiled codec from the same DBC files (:mod:`.cgen`,
+:mod:`.compiled`), which senders and receivers use on the hot path.
 
 >>> from can_bridge.protocol import load_protocol
 >>> proto = load_protocol("stick_cylinder")

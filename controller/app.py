@@ -7,25 +7,36 @@ on missing or invalid data and reports its state. A :class:`ControlApp` is the
 machine-specific rest: which messages it reads and writes, and one pure
 ``step`` from a complete, valid sensor set to the command's signal values.
 
-Each plant's app lives in ``controller/<plant>.py`` with a ``make_app(scenario)``
-factory; :func:`make_app` picks it by the scenario's plant.
+Each plant's control program is a module ``controller/plants/<plant>.py``, found
+by name (nothing lists them): :class:`ControlPlant` says what it provides — the
+schema and checks of the scenario's ``[controller]`` and ``[trajectory]``
+sections, the ``make_app(scenario)`` factory, the run's figures of merit and its
+plot presets. :func:`plant_module` finds it by the scenario's plant.
 """
 
 from __future__ import annotations
 
 import importlib
+import importlib.util
+import pkgutil
+import re
+import sys
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Protocol
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Protocol
+
+from hilcan.errors import ConfigError
 
 if TYPE_CHECKING:
     from can_bridge.scenario import Scenario
+    from can_bridge.tomlcheck import Checker
+    from can_bridge.trace import TraceReader
+    from controller.trajectory import Trajectory
 
-#: Plant name -> module holding its ``make_app(scenario)`` (imported when used).
-APPS: dict[str, str] = {
-    "stick_cylinder": "controller.stick_cylinder",
-    "two_link_arm": "controller.two_link_arm",
-}
+#: The package holding one control-program module per plant.
+PLANTS_PACKAGE = "controller.plants"
+_NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
 #: Internals values: numbers, flags or short names, as recorded in the trace.
 Internal = float | int | bool | str
@@ -76,12 +87,190 @@ class ControlApp(Protocol):
         ...
 
 
+class ControlPlant(Protocol):
+    """What a plant's module ``controller/plants/<plant>.py`` provides (module attributes).
+
+    The scenario loader hands it its own sections to parse and check; every
+    problem goes to the :class:`~can_bridge.tomlcheck.Checker` with its key, so a
+    scenario's problems are all reported at once, before a bus opens.
+    """
+
+    #: Sensor messages that make one cycle's complete set.
+    SENSOR_MESSAGES: tuple[str, ...]
+    #: Plot presets: name -> list of panels (see :mod:`can_bridge.trace.plots`).
+    PRESETS: Mapping[str, Any]
+
+    def parse_controller(self, checker: Checker, raw: dict[str, Any], dt_s: float | None) -> Any:
+        """``[controller]`` checked into the app's configuration, or None on a problem."""
+        ...
+
+    def parse_trajectory(self, checker: Checker, raw: dict[str, Any], dt_s: float | None) -> Any:
+        """``[trajectory]`` checked into a trajectory spec, or None on a problem."""
+        ...
+
+    def with_period(self, controller: Any, dt_s: float) -> Any:
+        """The configuration at another control period (``--rate``)."""
+        ...
+
+    def controller_to_dict(self, controller: Any) -> dict[str, Any]:
+        """The configuration as JSON-ready data (for the trace's metadata)."""
+        ...
+
+    def make_trajectory(self, spec: Any, dt_s: float, n_ticks: int) -> Trajectory:
+        """The nominal trajectory of ``spec`` on the tick grid."""
+        ...
+
+    def make_app(self, scenario: Scenario) -> ControlApp:
+        """The control program, built from the scenario's own sections only."""
+        ...
+
+    def default_presets(self, scenario_name: str) -> tuple[str, ...]:
+        """The plot presets that show what a scenario of this name is about."""
+        ...
+
+    def run_metrics(self, reader: TraceReader) -> dict[str, object]:
+        """The figures of merit of a recorded run, for its summary."""
+        ...
+
+
+class ControlProgram:
+    """A base for a user's own control program (``[run] app = "my_law:Program"``).
+
+    It provides every :class:`ControlPlant` function but :meth:`make_app`, with what a
+    program without a schema needs: ``[controller]`` and ``[trajectory]`` are handed over
+    as plain tables (``scenario.controller``, ``scenario.trajectory``: dicts), no plot
+    presets, no run figures. Override what your program checks or reports.
+    """
+
+    SENSOR_MESSAGES: tuple[str, ...] = ()
+    PRESETS: Mapping[str, Any] = {}
+
+    def parse_controller(self, checker: Checker, raw: dict[str, Any], dt_s: float | None) -> Any:
+        """``[controller]`` as it is (a dict)."""
+        return dict(raw)
+
+    def parse_trajectory(self, checker: Checker, raw: dict[str, Any], dt_s: float | None) -> Any:
+        """``[trajectory]`` as it is (a dict)."""
+        return dict(raw)
+
+    def with_period(self, controller: Any, dt_s: float) -> Any:
+        """The configuration does not depend on the period."""
+        return controller
+
+    def controller_to_dict(self, controller: Any) -> dict[str, Any]:
+        """The configuration as JSON-ready data."""
+        return dict(controller) if isinstance(controller, Mapping) else {"value": str(controller)}
+
+    def make_trajectory(self, spec: Any, dt_s: float, n_ticks: int) -> Any:
+        """No trajectory object: the app reads ``scenario.trajectory`` itself."""
+        return None
+
+    def make_app(self, scenario: Scenario) -> ControlApp:
+        """The control program's app; a subclass must say."""
+        raise NotImplementedError(f"{type(self).__name__}.make_app")
+
+    def default_presets(self, scenario_name: str) -> tuple[str, ...]:
+        """None."""
+        return ()
+
+    def run_metrics(self, reader: TraceReader) -> dict[str, object]:
+        """None."""
+        return {}
+
+
+#: What a control program must provide (the rest :class:`ControlProgram` can give).
+_REQUIRED_FUNCTIONS = (
+    "parse_controller",
+    "parse_trajectory",
+    "with_period",
+    "controller_to_dict",
+    "make_trajectory",
+    "make_app",
+)
+
+
+def load_program(spec: str, folder: Path | None = None) -> Any:
+    """A user's control program named ``module`` or ``module:attribute``.
+
+    ``module`` is a file ``<folder>/<module>.py`` (next to the scenario) or
+    ``./<module>.py`` when there is one, else an importable module; ``attribute`` names an
+    object or a class (instantiated) with the functions of :class:`ControlPlant` (subclass
+    :class:`ControlProgram` to get the defaults). Without ``attribute`` the module itself
+    is the program.
+
+    Raises
+    ------
+    ConfigError
+        The module cannot be imported, has no such attribute, or lacks a function.
+    """
+    module_name, _, attribute = spec.partition(":")
+    if not module_name or not all(part.isidentifier() for part in module_name.split(".")):
+        raise ConfigError(f"app {spec!r}: must be 'module' or 'module:attribute'")
+    files = [d / f"{module_name.replace('.', '/')}.py" for d in (folder, Path.cwd()) if d]
+    local = next((f for f in files if f.is_file()), None)
+    try:
+        if local is not None:
+            name = f"hilcan_app_{abs(hash(str(local.resolve())))}_{module_name.replace('.', '_')}"
+            module = sys.modules.get(name)
+            if module is None:
+                loader_spec = importlib.util.spec_from_file_location(name, local)
+                assert loader_spec is not None
+                assert loader_spec.loader is not None
+                module = importlib.util.module_from_spec(loader_spec)
+                sys.modules[name] = module
+                loader_spec.loader.exec_module(module)
+        else:
+            module = importlib.import_module(module_name)
+    except (ImportError, SyntaxError) as exc:
+        where = f" (nor a file {' or '.join(map(str, files))})" if local is None else ""
+        raise ConfigError(f"app {spec!r}: cannot import {module_name!r}{where}: {exc}") from exc
+    program: Any = module
+    if attribute:
+        try:
+            program = getattr(module, attribute)
+        except AttributeError:
+            raise ConfigError(f"app {spec!r}: {module_name} has no {attribute!r}") from None
+        if isinstance(program, type):
+            program = program()
+    missing = [f for f in _REQUIRED_FUNCTIONS if not callable(getattr(program, f, None))]
+    if missing:
+        raise ConfigError(
+            f"app {spec!r}: lacks {', '.join(missing)} (subclass controller.app.ControlProgram "
+            "for the defaults)"
+        )
+    return program
+
+
+def control_plants() -> list[str]:
+    """Plants with a control program: the modules of ``controller/plants/``."""
+    package = importlib.import_module(PLANTS_PACKAGE)
+    return sorted(m.name for m in pkgutil.iter_modules(package.__path__) if not m.ispkg)
+
+
+def plant_module(plant: str, app: str | None = None, folder: Path | None = None) -> Any:
+    """The control program of ``plant``: the user's ``app`` if given (see
+    :func:`load_program`; ``folder`` is the scenario's), else ``controller/plants/<plant>.py``.
+
+    Raises
+    ------
+    ConfigError
+        If there is none.
+    """
+    if app is not None:
+        return load_program(app, folder)
+    if not _NAME_RE.match(plant) or plant not in control_plants():
+        raise ConfigError(
+            f"plant {plant!r} has no control program (controller/plants/{plant}.py); "
+            f"known: {', '.join(control_plants())}"
+        )
+    return importlib.import_module(f"{PLANTS_PACKAGE}.{plant}")
+
+
 def make_app(scenario: Scenario) -> ControlApp:
     """The control program for the scenario's plant, built from the scenario."""
-    module = importlib.import_module(APPS[scenario.run.plant])
-    return module.make_app(scenario)
+    return scenario.program.make_app(scenario)
 
 
 def sensor_messages(plant: str) -> tuple[str, ...]:
     """The sensor messages of a plant's control program."""
-    return tuple(importlib.import_module(APPS[plant]).SENSOR_MESSAGES)
+    return tuple(plant_module(plant).SENSOR_MESSAGES)

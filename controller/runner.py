@@ -19,10 +19,9 @@ from can_bridge.scenario import Scenario
 from can_bridge.trace import TraceWriter
 from controller.app import make_app
 from controller.node import ControllerNode, ControllerStats
-from controller.stick_cylinder import make_law
 from hilcan import __version__
 
-__all__ = ["SensorCycleClock", "make_law", "run_controller"]
+__all__ = ["SensorCycleClock", "run_controller"]
 
 
 class SensorCycleClock:
@@ -72,7 +71,7 @@ def run_controller(
     on_ready: Callable[[ControllerNode], None] | None = None,
 ) -> ControllerStats:
     """Serve the loop until ``max_cycles`` cycles, a stop, or ``idle_exit_s`` of silence."""
-    protocol = secure_protocol(load_protocol(scenario.run.plant), scenario.security)
+    protocol = secure_protocol(load_protocol(scenario.protocol_source), scenario.security)
     owns_bus = isinstance(bus, BusConfig)
     the_bus = open_bus(bus) if isinstance(bus, BusConfig) else bus
     trace = TraceWriter(trace_path, profile="hilcan") if trace_path else None

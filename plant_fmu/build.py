@@ -9,6 +9,7 @@ before any dependency is present.
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 import platform
 import shutil
@@ -26,12 +27,17 @@ from pathlib import Path
 from hilcan.errors import BuildError
 from plant_fmu import urdf_cxx
 
+_log = logging.getLogger(__name__)
+
 HERE = Path(__file__).parent
 FMI_DIR = HERE / "fmi"
 BUILD_DIR = HERE / "_build"
 
-#: The plants, by folder name. A new plant adds its folder and one entry here.
-PLANTS: tuple[str, ...] = ("stick_cylinder", "two_link_arm")
+#: The plants, by folder name: every folder here that holds a ``plant.toml`` (nothing else
+#: lists plants; a new plant is a new folder).
+PLANTS: tuple[str, ...] = tuple(
+    sorted(p.name for p in HERE.iterdir() if p.is_dir() and (p / "plant.toml").is_file())
+)
 
 _CAUSALITIES = ("parameter", "input", "output")
 _TYPES = ("Real", "Integer", "Boolean")
@@ -392,11 +398,27 @@ def pinocchio_include_dirs() -> list[Path]:
     )
 
 
+#: Set to 1 to turn compiler warnings into errors (CI does; users' builds only warn).
+WERROR_ENV = "HILCAN_WERROR"
+
+
+def warning_flags() -> list[str]:
+    """The compilers' warning flags: every warning, as an error only when
+    ``$HILCAN_WERROR`` is ``1`` (CI), so that a newer compiler on a user's
+    machine warns instead of failing the install."""
+    flags = ["-Wall", "-Wextra"]
+    if os.environ.get(WERROR_ENV, "").strip() == "1":
+        flags.append("-Werror")
+    return flags
+
+
 def _run(cmd: list[str], what: str) -> None:
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         tail = (proc.stderr or proc.stdout).strip().splitlines()[-40:]
         raise BuildError(f"{what} failed (exit {proc.returncode}):\n  " + "\n  ".join(tail))
+    if proc.stderr.strip():  # warnings (errors only under $HILCAN_WERROR): shown, not lost
+        _log.warning("%s: compiler warnings:\n%s", what, proc.stderr.strip())
 
 
 def compile_cxx_check(source: str, include_dirs: list[Path], out_dir: Path) -> Path:
@@ -406,7 +428,7 @@ def compile_cxx_check(source: str, include_dirs: list[Path], out_dir: Path) -> P
     src = out_dir / "check.cpp"
     src.write_text(source)
     lib = out_dir / "check.so"
-    cmd = [cxx, "-std=c++17", "-O1", "-fPIC", "-shared", "-Wall", "-Wextra", "-Werror"]
+    cmd = [cxx, "-std=c++17", "-O1", "-fPIC", "-shared", *warning_flags()]
     cmd += [*PINOCCHIO_DEFINES, *[f"-isystem{d}" for d in include_dirs], str(src), "-o", str(lib)]
     _run(cmd, f"compiling {src.name}")
     return lib
@@ -456,7 +478,7 @@ def build_fmu(
         shutil.copy2(HERE.parent / "LICENSE", src / "LICENSE.txt")
         lib = work / f"{plant.name}.so"
         cc = find_compiler(cxx=False)
-        warn = ["-Wall", "-Wextra", "-Werror"]
+        warn = warning_flags()
         objs = []
         plumbing = src / "hc_fmi2.c"
         obj = work / "hc_fmi2.o"
@@ -523,18 +545,10 @@ CODEC_DBC_ROOT = HERE.parent / "can_bridge"
 #: The protocol package: its generator (``cgen.py``), hand-written C (``csrc/``), and
 #: where the extension module is written.
 CODEC_PACKAGE_DIR = CODEC_DBC_ROOT / "protocol"
-#: Compiler flags of the codec. No fast-math and no FMA contraction: the scaling must
-#: round exactly as cantools' Python arithmetic does (IEEE double, one rounding per op).
-CODEC_CFLAGS = (
-    "-std=c11",
-    "-O2",
-    "-fPIC",
-    "-fno-fast-math",
-    "-ffp-contract=off",
-    "-Wall",
-    "-Wextra",
-    "-Werror",
-)
+#: Compiler flags of the codec (warnings: :func:`warning_flags`). No fast-math and no FMA
+#: contraction: the scaling must round exactly as cantools' Python arithmetic does (IEEE
+#: double, one rounding per operation).
+CODEC_CFLAGS = ("-std=c11", "-O2", "-fPIC", "-fno-fast-math", "-ffp-contract=off")
 
 
 def _codec_generator():  # -> the can_bridge.protocol.cgen module
@@ -626,7 +640,8 @@ def build_codec(
         objects = []
         for n, source in enumerate(sources):
             obj = work / f"{n}_{source.stem}.o"
-            cmd = [cc, *CODEC_CFLAGS, f"-I{cgen.CSRC_DIR}", f"-I{generated}", f"-I{include}"]
+            cmd = [cc, *CODEC_CFLAGS, *warning_flags(), f"-I{cgen.CSRC_DIR}", f"-I{generated}"]
+            cmd.append(f"-I{include}")
             _run([*cmd, "-c", str(source), "-o", str(obj)], f"compiling {source.name} (codec)")
             objects.append(obj)
         lib = work / target.name

@@ -2,15 +2,17 @@
 
 Usage: ``python .ci/check_dist.py DIST_DIR``. DIST_DIR holds one ``hilcan-*.tar.gz`` and one
 ``hilcan-*.whl``. Every file git tracks under the packages must be in both; the wheel also
-holds the FMUs the build made (``plant_fmu/_build/*.fmu``) and nothing else besides its
-metadata, and is tagged for its platform; the sdist also holds the project files, the tests
-and the docs, and no built FMU. Exit 1 with every problem listed.
+holds the FMUs the build made (``plant_fmu/_build/*.fmu``) and the compiled codec
+(``can_bridge/protocol/_ccodec*.so``), nothing else besides its metadata, and is tagged for
+its platform; the sdist also holds the project files, the tests and the docs, and no built
+FMU or codec. Exit 1 with every problem listed.
 """
 
 from __future__ import annotations
 
 import subprocess
 import sys
+import sysconfig
 import tarfile
 import zipfile
 from pathlib import Path
@@ -45,6 +47,8 @@ def check(dist: Path) -> list[str]:
     fmus = {f"plant_fmu/_build/{p.name}" for p in (ROOT / "plant_fmu" / "_build").glob("*.fmu")}
     if not fmus:
         problems.append("plant_fmu/_build holds no FMU: build before checking")
+    # the compiled codec the backend builds (plant_fmu.build.build_codec), for this Python
+    fmus.add(f"can_bridge/protocol/_ccodec{sysconfig.get_config_var('EXT_SUFFIX')}")
 
     wheel = _one(dist, "hilcan-*.whl")
     with zipfile.ZipFile(wheel) as z:
@@ -71,6 +75,8 @@ def check(dist: Path) -> list[str]:
     project = {"pyproject.toml", "README.md", "LICENSE", "MANIFEST.in"} | _tracked("tests", "docs")
     problems += [f"{sdist.name} lacks {n}" for n in sorted((files | project) - members)]
     problems += [f"{sdist.name} has a built FMU {n}" for n in sorted(members) if n.endswith(".fmu")]
+    built_codec = [n for n in sorted(members) if n.startswith("can_bridge/protocol/_ccodec")]
+    problems += [f"{sdist.name} has the built codec {n}" for n in built_codec]
     return problems
 
 

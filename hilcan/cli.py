@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bus-load": ("bus_load", "worst-case bus load of a DBC at its cycle times"),
     "trace": ("trace", "inspect MCAP traces: info, plot, export, compare, decode, recover"),
     "identify": ("identify", "identify the position loop pole or the environment from a trace"),
+    "analyze": ("analyze", "analyse a scenario's loop before running it: Nyquist stability"),
     "record": ("record", "record a live bus passively into an MCAP trace"),
     "replay": ("replay", "play one side of a recorded run back onto a bus"),
     "vcan": ("vcan", "check SocketCAN and a vcan/can interface"),

@@ -1,0 +1,189 @@
+"""The stability analysis (eq 10, ``hilcan analyze stability``) against the co-simulation.
+
+For each parameter set of the stick cylinder (environment stiffness K_e, target inertia
+M_D and damping B_D), the Nyquist verdict of the sampled loop
+(:func:`controller.stability.analyse`; the ``pd`` model of the position loop, the ``eq35``
+model beside it) is set beside a lockstep co-simulation over CAN
+(embedded virtual bus): the rod rests in contact with the rope (l₀ = 0.47 m, 20 mm into
+it), a 5 mm step of l₀ at 0.5 s excites the loop, and the run is classified from the
+load-pin force: *settles* if its peak-to-peak in the last second is below
+:data:`SETTLED_RATIO` times that in the second after the step, else *oscillates*
+(growing, or a sustained oscillation where an unstable loop met the valve's saturation
+or lost contact).
+
+Run: ``python -m bench.stability`` (13 sets, about a minute; ``--json PATH`` writes the
+table). docs/stability.md carries the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from can_bridge.bus import BusConfig
+from can_bridge.scenario import load_scenario
+from can_bridge.trace import TRUTH_TOPIC, TraceReader
+from controller.stability import analyse, oscillation_ratio
+from hilcan import launcher
+from hilcan.commands.analyze import loop_parameters
+
+#: Late/early peak-to-peak ratio of the force below which a run counts as settled.
+SETTLED_RATIO = 0.3
+
+STEP_S = 0.5
+
+TEMPLATE = """\
+name = "{name}"
+description = "stability check: K_e = {k_e:g} N/m, M_D = {m_d:g} kg, B_D = {b_d:g} N s/m"
+
+[run]
+plant = "stick_cylinder"
+duration_s = {duration:g}
+rate_hz = {rate:g}
+mode = "lockstep"
+
+[plant]
+rope_contact_m = 0.45
+rope_model = 0
+rope_stiffness_N_m = {k_e:g}
+l_init_m = 0.45
+
+[controller]
+mode = "impedance"
+m_d_kg = {m_d:g}
+b_d_n_s_per_m = {b_d:g}
+k_d_n_per_m = {k_d:g}
+
+[trajectory]
+kind = "pulse"
+base_m = 0.47
+amplitude_m = 0.005
+period_s = 1000.0
+duty = 0.5
+rise_s = 0.01
+start_s = {step:g}
+"""
+
+
+@dataclass(frozen=True)
+class ParameterSet:
+    """One row: environment stiffness and target impedance (SI)."""
+
+    name: str
+    k_e_n_per_m: float
+    m_d_kg: float
+    b_d_n_s_per_m: float
+    k_d_n_per_m: float = 1.0e5
+
+    def scenario_text(self, duration_s: float, rate_hz: float = 300.0) -> str:
+        """The scenario file of this set."""
+        return TEMPLATE.format(
+            name=self.name,
+            k_e=self.k_e_n_per_m,
+            m_d=self.m_d_kg,
+            b_d=self.b_d_n_s_per_m,
+            k_d=self.k_d_n_per_m,
+            duration=duration_s,
+            rate=rate_hz,
+            step=STEP_S,
+        )
+
+
+#: Three families around the boundaries the analysis finds at 300 Hz: K_e* ≈ 3.48e6 N/m
+#: with the paper's M_D, B_D; M_D* ≈ 110 kg at K_e = 1e6 N/m, B_D = 3000 N·s/m (a light,
+#: lightly damped target is unstable: below M_D*); M_D* ≈ 2.0 kg at K_e = 2.5e5 N/m,
+#: B_D = 1000 N·s/m.
+SETS: tuple[ParameterSet, ...] = (
+    ParameterSet("paper", 2.5e5, 388.9, 1.61e4),
+    ParameterSet("stiff-2.5e6", 2.5e6, 388.9, 1.61e4),
+    ParameterSet("stiff-3.1e6", 3.1e6, 388.9, 1.61e4),
+    ParameterSet("stiff-3.9e6", 3.9e6, 388.9, 1.61e4),
+    ParameterSet("stiff-6e6", 6.0e6, 388.9, 1.61e4),
+    ParameterSet("md-60", 1.0e6, 60.0, 3000.0),
+    ParameterSet("md-95", 1.0e6, 95.0, 3000.0),
+    ParameterSet("md-130", 1.0e6, 130.0, 3000.0),
+    ParameterSet("md-250", 1.0e6, 250.0, 3000.0),
+    ParameterSet("light-1.0", 2.5e5, 1.0, 1000.0),
+    ParameterSet("light-1.7", 2.5e5, 1.7, 1000.0),
+    ParameterSet("light-2.5", 2.5e5, 2.5, 1000.0),
+    ParameterSet("light-5", 2.5e5, 5.0, 1000.0),
+)
+
+
+def check(ps: ParameterSet, work: Path, duration_s: float = 4.0) -> dict[str, object]:
+    """Analysis and co-simulation of one set.
+
+    Returns
+    -------
+    dict
+        The set, the analysis (verdict, largest closed-loop pole modulus, its frequency,
+        margins), the co-simulation (force ratio, class) and whether they agree.
+    """
+    path = work / f"{ps.name}.toml"
+    path.write_text(ps.scenario_text(duration_s))
+    scenario = load_scenario(path)
+    result = analyse(loop_parameters(scenario))
+    eq35 = analyse(loop_parameters(scenario, position_model="eq35"))
+    trace = work / f"{ps.name}.mcap"
+    launcher.run(
+        scenario, BusConfig(interface="virtual"), trace, show_progress=False, say=lambda *a: None
+    )
+    t, f = TraceReader(trace).series(TRUTH_TOPIC, "load_pin_force_N")
+    ratio = oscillation_ratio(t, f, (STEP_S + 0.1, STEP_S + 1.1), (duration_s - 1.0, duration_s))
+    settles = ratio < SETTLED_RATIO
+    return {
+        "set": ps.name,
+        "K_e N/m": ps.k_e_n_per_m,
+        "M_D kg": ps.m_d_kg,
+        "B_D N s/m": ps.b_d_n_s_per_m,
+        "K_D N/m": ps.k_d_n_per_m,
+        "analysis": "stable" if result.stable else "unstable",
+        "max |z|": round(abs(result.dominant_pole), 4),
+        "pole Hz": round(result.dominant_hz, 1),
+        "gain margin dB": round(result.margins.gain_db, 1),
+        "phase margin deg": round(result.margins.phase_deg, 1),
+        "force ptp ratio late/early": round(ratio, 3),
+        "co-simulation": "settles" if settles else "oscillates",
+        "agree": settles == result.stable,
+        "eq 35 model": "stable" if eq35.stable else "unstable",
+        "eq 35 agrees": settles == eq35.stable,
+    }
+
+
+def table(sets: tuple[ParameterSet, ...] = SETS, duration_s: float = 4.0) -> list[dict]:
+    """Every set of ``sets`` (see :func:`check`)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        return [check(ps, Path(tmp), duration_s) for ps in sets]
+
+
+def markdown(rows: list[dict]) -> str:
+    """The table as Markdown."""
+    keys = list(rows[0])
+    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+    for r in rows:
+        cells = [f"{r[k]:g}" if isinstance(r[k], float) else str(r[k]) for k in keys]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=4.0, help="run length, s")
+    parser.add_argument("--json", type=Path, metavar="PATH", help="write the rows as JSON")
+    args = parser.parse_args(argv)
+    rows = table(duration_s=args.duration)
+    print(markdown(rows))
+    agree = sum(bool(r["agree"]) for r in rows)
+    agree35 = sum(bool(r["eq 35 agrees"]) for r in rows)
+    print(f"\nanalysis (pd model) and co-simulation agree on {agree} of {len(rows)} sets")
+    print(f"with P = a/(s+a) and the spool lag (eq35 model): {agree35} of {len(rows)}")
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=2))
+    return 0 if agree == len(rows) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

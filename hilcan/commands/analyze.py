@@ -1,0 +1,333 @@
+"""``hilcan analyze stability``: the Nyquist criterion on a scenario's contact loop.
+
+For the stick cylinder (Salcudean et al. §3.3, eq 10): the loop of the position-based
+impedance controller closed through the environment, built from the scenario — the
+controller's M_D, B_D, K_D, tau of P^-1 and the position loop's K_p, K_v ([controller]),
+the environment's K_e and B_e and the valve's spool lag ([plant]), and the position loop's
+identified pole a of P(s) = a/(s + a) (eq 35: 4.55 1/s, which the stick cylinder's FMU
+reproduces; or --pole, or --pole-from a position-mode trace, as `hilcan identify position`
+does), which gives the valve's velocity gain G = a/K_p — sampled at the scenario's rate
+(ZOH; the law's backward-Euler filter and differences). Prints the
+verdict (encirclements of -1, unstable closed-loop poles), the gain and phase margins,
+and the continuous-time eq 10 for comparison; draws the polar plot as a PNG.
+
+With the stiffening rope (rope_model = 1) K_e is the largest stiffness it reaches,
+rope_stiffness_N_m (the worst case for stability).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import math
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from hilcan.errors import ConfigError
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+    from can_bridge.scenario import Scenario
+    from controller.stability import LoopParameters, StabilityResult
+
+log = logging.getLogger(__name__)
+
+#: The stick cylinder's identified position-loop pole, 1/s (eq 35).
+PAPER_POLE_PER_S = 4.55
+
+PLANTS = ("stick_cylinder",)
+
+
+def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "analyze",
+        help="analyse a scenario's control loop before running it (stability)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    verbs = p.add_subparsers(dest="analyze_command", metavar="WHAT", required=True)
+    st = verbs.add_parser("stability", help="Nyquist verdict and margins of eq 10 (PNG plot)")
+    st.add_argument(
+        "scenario", nargs="?", default="pulsed", help="file or shipped name (default pulsed)"
+    )
+    pole = st.add_mutually_exclusive_group()
+    pole.add_argument(
+        "--pole",
+        type=float,
+        metavar="A",
+        help=f"position-loop pole a of P = a/(s+a), 1/s (default {PAPER_POLE_PER_S}, eq 35)",
+    )
+    pole.add_argument(
+        "--pole-from",
+        type=Path,
+        metavar="TRACE",
+        help="identify a from a position-mode trace (hilcan identify position)",
+    )
+    st.add_argument(
+        "--valve-lag",
+        type=float,
+        metavar="S",
+        help="spool time constant after P, s (default: the plant's spool_time_constant_s; "
+        "0 gives eq 35 alone)",
+    )
+    st.add_argument(
+        "--model",
+        choices=["pd", "eq35"],
+        default="pd",
+        help="position loop P: pd = the scenario's eq 33 PD around the valve, its velocity "
+        "gain G = a/K_p from the pole (default); eq35 = a/(s+a) and the spool lag",
+    )
+    st.add_argument(
+        "--rate", type=float, metavar="HZ", help="control rate (default the scenario's)"
+    )
+    st.add_argument("--png", type=Path, metavar="PATH", help="write the Nyquist plot here")
+    st.add_argument("--json", action="store_true", help="print the result as JSON")
+    return p
+
+
+def _plant_defaults(plant: str) -> dict[str, float]:
+    from plant_fmu import load_plant
+
+    return {
+        v.name: float(v.start)
+        for v in load_plant(plant).variables
+        if v.causality == "parameter" and isinstance(v.start, (int, float))
+    }
+
+
+def loop_parameters(
+    scenario: Scenario,
+    pole_per_s: float = PAPER_POLE_PER_S,
+    valve_lag_s: float | None = None,
+    position_model: str = "pd",
+) -> LoopParameters:
+    """The loop of eq 10 from a stick-cylinder scenario.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        A scenario of the stick cylinder in impedance mode.
+    pole_per_s : float, optional
+        Identified pole ``a`` of the position loop, 1/s (eq 35 by default).
+    valve_lag_s : float, optional
+        Spool time constant, s; the scenario's ``spool_time_constant_s`` by default.
+    position_model : str, optional
+        ``"pd"`` (the scenario's eq 33 loop around the valve, default) or ``"eq35"``
+        (``P = a/(s + a)`` as identified); see :mod:`controller.stability`.
+
+    Returns
+    -------
+    LoopParameters
+        The numbers :func:`controller.stability.analyse` takes.
+
+    Raises
+    ------
+    ConfigError
+        If the scenario is not one of the stick cylinder in impedance mode.
+    """
+    from controller.laws import ControlMode
+    from controller.stability import LoopParameters
+
+    if scenario.run.plant not in PLANTS:
+        raise ConfigError(
+            f"{scenario.path}: analyze stability knows the {', '.join(PLANTS)} plant, "
+            f"not {scenario.run.plant!r}"
+        )
+    spec = scenario.controller
+    if spec.mode is not ControlMode.IMPEDANCE:
+        raise ConfigError(f"{scenario.path}: [controller] mode must be impedance to analyse it")
+    plant = _plant_defaults(scenario.run.plant) | {
+        k: float(v) for k, v in scenario.plant_parameters.items()
+    }
+    if plant.get("load_mass_kg", 0.0) != 0.0:
+        raise ConfigError(
+            f"{scenario.path}: load_mass_kg = {plant['load_mass_kg']:g} kg: the analysis takes "
+            "M_R = 0, as eq 38 and §5.3 do"
+        )
+    if not plant.get("rope_enabled", 1.0):
+        raise ConfigError(f"{scenario.path}: the rope is disabled: no contact loop to analyse")
+    imp = spec.impedance
+    return LoopParameters(
+        m_d_kg=imp.m_d_kg,
+        b_d_n_s_per_m=imp.b_d_n_s_per_m,
+        k_d_n_per_m=imp.k_d_n_per_m,
+        tau_s=imp.tau_s,
+        pole_per_s=pole_per_s,
+        k_e_n_per_m=plant["rope_stiffness_N_m"],
+        b_e_n_s_per_m=plant["rope_damping_Ns_m"],
+        kp_v_per_m=spec.position.kp_v_per_m,
+        kv_v_s_per_m=spec.position.kv_v_s_per_m,
+        valve_lag_s=plant["spool_time_constant_s"] if valve_lag_s is None else valve_lag_s,
+        dt_s=imp.dt_s,
+        position_model=position_model,
+    )
+
+
+def _pole_from_trace(path: Path) -> float:
+    from hilcan.commands.identify import identify_position
+    from hilcan.commands.trace import open_trace
+
+    result = identify_position(
+        open_trace(path), "/controller/internals:l_d_m", "/controller/internals:l_m"
+    )
+    return float(result["a_per_s"])
+
+
+def result_dict(p: LoopParameters, result: StabilityResult) -> dict[str, Any]:
+    """The verdict as plain numbers (the ``--json`` output)."""
+    m = result.margins
+    z = result.dominant_pole
+    return {
+        "stable": result.stable,
+        "encirclements_cw": result.encirclements,
+        "open_loop_unstable_poles": result.open_loop_unstable,
+        "closed_loop_unstable_poles": result.closed_loop_unstable,
+        "gain_margin": m.gain,
+        "gain_margin_dB": m.gain_db,
+        "gain_margin_rad_s": m.gain_rad_s,
+        "phase_margin_deg": m.phase_deg,
+        "phase_margin_rad_s": m.phase_rad_s,
+        "dominant_pole": [z.real, z.imag],
+        "dominant_pole_abs": abs(z),
+        "dominant_Hz": result.dominant_hz,
+        "discrete": result.loop.discrete,
+        "parameters": {k: getattr(p, k) for k in p.__dataclass_fields__},
+    }
+
+
+def nyquist_figure(results: dict[str, StabilityResult], title: str = "") -> Figure:
+    """The polar plots of the loops (positive and negative frequencies) around −1.
+
+    Parameters
+    ----------
+    results : dict of str to StabilityResult
+        Label → analysed loop.
+    title : str, optional
+        Figure title.
+    """
+    from can_bridge.trace.plots import new_figure
+    from controller.stability import frequency_grid, frequency_response
+
+    fig, (ax,) = new_figure(1)
+    fig.set_size_inches(6.5, 6.0)
+    reach = 2.0
+    for (label, res), color in zip(results.items(), ("C0", "C1", "C2"), strict=False):
+        w = frequency_grid(res.loop, 8001)
+        L = frequency_response(res.loop, w)
+        verdict = "stable" if res.stable else "UNSTABLE"
+        ax.plot(L.real, L.imag, color=color, label=f"{label}: {verdict}, N = {res.encirclements}")
+        ax.plot(L.real, -L.imag, color=color, ls="--", lw=0.8)
+        near = np.abs(L) < 50
+        if near.any():
+            reach = max(reach, float(np.max(np.abs(L[near]))) * 1.1)
+    ax.plot([-1.0], [0.0], "r+", ms=14, mew=2, label="−1")
+    ax.add_patch(_unit_circle())
+    ax.set_xlim(-reach, reach)
+    ax.set_ylim(-reach, reach)
+    ax.set_aspect("equal")
+    ax.axhline(0, color="0.7", lw=0.5)
+    ax.axvline(0, color="0.7", lw=0.5)
+    ax.set(xlabel="Re L", ylabel="Im L", title=title or "Nyquist plot of eq 10")
+    ax.legend(loc="lower left", fontsize=8)
+    return fig
+
+
+def _unit_circle() -> Any:
+    from matplotlib.patches import Circle
+
+    return Circle((0.0, 0.0), 1.0, fill=False, color="0.6", ls=":", lw=0.8)
+
+
+def _fmt(x: float, unit: str = "", digits: int = 4) -> str:
+    if math.isinf(x):
+        return "none (inf)"
+    return f"{x:.{digits}g}{unit}"
+
+
+def run(args: argparse.Namespace) -> int:
+    from can_bridge.scenario import load_scenario, with_overrides
+    from can_bridge.trace.plots import save_png
+    from controller.stability import analyse
+
+    scenario = load_scenario(args.scenario)
+    if args.rate is not None:
+        scenario = with_overrides(scenario, rate_hz=args.rate)
+    pole = (
+        _pole_from_trace(args.pole_from)
+        if args.pole_from is not None
+        else (args.pole if args.pole is not None else PAPER_POLE_PER_S)
+    )
+    p = loop_parameters(scenario, pole, args.valve_lag, args.model)
+    sampled = analyse(p)
+    continuous = analyse(p, discrete=False)
+    other = "eq35" if p.position_model == "pd" else "pd"
+    alternative = analyse(dataclasses.replace(p, position_model=other))
+    if not sampled.consistent:  # the two counts of Z = N + P disagree: the grid missed a turn
+        log.warning(
+            "Nyquist count N + P = %d but %d closed-loop poles are unstable",
+            sampled.encirclements + sampled.open_loop_unstable,
+            sampled.closed_loop_unstable,
+        )
+    if args.png is not None:
+        rate = 1.0 / p.dt_s
+        fig = nyquist_figure(
+            {f"sampled at {rate:g} Hz": sampled, "continuous (eq 10 in s)": continuous},
+            title=f"{scenario.name}: eq 10, K_e = {p.k_e_n_per_m:.3g} N/m, M_D = {p.m_d_kg:g} kg",
+        )
+        save_png(fig, args.png)
+    if args.json:
+        print(
+            json.dumps(
+                {
+                    "scenario": str(scenario.path),
+                    "sampled": result_dict(p, sampled),
+                    "continuous": result_dict(p, continuous),
+                    f"sampled_{other}": result_dict(
+                        dataclasses.replace(p, position_model=other), alternative
+                    ),
+                    "png": str(args.png) if args.png else None,
+                },
+                indent=2,
+            )
+        )
+        return 0
+    m = sampled.margins
+    print(f"scenario: {scenario.path}")
+    print(
+        f"loop (eq 10): M_D = {p.m_d_kg:g} kg, B_D = {p.b_d_n_s_per_m:g} N s/m, "
+        f"K_D = {p.k_d_n_per_m:g} N/m, tau = {p.tau_s:g} s, a = {p.pole_per_s:.4g} 1/s, "
+        f"position loop {p.position_model} (K_p = {p.kp_v_per_m:g} V/m, "
+        f"K_v = {p.kv_v_s_per_m:g} V s/m), spool lag = {p.valve_lag_s:g} s, "
+        f"K_e = {p.k_e_n_per_m:g} N/m, "
+        f"B_e = {p.b_e_n_s_per_m:g} N s/m, sampled at {1.0 / p.dt_s:g} Hz (ZOH)"
+    )
+    verdict = "STABLE" if sampled.stable else "UNSTABLE"
+    print(
+        f"verdict: {verdict} (Nyquist: N = {sampled.encirclements} clockwise encirclements "
+        f"of -1, P = {sampled.open_loop_unstable} unstable open-loop poles, "
+        f"Z = N + P = {sampled.encirclements + sampled.open_loop_unstable}; "
+        f"closed-loop poles outside the unit circle: {sampled.closed_loop_unstable})"
+    )
+    print(
+        f"gain margin: {_fmt(m.gain)} ({_fmt(m.gain_db, ' dB', 3)}) at "
+        f"{_fmt(m.gain_rad_s, ' rad/s')}; phase margin: {_fmt(m.phase_deg, ' deg', 3)} at "
+        f"{_fmt(m.phase_rad_s, ' rad/s')}"
+    )
+    z = sampled.dominant_pole
+    print(f"slowest-decaying closed-loop pole: |z| = {abs(z):.4f} at {sampled.dominant_hz:.3g} Hz")
+    c = "stable" if continuous.stable else "unstable"
+    print(
+        f"continuous eq 10 (no sampling): {c}, N = {continuous.encirclements}, phase margin "
+        f"{_fmt(continuous.margins.phase_deg, ' deg', 3)}"
+    )
+    a = "stable" if alternative.stable else "unstable"
+    n_alt = alternative.encirclements
+    print(f"sampled with the {other} model of the position loop: {a}, N = {n_alt}")
+    if args.png is not None:
+        print(f"plot: {args.png}")
+    return 0

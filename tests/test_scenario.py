@@ -31,7 +31,14 @@ from hilcan.errors import ConfigError
 from plant_fmu import load_plant
 
 DT_S = 1.0 / 300.0
-SHIPPED = ("environment_id", "faults_command_loss", "position_noise", "pulsed", "sinusoid_contact")
+SHIPPED = (
+    "environment_id",
+    "faults_command_loss",
+    "position_noise",
+    "pulsed",
+    "pulsed_stiffening",
+    "sinusoid_contact",
+)
 #: The two-link arm's scenarios (checked in tests/test_arm_control.py).
 SHIPPED_ARM = ("arm_circle", "arm_s5_corner")
 

@@ -11,7 +11,7 @@ load-pin force: *settles* if its peak-to-peak in the last second is below
 (growing, or a sustained oscillation where an unstable loop met the valve's saturation
 or lost contact).
 
-Run: ``python -m bench.stability`` (13 sets, about a minute; ``--json PATH`` writes the
+Run: ``python -m bench.stability`` (17 sets, about a minute and a half; ``--json PATH`` writes the
 table). docs/stability.md carries the table.
 """
 
@@ -110,6 +110,11 @@ SETS: tuple[ParameterSet, ...] = (
     ParameterSet("light-1.7", 2.5e5, 1.7, 1000.0),
     ParameterSet("light-2.5", 2.5e5, 2.5, 1000.0),
     ParameterSet("light-5", 2.5e5, 5.0, 1000.0),
+    # sets where the eq35 model of the position loop is the one that misjudges
+    ParameterSet("stiff-1.9e6", 1.9e6, 388.9, 1.61e4),
+    ParameterSet("b3000-310", 2.5e5, 310.0, 3000.0),
+    ParameterSet("b3000-500", 2.5e5, 500.0, 3000.0),
+    ParameterSet("light-1.5-1e6", 1.0e6, 1.5, 1000.0),
 )
 
 

@@ -201,7 +201,9 @@ def result_dict(p: LoopParameters, result: StabilityResult) -> dict[str, Any]:
 
 
 def nyquist_figure(results: dict[str, StabilityResult], title: str = "") -> Figure:
-    """The polar plots of the loops (positive and negative frequencies) around −1.
+    """The polar plots of the loops, whole (left) and around −1 (right).
+
+    Solid: positive frequencies; dashed: negative (the mirror image). No pyplot.
 
     Parameters
     ----------
@@ -210,30 +212,36 @@ def nyquist_figure(results: dict[str, StabilityResult], title: str = "") -> Figu
     title : str, optional
         Figure title.
     """
-    from can_bridge.trace.plots import new_figure
+    from matplotlib.figure import Figure
+
     from controller.stability import frequency_grid, frequency_response
 
-    fig, (ax,) = new_figure(1)
-    fig.set_size_inches(6.5, 6.0)
+    fig = Figure(figsize=(11.0, 5.4), layout="constrained")
+    whole, near = fig.subplots(1, 2)
     reach = 2.0
     for (label, res), color in zip(results.items(), ("C0", "C1", "C2"), strict=False):
-        w = frequency_grid(res.loop, 8001)
-        L = frequency_response(res.loop, w)
+        L = frequency_response(res.loop, frequency_grid(res.loop, 8001))
         verdict = "stable" if res.stable else "UNSTABLE"
-        ax.plot(L.real, L.imag, color=color, label=f"{label}: {verdict}, N = {res.encirclements}")
-        ax.plot(L.real, -L.imag, color=color, ls="--", lw=0.8)
-        near = np.abs(L) < 50
-        if near.any():
-            reach = max(reach, float(np.max(np.abs(L[near]))) * 1.1)
-    ax.plot([-1.0], [0.0], "r+", ms=14, mew=2, label="−1")
-    ax.add_patch(_unit_circle())
-    ax.set_xlim(-reach, reach)
-    ax.set_ylim(-reach, reach)
-    ax.set_aspect("equal")
-    ax.axhline(0, color="0.7", lw=0.5)
-    ax.axvline(0, color="0.7", lw=0.5)
-    ax.set(xlabel="Re L", ylabel="Im L", title=title or "Nyquist plot of eq 10")
-    ax.legend(loc="lower left", fontsize=8)
+        for ax in (whole, near):
+            ax.plot(
+                L.real, L.imag, color=color, label=f"{label}: {verdict}, N = {res.encirclements}"
+            )
+            ax.plot(L.real, -L.imag, color=color, ls="--", lw=0.8)
+        finite = np.abs(L) < 1e3
+        if finite.any():
+            reach = max(reach, float(np.max(np.abs(L[finite]))) * 1.05)
+    for ax, r, what in ((whole, reach, "whole"), (near, 2.5, "around −1")):
+        ax.plot([-1.0], [0.0], "r+", ms=14, mew=2, label="−1")
+        ax.add_patch(_unit_circle())
+        ax.set_xlim(-r, r)
+        ax.set_ylim(-r, r)
+        ax.set_aspect("equal")
+        ax.axhline(0, color="0.7", lw=0.5)
+        ax.axvline(0, color="0.7", lw=0.5)
+        ax.grid(True, alpha=0.3)
+        ax.set(xlabel="Re L", ylabel="Im L", title=what)
+    near.legend(loc="lower left", fontsize=8)
+    fig.suptitle(title or "Nyquist plot of eq 10")
     return fig
 
 

@@ -17,13 +17,13 @@ script searches the three parameters of the stiffening rope (stiffness at first 
    bias for a re-ranking, then the best of that re-ranking.
 
 The score is the larger relative error of δl and δf, plus any excess of the least-squares
-K_e beyond 10 % of 2.5e5 N/m. Note
-that in steady state ``δf = K_D (δl₀ − δl)`` (eq 12-13: ``H`` has dc gain ``1/K_D``), so
-with K_D = 1e5 N/m the paper's δl = 7.4 mm would give δf = 1260 N, not 1146 N: both
-within 10 % needs δl of about 7.5-8.1 mm.
+K_e beyond 10 % of 2.5e5 N/m. Note that in steady state ``δf ≈ K_D (δl₀ − δl)`` (eq 12-13:
+``H`` has dc gain ``1/K_D``), so with K_D = 1e5 N/m the paper's δl = 7.4 mm gives δf near
+1260 N, not 1146 N: δf ends up 5-10 % above the paper's whatever the rope.
 
-Run: ``python -m bench.fig8_rope`` (about a minute; prints every candidate
-and the winner). The winner's values are those of ``hilcan/scenarios/pulsed_stiffening.toml``.
+Run: ``python -m bench.fig8_rope`` (about three minutes on a shared 2-core machine; prints
+every candidate and the winner). The winner's values are those of
+``hilcan/scenarios/pulsed_stiffening.toml``.
 """
 
 from __future__ import annotations
@@ -98,8 +98,13 @@ def with_rope(scenario: Scenario, rope: dict[str, float | int]) -> Scenario:
     return dataclasses.replace(scenario, plant_parameters=MappingProxyType(params))
 
 
-def cosim(rope: dict[str, float | int], work: Path, pulsed_s: float = 8.0) -> dict[str, float]:
-    """The candidate in the lockstep co-simulation: Fig 8 figures and least-squares K_e."""
+def cosim(
+    rope: dict[str, float | int], work: Path, pulsed_s: float | None = None
+) -> dict[str, float]:
+    """The candidate in the lockstep co-simulation: Fig 8 figures and least-squares K_e.
+
+    ``pulsed_s`` shortens the pulsed run (default: the scenario's 12 s, as shipped).
+    """
     out: dict[str, float] = {}
     pulsed = with_overrides(load_scenario("pulsed"), duration_s=pulsed_s)
     trace = work / "pulsed.mcap"

@@ -174,6 +174,19 @@ def test_analyze_stability_prints_the_verdict_and_draws_the_nyquist_plot(
     assert result["sampled"]["parameters"]["k_e_n_per_m"] == 6e6
 
 
+def test_analyze_stability_at_another_rate(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # --rate: the light target that is unstable at the scenario's 300 Hz is stable at 3 kHz
+    path = str(scenario_file(tmp_path, "light-1.0"))
+    verdicts = []
+    for rate in ([], ["--rate", "3000"]):
+        assert main(["analyze", "stability", path, "--json", *rate]) == 0
+        result = json.loads(capsys.readouterr().out)["sampled"]
+        verdicts.append((result["stable"], result["parameters"]["dt_s"]))
+    assert verdicts == [(False, pytest.approx(1 / 300)), (True, pytest.approx(1 / 3000))]
+
+
 def test_analyze_stability_from_an_identification_trace(tmp_path: Path) -> None:
     # --pole-from: the pole identified from a position-mode run, not the eq 35 constant
     from can_bridge.bus import BusConfig

@@ -336,6 +336,18 @@ def frequency_grid(loop: Loop, n: int = 40001) -> NDArray[np.float64]:
 
     Geometric from 1e-3 rad/s to the Nyquist frequency ``π/T`` (discrete) or to 1e3
     times the largest pole or zero (continuous), with 0 prepended.
+
+    Parameters
+    ----------
+    loop : Loop
+        The loop.
+    n : int, optional
+        Number of frequencies.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``n`` angular frequencies, rad/s, increasing.
     """
     if loop.discrete:
         top = math.pi / loop.dt_s

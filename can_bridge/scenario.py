@@ -98,6 +98,7 @@ __all__ = [
     "SecuritySpec",
     "list_scenarios",
     "load_scenario",
+    "scenario_from_text",
     "scenario_path",
     "with_faults",
 ]
@@ -1029,6 +1030,38 @@ def load_scenario(
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: cannot read the scenario: {exc}") from exc
     return _parse(path, text, app, machine)
+
+
+def scenario_from_text(
+    text: str,
+    path: Path,
+    app: str | None = None,
+    machine: str | Path | None = None,
+) -> Scenario:
+    """Check a scenario given as TOML text, exactly as :func:`load_scenario` checks a file.
+
+    Parameters
+    ----------
+    text : str
+        The scenario's TOML (attached to the run's trace as the scenario file).
+    path : Path
+        The file it stands for: names problems, gives the default name, and is the
+        folder that relative names in it (``[run] app``, ``machine``, key files) resolve
+        against. It need not exist.
+    app, machine : optional
+        As for :func:`load_scenario`.
+
+    Returns
+    -------
+    Scenario
+        The checked scenario.
+
+    Raises
+    ------
+    ConfigError
+        Every problem of the text, as :func:`load_scenario` reports them.
+    """
+    return _parse(Path(path), text, app, machine)
 
 
 def with_overrides(

@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("replay", "play one side of a recorded run back onto a bus"),
     "vcan": ("vcan", "check SocketCAN and a vcan/can interface"),
     "faults": ("faults", "fault classes: run each as a short lockstep run, report the table"),
+    "sweep": ("sweep", "many lockstep runs over scenario keys: a process pool, Dask or Ray"),
     "bench": ("bench", "run the benchmarks; print a table and write JSON"),
 }
 

@@ -645,24 +645,25 @@ def _is_number(value: object) -> bool:
 
 #: Share of the run, at its end, in which the oscillation is measured.
 OSCILLATION_TAIL = 0.4
-#: RMS below which the extension counts as at rest, m (0.5 % of the 20 mm pulse of Fig 8).
-OSCILLATION_FLOOR_M = 1e-4
+#: The oscillation is at rest below this RMS, m (a micrometre: quantisation-level chatter).
+REST_FLOOR_M = 1e-6
 #: Growth of the RMS from the first to the second half of the tail above which an
 #: oscillation grows, and below whose inverse it decays.
 GROWTH_LIMIT = 1.1
 
 
 def classify_oscillation(t_s: np.ndarray, x: np.ndarray) -> dict[str, Any]:
-    """Settling or growing oscillation, from a signal's last :data:`OSCILLATION_TAIL` of time.
+    """Settling, sustained or growing oscillation, from a signal's last part.
 
-    The tail is split into two halves of equal time; in each, a straight line is fitted
-    (least squares) and the RMS of what is left is the oscillation's size. The growth is
-    the second half's RMS over the first's. Classes:
+    The last :data:`OSCILLATION_TAIL` of the run's time is split into two halves; in each,
+    a straight line is fitted (least squares) and the RMS of what is left is the size of
+    the oscillation. The growth is the second half's RMS over the first's. Classes:
 
-    - ``"settling"``: the second half's RMS is below :data:`OSCILLATION_FLOOR_M`, or the
-      oscillation decays (growth < 1 / :data:`GROWTH_LIMIT`);
-    - ``"growing"``: growth > :data:`GROWTH_LIMIT` (and above the floor);
-    - ``"sustained"``: in between (a limit cycle, e.g. the valve at its stops).
+    - ``"settling"``: at rest in the second half (RMS below :data:`REST_FLOOR_M`), or
+      decaying (growth < 1 / :data:`GROWTH_LIMIT`);
+    - ``"growing"``: growth > :data:`GROWTH_LIMIT`;
+    - ``"sustained"``: in between: an oscillation that neither decays nor grows (a limit
+      cycle, e.g. the valve at its stops).
 
     Parameters
     ----------
@@ -677,29 +678,24 @@ def classify_oscillation(t_s: np.ndarray, x: np.ndarray) -> dict[str, Any]:
         ``"stability"`` (the class), ``"oscillation growth"`` and ``"oscillation rms m"``
         (the second half's RMS).
     """
-    ok = np.isfinite(x)
+    ok = np.isfinite(x) & np.isfinite(t_s)
     t_s, x = np.asarray(t_s, dtype=float)[ok], np.asarray(x, dtype=float)[ok]
-    if len(t_s) < 8 or not np.all(np.isfinite(t_s)):
-        return {
-            "stability": "unknown",
-            "oscillation growth": math.nan,
-            "oscillation rms m": math.nan,
-        }
+    if len(t_s) < 16:
+        nan = math.nan
+        return {"stability": "unknown", "oscillation growth": nan, "oscillation rms m": nan}
     t_end = float(t_s[-1])
     t_start = t_end - OSCILLATION_TAIL * (t_end - float(t_s[0]))
     t_mid = 0.5 * (t_start + t_end)
 
     def rms(mask: np.ndarray) -> float:
-        tt, xx = t_s[mask], x[mask]
-        if len(tt) < 4:
-            return math.nan
-        fit = np.polyval(np.polyfit(tt - tt[0], xx, 1), tt - tt[0])
+        tt, xx = t_s[mask] - t_s[mask][0], x[mask]
+        fit = np.polyval(np.polyfit(tt, xx, 1), tt)
         return float(np.sqrt(np.mean((xx - fit) ** 2)))
 
     early = rms((t_s >= t_start) & (t_s < t_mid))
     late = rms(t_s >= t_mid)
     growth = late / early if early > 0 else (math.inf if late > 0 else 1.0)
-    if late < OSCILLATION_FLOOR_M or growth < 1.0 / GROWTH_LIMIT:
+    if late < REST_FLOOR_M or growth < 1.0 / GROWTH_LIMIT:
         kind = "settling"
     elif growth > GROWTH_LIMIT:
         kind = "growing"
@@ -1171,7 +1167,7 @@ def read_table(path: Path) -> list[dict[str, Any]]:
     for r in rows:
         out.append(
             {
-                k: (None if v == "" else v if k in ("status", "error", "trace") else _from_cell(v))
+                k: v if k in ("status", "error", "trace") else None if v == "" else _from_cell(v)
                 for k, v in r.items()
             }
         )

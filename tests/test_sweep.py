@@ -1,0 +1,338 @@
+"""``hilcan sweep``: the spec's checks, each run's scenario text, the same table on every
+engine (local pool, Dask LocalCluster, local Ray), a failing row, resume after Ctrl-C,
+a sweep row against ``hilcan run``, the stability classes and map."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing
+import os
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from can_bridge.scenario import SCENARIO_DIR, load_scenario, scenario_from_text
+from can_bridge.trace import TraceReader
+from can_bridge.trace.export import compare
+from hilcan import cli
+from hilcan.errors import ConfigError
+from hilcan.sweep import (
+    STABILITY_COLOURS,
+    ResultsTable,
+    classify_oscillation,
+    draw_stability_map,
+    load_spec,
+    make_engine,
+    read_table,
+    run_sweep,
+    scenario_text,
+)
+
+ROOT = Path(__file__).parent.parent
+PULSED = SCENARIO_DIR / "pulsed.toml"
+
+#: Four short runs; the fourth gain is one the scenario refuses (a failing row).
+SPEC = """\
+base = "pulsed"
+duration_s = 0.5
+metrics = ["peak contact force N", "time in contact s", "cycles", "stability"]
+[axes]
+"controller.k_d_n_per_m" = [5e4, 1e5, 2e5, -1e5]
+"""
+
+
+def write_spec(folder: Path, text: str = SPEC, name: str = "spec.toml") -> Path:
+    path = folder / name
+    path.write_text(text)
+    return path
+
+
+def env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(ROOT)}
+
+
+# ---------------------------------------------------------------------------- the spec
+
+
+def test_spec_problems_are_listed_with_their_lines(tmp_path: Path) -> None:
+    spec = write_spec(
+        tmp_path,
+        """\
+base = "pulsed"
+keep_trace = true
+[axes]
+"controller.k_d_n_per_m" = [1e5, 1e5]
+"gain" = [1.0]
+"controller.k_x" = [1.0, 2.0]
+[sample]
+kind = "sobol"
+n = 4
+"plant.rope_stiffness_N_m" = [4e5, 1e5]
+""",
+    )
+    with pytest.raises(ConfigError) as info:
+        load_spec(spec)
+    problems = info.value.problems
+    text = "\n".join(problems)
+    assert f"{spec}:2: keep_trace: unknown key of a sweep" in text
+    assert f"{spec}:4: [axes] controller.k_d_n_per_m: lists 100000.0 more than once" in text
+    assert f"{spec}:5: [axes] gain: must be a scenario key written 'section.key'" in text
+    assert f"{spec}:8: [sample] kind: must be one of random, latin_hypercube" in text
+    assert f"{spec}:10: [sample] plant.rope_stiffness_N_m: low must be below high" in text
+    assert len(problems) == 5  # the unknown scenario key is checked once the rest is right
+
+    write_spec(tmp_path, 'base = "pulsed"\n[axes]\n"controller.k_d_n_per_mm" = [1.0]\n')
+    with pytest.raises(ConfigError) as info:
+        load_spec(spec)
+    (problem,) = info.value.problems
+    assert problem.startswith(
+        f"{spec}:3: [axes] controller.k_d_n_per_mm: not a key of the base scenario pulsed.toml"
+    )
+    assert "did you mean 'k_d_n_per_m'?" in problem
+
+
+def test_grid_and_samples(tmp_path: Path) -> None:
+    spec = load_spec(
+        write_spec(
+            tmp_path,
+            """\
+base = "pulsed"
+[axes]
+"controller.mode" = ["position", "impedance"]
+[sample]
+kind = "latin_hypercube"
+n = 5
+seed = 1
+"plant.rope_stiffness_N_m" = [1e5, 4e5]
+""",
+        )
+    )
+    runs = spec.parameters()
+    assert len(runs) == 10
+    assert [r["controller.mode"] for r in runs] == ["position"] * 5 + ["impedance"] * 5
+    k = np.array([r["plant.rope_stiffness_N_m"] for r in runs[:5]])
+    # a Latin hypercube: one sample in each fifth of the range
+    assert sorted(((k - 1e5) / 3e5 * 5).astype(int)) == [0, 1, 2, 3, 4]
+    assert load_spec(spec.path).parameters() == runs  # the seed makes it reproducible
+
+
+def test_scenario_text_edits_the_base_text() -> None:
+    text = PULSED.read_text()
+    edited = scenario_text(
+        text,
+        {
+            "plant.rope_contact_m": 0.44,  # a key the base sets: its line replaced
+            "controller.k_d_n_per_m": 2e5,  # a key the base does not set: added
+            "faults.kill_controller_at_s": 0.25,  # a section the base does not have
+        },
+    )
+    data = tomllib.loads(edited)
+    assert data["plant"]["rope_contact_m"] == 0.44
+    assert data["controller"]["k_d_n_per_m"] == 2e5
+    assert data["faults"]["kill_controller_at_s"] == 0.25
+    assert data["trajectory"] == tomllib.loads(text)["trajectory"]
+    assert "# Reproduces Fig 8" in edited  # comments kept
+    scenario = scenario_from_text(edited, PULSED)
+    assert scenario.controller.impedance.k_d_n_per_m == 2e5
+    assert scenario.source_text == edited  # the trace's attached scenario is the run's own
+    multi = 'name = "x"\n[plant]\nrope_contact_m = [\n  0.4,\n  0.5,\n]\nl_init_m = 0.45\n'
+    assert tomllib.loads(scenario_text(multi, {"plant.rope_contact_m": 0.46}))["plant"] == {
+        "rope_contact_m": 0.46,
+        "l_init_m": 0.45,
+    }
+
+
+# ---------------------------------------------------------------------------- engines
+
+
+def comparable(rows: list[dict]) -> list[dict]:
+    """The rows without the runs' wall times (the one column that is not deterministic)."""
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
+
+
+@pytest.fixture(scope="module")
+def pool_table(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[dict]]:
+    """The 4-run sweep on the local pool (2 workers), traces kept, as CSV."""
+    folder = tmp_path_factory.mktemp("pool")
+    spec = load_spec(
+        write_spec(folder, SPEC.replace("duration_s", "keep_traces = true\nduration_s"))
+    )
+    assert spec.keep_traces
+    with make_engine("pool", 2, recycle_after=2) as engine:
+        report = run_sweep(spec, engine, ResultsTable(folder / "out", spec.parameter_names, "csv"))
+    assert (report.ok, report.failed) == (3, 1)
+    assert report.table == folder / "out" / "results.csv"
+    return folder, read_table(report.table)
+
+
+def test_pool_rows_and_failing_row(pool_table: tuple[Path, list[dict]]) -> None:
+    _, rows = pool_table
+    assert [r["run"] for r in rows] == [0, 1, 2, 3]
+    assert [r["controller.k_d_n_per_m"] for r in rows] == [5e4, 1e5, 2e5, -1e5]
+    ok, failed = rows[:3], rows[3]
+    assert all(r["status"] == "ok" and r["error"] == "" for r in ok)
+    assert all(r["cycles"] == 150 for r in ok)  # 0.5 s at 300 Hz
+    # a stiffer K_D pushes harder into the rope (eq 12): the peak force grows with it
+    forces = [r["peak contact force N"] for r in ok]
+    assert forces == sorted(forces)
+    assert forces[0] < forces[-1]
+    assert failed["status"] == "error"
+    assert "[controller] k_d_n_per_m: must be > 0, got -100000.0" in failed["error"]
+    assert failed["peak contact force N"] is None
+    assert failed["trace"] == ""
+    assert all(Path(r["trace"]).is_file() for r in ok)
+
+
+def test_sweep_row_is_the_same_run_as_hilcan_run(
+    pool_table: tuple[Path, list[dict]], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Run 2 (K_D = 2e5) against `hilcan run` of a scenario file the user writes by hand."""
+    _, rows = pool_table
+    row = rows[2]
+    own = tmp_path / "pulsed_kd2e5.toml"
+    own.write_text(
+        PULSED.read_text().replace("[controller]\n", "[controller]\nk_d_n_per_m = 2e5\n")
+    )
+    assert load_scenario(own).controller.impedance.k_d_n_per_m == 2e5
+    out = tmp_path / "single.mcap"
+    argv = ["run", "--scenario", str(own), "--duration", "0.5", "--interface", "virtual"]
+    assert cli.main([*argv, "--out", str(out), "--no-progress", "--json"]) == 0
+    single = json.loads(capsys.readouterr().out)
+    assert single["peak contact force N"] == row["peak contact force N"]
+    diffs, notes = compare(TraceReader(Path(row["trace"])), TraceReader(out))
+    assert not notes
+    decoded = [d for d in diffs if d.topic.startswith("/can/decoded")]
+    assert decoded
+    assert len(diffs) > len(decoded)  # decoded signals, truth and internals
+    assert all(d.max_abs == 0.0 and d.aligned == "identical times" for d in diffs)
+
+
+def test_dask_local_cluster_gives_the_same_table(
+    pool_table: tuple[Path, list[dict]], tmp_path: Path
+) -> None:
+    pytest.importorskip("dask.distributed", reason="hilcan[dask] is not installed")
+    pytest.importorskip("pyarrow", reason="the Parquet table needs pyarrow")
+    folder, rows = pool_table
+    spec = load_spec(folder / "spec.toml")
+    spec = dataclasses.replace(spec, keep_traces=False)
+    with make_engine("dask", 2) as engine:
+        assert engine.capacity() == 2
+        report = run_sweep(spec, engine, ResultsTable(tmp_path, spec.parameter_names, "parquet"))
+    assert report.table.suffix == ".parquet"
+    dask_rows = read_table(report.table)
+    expected = [{**r, "trace": ""} for r in comparable(rows)]
+    assert comparable(dask_rows) == expected
+
+
+def test_local_ray_gives_the_same_table(
+    pool_table: tuple[Path, list[dict]], tmp_path: Path
+) -> None:
+    pytest.importorskip("ray", reason="hilcan[ray] is not installed")
+    folder, rows = pool_table
+    spec = load_spec(folder / "spec.toml")
+    spec = dataclasses.replace(spec, keep_traces=False)
+    with make_engine("ray", 2) as engine:
+        report = run_sweep(spec, engine, ResultsTable(tmp_path, spec.parameter_names, "csv"))
+    expected = [{**r, "trace": ""} for r in comparable(rows)]
+    assert comparable(read_table(report.table)) == expected
+
+
+def test_missing_engine_package_says_what_to_install(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if Ray were not installed
+    with pytest.raises(ConfigError, match=r"pip install 'hilcan\[ray\]'"):
+        make_engine("ray", 1)
+    with pytest.raises(ConfigError, match="--address is for --engine dask or ray"):
+        make_engine("pool", 1, "tcp://127.0.0.1:8786")
+
+
+# ---------------------------------------------------------------------------- long sweeps
+
+
+def test_ctrl_c_keeps_the_rows_and_resume_runs_the_rest(tmp_path: Path) -> None:
+    spec = write_spec(tmp_path, SPEC)
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "hilcan", "sweep", str(spec), "--workers", "1"]
+    cmd += ["--out", str(out), "--format", "csv", "--no-progress"]
+    proc = subprocess.Popen(cmd, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    journal = out / "rows.jsonl"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if journal.is_file() and len(journal.read_text().splitlines()) >= 2:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr.decode()
+    assert "stopping: waiting for the 1 runs in progress" in stderr.decode()
+    first = read_table(out / "results.csv")
+    assert 2 <= len(first) < 4  # the run in progress finished and was kept
+    assert "(interrupted)" in stdout.decode()
+    before = journal.read_text().splitlines()
+
+    again = subprocess.run(cmd, env=env(), capture_output=True, timeout=120)
+    assert again.returncode == 1
+    assert b"already has results: --resume" in again.stderr
+    resumed = subprocess.run([*cmd, "--resume"], env=env(), capture_output=True, timeout=120)
+    assert resumed.returncode == 0, resumed.stderr.decode()
+    assert f"({len(first)} already done, skipped)" in resumed.stdout.decode()
+    rows = read_table(out / "results.csv")
+    assert [r["run"] for r in rows] == [0, 1, 2, 3]
+    after = journal.read_text().splitlines()
+    assert after[: len(before)] == before  # each run ran once
+    assert len(after) == 4
+    assert [r["status"] for r in rows] == ["ok", "ok", "ok", "error"]
+
+
+def test_no_worker_left_behind() -> None:
+    assert not multiprocessing.active_children()
+
+
+# ---------------------------------------------------------------------------- stability
+
+
+def test_oscillation_classes() -> None:
+    t = np.arange(0.0, 4.0, 1.0 / 300.0)
+    wave = 0.01 * np.sin(2 * np.pi * 3.0 * t)
+    assert classify_oscillation(t, 0.47 + wave * np.exp(-t))["stability"] == "settling"
+    assert classify_oscillation(t, 0.47 + wave * np.exp(0.5 * t))["stability"] == "growing"
+    assert classify_oscillation(t, 0.47 + wave)["stability"] == "sustained"
+    step = np.where(t > 1.0, 0.49, 0.47) + 1e-7 * np.sin(2 * np.pi * 3.0 * t)
+    result = classify_oscillation(t, step)  # chatter below a micrometre: at rest
+    assert result["stability"] == "settling"
+    assert result["oscillation rms m"] == pytest.approx(1e-7 / np.sqrt(2), rel=0.05)
+    assert result["oscillation growth"] == pytest.approx(1.0, abs=0.05)
+
+
+def test_stability_map_figure_and_the_shipped_study() -> None:
+    rows = [
+        {"status": "ok", "k_e": ke, "k_d": kd, "stability": s}
+        for (ke, kd), s in zip(
+            [(1e5, 1e4), (1e7, 1e4), (1e5, 1e5), (1e7, 1e5)],
+            ["settling", "growing", "settling", "sustained"],
+            strict=True,
+        )
+    ]
+    rows[2] = {**rows[2], "status": "error"}
+    boundary = np.array([[3e6, 1e4], [3e6, 1e5]])
+    fig = draw_stability_map(rows, "k_e", "k_d", boundary=boundary)
+    (ax,) = fig.axes
+    mesh = ax.collections[0].get_array().reshape(2, 2)
+    kinds = ["none", *STABILITY_COLOURS]
+    assert [[kinds[int(v)] for v in line] for line in mesh] == [
+        ["settling", "growing"],
+        ["error", "sustained"],
+    ]
+    assert ax.get_xscale() == "log"
+    assert np.array_equal(ax.lines[0].get_xydata(), boundary)
+
+    study = load_spec("stability-map")
+    assert study.plot == "stability-map"
+    assert study.parameter_names[:2] == ("plant.rope_stiffness_N_m", "controller.k_d_n_per_m")
+    assert "stability" in study.metrics

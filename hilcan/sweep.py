@@ -801,7 +801,7 @@ class PoolEngine(Engine):
 
     def describe(self) -> str:
         return (
-            f"a local process pool ({self.workers} workers, "
+            f"a local process pool ({self.workers} worker{'s' if self.workers > 1 else ''}, "
             f"recycled after {self.recycle_after} runs)"
         )
 

@@ -20,7 +20,7 @@ import pytest
 
 from can_bridge.scenario import SCENARIO_DIR, load_scenario, scenario_from_text
 from can_bridge.trace import TraceReader
-from can_bridge.trace.export import compare
+from can_bridge.trace.export import compare, iter_frames
 from hilcan import cli
 from hilcan.errors import ConfigError
 from hilcan.sweep import (
@@ -206,8 +206,14 @@ def test_sweep_row_is_the_same_run_as_hilcan_run(
     assert cli.main([*argv, "--out", str(out), "--no-progress", "--json"]) == 0
     single = json.loads(capsys.readouterr().out)
     assert single["peak contact force N"] == row["peak contact force N"]
-    diffs, notes = compare(TraceReader(Path(row["trace"])), TraceReader(out))
-    assert not notes
+    swept, alone = TraceReader(Path(row["trace"])), TraceReader(out)
+    diffs, notes = compare(swept, alone)
+    assert notes == ["/controller/internals:mode: not numeric, not compared"]
+    assert np.array_equal(
+        swept.series("/controller/internals", "mode")[1],
+        alone.series("/controller/internals", "mode")[1],
+    )
+    assert list(iter_frames(swept)) == list(iter_frames(alone))  # every frame, byte for byte
     decoded = [d for d in diffs if d.topic.startswith("/can/decoded")]
     assert decoded
     assert len(diffs) > len(decoded)  # decoded signals, truth and internals

@@ -101,4 +101,4 @@ def run(args: argparse.Namespace) -> int:
         print(f"figure: {png}")
     if report.interrupted:
         return 130
-    return 1 if report.ran and not report.ok else 0  # failed rows are results; all failed is not
+    return 0  # every run has its row; a failed run's row is a result of the sweep

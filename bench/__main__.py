@@ -14,8 +14,10 @@ Figures are medians over repeats with the baseline measured in the same run;
 these machines are shared and noisy, so read ratios first.
 
 Not in the default run, each alone with ``--only``: ``fuzz`` (10^6 random frames into a
-running bridge and controller, every bad frame counted; ``bench/fuzz.py``) and ``soak``
-(10^6 lockstep cycles with recording, memory and file descriptors; ``bench/soak.py``).
+running bridge and controller, every bad frame counted; ``bench/fuzz.py``), ``soak``
+(10^6 lockstep cycles with recording, memory and file descriptors; ``bench/soak.py``) and
+``sweep`` (a 64-run sweep on 1 vs 2 workers, and each engine's per-run overhead;
+``bench/sweep.py``).
 """
 
 from __future__ import annotations
@@ -159,7 +161,8 @@ def add_only_arguments(parser: argparse.ArgumentParser) -> None:
         "--only",
         choices=ONLY,
         help="run one long benchmark not in the default set: fuzz (random frames into a "
-        "running loop) or soak (lockstep cycles with recording; memory and descriptors)",
+        "running loop), soak (lockstep cycles with recording; memory and descriptors) or "
+        "sweep (a sweep's speed-up on 1 vs 2 workers, each engine's per-run overhead)",
     )
     parser.add_argument(
         "--frames", type=int, metavar="N", help="--only fuzz: random frames (default 10^6)"
@@ -170,7 +173,7 @@ def add_only_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 #: The benchmarks ``--only`` runs, none of them part of the default run.
-ONLY = ("fuzz", "soak")
+ONLY = ("fuzz", "soak", "sweep")
 
 
 def run_only(args: argparse.Namespace) -> int:
@@ -183,6 +186,12 @@ def run_only(args: argparse.Namespace) -> int:
         r = fuzz.run_fuzz(args.frames or size, say=say)
         fuzz.print_report(r)
         ok = r["counting_holds"]
+    elif args.only == "sweep":
+        from bench import sweep
+
+        r = sweep.run_bench(16 if args.quick else 64, 8 if args.quick else 16, say=say)
+        sweep.print_report(r)
+        ok = r["speedup"]["1_worker"]["failed"] == 0 and r["speedup"]["2_workers"]["failed"] == 0
     else:
         from bench import soak
 

@@ -859,6 +859,7 @@ class DaskEngine(Engine):
                 processes=True,
                 host="127.0.0.1",
                 dashboard_address=None,
+                silence_logs=logging.WARNING,
             )
             self._client = Client(self._cluster)
 

@@ -24,9 +24,10 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--only",
-        choices=("fuzz", "soak"),
+        choices=("fuzz", "soak", "sweep"),
         help="run one long benchmark not in the default set: fuzz (random frames into a "
-        "running loop) or soak (lockstep cycles with recording; memory and descriptors)",
+        "running loop), soak (lockstep cycles with recording; memory and descriptors) or "
+        "sweep (a sweep's speed-up on 1 vs 2 workers, each engine's per-run overhead)",
     )
     p.add_argument("--frames", type=int, metavar="N", help="--only fuzz: random frames (10^6)")
     p.add_argument("--cycles", type=int, metavar="N", help="--only soak: lockstep cycles (10^6)")

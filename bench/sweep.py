@@ -1,0 +1,158 @@
+"""``hilcan bench --only sweep``: how a sweep scales, and what each engine costs per run.
+
+1. Speed-up of a 64-run sweep (short lockstep runs of the pulsed scenario over K_D) on the
+   local pool with 1 and with 2 workers, each after a warm-up batch (so that both measure
+   runs, not the workers' imports); the target is 0.9 x 2 on a 2-core machine.
+2. The per-run overhead of each engine (local pool, Dask LocalCluster, local Ray; the last
+   two when installed) against the run's own time: the same runs on 2 workers,
+   ``overhead = wall * workers / runs - mean run time`` (the run time measured inside the
+   worker), and the engine's start-up time apart.
+
+These machines are shared and noisy: read the ratios, and run it again before believing one.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import statistics
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hilcan.sweep import ResultsTable, SweepSpec, load_spec, make_engine, run_sweep
+
+#: Simulated time of each run, s: short, so that 64 runs on one worker take about 30 s here.
+RUN_DURATION_S = 0.1
+#: Speed-up on 2 workers that counts as scaling (0.9 x 2).
+TARGET_SPEEDUP = 1.8
+
+
+def _spec(folder: Path, runs: int) -> SweepSpec:
+    values = ", ".join(repr(float(v)) for v in np.linspace(5e4, 2e5, runs))
+    path = folder / "bench-sweep.toml"
+    path.write_text(
+        f'base = "pulsed"\nduration_s = {RUN_DURATION_S!r}\n'
+        f'metrics = ["peak contact force N"]\n[axes]\n"controller.k_d_n_per_m" = [{values}]\n'
+    )
+    return load_spec(path)
+
+
+def _timed_sweep(engine: Any, spec: SweepSpec, folder: Path) -> dict[str, float]:
+    """One sweep on a warm engine: wall time, the runs' own times, failures."""
+    warm = _spec(folder / "warm", engine.capacity()) if engine.capacity() else spec
+    run_sweep(warm, engine, ResultsTable(folder / "warm", warm.parameter_names, "csv"))
+    table = ResultsTable(folder / "timed", spec.parameter_names, "csv")
+    t0 = time.monotonic()
+    report = run_sweep(spec, engine, table)
+    wall = time.monotonic() - t0
+    run_times = [r["wall_s"] for r in report.rows if isinstance(r.get("wall_s"), float)]
+    return {
+        "runs": len(report.rows),
+        "failed": report.failed,
+        "wall_s": wall,
+        "runs_per_s": len(report.rows) / wall,
+        "run_time_median_s": statistics.median(run_times),
+        "run_time_mean_s": statistics.fmean(run_times),
+    }
+
+
+def _folder(root: Path, name: str) -> Path:
+    path = root / name
+    (path / "warm").mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def run_bench(
+    runs: int = 64, overhead_runs: int = 16, say: Callable[[str], object] = print
+) -> dict[str, Any]:
+    """The two measurements; see the module's docstring.
+
+    Parameters
+    ----------
+    runs : int
+        Runs of the speed-up sweep.
+    overhead_runs : int
+        Runs per engine for the overhead.
+    say : callable
+        Progress notices.
+
+    Returns
+    -------
+    dict
+        ``speedup`` (1 and 2 workers, their ratio) and ``engines`` (per engine: start-up,
+        wall, mean run time, overhead per run and its ratio to the run time), ``wall_s``.
+    """
+    t_start = time.monotonic()
+    out: dict[str, Any] = {"run_duration_s": RUN_DURATION_S, "runs": runs}
+    with tempfile.TemporaryDirectory(prefix="bench-sweep-") as tmp:
+        root = Path(tmp)
+        spec = _spec(root, runs)
+        per_workers = {}
+        for workers in (1, 2):
+            say(f"sweep: {runs} runs on the pool, {workers} worker(s) ...")
+            with make_engine("pool", workers) as engine:
+                per_workers[workers] = _timed_sweep(engine, spec, _folder(root, f"w{workers}"))
+        speedup = per_workers[1]["wall_s"] / per_workers[2]["wall_s"]
+        out["speedup"] = {
+            "1_worker": per_workers[1],
+            "2_workers": per_workers[2],
+            "speedup_2_over_1": speedup,
+            "target": TARGET_SPEEDUP,
+            "meets_target": speedup >= TARGET_SPEEDUP,
+        }
+        small = _spec(_folder(root, "small"), overhead_runs)
+        engines: dict[str, Any] = {}
+        for name, module in (("pool", None), ("dask", "distributed"), ("ray", "ray")):
+            if module is not None and importlib.util.find_spec(module) is None:
+                engines[name] = {
+                    "skipped": f"{module} is not installed (pip install hilcan[{name}])"
+                }
+                continue
+            say(f"sweep: engine {name}, {overhead_runs} runs on 2 workers ...")
+            t0 = time.monotonic()
+            with make_engine(name, 2) as engine:
+                started = time.monotonic() - t0
+                m = _timed_sweep(engine, small, _folder(root, f"e-{name}"))
+                workers = engine.capacity()
+            overhead = m["wall_s"] * workers / m["runs"] - m["run_time_mean_s"]
+            engines[name] = {
+                **m,
+                "workers": workers,
+                "start_s": started,
+                "overhead_per_run_s": overhead,
+                "overhead_to_run_time": overhead / m["run_time_mean_s"],
+            }
+        out["engines"] = engines
+    out["wall_s"] = time.monotonic() - t_start
+    return out
+
+
+def print_report(r: dict[str, Any]) -> None:
+    s = r["speedup"]
+    one, two = s["1_worker"], s["2_workers"]
+    print(f"\n== sweep: {r['runs']} lockstep runs of {r['run_duration_s']} s (pulsed, K_D)")
+    for label, m in (("1 worker ", one), ("2 workers", two)):
+        print(
+            f"  pool, {label}: {m['wall_s']:6.1f} s, {m['runs_per_s']:5.2f} runs/s, "
+            f"run time median {m['run_time_median_s'] * 1e3:6.0f} ms, {m['failed']} failed"
+        )
+    verdict = "meets" if s["meets_target"] else "misses"
+    print(
+        f"  speed-up 2 over 1 worker: {s['speedup_2_over_1']:.2f} "
+        f"({verdict} the target {s['target']:.1f})"
+    )
+    print("\n== per-run overhead of each engine (2 workers; against the run's own time)")
+    for name, e in r["engines"].items():
+        if "skipped" in e:
+            print(f"  {name:5} skipped: {e['skipped']}")
+            continue
+        print(
+            f"  {name:5} start {e['start_s']:5.1f} s; {e['runs_per_s']:5.2f} runs/s; run time "
+            f"{e['run_time_mean_s'] * 1e3:6.0f} ms; overhead {e['overhead_per_run_s'] * 1e3:6.1f}"
+            f" ms per run ({e['overhead_to_run_time']:.1%} of it)"
+        )
+    print(f"\nwall time {r['wall_s']:.0f} s")

@@ -754,10 +754,6 @@ class Engine:
         """The handles that finished within ``timeout_s``, with their rows."""
         raise NotImplementedError
 
-    def cancel(self, handles: Iterable[Any]) -> set[Any]:
-        """Cancel runs not yet started; returns those that could not be (still running)."""
-        raise NotImplementedError
-
     def abandon(self) -> None:
         """Stop the running runs too (a second Ctrl-C)."""
 
@@ -789,12 +785,13 @@ class PoolEngine(Engine):
 
         self.workers = workers
         self.recycle_after = recycle_after
-        self._executor = ProcessPoolExecutor(
+        self._new = lambda: ProcessPoolExecutor(
             max_workers=workers,
             mp_context=multiprocessing.get_context("spawn"),
             initializer=_worker_init,
             max_tasks_per_child=recycle_after,
         )
+        self._executor = self._new()
 
     def capacity(self) -> int:
         return self.workers
@@ -806,17 +803,21 @@ class PoolEngine(Engine):
         )
 
     def submit(self, task: RunTask) -> Any:
-        return self._executor.submit(run_one, task)
+        from concurrent.futures.process import BrokenProcessPool
+
+        try:
+            return self._executor.submit(run_one, task)
+        except BrokenProcessPool:  # a worker died (its runs are error rows): a new pool
+            self._executor.shutdown(wait=True)
+            self._executor = self._new()
+            return self._executor.submit(run_one, task)
 
     def wait(self, handles: set[Any], timeout_s: float) -> list[tuple[Any, dict[str, Any]]]:
         from concurrent.futures import FIRST_COMPLETED
         from concurrent.futures import wait as wait_futures
 
         done, _ = wait_futures(handles, timeout=timeout_s, return_when=FIRST_COMPLETED)
-        return [(f, _row_or_error(f.result, f)) for f in done]
-
-    def cancel(self, handles: Iterable[Any]) -> set[Any]:
-        return {f for f in handles if not f.cancel()}
+        return [(f, _row_or_error(f.result)) for f in done]
 
     def abandon(self) -> None:
         for child in multiprocessing.active_children():  # this pool's workers
@@ -826,7 +827,7 @@ class PoolEngine(Engine):
         self._executor.shutdown(wait=True, cancel_futures=True)
 
 
-def _row_or_error(get: Callable[[], dict[str, Any]], handle: Any) -> dict[str, Any]:
+def _row_or_error(get: Callable[[], dict[str, Any]]) -> dict[str, Any]:
     """A finished run's row; a run whose worker died is an error row (``run`` unknown here:
     the scheduler fills in its task)."""
     try:
@@ -880,15 +881,7 @@ class DaskEngine(Engine):
             done, _ = dask_wait(list(handles), timeout=timeout_s, return_when="FIRST_COMPLETED")
         except TimeoutError:
             return []
-        return [(f, _row_or_error(f.result, f)) for f in done]
-
-    def cancel(self, handles: Iterable[Any]) -> set[Any]:
-        handles = list(handles)
-        running = {f for f in handles if f.status != "pending"}
-        pending = [f for f in handles if f not in running]
-        if pending:
-            self._client.cancel(pending)
-        return {f for f in running if not f.done()}
+        return [(f, _row_or_error(f.result)) for f in done]
 
     def abandon(self) -> None:
         self.close()
@@ -937,14 +930,7 @@ class RayEngine(Engine):
 
     def wait(self, handles: set[Any], timeout_s: float) -> list[tuple[Any, dict[str, Any]]]:
         ready, _ = self._ray.wait(list(handles), num_returns=1, timeout=timeout_s)
-        return [(r, _row_or_error(lambda r=r: self._ray.get(r), r)) for r in ready]
-
-    def cancel(self, handles: Iterable[Any]) -> set[Any]:
-        handles = list(handles)
-        for ref in handles:
-            with contextlib.suppress(Exception):
-                self._ray.cancel(ref)  # a queued task is dropped; a running one finishes
-        return set(handles)
+        return [(r, _row_or_error(lambda r=r: self._ray.get(r))) for r in ready]
 
     def abandon(self) -> None:
         self.close()
@@ -1050,19 +1036,20 @@ class ResultsTable:
         self._stream: TextIO | None = None
 
     def rows(self) -> list[dict[str, Any]]:
-        """The rows so far: the journal's, else the table's (one per run, the latest)."""
-        found: dict[int, dict[str, Any]] = {}
+        """The rows so far: the journal's, else the table's; one per parameter values
+        (the latest), in run order."""
+        found: list[dict[str, Any]] = []
         if self.journal.is_file():
             for line in self.journal.read_text(encoding="utf-8").splitlines():
                 with contextlib.suppress(json.JSONDecodeError):  # a line cut by a kill
-                    row = json.loads(line)
-                    found[int(row["run"])] = row
+                    found.append(json.loads(line))
         else:
             for other in (self.folder / "results.parquet", self.folder / "results.csv"):
                 if other.is_file():
-                    found = {int(r["run"]): r for r in read_table(other)}
+                    found = read_table(other)
                     break
-        return [found[k] for k in sorted(found)]
+        latest = {self.key(r): r for r in found}  # a run again (--retry-failed): its last row
+        return sorted(latest.values(), key=lambda r: int(r["run"]))
 
     def exists(self) -> bool:
         return self.journal.is_file() or any(
@@ -1297,15 +1284,16 @@ def run_sweep(
     table: ResultsTable,
     *,
     resume: bool = False,
+    retry_failed: bool = False,
     progress: Callable[[int, int], object] | None = None,
     say: Callable[[str], object] = log.info,
 ) -> SweepReport:
     """Run every run of ``spec`` on ``engine``, each row appended to ``table`` as it finishes.
 
-    At most ``engine.capacity()`` runs are out at once, so that Ctrl-C has nothing queued
-    to lose: the first Ctrl-C cancels what has not started and waits for the runs in
-    progress (their rows are kept); a second abandons them. The table is written in the end
-    either way.
+    At most ``engine.capacity()`` runs are out at once (each engine starts them at once),
+    so that Ctrl-C has nothing queued to lose: the first Ctrl-C stops submitting and waits
+    for the runs in progress (their rows are kept); a second abandons them. The table is
+    written in the end either way.
 
     Parameters
     ----------
@@ -1317,6 +1305,8 @@ def run_sweep(
         Where rows go.
     resume : bool
         Skip the runs whose parameter values the table already has.
+    retry_failed : bool
+        With ``resume``: run again the runs whose rows are errors.
     progress : callable, optional
         ``progress(done, failed)`` after each row (:class:`SweepProgress`).
     say : callable
@@ -1328,7 +1318,8 @@ def run_sweep(
         Counts, times, and the table's rows.
     """
     tasks = tasks_of(spec, table.folder)
-    done = table.done(table.rows()) if resume else set()
+    old = table.rows() if resume else []
+    done = table.done(r for r in old if not retry_failed or r.get("status") == "ok")
     todo = [t for t in tasks if table.key(dict(t.parameters)) not in done]
     report = SweepReport(spec, engine.describe(), table.path, len(tasks), len(tasks) - len(todo))
     table.start(fresh=not resume)
@@ -1372,10 +1363,7 @@ def run_sweep(
                     say("abandoning the runs in progress")
                     engine.abandon()
                     break
-                stopping = report.interrupted = True
-                running = engine.cancel(list(out))
-                for handle in [h for h in out if h not in running]:
-                    out.pop(handle)
+                stopping = report.interrupted = True  # nothing is queued: out <= capacity
                 say(
                     f"stopping: waiting for the {len(out)} runs in progress "
                     "(Ctrl-C again to abandon them); the rows so far are kept"

@@ -25,7 +25,9 @@ from hilcan import cli
 from hilcan.errors import ConfigError
 from hilcan.sweep import (
     STABILITY_COLOURS,
+    Engine,
     ResultsTable,
+    RunTask,
     classify_oscillation,
     draw_stability_map,
     load_spec,
@@ -294,6 +296,61 @@ def test_ctrl_c_keeps_the_rows_and_resume_runs_the_rest(tmp_path: Path) -> None:
     assert after[: len(before)] == before  # each run ran once
     assert len(after) == 4
     assert [r["status"] for r in rows] == ["ok", "ok", "ok", "error"]
+
+
+class CannedEngine(Engine):
+    """Rows made at once from the task (no run): the scheduler's bookkeeping alone."""
+
+    name = "canned"
+
+    def __init__(self, fail: set[int]) -> None:
+        self.fail = fail
+        self.ran: list[int] = []
+
+    def capacity(self) -> int:
+        return 2
+
+    def describe(self) -> str:
+        return "canned rows"
+
+    def submit(self, task: RunTask) -> RunTask:
+        self.ran.append(task.index)
+        return task
+
+    def wait(self, handles: set, timeout_s: float) -> list:
+        task = min(handles, key=lambda t: t.index)
+        status = "error" if task.index in self.fail else "ok"
+        row = {"run": task.index, **dict(task.parameters), "status": status, "error": ""}
+        return [
+            (task, {**row, "wall_s": 0.0, "trace": "", "peak contact force N": float(task.index)})
+        ]
+
+    def close(self) -> None:
+        pass
+
+
+def test_resume_matches_parameter_values_and_retries_failed_runs(tmp_path: Path) -> None:
+    spec = load_spec(write_spec(tmp_path, SPEC))
+    table = ResultsTable(tmp_path / "out", spec.parameter_names, "csv")
+    first = CannedEngine(fail={1, 3})
+    report = run_sweep(spec, first, table)
+    assert (report.ok, report.failed, first.ran) == (2, 2, [0, 1, 2, 3])
+    again = CannedEngine(fail=set())
+    report = run_sweep(spec, again, table, resume=True)
+    assert (again.ran, report.skipped) == ([], 4)
+    retry = CannedEngine(fail={3})
+    report = run_sweep(spec, retry, table, resume=True, retry_failed=True)
+    assert retry.ran == [1, 3]
+    rows = read_table(table.path)
+    assert [(r["run"], r["status"]) for r in rows] == [
+        (0, "ok"),
+        (1, "ok"),
+        (2, "ok"),
+        (3, "error"),
+    ]
+    assert (
+        "best peak contact force N: 0 (run 0: controller.k_d_n_per_m = 50000.0)" in report.lines()
+    )
 
 
 def test_no_worker_left_behind() -> None:

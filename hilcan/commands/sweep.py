@@ -46,6 +46,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         help="table format (default: Parquet when pyarrow is installed, else CSV)",
     )
     p.add_argument("--resume", action="store_true", help="skip the runs already in the table")
+    p.add_argument(
+        "--retry-failed", action="store_true", help="with --resume: run the failed runs again"
+    )
     p.add_argument("--force", action="store_true", help="start over: drop an existing table")
     p.add_argument("--check", action="store_true", help="check the spec and list the runs only")
     p.add_argument("--no-progress", action="store_true", help="do not show progress")
@@ -64,6 +67,8 @@ def run(args: argparse.Namespace) -> int:
         run_sweep,
     )
 
+    if args.retry_failed and not args.resume:
+        raise ConfigError("--retry-failed goes with --resume")
     if bool(args.spec) == bool(args.study):
         raise ConfigError("give a sweep spec, or --study NAME (not both)")
     spec = load_spec(args.spec or args.study)
@@ -87,7 +92,13 @@ def run(args: argparse.Namespace) -> int:
     with make_engine(args.engine, args.workers, args.address, args.recycle_after) as engine:
         launcher.notice(f"sweep {spec.name}: {len(runs)} runs on {engine.describe()}")
         report = run_sweep(
-            spec, engine, table, resume=args.resume, progress=progress, say=launcher.notice
+            spec,
+            engine,
+            table,
+            resume=args.resume,
+            retry_failed=args.retry_failed,
+            progress=progress,
+            say=launcher.notice,
         )
     print("\n".join(report.lines()))
     if spec.plot == "stability-map" and len(spec.parameter_names) >= 2 and report.rows:

@@ -648,8 +648,9 @@ OSCILLATION_TAIL = 0.4
 #: The oscillation is at rest below this RMS, m (a micrometre: quantisation-level chatter).
 REST_FLOOR_M = 1e-6
 #: Growth of the RMS from the first to the second half of the tail above which an
-#: oscillation grows, and below whose inverse it decays.
-GROWTH_LIMIT = 1.1
+#: oscillation grows, and below whose inverse it decays (a limit cycle's RMS, measured
+#: over windows of a few of its periods, wanders by some 10 % either way).
+GROWTH_LIMIT = 1.25
 
 
 def classify_oscillation(t_s: np.ndarray, x: np.ndarray) -> dict[str, Any]:
@@ -1394,7 +1395,8 @@ def draw_stability_map(
     boundary: np.ndarray | None = None,
     title: str = "",
 ) -> Figure:
-    """The stability map of a sweep over two keys: one cell per run, coloured by class.
+    """The stability map of a sweep over two keys: one cell per run, coloured by class
+    and labelled with its oscillation growth.
 
     Parameters
     ----------
@@ -1441,6 +1443,12 @@ def draw_stability_map(
     if boundary is not None and len(boundary):
         b = np.asarray(boundary, dtype=float)
         ax.plot(b[:, 0], b[:, 1], "k-", lw=2, label="stability boundary")
+    for r in rows:  # each cell's growth (see classify_oscillation)
+        g = r.get("oscillation growth")
+        if r.get("status") == "ok" and _is_number(g) and math.isfinite(g):
+            cx = _centre(_edges(xs), xs.index(float(r[x])))
+            cy = _centre(_edges(ys), ys.index(float(r[y])))
+            ax.text(cx, cy, f"{g:.2f}", ha="center", va="center", fontsize=7)
     ax.set_xlabel(x)
     ax.set_ylabel(y)
     ax.grid(False)
@@ -1452,6 +1460,11 @@ def draw_stability_map(
     )
     fig.suptitle(title or "stability map")
     return fig
+
+
+def _centre(edges: np.ndarray, i: int) -> float:
+    a, b = float(edges[i]), float(edges[i + 1])
+    return math.sqrt(a * b) if a > 0 and b > 0 else 0.5 * (a + b)
 
 
 def _edges(values: Sequence[float]) -> np.ndarray:

@@ -284,7 +284,7 @@ def load_spec(path_or_name: str | Path) -> SweepSpec:
             load_scenario(base_path)
             base_text = base_path.read_text(encoding="utf-8")
         except ConfigError as exc:
-            checker.add(None, "base", "; ".join([str(exc), *exc.problems]))
+            checker.add(None, "base", "; ".join(exc.problems))
             base_path = None
         except OSError as exc:
             checker.add(None, "base", f"cannot read {base_path}: {exc}")

@@ -399,3 +399,11 @@ def test_stability_map_figure_and_the_shipped_study() -> None:
     assert study.plot == "stability-map"
     assert study.parameter_names[:2] == ("plant.rope_stiffness_N_m", "controller.k_d_n_per_m")
     assert "stability" in study.metrics
+
+
+def test_bench_only_sweep_is_a_choice() -> None:
+    import bench.__main__ as bench_main
+
+    assert "sweep" in bench_main.ONLY
+    args = cli.build_parser("bench").parse_args(["bench", "--only", "sweep", "--quick"])
+    assert args.only == "sweep"

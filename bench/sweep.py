@@ -2,7 +2,11 @@
 
 1. Speed-up of a 64-run sweep (short lockstep runs of the pulsed scenario over K_D) on the
    local pool with 1 and with 2 workers, each after a warm-up batch (so that both measure
-   runs, not the workers' imports); the target is 0.9 x 2 on a 2-core machine.
+   runs, not the workers' imports), in the order 1, 2, 2, 1 workers with half the runs each
+   (a load that drifts weighs on both); the target is 0.9 x 2 on a 2-core machine. Beside
+   it, how busy the pool kept its workers: the runs' own times over workers x wall time
+   (below 1 when the engine leaves a worker idle; a machine loaded by others slows the runs
+   themselves and shows in the run times instead).
 2. The per-run overhead of each engine (local pool, Dask LocalCluster, local Ray; the last
    two when installed) against the run's own time: the same runs on 2 workers,
    ``overhead = wall * workers / runs - mean run time`` (the run time measured inside the
@@ -50,13 +54,22 @@ def _timed_sweep(engine: Any, spec: SweepSpec, folder: Path) -> dict[str, float]
     report = run_sweep(spec, engine, table)
     wall = time.monotonic() - t0
     run_times = [r["wall_s"] for r in report.rows if isinstance(r.get("wall_s"), float)]
+    return _figures(len(report.rows), report.failed, wall, run_times, engine.capacity())
+
+
+def _figures(
+    runs: int, failed: int, wall_s: float, run_times: list[float], workers: int
+) -> dict[str, Any]:
     return {
-        "runs": len(report.rows),
-        "failed": report.failed,
-        "wall_s": wall,
-        "runs_per_s": len(report.rows) / wall,
+        "runs": runs,
+        "failed": failed,
+        "wall_s": wall_s,
+        "runs_per_s": runs / wall_s,
         "run_time_median_s": statistics.median(run_times),
         "run_time_mean_s": statistics.fmean(run_times),
+        "run_times_s": run_times,
+        # how busy the engine kept its workers: the runs' own time over workers x wall
+        "parallel_efficiency": sum(run_times) / (workers * wall_s),
     }
 
 
@@ -90,12 +103,25 @@ def run_bench(
     out: dict[str, Any] = {"run_duration_s": RUN_DURATION_S, "runs": runs}
     with tempfile.TemporaryDirectory(prefix="bench-sweep-") as tmp:
         root = Path(tmp)
-        spec = _spec(root, runs)
-        per_workers = {}
-        for workers in (1, 2):
-            say(f"sweep: {runs} runs on the pool, {workers} worker(s) ...")
+        # 1, 2, 2, 1 workers, half the runs each: a load that drifts (these machines are
+        # shared) weighs on both alike
+        halves = [_spec(_folder(root, f"half{i}"), runs // 2) for i in range(2)]
+        parts: dict[int, list[dict[str, Any]]] = {1: [], 2: []}
+        for i, workers in enumerate((1, 2, 2, 1)):
+            say(f"sweep: {runs // 2} runs on the pool, {workers} worker(s) ({i + 1}/4) ...")
             with make_engine("pool", workers) as engine:
-                per_workers[workers] = _timed_sweep(engine, spec, _folder(root, f"w{workers}"))
+                spec = halves[i % 2 if workers == 1 else (i + 1) % 2]
+                parts[workers].append(_timed_sweep(engine, spec, _folder(root, f"w{i}")))
+        per_workers = {
+            w: _figures(
+                sum(m["runs"] for m in ms),
+                sum(m["failed"] for m in ms),
+                sum(m["wall_s"] for m in ms),
+                [t for m in ms for t in m["run_times_s"]],
+                w,
+            )
+            for w, ms in parts.items()
+        }
         speedup = per_workers[1]["wall_s"] / per_workers[2]["wall_s"]
         out["speedup"] = {
             "1_worker": per_workers[1],
@@ -138,7 +164,8 @@ def print_report(r: dict[str, Any]) -> None:
     for label, m in (("1 worker ", one), ("2 workers", two)):
         print(
             f"  pool, {label}: {m['wall_s']:6.1f} s, {m['runs_per_s']:5.2f} runs/s, "
-            f"run time median {m['run_time_median_s'] * 1e3:6.0f} ms, {m['failed']} failed"
+            f"run time median {m['run_time_median_s'] * 1e3:6.0f} ms, workers busy "
+            f"{m['parallel_efficiency']:.0%}, {m['failed']} failed"
         )
     verdict = "meets" if s["meets_target"] else "misses"
     print(

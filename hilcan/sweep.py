@@ -855,6 +855,8 @@ class DaskEngine(Engine):
         if address:
             self._client = Client(address)
         else:
+            # its scheduler runs in this process: it logs at hilcan's level (-v, --debug)
+            logging.getLogger("distributed").setLevel(logging.getLogger().getEffectiveLevel())
             self._cluster = LocalCluster(
                 n_workers=workers,
                 threads_per_worker=1,

@@ -88,9 +88,9 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(
             f"{folder} already has results: --resume to skip its runs, --force to start over"
         )
-    progress = None if args.no_progress else SweepProgress(len(runs))
     with make_engine(args.engine, args.workers, args.address, args.recycle_after) as engine:
         launcher.notice(f"sweep {spec.name}: {len(runs)} runs on {engine.describe()}")
+        progress = None if args.no_progress else SweepProgress(len(runs))  # ETA from here
         report = run_sweep(
             spec,
             engine,

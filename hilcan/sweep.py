@@ -1226,11 +1226,11 @@ class SweepReport:
 
 
 class SweepProgress:
-    """``progress(done, failed)`` on stderr: a live line on a terminal (at most every
+    """``progress(done, total, failed)`` on stderr: a live line on a terminal (at most every
     ``interval_s``), else a line per 10 % of the runs; with the ETA from the rate so far."""
 
-    def __init__(self, total: int, stream: TextIO | None = None, interval_s: float = 0.5) -> None:
-        self.total = total
+    def __init__(self, stream: TextIO | None = None, interval_s: float = 0.5) -> None:
+        self.total = 0
         self.stream = stream if stream is not None else sys.stderr
         self.tty = self.stream.isatty()
         self.interval_s = interval_s
@@ -1238,7 +1238,8 @@ class SweepProgress:
         self._next = 0.0
         self._last_decile = -1
 
-    def __call__(self, done: int, failed: int) -> None:
+    def __call__(self, done: int, total: int, failed: int) -> None:
+        self.total = total
         now = time.monotonic()
         frac = done / self.total if self.total else 1.0
         rate = done / max(now - self._t0, 1e-9)
@@ -1288,7 +1289,7 @@ def run_sweep(
     *,
     resume: bool = False,
     retry_failed: bool = False,
-    progress: Callable[[int, int], object] | None = None,
+    progress: Callable[[int, int, int], object] | None = None,
     say: Callable[[str], object] = log.info,
 ) -> SweepReport:
     """Run every run of ``spec`` on ``engine``, each row appended to ``table`` as it finishes.
@@ -1311,7 +1312,8 @@ def run_sweep(
     retry_failed : bool
         With ``resume``: run again the runs whose rows are errors.
     progress : callable, optional
-        ``progress(done, failed)`` after each row (:class:`SweepProgress`).
+        ``progress(done, total, failed)`` after each row, of the runs to do
+        (:class:`SweepProgress`).
     say : callable
         One-line notices.
 
@@ -1352,7 +1354,7 @@ def run_sweep(
         if _is_number(wall) and math.isfinite(wall):
             report.run_s += wall
         if progress is not None:
-            progress(report.ran, report.failed)
+            progress(report.ran, len(todo), report.failed)
 
     try:
         fill()

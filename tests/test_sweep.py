@@ -5,6 +5,7 @@ a sweep row against ``hilcan run``, the stability classes and map."""
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import multiprocessing
 import os
@@ -28,6 +29,7 @@ from hilcan.sweep import (
     Engine,
     ResultsTable,
     RunTask,
+    SweepProgress,
     classify_oscillation,
     draw_stability_map,
     load_spec,
@@ -339,8 +341,12 @@ def test_resume_matches_parameter_values_and_retries_failed_runs(tmp_path: Path)
     report = run_sweep(spec, again, table, resume=True)
     assert (again.ran, report.skipped) == ([], 4)
     retry = CannedEngine(fail={3})
-    report = run_sweep(spec, retry, table, resume=True, retry_failed=True)
+    shown = io.StringIO()
+    report = run_sweep(
+        spec, retry, table, resume=True, retry_failed=True, progress=SweepProgress(shown)
+    )
     assert retry.ran == [1, 3]
+    assert shown.getvalue().splitlines()[-1].startswith("sweep: 2/2 runs (100%), 1 failed")
     rows = read_table(table.path)
     assert [(r["run"], r["status"]) for r in rows] == [
         (0, "ok"),

@@ -90,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
         )
     with make_engine(args.engine, args.workers, args.address, args.recycle_after) as engine:
         launcher.notice(f"sweep {spec.name}: {len(runs)} runs on {engine.describe()}")
-        progress = None if args.no_progress else SweepProgress(len(runs))  # ETA from here
+        progress = None if args.no_progress else SweepProgress()  # ETA from here
         report = run_sweep(
             spec,
             engine,

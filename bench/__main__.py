@@ -17,10 +17,11 @@ Figures are medians over repeats with the baseline measured in the same run;
 these machines are shared and noisy, so read ratios first.
 
 Not in the default run, each alone with ``--only``: ``fuzz`` (10^6 random frames into a
-running bridge and controller, every bad frame counted; ``bench/fuzz.py``) and ``soak``
-(10^6 lockstep cycles with recording, memory and file descriptors; ``bench/soak.py``);
+running bridge and controller, every bad frame counted; ``bench/fuzz.py``), ``soak``
+(10^6 lockstep cycles with recording, memory and file descriptors; ``bench/soak.py``),
 ``trace`` and ``trace-soak`` (what the trace costs the loop, and a recorded hour's memory;
-``bench/trace.py``).
+``bench/trace.py``) and ``sweep`` (a 64-run sweep on 1 vs 2 workers, and each engine's
+per-run overhead; ``bench/sweep.py``).
 """
 
 from __future__ import annotations
@@ -171,8 +172,9 @@ def add_only_arguments(parser: argparse.ArgumentParser) -> None:
         choices=ONLY,
         help="run one long benchmark not in the default set: fuzz (random frames into a "
         "running loop), soak (lockstep cycles with recording; memory and descriptors), trace "
-        "(trace cost per call on the loop, before/after, and lockstep slowdown) or trace-soak "
-        "(one recorded hour at 300 Hz; memory)",
+        "(trace cost per call on the loop, before/after, and lockstep slowdown), trace-soak "
+        "(one recorded hour at 300 Hz; memory) or sweep (a sweep's speed-up on 1 vs 2 "
+        "workers, each engine's per-run overhead)",
     )
     parser.add_argument(
         "--frames", type=int, metavar="N", help="--only fuzz: random frames (default 10^6)"
@@ -187,7 +189,7 @@ def add_only_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 #: The benchmarks ``--only`` runs, none of them part of the default run.
-ONLY = ("fuzz", "soak", "trace", "trace-soak")
+ONLY = ("fuzz", "soak", "trace", "trace-soak", "sweep")
 
 
 def run_only(args: argparse.Namespace) -> int:
@@ -211,6 +213,12 @@ def run_only(args: argparse.Namespace) -> int:
         r = fuzz.run_fuzz(args.frames or size, say=say)
         fuzz.print_report(r)
         ok = r["counting_holds"]
+    elif args.only == "sweep":
+        from bench import sweep
+
+        r = sweep.run_bench(16 if args.quick else 64, 8 if args.quick else 16, say=say)
+        sweep.print_report(r)
+        ok = r["speedup"]["1_worker"]["failed"] == 0 and r["speedup"]["2_workers"]["failed"] == 0
     else:
         from bench import soak
 

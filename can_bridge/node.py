@@ -7,23 +7,31 @@ Each cycle k (t_k = k * dt, an integer tick):
    sensor messages carrying ``Cycle = k mod 256`` (E2E counter + CRC);
 2. **valve ECU** — take the command answering cycle k (E2E, source address and
    echoed cycle checked). ``lockstep`` waits for it (or a wall-clock wait limit);
-   ``realtime`` takes what arrived before the next period boundary;
+   ``realtime`` takes it if it arrives before the next period boundary;
 3. commands missing or invalid for ``command_timeout_s`` of plant time put the
    spools to neutral (CiA 408 ``FAULT_DISABLED``), reported in ``ValveStatus``
    and in the trace; valid commands bring it back to ``DEVICE_ACTIVE``;
 4. step the FMU from t_k to t_{k+1}.
 
 A bad frame is counted by reason and dropped, never a crash.
+
+Overload (realtime): the bridge never queues. A cycle that starts more than a
+period late is skipped: the FMU still steps through it on the wall clock (the
+plant keeps moving), but no sensor set is sent for it; the next cycle run is the
+one due now. The valve ECU applies only the command that answers the newest
+sensor set it has sent; a valid command echoing any other cycle is stale,
+dropped and counted, so sustained overload ends in the safe state after
+``command_timeout_s``. Each cycle's own work (frame-in to frame-out, waiting
+excluded: thread CPU time) is measured, so a run that cannot hold its rate says what rate it
+could.
 """
 
 from __future__ import annotations
 
 import collections
 import enum
-import gc
 import logging
 import math
-import os
 import threading
 import time
 from collections.abc import Callable
@@ -34,6 +42,14 @@ import can
 from can_bridge.mapping import Mapping
 from can_bridge.protocol import Protocol, RxStatus
 from can_bridge.protocol.frames import from_can_message, to_can_message
+from can_bridge.rt import (
+    CycleCost,
+    UnknownFrames,
+    realtime_section,
+    sleep_until,
+    tick_at,
+    tick_ns,
+)
 from can_bridge.trace import TraceWriter
 from plant_fmu.runtime import PlantInstance
 
@@ -41,6 +57,10 @@ log = logging.getLogger(__name__)
 
 #: ValveStatus is broadcast every this many cycles (and at once on a change).
 STATUS_EVERY_S = 0.1
+#: Realtime: at most this many frames are read in one cycle (a flood cannot hold a cycle).
+MAX_DRAIN = 1024
+#: Realtime: the valve record of each cycle run (which command was applied).
+VALVE_TOPIC = "/bridge/valve"
 #: All sensor-valid flags set (SensorStatus bits 0 and 1: each sensor message
 #: carries two measured signals, one flag each).
 SENSORS_VALID = 0b0011
@@ -82,13 +102,16 @@ class BridgeStats:
     wall_s: float = 0.0
     commands_accepted: int = 0
     commands_late: int = 0  # lockstep: waited out; realtime: deadline missed
-    stale_commands: int = 0  # valid, but echoing another cycle
+    stale_commands: int = 0  # valid, but echoing another cycle: dropped
+    cycles_skipped: int = 0  # realtime: started over a period late, no sensor set sent
     drops: collections.Counter[str] = field(default_factory=collections.Counter)
     safe_state_entries: int = 0
     time_in_safe_state_s: float = 0.0
     sched_fifo: bool = False  # realtime: ran under SCHED_FIFO
     lateness_s: list[float] = field(default_factory=list)  # realtime: send time - t_k
     latency_s: list[float] = field(default_factory=list)  # realtime: command - sensors
+    cost: CycleCost = field(default_factory=CycleCost)  # realtime: each cycle's work
+    rt: dict[str, object] = field(default_factory=dict)  # realtime: what the section obtained
 
     def as_dict(self) -> dict[str, object]:
         def pct(xs: list[float], q: float) -> float:
@@ -104,6 +127,7 @@ class BridgeStats:
             "commands_accepted": self.commands_accepted,
             "commands_late": self.commands_late,
             "stale_commands": self.stale_commands,
+            "cycles_skipped": self.cycles_skipped,
             "frames_dropped": dict(self.drops),
             "safe_state_entries": self.safe_state_entries,
             "time_in_safe_state_s": self.time_in_safe_state_s,
@@ -114,6 +138,9 @@ class BridgeStats:
             "latency_p50_s": pct(self.latency_s, 0.5),
             "latency_p99_s": pct(self.latency_s, 0.99),
             "latency_max_s": max(self.latency_s, default=math.nan),
+            "cycle_cost_p50_s": self.cost.quantile_s(0.5),
+            "cycle_cost_p99_s": self.cost.quantile_s(0.99),
+            "rt": dict(self.rt),
         }
 
 
@@ -199,6 +226,11 @@ class Bridge:
             [plant.output_names.index(var) for _, var in s.signals] for s in mapping.sensors
         ]
         self._t0_wall = 0
+        self._sent_ns = 0  # realtime: when this cycle's sensor set went out, ns
+        self._stale_in_cycle = 0
+        self._unknown = UnknownFrames(
+            (lambda t, d: trace.event(t, "unknown_frames", d)) if trace is not None else None
+        )
         self._stop = threading.Event()
 
     # ---- helpers ------------------------------------------------------------
@@ -248,11 +280,13 @@ class Bridge:
         arb_id, data = self._status_sender.encode(values)
         self._send(arb_id, data, self._log_ns(tick))
 
-    def _on_frame(self, msg: can.Message, tick: int) -> tuple[dict[str, float], int] | None:
-        """Check one received frame; returns (command values, echoed cycle) for a
-        valid command, else None (counted)."""
+    def _on_frame(
+        self, msg: can.Message, tick: int, t_ns: int | None = None
+    ) -> tuple[dict[str, float], int] | None:
+        """Check one received frame (recorded at trace time ``t_ns``, default now);
+        returns (command values, echoed cycle) for a valid command, else None (counted)."""
         frame = from_can_message(msg)
-        t_ns = self._log_ns(tick)
+        t_ns = self._log_ns(tick) if t_ns is None else t_ns
         if frame is None:
             self.stats.drops["not_a_29bit_data_frame"] += 1
             return None
@@ -260,8 +294,9 @@ class Bridge:
         if self.trace is not None:
             self.trace.frame(t_ns, arb_id, data, "rx", self.node)
         match = self.protocol.lookup(arb_id)
-        if match.spec is None:
+        if match.spec is None:  # counted per identifier; a flood is no event per frame
             self.stats.drops[RxStatus.UNKNOWN_ID.value] += 1
+            self._unknown.count(arb_id, t_ns)
             return None
         if match.spec.name != self.mapping.command:
             return None  # another node's broadcast (e.g. ControllerStatus): not ours to act on
@@ -338,34 +373,64 @@ class Bridge:
 
     def run(self, n_cycles: int, progress: Callable[[int, int], None] | None = None) -> BridgeStats:
         """Run ``n_cycles`` cycles (or until :meth:`stop`); returns the statistics."""
-        gc_was_enabled = gc.isenabled()
         if self.mode is Mode.REALTIME:
-            gc.collect()
-            gc.disable()  # a collection would land inside a period; collected before and after
-            self.stats.sched_fifo = _try_sched_fifo(self.rt_priority)
-        self._t0_wall = time.monotonic_ns()  # after the set-up above: tick 0 is now
+            with realtime_section("bridge", self.rt_priority) as rt:
+                self.stats.sched_fifo = rt.sched_fifo
+                self.stats.rt = rt.as_dict()
+                return self._run(n_cycles, progress)
+        return self._run(n_cycles, progress)
+
+    def _run(self, n_cycles: int, progress: Callable[[int, int], None] | None) -> BridgeStats:
+        self._t0_wall = time.monotonic_ns()  # after the set-up: tick 0 is now
+        tick = 0
         try:
-            for tick in range(n_cycles):
-                if self._stop.is_set():
-                    break
+            while tick < n_cycles and not self._stop.is_set():
+                if self.mode is Mode.REALTIME:
+                    due = tick_at(time.monotonic_ns() - self._t0_wall, self.dt_s)
+                    if due > tick:  # over a period late: skip to the cycle due now
+                        tick = self._skip(tick, min(due, n_cycles))
+                        if tick >= n_cycles:
+                            break
                 self.tick = tick
                 self._cycle(tick)
-                self.stats.cycles = tick + 1
+                tick += 1
+                self.stats.cycles = tick
                 if progress is not None:
-                    progress(tick + 1, n_cycles)
+                    progress(tick, n_cycles)
         finally:
             self.stats.wall_s = (time.monotonic_ns() - self._t0_wall) / 1e9
-            if gc_was_enabled:
-                gc.enable()
+            if self.trace is not None:
+                self._unknown.flush(self._log_ns(self.tick))
         return self.stats
+
+    def _skip(self, first: int, due: int) -> int:
+        """Realtime, behind: step the plant through ticks ``first .. due-1`` with no
+        sensor set sent and no command taken (the valve holds, its timeout runs on);
+        returns ``due``. Counted, and one ``cycles_skipped`` event per run of skips."""
+        cpu_start = time.thread_time_ns()
+        for tick in range(first, due):
+            self.tick = tick
+            self._valve_update(tick, None)
+            self.plant.set_inputs(self._applied)
+            self.plant.step()
+        n = due - first
+        self.stats.cycles_skipped += n
+        self.stats.cycles = due
+        if self.trace is not None:
+            self.trace.event(self._log_ns(due), "cycles_skipped", {"first": first, "count": n})
+        self.stats.cost.add(time.thread_time_ns() - cpu_start)
+        return due
 
     def _cycle(self, tick: int) -> None:
         outputs = self.plant.outputs()
+        cpu_start = 0
         if self.mode is Mode.REALTIME:
             deadline_ns = self._t0_wall + tick_ns(tick, self.dt_s)
-            _sleep_until(deadline_ns)
-            sent_ns = time.monotonic_ns()
-            self.stats.lateness_s.append((sent_ns - deadline_ns) / 1e9)
+            sleep_until(deadline_ns)
+            start = time.monotonic_ns()
+            cpu_start = time.thread_time_ns()  # the cycle's work: CPU time, waits excluded
+            self.stats.lateness_s.append((start - deadline_ns) / 1e9)
+            self._sent_ns = start
         self._send_sensors(tick, outputs)
         if self.trace is not None:
             self.trace.record(
@@ -375,100 +440,107 @@ class Bridge:
             )
         if tick % self.status_every == 0:
             self._send_status(tick)
-        command = self._wait_command(tick)
+        if self.mode is Mode.LOCKSTEP:
+            self._valve_update(tick, self._wait_command(tick))
+            self.plant.set_inputs(self._applied)
+            self.plant.step()
+            return
+        command, latency_s = self._wait_command_realtime(tick)
         self._valve_update(tick, command)
+        if self.trace is not None:
+            self.trace.record(
+                self._log_ns(tick),
+                VALVE_TOPIC,
+                {
+                    "cycle": tick,
+                    "applied_cycle": tick if command is not None else -1,
+                    "latency_s": latency_s,
+                    "stale": self._stale_in_cycle,
+                    "state": self.state.value,
+                },
+                _VALVE_SCHEMA,
+            )
         self.plant.set_inputs(self._applied)
         self.plant.step()
+        self.stats.cost.add(time.thread_time_ns() - cpu_start)
 
     def _wait_command(self, tick: int) -> dict[str, float] | None:
+        """Lockstep: wait for the command answering ``tick`` (or the wait limit)."""
         cycle = tick % 256
-        if self.mode is Mode.LOCKSTEP:
-            wait = self.lockstep_retry_s if self._missed_last else self.lockstep_wait_s
-            end = time.monotonic() + wait
-            while True:
-                remaining = end - time.monotonic()
-                msg = self.bus.recv(timeout=max(remaining, 0.0))
-                if msg is None:
-                    if remaining <= 0.0:
-                        self.stats.commands_late += 1
-                        self._missed_last = True
-                        if self.trace is not None:
-                            self.trace.event(
-                                self._log_ns(tick),
-                                "command_missing",
-                                {"cycle": tick, "waited_s": wait},
-                            )
-                        return None
-                    continue
-                got = self._on_frame(msg, tick)
-                if got is None:
-                    continue
-                values, echo = got
-                if echo == cycle:
-                    self.stats.commands_accepted += 1
-                    self._missed_last = False
-                    return values
-                self.stats.stale_commands += 1
-        # realtime: everything that arrives before the next boundary; the command
-        # answering this cycle wins, a late one for an earlier cycle is still
-        # the freshest valid command the valve has.
-        boundary = self._t0_wall + tick_ns(tick + 1, self.dt_s)
-        sent_ns = self._t0_wall + tick_ns(tick, self.dt_s)
-        best: dict[str, float] | None = None
-        answered = False
+        wait = self.lockstep_retry_s if self._missed_last else self.lockstep_wait_s
+        end = time.monotonic() + wait
         while True:
-            now = time.monotonic_ns()
-            # Behind schedule, the period is already over: still take what has arrived
-            # (non-blocking), so a late cycle drops no frame.
-            msg = self.bus.recv(timeout=max(boundary - now, 0) / 1e9)
+            remaining = end - time.monotonic()
+            msg = self.bus.recv(timeout=max(remaining, 0.0))
             if msg is None:
-                if time.monotonic_ns() >= boundary:
-                    break
+                if remaining <= 0.0:
+                    self.stats.commands_late += 1
+                    self._missed_last = True
+                    if self.trace is not None:
+                        self.trace.event(
+                            self._log_ns(tick),
+                            "command_missing",
+                            {"cycle": tick, "waited_s": wait},
+                        )
+                    return None
                 continue
             got = self._on_frame(msg, tick)
             if got is None:
                 continue
             values, echo = got
-            best = values
-            if echo == cycle and not answered:
-                answered = True
+            if echo == cycle:
                 self.stats.commands_accepted += 1
-                self.stats.latency_s.append((time.monotonic_ns() - sent_ns) / 1e9)
-            elif echo != cycle:
-                self.stats.stale_commands += 1
-        if not answered:
-            self.stats.commands_late += 1
-            if self.trace is not None:
-                self.trace.event(self._log_ns(tick), "deadline_miss", {"cycle": tick})
-        return best
+                self._missed_last = False
+                return values
+            self.stats.stale_commands += 1
+
+    def _wait_command_realtime(self, tick: int) -> tuple[dict[str, float] | None, float]:
+        """Realtime: the command answering ``tick`` if it is read before the next
+        period boundary, with its latency from the sensor send (s; -1 when none).
+
+        A valid command echoing another cycle answers older sensor data than the
+        newest set sent (``tick``'s): it is stale, dropped and counted, never
+        applied. A cycle that starts past its boundary still drains what has
+        arrived (without blocking, so nothing queues), but takes none of it.
+        """
+        cycle = tick % 256
+        self._stale_in_cycle = 0
+        boundary = self._t0_wall + tick_ns(tick + 1, self.dt_s)
+        for _ in range(MAX_DRAIN):
+            now = time.monotonic_ns()
+            msg = self.bus.recv(timeout=max(boundary - now, 0) / 1e9)
+            if msg is None:
+                if time.monotonic_ns() >= boundary:
+                    break
+                continue
+            t_in = time.monotonic_ns()
+            got = self._on_frame(msg, tick, t_in - self._t0_wall)  # recorded as read
+            if got is None:
+                continue
+            values, echo = got
+            if echo == cycle and t_in < boundary:
+                self.stats.commands_accepted += 1
+                latency_s = (t_in - self._sent_ns) / 1e9
+                self.stats.latency_s.append(latency_s)
+                return values, latency_s
+            self.stats.stale_commands += 1
+            self._stale_in_cycle += 1
+        self.stats.commands_late += 1
+        if self.trace is not None:
+            self.trace.event(self._log_ns(tick), "deadline_miss", {"cycle": tick})
+        return None, -1.0
 
 
-def _try_sched_fifo(priority: int | None) -> bool:
-    """Realtime mode, when asked and permitted (root or CAP_SYS_NICE): SCHED_FIFO."""
-    if priority is None or not hasattr(os, "sched_setscheduler"):
-        return False
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (PermissionError, OSError) as exc:
-        log.warning("SCHED_FIFO priority %d not permitted (%s); keeping the default", priority, exc)
-        return False
-    return True
-
-
-def tick_ns(tick: int, dt_s: float) -> int:
-    """Time of ``tick`` in integer nanoseconds: ``round(tick * dt)``, exact for
-    every tick (never a sum of rounded steps)."""
-    return round(tick * dt_s * 1e9)
-
-
-def _sleep_until(deadline_ns: int) -> None:
-    """Sleep most of the way, then spin the last 0.5 ms (sleep granularity)."""
-    while True:
-        remaining = deadline_ns - time.monotonic_ns()
-        if remaining <= 0:
-            return
-        if remaining > 600_000:
-            time.sleep((remaining - 500_000) / 1e9)
+#: The fields of :data:`VALVE_TOPIC`: the cycle run, the cycle whose command the
+#: valve applied (-1: none taken, the valve holds or is neutral), that command's
+#: latency (s, -1 when none), the stale commands dropped in the cycle, the state.
+_VALVE_SCHEMA = {
+    "cycle": "integer",
+    "applied_cycle": "integer",
+    "latency_s": "number",
+    "stale": "integer",
+    "state": "string",
+}
 
 
 def _numeric(signals: object) -> dict[str, float]:

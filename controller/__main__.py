@@ -39,6 +39,17 @@ def main(argv: list[str] | None = None) -> int:
         metavar="S",
         help="exit after S seconds without sensor frames (once a machine has answered)",
     )
+    parser.add_argument(
+        "--mode",
+        choices=["lockstep", "realtime"],
+        help="override the scenario's mode (realtime: skip-and-count overload policy)",
+    )
+    parser.add_argument(
+        "--rt-priority",
+        type=int,
+        metavar="N",
+        help="realtime: run under SCHED_FIFO priority N when permitted",
+    )
     parser.add_argument("--debug", action="store_true")
     parser.add_argument("--ready", action="store_true", help="print 'ready' once the bus is open")
     add_bus_arguments(parser)
@@ -49,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     on_ready = stop_on_sigterm(say_ready=args.ready)
     try:
-        scenario = scenario_from_args(args)
+        scenario = scenario_from_args(args, args.mode)
         stats = run_controller(
             scenario,
             config_from_args(args),
@@ -58,6 +69,7 @@ def main(argv: list[str] | None = None) -> int:
             sensor_timeout_s=args.sensor_timeout,
             idle_exit_s=args.idle_exit,
             on_ready=on_ready,
+            rt_priority=args.rt_priority,
         )
     except KeyboardInterrupt:
         return 130

@@ -13,6 +13,14 @@ or from the excavator's own ECUs.
 
 Missing or invalid sensor frames give neutral commands and a fault state
 (the app's status message); a complete, valid set brings it back.
+
+Realtime overload: the node never queues. Each time it wakes it drains every
+pending frame without blocking, checks them in order (so the E2E counters stay
+in step), and acts only on the newest complete sensor set among them; older
+sets are skipped and counted (skip-and-count, as ros2_control does). The work
+of each cycle, from the first frame read to the command sent, is measured.
+Lockstep handles frame by frame, as they come (a lockstep bridge never sends
+ahead of the answer it waits for).
 """
 
 from __future__ import annotations
@@ -27,15 +35,17 @@ from dataclasses import dataclass, field
 
 import can
 
-from can_bridge.node import tick_ns
-from can_bridge.protocol import Protocol
+from can_bridge.protocol import Protocol, RxStatus
 from can_bridge.protocol.frames import from_can_message, to_can_message
+from can_bridge.rt import CycleCost, UnknownFrames, realtime_section, tick_ns
 from can_bridge.trace import INTERNALS_TOPIC, TraceWriter
 from controller.app import ControlApp
 
 log = logging.getLogger(__name__)
 
 STATUS_EVERY_S = 0.1
+#: Realtime: at most this many frames are drained at once (a flood cannot hold a cycle).
+MAX_DRAIN = 1024
 #: SensorStatus validity flags of a sensor message: bit0 and bit1, one per measured signal.
 SENSORS_VALID = 0b11
 
@@ -54,6 +64,9 @@ class ControllerStats:
     faults: int = 0
     drops: Counter[str] = field(default_factory=Counter)
     lost_cycles: int = 0
+    sets_skipped: int = 0  # realtime: complete sets a newer one overtook before the law ran
+    cost: CycleCost = field(default_factory=CycleCost)  # realtime: each cycle's work
+    rt: dict[str, object] = field(default_factory=dict)  # realtime: what the section obtained
 
     def as_dict(self) -> dict[str, object]:
         return {
@@ -62,6 +75,10 @@ class ControllerStats:
             "fault_entries": self.faults,
             "frames_dropped": dict(self.drops),
             "lost_cycles": self.lost_cycles,
+            "sets_skipped": self.sets_skipped,
+            "cycle_cost_p50_s": self.cost.quantile_s(0.5),
+            "cycle_cost_p99_s": self.cost.quantile_s(0.99),
+            "rt": dict(self.rt),
         }
 
 
@@ -83,6 +100,11 @@ class ControllerNode:
         controller declares a fault and sends neutral commands.
     max_cycles:
         Stop after this many control cycles (``None``: until :meth:`stop`).
+    realtime:
+        The bridge paces to the wall clock: drain, act on the newest set, skip
+        and count the older ones, and run under :func:`~can_bridge.rt.realtime_section`.
+    rt_priority:
+        Realtime only: SCHED_FIFO priority to ask for (``None``: default scheduler).
     """
 
     def __init__(
@@ -97,6 +119,8 @@ class ControllerNode:
         trace: TraceWriter | None = None,
         node_name: str = "controller",
         idle_exit_s: float | None = None,
+        realtime: bool = False,
+        rt_priority: int | None = None,
     ) -> None:
         self.protocol = protocol
         self.bus = bus
@@ -129,6 +153,15 @@ class ControllerNode:
         self._last_set_wall = time.monotonic()
         self._last_neutral_wall = 0.0
         self._status_every = max(1, round(STATUS_EVERY_S / dt_s))
+        self.realtime = realtime
+        self.rt_priority = rt_priority
+        self._sensor_ids = {protocol.message(m).arbitration_id for m in self._sensor_messages}
+        self._later: Counter[int] = Counter()  # sensor frames still waiting in this batch
+        self._deferred: tuple[int, dict[str, dict[str, float]] | None] | None = None
+        self._batch_ns = 0  # realtime: thread CPU time when this batch's first frame was read
+        self._unknown = UnknownFrames(
+            (lambda t, d: trace.event(t, "unknown_frames", d)) if trace is not None else None
+        )
 
     def stop(self) -> None:
         self._stop.set()
@@ -197,7 +230,11 @@ class ControllerNode:
             return  # our own frames echoed back (receive_own_messages buses)
         if self.trace is not None:
             self.trace.frame(self._t_ns(), arb_id, data, "rx", self.node)
-        if match.spec is not None and match.spec.name not in self._consumed:
+        if match.spec is None:  # counted per identifier; a flood is no event per frame
+            self.stats.drops[RxStatus.UNKNOWN_ID.value] += 1
+            self._unknown.count(arb_id, self._t_ns())
+            return
+        if match.spec.name not in self._consumed:
             return  # another node's frame we do not consume
         result = self._receivers.check(arb_id, data)
         if not result.ok:
@@ -223,7 +260,7 @@ class ControllerNode:
         if result.message not in self._sensor_messages:
             return  # the actuator's status: recorded above, not acted on
         cycle = int(result.signals["Cycle"])
-        if cycle == self._last_cycle:
+        if cycle == self._last_cycle or (self._deferred and cycle == self._deferred[0]):
             return  # a late sibling of the set already answered (e.g. after a corrupt frame)
         status_ok = int(result.signals["SensorStatus"]) & SENSORS_VALID == SENSORS_VALID
         parts = self._pending.setdefault(cycle, {})
@@ -232,14 +269,14 @@ class ControllerNode:
             del self._pending[cycle]
             if self._bad_since_set or not all(parts.values()):
                 self._bad_since_set = False
-                self._step_invalid(cycle)
+                self._complete(cycle, None)
             else:
-                self._step(cycle, parts)
+                self._complete(cycle, parts)
         elif self._bad_since_set:
             # the sibling of this frame was corrupt: this cycle cannot complete
             del self._pending[cycle]
             self._bad_since_set = False
-            self._step_invalid(cycle)
+            self._complete(cycle, None)
         # cycles older than this one that never completed are lost
         for old in [c for c in self._pending if 0 < (cycle - c) % 256 < 128]:
             del self._pending[old]
@@ -249,9 +286,29 @@ class ControllerNode:
         if self._pending:
             cycle = next(iter(self._pending))
             del self._pending[cycle]
-            self._step_invalid(cycle)
+            self._complete(cycle, None)
         else:
             self._bad_since_set = True
+
+    def _complete(self, cycle: int, parts: dict[str, dict[str, float]] | None) -> None:
+        """A complete set (``None``: invalid). Realtime, with a newer sensor frame
+        already waiting in this batch, it is held back: the batch's newest set is
+        the one acted on, and an overtaken one is skipped and counted."""
+        if self._deferred is not None:
+            self.stats.sets_skipped += 1  # overtaken by this newer set
+            self._deferred = None
+        if self.realtime and any(n > 0 for n in self._later.values()):
+            self._deferred = (cycle, parts)
+            return
+        self._act(cycle, parts)
+
+    def _act(self, cycle: int, parts: dict[str, dict[str, float]] | None) -> None:
+        if parts is None:
+            self._step_invalid(cycle)
+        else:
+            self._step(cycle, parts)
+        if self.realtime:
+            self.stats.cost.add(time.thread_time_ns() - self._batch_ns)
 
     # ---- update + write ---------------------------------------------------------
 
@@ -292,27 +349,63 @@ class ControllerNode:
 
     def run(self) -> ControllerStats:
         """Serve cycles until ``max_cycles``, :meth:`stop`, or ``idle_exit_s`` of silence."""
+        if not self.realtime:
+            return self._run()
+        with realtime_section("controller", self.rt_priority) as rt:
+            self.stats.rt = rt.as_dict()
+            return self._run()
+
+    def _run(self) -> ControllerStats:
         self._last_set_wall = time.monotonic()
-        while not self._stop.is_set():
-            if self.max_cycles is not None and self.stats.cycles >= self.max_cycles:
-                break
-            msg = self.bus.recv(timeout=min(self.sensor_timeout_s, 0.05))
-            now = time.monotonic()
-            if msg is not None:
-                self._on_frame(msg)
-            silent = now - self._last_set_wall
-            if silent >= self.sensor_timeout_s:
-                # idle exit counts only once a machine has answered: a slow-starting
-                # bridge is waited for
-                connected = self._last_cycle is not None
-                if connected and self.idle_exit_s is not None and silent >= self.idle_exit_s:
+        try:
+            while not self._stop.is_set():
+                if self.max_cycles is not None and self.stats.cycles >= self.max_cycles:
                     break
-                if self._last_cycle is not None and self.status is Status.OK:
-                    self._set_status(Status.FAULT, "SENSOR_TIMEOUT")
-                if self._last_cycle is not None and now - self._last_neutral_wall >= self.dt_s:
-                    # No complete set: keep the valves neutral, as the safe state asks.
-                    # The echo is the last cycle answered, never a future one, so a
-                    # lockstep bridge does not take it for the next cycle's answer.
-                    self._send_command(self._last_cycle, None)
-                    self._last_neutral_wall = now
+                msg = self.bus.recv(timeout=min(self.sensor_timeout_s, 0.05))
+                now = time.monotonic()
+                if msg is not None:
+                    if self.realtime:
+                        self._on_batch(msg)
+                    else:
+                        self._on_frame(msg)
+                silent = now - self._last_set_wall
+                if silent >= self.sensor_timeout_s:
+                    # idle exit counts only once a machine has answered: a slow-starting
+                    # bridge is waited for
+                    connected = self._last_cycle is not None
+                    if connected and self.idle_exit_s is not None and silent >= self.idle_exit_s:
+                        break
+                    if self._last_cycle is not None and self.status is Status.OK:
+                        self._set_status(Status.FAULT, "SENSOR_TIMEOUT")
+                    if self._last_cycle is not None and now - self._last_neutral_wall >= self.dt_s:
+                        # No complete set: keep the valves neutral, as the safe state asks.
+                        # The echo is the last cycle answered, never a future one, so a
+                        # lockstep bridge does not take it for the next cycle's answer.
+                        self._send_command(self._last_cycle, None)
+                        self._last_neutral_wall = now
+        finally:
+            if self.trace is not None:
+                self._unknown.flush(self._t_ns())
         return self.stats
+
+    def _on_batch(self, first: can.Message) -> None:
+        """Realtime: ``first`` and every frame already pending behind it, in order;
+        only the newest complete set among them is acted on."""
+        self._batch_ns = time.thread_time_ns()  # the work: CPU time, GIL and waits excluded
+        batch = [first]
+        while len(batch) < MAX_DRAIN:
+            msg = self.bus.recv(timeout=0.0)
+            if msg is None:
+                break
+            batch.append(msg)
+        ids = self._sensor_ids
+        self._later = Counter(m.arbitration_id for m in batch if m.arbitration_id in ids)
+        for msg in batch:
+            if msg.arbitration_id in ids:
+                self._later[msg.arbitration_id] -= 1
+            self._on_frame(msg)
+        self._later.clear()
+        if self._deferred is not None:
+            cycle, parts = self._deferred
+            self._deferred = None
+            self._act(cycle, parts)

@@ -11,10 +11,10 @@ import can
 
 from can_bridge.bus import BusConfig, close_node_io, open_bus
 from can_bridge.faults import mute_tx, silences, wrap_rx
-from can_bridge.node import tick_ns
 from can_bridge.protocol import Protocol, load_protocol
 from can_bridge.protocol.frames import from_can_message
 from can_bridge.protocol.secoc import secure_protocol
+from can_bridge.rt import tick_ns
 from can_bridge.scenario import Scenario
 from can_bridge.trace import TraceWriter
 from controller.app import make_app
@@ -70,8 +70,13 @@ def run_controller(
     sensor_timeout_s: float = 0.05,
     idle_exit_s: float | None = None,
     on_ready: Callable[[ControllerNode], None] | None = None,
+    rt_priority: int | None = None,
 ) -> ControllerStats:
-    """Serve the loop until ``max_cycles`` cycles, a stop, or ``idle_exit_s`` of silence."""
+    """Serve the loop until ``max_cycles`` cycles, a stop, or ``idle_exit_s`` of silence.
+
+    A realtime scenario runs the node's overload policy and real-time hygiene
+    (``rt_priority``: the SCHED_FIFO priority to ask for, ``None`` for none).
+    """
     protocol = secure_protocol(load_protocol(scenario.run.plant), scenario.security)
     owns_bus = isinstance(bus, BusConfig)
     the_bus = open_bus(bus) if isinstance(bus, BusConfig) else bus
@@ -113,6 +118,8 @@ def run_controller(
             max_cycles=max_cycles,
             trace=trace,
             idle_exit_s=idle_exit_s,
+            realtime=scenario.run.mode.value == "realtime",
+            rt_priority=rt_priority,
         )
         if on_ready is not None:
             on_ready(node)

@@ -180,6 +180,7 @@ def _run_embedded(
                 idle_exit_s=None,
                 sensor_timeout_s=_sensor_timeout(scenario, lockstep_wait_s),
                 on_ready=on_controller_ready,
+                rt_priority=rt_priority,
             )
             result.controller = stats.as_dict()
         except BaseException as exc:  # reported by the main thread
@@ -297,6 +298,9 @@ def _run_processes(
         "--ready",
         "--sensor-timeout",
         repr(_sensor_timeout(scenario, lockstep_wait_s)),
+        "--mode",
+        scenario.run.mode.value,
+        *(["--rt-priority", str(rt_priority)] if rt_priority is not None else []),
         *flags,
     ]
     bridge_cmd = [

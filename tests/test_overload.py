@@ -1,0 +1,167 @@
+"""The overload policy, checked on the decoded trace of realtime runs that cannot hold
+their rate: the valve never applies a command that answers an older cycle than the
+newest sensor set the bridge sent before applying it, each applied command arrived
+within one period of that set, sustained overload is the safe state, and the summary
+names the rate the machine could hold. One process (virtual bus) and two processes
+(udp_multicast inside a private network namespace)."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from can_bridge.bus import BusConfig
+from can_bridge.node import VALVE_TOPIC
+from can_bridge.protocol import load_protocol
+from can_bridge.scenario import load_scenario, with_overrides
+from can_bridge.trace import FRAMES_TOPIC, TraceReader
+from hilcan import launcher
+
+OVERLOAD_HZ = 5000.0
+COULD_HOLD = re.compile(
+    r"cannot hold (\d+) Hz here: cycle cost p99 (\d+) µs .*could hold about ([\d.]+) Hz"
+)
+
+
+@dataclass
+class Applied:
+    t_ns: int  # when the valve applied it (bridge trace time)
+    cycle: int  # the cycle it answered (the bridge's tick)
+
+
+def check_trace(path: Path) -> dict[str, int]:
+    """Assert the overload invariants on the decoded trace; return what was counted."""
+    reader = TraceReader(path)
+    meta = reader.metadata()
+    dt_s = float(meta["bridge"]["dt_s"])
+    dt_ns = round(dt_s * 1e9)
+    protocol = load_protocol(meta["scenario"].get("run.plant", "stick_cylinder"))
+    bridge = json.loads(meta["bridge_summary"]["json"])
+    timeout_ticks = round(float(meta["scenario"].get("bridge.command_timeout_s", 0.05)) / dt_s)
+
+    # the bridge's own frames, in its trace time, decoded with the DBC
+    sent: list[tuple[int, int]] = []  # (t, Cycle) of each sensor frame the bridge sent
+    commands: list[tuple[int, int]] = []  # (t, CycleEcho) of each valid command it read
+    for _, t, m in reader.messages([FRAMES_TOPIC]):
+        if m["node"] != "bridge":
+            continue
+        result = protocol.decode(m["id"], bytes(m["data"]))
+        if not result.ok:
+            continue
+        if m["direction"] == "tx" and "Cycle" in result.signals:
+            sent.append((t, int(result.signals["Cycle"])))
+        elif m["direction"] == "rx" and "CycleEcho" in result.signals:
+            commands.append((t, int(result.signals["CycleEcho"])))
+    valve = [(t, d) for _, t, d in reader.messages([VALVE_TOPIC])]
+    assert sent, "no sensor frames sent by the bridge in the trace"
+    assert valve, "no valve records in the trace"
+    applied = [Applied(t, d["applied_cycle"]) for t, d in valve if d["applied_cycle"] >= 0]
+
+    stale_read = 0
+    for t_cmd, echo in commands:  # commands that did not answer the newest set sent
+        newest = [c for t, c in sent if t <= t_cmd]
+        if newest and newest[-1] != echo:
+            stale_read += 1
+    for a in applied:
+        before = [(t, c) for t, c in sent if t <= a.t_ns]
+        # the newest sensor set sent before the command was applied is the one it answers
+        assert before[-1][1] == a.cycle % 256, (a, before[-3:])
+        t_sent = min(t for t, c in before if c == a.cycle % 256 and t >= before[-1][0] - dt_ns)
+        answers = [t for t, e in commands if e == a.cycle % 256 and t_sent <= t <= a.t_ns]
+        assert answers, f"applied {a} with no command frame answering it"
+        latency_ns = answers[0] - t_sent
+        assert 0 < latency_ns < dt_ns, (a, latency_ns, dt_ns)
+
+    # sustained overload: no current command for the timeout is the safe state (or the
+    # valve never left NOT_READY: neutral), however many stale commands keep arriving
+    last_applied: int | None = None
+    for _, d in valve:
+        if d["applied_cycle"] >= 0:
+            last_applied = d["applied_cycle"]
+            assert d["state"] == "DEVICE_ACTIVE", d
+        elif last_applied is None:
+            assert d["state"] == "NOT_READY", d
+        elif d["cycle"] - last_applied >= timeout_ticks:
+            assert d["state"] == "FAULT_DISABLED", (d, last_applied)
+    assert bridge["commands_accepted"] == len(applied)
+    return {"applied": len(applied), "stale_read": stale_read, "valve_records": len(valve)}
+
+
+def realtime(rate_hz: float, duration_s: float = 1.5) -> object:
+    return with_overrides(
+        load_scenario("pulsed"), mode="realtime", duration_s=duration_s, rate_hz=rate_hz
+    )
+
+
+def embedded_run(scenario: object, out: Path) -> list[str]:
+    result = launcher.run(
+        scenario, BusConfig(interface="virtual"), out, show_progress=False, say=lambda *a: None
+    )
+    return launcher.summary_lines(result)
+
+
+def could_hold(lines: list[str], rate_hz: float) -> float:
+    text = "\n".join(lines)
+    found = COULD_HOLD.search(text)
+    assert found, text
+    assert int(found.group(1)) == round(rate_hz)
+    assert int(found.group(2)) > 1e6 / rate_hz  # a cost that does not fit the period
+    return float(found.group(3))
+
+
+def test_overloaded_embedded_run_applies_no_stale_command(tmp_path: Path) -> None:
+    out = tmp_path / "over.mcap"
+    lines = embedded_run(realtime(OVERLOAD_HZ), out)
+    counts = check_trace(out)
+    bridge = json.loads(TraceReader(out).metadata()["bridge_summary"]["json"])
+    # commands did arrive, answering sets already overtaken: the old valve applied them
+    assert counts["stale_read"] > 0, counts
+    assert bridge["stale_commands"] > 0, bridge
+    assert bridge["cycles_skipped"] > 0  # the bridge skipped cycles rather than run them late
+    controller = json.loads(TraceReader(out).metadata()["controller_summary"]["json"])
+    assert controller["sets_skipped"] > 0  # ... and the controller acted on the newest set
+    # a node that never queues: the lateness of the cycles run stays bounded (a backlog
+    # grows it to the run's length)
+    assert bridge["lateness_p50_s"] < 0.1
+    hold_hz = could_hold(lines, OVERLOAD_HZ)
+    assert 0 < hold_hz < OVERLOAD_HZ
+
+    # at the rate it says it could hold, commands are applied, under the same invariants
+    rate = min(max(hold_hz, 50.0), 1000.0)
+    out2 = tmp_path / "held.mcap"
+    embedded_run(realtime(rate, 1.0), out2)
+    assert check_trace(out2)["applied"] > 0
+
+
+def test_overloaded_two_process_run_applies_no_stale_command(tmp_path: Path) -> None:
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        pytest.fail("unshare and ip (util-linux, iproute2) are needed; .ci/run installs them")
+    out = tmp_path / "over2.mcap"
+    script = (
+        "ip link set lo up multicast on && ip route add 224.0.0.0/4 dev lo && "
+        f'exec "{sys.executable}" -m hilcan run --interface udp_multicast --no-progress '
+        f"--mode realtime --rate {OVERLOAD_HZ:g} --duration 1.5 --out {out}"
+    )
+    proc = subprocess.run(
+        ["unshare", "-rn", "sh", "-c", script],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "udp_multicast" in proc.stdout
+    nodes = {m["node"] for _, _, m in TraceReader(out).messages([FRAMES_TOPIC])}
+    assert nodes == {"bridge", "controller"}
+    counts = check_trace(out)
+    bridge = json.loads(TraceReader(out).metadata()["bridge_summary"]["json"])
+    assert counts["stale_read"] > 0, counts
+    assert bridge["stale_commands"] > 0, bridge
+    assert 0 < could_hold(proc.stdout.splitlines(), OVERLOAD_HZ) < OVERLOAD_HZ

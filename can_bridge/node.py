@@ -445,7 +445,7 @@ class Bridge:
             self.plant.set_inputs(self._applied)
             self.plant.step()
             return
-        command, latency_s = self._wait_command_realtime(tick)
+        command, answered, latency_s = self._wait_command_realtime(tick)
         self._valve_update(tick, command)
         if self.trace is not None:
             self.trace.record(
@@ -453,7 +453,7 @@ class Bridge:
                 VALVE_TOPIC,
                 {
                     "cycle": tick,
-                    "applied_cycle": tick if command is not None else -1,
+                    "applied_cycle": answered,
                     "latency_s": latency_s,
                     "stale": self._stale_in_cycle,
                     "state": self.state.value,
@@ -494,9 +494,10 @@ class Bridge:
                 return values
             self.stats.stale_commands += 1
 
-    def _wait_command_realtime(self, tick: int) -> tuple[dict[str, float] | None, float]:
+    def _wait_command_realtime(self, tick: int) -> tuple[dict[str, float] | None, int, float]:
         """Realtime: the command answering ``tick`` if it is read before the next
-        period boundary, with its latency from the sensor send (s; -1 when none).
+        period boundary, the cycle it answers (its echo unwrapped; -1 when none)
+        and its latency from the sensor send (s; -1 when none).
 
         A valid command echoing another cycle answers older sensor data than the
         newest set sent (``tick``'s): it is stale, dropped and counted, never
@@ -522,13 +523,13 @@ class Bridge:
                 self.stats.commands_accepted += 1
                 latency_s = (t_in - self._sent_ns) / 1e9
                 self.stats.latency_s.append(latency_s)
-                return values, latency_s
+                return values, tick - (cycle - echo) % 256, latency_s
             self.stats.stale_commands += 1
             self._stale_in_cycle += 1
         self.stats.commands_late += 1
         if self.trace is not None:
             self.trace.event(self._log_ns(tick), "deadline_miss", {"cycle": tick})
-        return None, -1.0
+        return None, -1, -1.0
 
 
 #: The fields of :data:`VALVE_TOPIC`: the cycle run, the cycle whose command the

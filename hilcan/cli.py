@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "record": ("record", "record a live bus passively into an MCAP trace"),
     "replay": ("replay", "play one side of a recorded run back onto a bus"),
     "vcan": ("vcan", "check SocketCAN and a vcan/can interface"),
+    "rt": ("rt", "what this machine permits a realtime run (SCHED_FIFO, mlockall, cores)"),
     "faults": ("faults", "fault classes: run each as a short lockstep run, report the table"),
     "bench": ("bench", "run the benchmarks; print a table and write JSON"),
 }

@@ -228,6 +228,7 @@ class Bridge:
         self._t0_wall = 0
         self._sent_ns = 0  # realtime: when this cycle's sensor set went out, ns
         self._stale_in_cycle = 0
+        self._command_rx_ns = -1  # realtime: when this cycle's applied command was read, ns
         self._unknown = UnknownFrames(
             (lambda t, d: trace.event(t, "unknown_frames", d)) if trace is not None else None
         )
@@ -457,6 +458,8 @@ class Bridge:
                     "latency_s": latency_s,
                     "stale": self._stale_in_cycle,
                     "state": self.state.value,
+                    "sensor_sent_ns": self._sent_ns,
+                    "command_rx_ns": self._command_rx_ns,
                 },
                 _VALVE_SCHEMA,
             )
@@ -506,6 +509,7 @@ class Bridge:
         """
         cycle = tick % 256
         self._stale_in_cycle = 0
+        self._command_rx_ns = -1
         boundary = self._t0_wall + tick_ns(tick + 1, self.dt_s)
         for _ in range(MAX_DRAIN):
             now = time.monotonic_ns()
@@ -523,6 +527,7 @@ class Bridge:
                 self.stats.commands_accepted += 1
                 latency_s = (t_in - self._sent_ns) / 1e9
                 self.stats.latency_s.append(latency_s)
+                self._command_rx_ns = t_in
                 return values, tick - (cycle - echo) % 256, latency_s
             self.stats.stale_commands += 1
             self._stale_in_cycle += 1
@@ -534,13 +539,18 @@ class Bridge:
 
 #: The fields of :data:`VALVE_TOPIC`: the cycle run, the cycle whose command the
 #: valve applied (-1: none taken, the valve holds or is neutral), that command's
-#: latency (s, -1 when none), the stale commands dropped in the cycle, the state.
+#: latency (s, -1 when none), the stale commands dropped in the cycle, the state, and
+#: the per-cycle timeline's bridge side: when the sensor set went out and when the
+#: applied command was read (``time.monotonic_ns()``, one clock for every process
+#: on the host; -1: none).
 _VALVE_SCHEMA = {
     "cycle": "integer",
     "applied_cycle": "integer",
     "latency_s": "number",
     "stale": "integer",
     "state": "string",
+    "sensor_sent_ns": "integer",
+    "command_rx_ns": "integer",
 }
 
 

@@ -44,6 +44,16 @@ from controller.app import ControlApp
 log = logging.getLogger(__name__)
 
 STATUS_EVERY_S = 0.1
+#: Realtime: the controller side of each cycle's timeline (``time.monotonic_ns()``,
+#: one clock for every process on the host): the set read, the law done, the
+#: command sent; ``cycle`` is the sensors' cycle counter the command echoes.
+TIMELINE_TOPIC = "/controller/timeline"
+_TIMELINE_SCHEMA = {
+    "cycle": "integer",
+    "sensors_rx_ns": "integer",
+    "law_done_ns": "integer",
+    "command_sent_ns": "integer",
+}
 #: Realtime: at most this many frames are drained at once (a flood cannot hold a cycle).
 MAX_DRAIN = 1024
 #: SensorStatus validity flags of a sensor message: bit0 and bit1, one per measured signal.
@@ -157,8 +167,11 @@ class ControllerNode:
         self.rt_priority = rt_priority
         self._sensor_ids = {protocol.message(m).arbitration_id for m in self._sensor_messages}
         self._later: Counter[int] = Counter()  # sensor frames still waiting in this batch
-        self._deferred: tuple[int, dict[str, dict[str, float]] | None] | None = None
+        # a complete set held back to the end of its batch: (cycle, parts, read at ns)
+        self._deferred: tuple[int, dict[str, dict[str, float]] | None, int] | None = None
         self._batch_ns = 0  # realtime: thread CPU time when this batch's first frame was read
+        self._frame_rx_ns = 0  # realtime: when the frame being handled was read (monotonic)
+        self._set_rx_ns = 0  # realtime: when the frame completing the set acted on was read
         self._unknown = UnknownFrames(
             (lambda t, d: trace.event(t, "unknown_frames", d)) if trace is not None else None
         )
@@ -298,11 +311,12 @@ class ControllerNode:
             self.stats.sets_skipped += 1  # overtaken by this newer set
             self._deferred = None
         if self.realtime and any(n > 0 for n in self._later.values()):
-            self._deferred = (cycle, parts)
+            self._deferred = (cycle, parts, self._frame_rx_ns)
             return
-        self._act(cycle, parts)
+        self._act(cycle, parts, self._frame_rx_ns)
 
-    def _act(self, cycle: int, parts: dict[str, dict[str, float]] | None) -> None:
+    def _act(self, cycle: int, parts: dict[str, dict[str, float]] | None, rx_ns: int = 0) -> None:
+        self._set_rx_ns = rx_ns
         if parts is None:
             self._step_invalid(cycle)
         else:
@@ -323,7 +337,20 @@ class ControllerNode:
         self._advance_tick(cycle)
         self._last_set_wall = time.monotonic()
         out = self.app.step(self.tick, parts)
+        law_done_ns = time.monotonic_ns()
         self._send_command(cycle, out.command if out.ok else None)
+        if self.realtime and self.trace is not None:
+            self.trace.record(
+                self._t_ns(),
+                TIMELINE_TOPIC,
+                {
+                    "cycle": cycle,
+                    "sensors_rx_ns": self._set_rx_ns,
+                    "law_done_ns": law_done_ns,
+                    "command_sent_ns": time.monotonic_ns(),
+                },
+                _TIMELINE_SCHEMA,
+            )
         self._set_status(
             Status.OK if out.ok else Status.FAULT, "NONE" if out.ok else "SENSOR_INVALID"
         )
@@ -392,20 +419,21 @@ class ControllerNode:
         """Realtime: ``first`` and every frame already pending behind it, in order;
         only the newest complete set among them is acted on."""
         self._batch_ns = time.thread_time_ns()  # the work: CPU time, GIL and waits excluded
-        batch = [first]
+        batch = [(first, time.monotonic_ns())]
         while len(batch) < MAX_DRAIN:
             msg = self.bus.recv(timeout=0.0)
             if msg is None:
                 break
-            batch.append(msg)
+            batch.append((msg, time.monotonic_ns()))
         ids = self._sensor_ids
-        self._later = Counter(m.arbitration_id for m in batch if m.arbitration_id in ids)
-        for msg in batch:
+        self._later = Counter(m.arbitration_id for m, _ in batch if m.arbitration_id in ids)
+        for msg, read_ns in batch:
             if msg.arbitration_id in ids:
                 self._later[msg.arbitration_id] -= 1
+            self._frame_rx_ns = read_ns
             self._on_frame(msg)
         self._later.clear()
         if self._deferred is not None:
-            cycle, parts = self._deferred
+            cycle, parts, rx_ns = self._deferred
             self._deferred = None
-            self._act(cycle, parts)
+            self._act(cycle, parts, rx_ns)

@@ -3,6 +3,7 @@ an embedded run, a two-process run, or a trace someone sends you)."""
 
 from __future__ import annotations
 
+import bisect
 import collections
 import importlib
 import json
@@ -12,6 +13,19 @@ from pathlib import Path
 import numpy as np
 
 from can_bridge.trace import EVENTS_TOPIC, TRUTH_TOPIC, TraceReader
+
+#: The topics of the per-cycle timeline (realtime): the bridge's valve record and the
+#: controller's timeline (spelled here: hilcan reads traces, it does not import the nodes).
+VALVE_TOPIC = "/bridge/valve"
+TIMELINE_TOPIC = "/controller/timeline"
+#: The segments of a command's latency, in order, and how each is computed.
+SEGMENTS = (
+    ("sensors to controller", "sensor_sent_ns", "sensors_rx_ns"),
+    ("controller decode + law", "sensors_rx_ns", "law_done_ns"),
+    ("controller encode + send", "law_done_ns", "command_sent_ns"),
+    ("command to bridge", "command_sent_ns", "command_rx_ns"),
+    ("total", "sensor_sent_ns", "command_rx_ns"),
+)
 
 #: Realtime: the summary says the rate cannot be held when more than this fraction
 #: of the cycles missed their command or were skipped.
@@ -42,6 +56,11 @@ def summarise(path: Path) -> dict[str, object]:
         verdict = overload_verdict(bridge, controller, _dt(reader))
         if verdict:
             out["overload"] = verdict
+        breakdown = latency_breakdown(reader)
+        if breakdown:
+            out["latency p50 µs"] = " | ".join(
+                f"{name} {v['p50_us']:.0f}" for name, v in breakdown.items()
+            )
     out.update(_plant_metrics(reader, meta))
     for key in ("lateness_p99_s", "latency_p50_s", "latency_p99_s", "latency_max_s"):
         value = bridge.get(key)
@@ -83,6 +102,50 @@ def overload_verdict(
         f"cannot hold {rate} here: cycle cost p99 {total * 1e6:.0f} µs "
         f"({parts} µs; could hold about {_two_figures_down(1 / total):g} Hz)"
     )
+
+
+def latency_breakdown(reader: TraceReader) -> dict[str, dict[str, float]]:
+    """Each applied command's latency cut into its segments (see :data:`SEGMENTS`).
+
+    The bridge's valve records (sensor set sent, applied command read) are joined
+    with the controller's timeline (set read, law done, command sent) on the cycle
+    the command echoes, within the bridge's window; both sides stamp with the one
+    monotonic clock of the host. Returns ``{segment: {"p50_us", "p99_us", "n"}}``,
+    empty when the trace has no realtime timeline.
+    """
+    topics = reader.topics()
+    if not topics.get(VALVE_TOPIC) or not topics.get(TIMELINE_TOPIC):
+        return {}
+    by_echo: dict[int, list[tuple[int, dict[str, int]]]] = collections.defaultdict(list)
+    for _, _, d in reader.messages([TIMELINE_TOPIC]):
+        by_echo[int(d["cycle"]) % 256].append((int(d["command_sent_ns"]), d))
+    for rows in by_echo.values():
+        rows.sort(key=lambda row: row[0])
+    samples: dict[str, list[float]] = {name: [] for name, _, _ in SEGMENTS}
+    for _, _, v in reader.messages([VALVE_TOPIC]):
+        if v.get("applied_cycle", -1) < 0 or v.get("command_rx_ns", -1) < 0:
+            continue
+        rows = by_echo.get(int(v["applied_cycle"]) % 256, [])
+        i = bisect.bisect_right(rows, int(v["command_rx_ns"]), key=lambda row: row[0]) - 1
+        if i < 0 or rows[i][1]["sensors_rx_ns"] < v["sensor_sent_ns"]:
+            continue  # no controller cycle answered this set inside its window
+        times = {
+            **rows[i][1],
+            "sensor_sent_ns": v["sensor_sent_ns"],
+            "command_rx_ns": v["command_rx_ns"],
+        }
+        for name, start, end in SEGMENTS:
+            samples[name].append((int(times[end]) - int(times[start])) / 1e3)
+    if not samples["total"]:
+        return {}
+    return {
+        name: {
+            "p50_us": float(np.percentile(xs, 50)),
+            "p99_us": float(np.percentile(xs, 99)),
+            "n": float(len(xs)),
+        }
+        for name, xs in samples.items()
+    }
 
 
 def _two_figures_down(x: float) -> float:

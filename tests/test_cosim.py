@@ -292,7 +292,8 @@ def test_realtime_mode_measures_lateness_and_latency(tmp_path: Path) -> None:
     )
     b = result.bridge
     assert b["cycles"] == 300
-    assert b["commands_accepted"] + b["commands_late"] == 300
+    # every cycle: answered in time, missed, or skipped (started over a period late)
+    assert b["commands_accepted"] + b["commands_late"] + b["cycles_skipped"] == 300
     assert b["lateness_p50_s"] >= 0.0
     assert b["latency_p50_s"] > 0.0
     assert result.wall_s >= 0.99  # paced by the wall clock

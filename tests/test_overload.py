@@ -23,6 +23,7 @@ from can_bridge.protocol import load_protocol
 from can_bridge.scenario import load_scenario, with_overrides
 from can_bridge.trace import FRAMES_TOPIC, TraceReader
 from hilcan import launcher
+from hilcan.summary import latency_breakdown
 
 OVERLOAD_HZ = 5000.0
 COULD_HOLD = re.compile(
@@ -137,7 +138,23 @@ def test_overloaded_embedded_run_applies_no_stale_command(tmp_path: Path) -> Non
     rate = min(max(hold_hz, 50.0), 1000.0)
     out2 = tmp_path / "held.mcap"
     embedded_run(realtime(rate, 1.0), out2)
-    assert check_trace(out2)["applied"] > 0
+    applied = check_trace(out2)["applied"]
+    assert applied > 0
+
+    # the per-cycle timeline: every applied command is joined with the controller cycle
+    # that answered it, and each segment of its latency runs forward in time
+    breakdown = latency_breakdown(TraceReader(out2))
+    assert breakdown["total"]["n"] == applied
+    assert all(v["p50_us"] >= 0 for v in breakdown.values()), breakdown
+    assert breakdown["total"]["p99_us"] < 1e6 / rate
+    info = subprocess.run(
+        [sys.executable, "-m", "hilcan", "trace", "info", str(out2)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert f"command latency, {applied} applied commands" in info.stdout, info.stdout
+    assert "controller decode + law" in info.stdout
 
 
 def test_overloaded_two_process_run_applies_no_stale_command(tmp_path: Path) -> None:

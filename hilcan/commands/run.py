@@ -49,7 +49,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "--rt-priority",
         type=int,
         metavar="N",
-        help="realtime: run the bridge under SCHED_FIFO priority N when permitted",
+        help="realtime: run both nodes under SCHED_FIFO priority N when permitted",
     )
     p.add_argument(
         "--plot",

@@ -138,6 +138,7 @@ def trace_info(path: Path) -> dict[str, Any]:
 
     from can_bridge.trace import EVENTS_TOPIC, FRAMES_TOPIC
     from can_bridge.trace.export import frame_nodes
+    from hilcan.summary import latency_breakdown
 
     reader = open_trace(path)
     with open(path, "rb") as stream:
@@ -179,6 +180,7 @@ def trace_info(path: Path) -> dict[str, Any]:
         "controller_faults": events.get("controller_fault", 0),
         "deadline_misses": events.get("deadline_miss", 0),
         "faults": faults,
+        "latency_us": latency_breakdown(reader),
         "metadata": {name: _short(data) for name, data in metadata.items()},
         "attachments": sorted(reader.attachments()),
     }
@@ -221,6 +223,11 @@ def _info(args: argparse.Namespace) -> int:
         out.append("events: " + ", ".join(f"{k} {v}" for k, v in sorted(info["events"].items())))
     for f in info["faults"]:
         out.append(f"  t = {f['t_s']:.3f} s  {f['kind']}  {json.dumps(f['detail'])}")
+    if info["latency_us"]:
+        n = int(info["latency_us"]["total"]["n"])
+        out.append(f"command latency, {n} applied commands (p50 / p99 µs):")
+        for name, v in info["latency_us"].items():
+            out.append(f"  {name:<25} {v['p50_us']:>9.0f} {v['p99_us']:>9.0f}")
     out.append("metadata:")
     for name, data in info["metadata"].items():
         text = json.dumps(data, default=str)

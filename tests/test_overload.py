@@ -8,18 +8,23 @@ names the rate the machine could hold. One process (virtual bus) and two process
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 import subprocess
 import sys
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
+import can
 import pytest
 
 from can_bridge.bus import BusConfig
 from can_bridge.node import VALVE_TOPIC
 from can_bridge.protocol import load_protocol
+from can_bridge.protocol.frames import to_can_message
+from can_bridge.runner import run_bridge
 from can_bridge.scenario import load_scenario, with_overrides
 from can_bridge.trace import FRAMES_TOPIC, TraceReader
 from hilcan import launcher
@@ -182,3 +187,54 @@ def test_overloaded_two_process_run_applies_no_stale_command(tmp_path: Path) -> 
     assert counts["stale_read"] > 0, counts
     assert bridge["stale_commands"] > 0, bridge
     assert 0 < could_hold(proc.stdout.splitlines(), OVERLOAD_HZ) < OVERLOAD_HZ
+
+
+def test_stale_commands_that_keep_arriving_end_in_the_safe_state(tmp_path: Path) -> None:
+    """A controller that answers each sensor set with a valid command echoing an older
+    cycle (as a node that fell behind and queued would): the valve takes none of them,
+    and the timeout puts it in its safe state however many keep arriving."""
+    scenario = realtime(200.0, 1.0)
+    proto = load_protocol("stick_cylinder")
+    channel = f"stale-{os.getpid()}"
+    bridge_bus = can.Bus(interface="virtual", channel=channel)
+    ctl_bus = can.Bus(interface="virtual", channel=channel)
+    sensors = proto.message("StickSensors").arbitration_id
+    current_for = 40  # sets answered in time, then every answer is two cycles old
+    done = threading.Event()
+
+    def stale_controller() -> None:
+        sender = proto.sender("ValveCommand")
+        seen = 0
+        while not done.is_set():
+            msg = ctl_bus.recv(timeout=0.05)
+            if msg is None or msg.arbitration_id != sensors:
+                continue
+            cycle = int(proto.decode(msg.arbitration_id, bytes(msg.data)).signals["Cycle"])
+            seen += 1
+            echo = cycle if seen <= current_for else (cycle - 2) % 256
+            arb, data = sender.encode({"Mode": "ACTIVE", "CycleEcho": echo, "SpoolCommand": 1.0})
+            ctl_bus.send(to_can_message(arb, data))
+
+    thread = threading.Thread(target=stale_controller, daemon=True)
+    thread.start()
+    out = tmp_path / "stale.mcap"
+    try:
+        stats = run_bridge(scenario, bridge_bus, out)
+    finally:
+        done.set()
+        thread.join(5)
+        bridge_bus.shutdown()
+        ctl_bus.shutdown()
+    valve = [d for _, _, d in TraceReader(out).messages([VALVE_TOPIC])]
+    # one sensor set per cycle run: the answers to the sets from record `current_for` on
+    # are stale
+    after = valve[current_for:]
+    assert not [d for d in after if d["applied_cycle"] >= 0], after[:3]
+    assert sum(d["stale"] for d in after) > 0.5 * len(after)  # they kept arriving
+    timeout_ticks = round(scenario.bridge.command_timeout_s * 200.0)
+    late = [d for d in after if d["cycle"] >= after[0]["cycle"] + timeout_ticks + 1]
+    assert late
+    assert {d["state"] for d in late} == {"FAULT_DISABLED"}
+    if any(d["applied_cycle"] >= 0 for d in valve[:current_for]):
+        assert stats.safe_state_entries >= 1  # entered (and held: above)
+    assert stats.stale_commands > 0

@@ -339,18 +339,7 @@ class ControllerNode:
         out = self.app.step(self.tick, parts)
         law_done_ns = time.monotonic_ns()
         self._send_command(cycle, out.command if out.ok else None)
-        if self.realtime and self.trace is not None:
-            self.trace.record(
-                self._t_ns(),
-                TIMELINE_TOPIC,
-                {
-                    "cycle": cycle,
-                    "sensors_rx_ns": self._set_rx_ns,
-                    "law_done_ns": law_done_ns,
-                    "command_sent_ns": time.monotonic_ns(),
-                },
-                _TIMELINE_SCHEMA,
-            )
+        self._record_timeline(cycle, law_done_ns)
         self._set_status(
             Status.OK if out.ok else Status.FAULT, "NONE" if out.ok else "SENSOR_INVALID"
         )
@@ -368,9 +357,26 @@ class ControllerNode:
 
     def _step_invalid(self, cycle: int) -> None:
         self._advance_tick(cycle)
+        law_done_ns = time.monotonic_ns()  # no law: neutral at once
         self._send_command(cycle, None)
+        self._record_timeline(cycle, law_done_ns)
         self._set_status(Status.FAULT, "SENSOR_INVALID")
         self.stats.cycles += 1
+
+    def _record_timeline(self, cycle: int, law_done_ns: int) -> None:
+        """Realtime: this cycle's controller side of the timeline (see :data:`TIMELINE_TOPIC`)."""
+        if self.realtime and self.trace is not None:
+            self.trace.record(
+                self._t_ns(),
+                TIMELINE_TOPIC,
+                {
+                    "cycle": cycle,
+                    "sensors_rx_ns": self._set_rx_ns,
+                    "law_done_ns": law_done_ns,
+                    "command_sent_ns": time.monotonic_ns(),
+                },
+                _TIMELINE_SCHEMA,
+            )
 
     # ---- the loop ------------------------------------------------------------------
 

@@ -35,6 +35,7 @@ import gc
 import logging
 import math
 import os
+import resource
 import shutil
 import threading
 import time
@@ -128,7 +129,29 @@ def _mlockall() -> bool:
             os.strerror(err),
         )
         return False
+    soft, _ = resource.getrlimit(resource.RLIMIT_MEMLOCK)
+    if soft != resource.RLIM_INFINITY and _locked_bytes() <= soft:
+        # Locked within the limit: no CAP_IPC_LOCK, so with MCL_FUTURE an allocation
+        # that grows past RLIMIT_MEMLOCK would fail. Keep what is mapped now locked.
+        libc.munlockall()
+        if libc.mlockall(MCL_CURRENT) != 0:
+            log.warning("mlockall(MCL_CURRENT) refused: memory stays pageable")
+            return False
+        log.warning(
+            "mlockall: current memory locked, future allocations not "
+            "(RLIMIT_MEMLOCK %d bytes and no CAP_IPC_LOCK)",
+            soft,
+        )
     return True
+
+
+def _locked_bytes() -> int:
+    """This process's locked memory (``VmLck``), bytes; 0 when unknown."""
+    with contextlib.suppress(OSError, ValueError):
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmLck:"):
+                return int(line.split()[1]) * 1024
+    return 0
 
 
 def _munlockall() -> None:

@@ -21,9 +21,9 @@ plant keeps moving), but no sensor set is sent for it; the next cycle run is the
 one due now. The valve ECU applies only the command that answers the newest
 sensor set it has sent; a valid command echoing any other cycle is stale,
 dropped and counted, so sustained overload ends in the safe state after
-``command_timeout_s``. Each cycle's own work (frame-in to frame-out, waiting
-excluded: thread CPU time) is measured, so a run that cannot hold its rate says what rate it
-could.
+``command_timeout_s``. Each cycle's own work (frame-in to frame-out, as thread
+CPU time: waiting excluded) is measured, so a run that cannot hold its rate says
+what rate it could.
 """
 
 from __future__ import annotations

@@ -96,6 +96,7 @@ class RtReport:
     gc_frozen: bool = False
 
     def as_dict(self) -> dict[str, object]:
+        """The report as plain data (for the node summaries)."""
         return {
             "sched_fifo": self.sched_fifo,
             "mlockall": self.mlockall,

@@ -220,7 +220,7 @@ def realtime(rate_hz: float, duration_s: float, rt_priority: int | None) -> dict
         "duration_s": duration_s,
         "where": where,
         "cycles": stats["cycles"],
-        "deadline_misses": stats["commands_late"],
+        "deadline_misses": stats["commands_late"] + stats.get("cycles_skipped", 0),
         "safe_state_entries": stats["safe_state_entries"],
         "sched_fifo": stats["sched_fifo"],
         "lateness_p50": frac("lateness_p50_s"),

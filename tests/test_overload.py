@@ -8,6 +8,7 @@ names the rate the machine could hold. One process (virtual bus) and two process
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import shutil
@@ -27,6 +28,8 @@ from can_bridge.protocol.frames import to_can_message
 from can_bridge.runner import run_bridge
 from can_bridge.scenario import load_scenario, with_overrides
 from can_bridge.trace import FRAMES_TOPIC, TraceReader
+from controller.app import make_app
+from controller.node import ControllerNode
 from hilcan import launcher
 from hilcan.summary import latency_breakdown
 
@@ -50,7 +53,8 @@ def check_trace(path: Path) -> dict[str, int]:
     dt_ns = round(dt_s * 1e9)
     protocol = load_protocol(meta["scenario"].get("run.plant", "stick_cylinder"))
     bridge = json.loads(meta["bridge_summary"]["json"])
-    timeout_ticks = round(float(meta["scenario"].get("bridge.command_timeout_s", 0.05)) / dt_s)
+    timeout_s = float(meta["scenario"].get("bridge.command_timeout_s", 0.05))
+    timeout_ticks = max(1, math.ceil(timeout_s / dt_s - 1e-9))  # the valve's, in whole ticks
 
     # the bridge's own frames, in its trace time, decoded with the DBC
     sent: list[tuple[int, int]] = []  # (t, Cycle) of each sensor frame the bridge sent
@@ -83,7 +87,7 @@ def check_trace(path: Path) -> dict[str, int]:
         answers = [t for t, e in commands if e == a.cycle % 256 and t_sent <= t <= a.t_ns]
         assert answers, f"applied {a} with no command frame answering it"
         latency_ns = answers[0] - t_sent
-        assert 0 < latency_ns < dt_ns, (a, latency_ns, dt_ns)
+        assert 0 < latency_ns <= dt_ns, (a, latency_ns, dt_ns)  # within one period
 
     # sustained overload: no current command for the timeout is the safe state (or the
     # valve never left NOT_READY: neutral), however many stale commands keep arriving
@@ -238,3 +242,48 @@ def test_stale_commands_that_keep_arriving_end_in_the_safe_state(tmp_path: Path)
     if any(d["applied_cycle"] >= 0 for d in valve[:current_for]):
         assert stats.safe_state_entries >= 1  # entered (and held: above)
     assert stats.stale_commands > 0
+
+
+def test_a_controller_behind_acts_once_on_the_newest_set() -> None:
+    """Three complete sensor sets already waiting when the realtime controller reads:
+    it drains them without blocking, checks every frame, answers only the newest and
+    counts the two it skipped; a lockstep controller answers each in turn."""
+    scenario = realtime(300.0, 1.0)
+    proto = load_protocol("stick_cylinder")
+    for realtime_mode, answers in ((True, [2]), (False, [0, 1, 2])):
+        channel = f"behind-{os.getpid()}-{realtime_mode}"
+        machine = can.Bus(interface="virtual", channel=channel)
+        ctl_bus = can.Bus(interface="virtual", channel=channel)
+        senders = [proto.sender(m) for m in ("StickSensors", "StickPressures")]
+        for cycle in range(3):
+            for sender, extra in zip(
+                senders,
+                (
+                    {"Extension": 0.45, "LoadPinForce": 0.0},
+                    {"PressureA": 1e6, "PressureB": 1e6},
+                ),
+                strict=True,
+            ):
+                arb, data = sender.encode({"SensorStatus": 3, "Cycle": cycle, **extra})
+                machine.send(to_can_message(arb, data))
+        node = ControllerNode(
+            proto,
+            ctl_bus,
+            make_app(scenario),
+            dt_s=scenario.dt_s,
+            max_cycles=len(answers),
+            realtime=realtime_mode,
+        )
+        stats = node.run()
+        echoes = []
+        while (msg := machine.recv(timeout=0.2)) is not None:
+            result = proto.decode(msg.arbitration_id, bytes(msg.data))
+            if result.ok and "CycleEcho" in result.signals:
+                echoes.append(int(result.signals["CycleEcho"]))
+        machine.shutdown()
+        ctl_bus.shutdown()
+        assert echoes == answers, (realtime_mode, echoes)
+        assert stats.sets_skipped == (2 if realtime_mode else 0)
+        assert not stats.drops  # every frame checked and accepted: E2E counters in step
+        if realtime_mode:
+            assert len(stats.cost.samples_ns) == 1

@@ -106,8 +106,11 @@ class RtReport:
 
 
 _lock = threading.Lock()
-_open = {"mlock": 0, "gc": 0}
+_open = {"mlock": 0, "gc": 0, "sections": 0}
 _gc_was_enabled = [True]
+#: The cores the process may use, taken when its first section opens: a thread
+#: started inside a pinned one inherits one core, yet its node gets its own.
+_allowed: list[set[int]] = []
 
 
 def _libc() -> ctypes.CDLL | None:
@@ -193,20 +196,22 @@ def try_sched_fifo(priority: int | None) -> bool:
     return True
 
 
-def _pin(role: str) -> tuple[int | None, set[int] | None]:
-    """Pin the calling thread to its node's core; returns (core, previous set)."""
+def _pin(role: str, allowed_set: set[int]) -> tuple[int | None, set[int] | None]:
+    """Pin the calling thread to its node's core among ``allowed_set``; returns
+    (core, the thread's previous set)."""
     if not hasattr(os, "sched_setaffinity"):
         return None, None
-    allowed = sorted(os.sched_getaffinity(0))
+    allowed = sorted(allowed_set)
     if len(allowed) < 2 or role not in CPU_INDEX:
         return None, None
+    previous = os.sched_getaffinity(0)
     core = allowed[CPU_INDEX[role] % len(allowed)]
     try:
         os.sched_setaffinity(0, {core})
     except OSError as exc:
         log.warning("CPU affinity to core %d refused (%s)", core, exc.strerror or exc)
         return None, None
-    return core, set(allowed)
+    return core, previous
 
 
 @contextlib.contextmanager
@@ -229,14 +234,18 @@ def realtime_section(role: str, priority: int | None = None) -> Iterator[RtRepor
     policy = os.sched_getscheduler(0) if hasattr(os, "sched_getscheduler") else None
     param = os.sched_getparam(0) if hasattr(os, "sched_getparam") else None
     with _lock:
+        if _open["sections"] == 0:
+            _allowed[:] = [os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()]
+        _open["sections"] += 1
+        allowed = set(_allowed[0])
         if _open["mlock"] == 0:
             report.mlockall = _mlockall()
             if report.mlockall:
                 _open["mlock"] = 1
-        elif _open["mlock"] > 0:
+        else:
             _open["mlock"] += 1
             report.mlockall = True
-    report.cpu, previous_cpus = _pin(role)
+    report.cpu, previous_cpus = _pin(role, allowed)
     previous_slack = _set_timerslack(1)
     report.sched_fifo = try_sched_fifo(priority)
     with _lock:  # after set-up: what exists now lives to the end of the run
@@ -251,6 +260,7 @@ def realtime_section(role: str, priority: int | None = None) -> Iterator[RtRepor
         yield report
     finally:
         with _lock:
+            _open["sections"] -= 1
             _open["gc"] -= 1
             if _open["gc"] == 0:
                 gc.unfreeze()

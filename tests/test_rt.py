@@ -11,7 +11,6 @@ import shutil
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import pytest
@@ -50,15 +49,41 @@ def test_tick_at_inverts_tick_ns_exactly(dt_s: float) -> None:
     assert rt.tick_ns(3 * 10**7, 1 / 300) == 100_000 * 10**9  # no accumulated float
 
 
-def test_sleep_until_never_returns_early_and_does_not_drift() -> None:
-    t0 = time.monotonic_ns()
-    dt_s = 0.002
-    for k in range(1, 51):
-        deadline = t0 + rt.tick_ns(k, dt_s)
-        rt.sleep_until(deadline)
-        assert time.monotonic_ns() >= deadline
-    # absolute deadlines: the 50th wake-up is late by one wake-up's lateness, not 50
-    assert time.monotonic_ns() - (t0 + rt.tick_ns(50, dt_s)) < 50 * rt.SPIN_NS
+class FakeClock:
+    """A monotonic clock where each read costs 1 µs and each sleep overshoots 80 µs."""
+
+    def __init__(self) -> None:
+        self.now = 10**9
+        self.sleeps: list[int] = []  # what was left to the deadline at each sleep, ns
+        self.deadline = 0
+
+    def monotonic_ns(self) -> int:
+        self.now += 1_000
+        return self.now
+
+    def sleep(self, s: float) -> None:
+        self.sleeps.append(self.deadline - self.now)
+        self.now += round(s * 1e9) + 80_000
+
+
+def test_sleep_until_sleeps_to_absolute_deadlines_and_spins_only_the_last_50_us(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    clock = FakeClock()
+    monkeypatch.setattr(rt, "time", clock)
+    t0, dt_s = clock.now, 1 / 300
+    lateness = []
+    for k in range(1, 301):
+        clock.deadline = t0 + rt.tick_ns(k, dt_s)
+        rt.sleep_until(clock.deadline)
+        assert clock.now >= clock.deadline  # never early
+        lateness.append(clock.now - clock.deadline)
+        clock.now += 400_000  # the cycle's work
+    assert all(left > rt.SPIN_NS for left in clock.sleeps)  # no sleep inside the last 50 µs
+    # each wake-up is late by one sleep's overshoot at most: nothing accumulates over
+    # 300 cycles, as it would with relative sleeps
+    assert max(lateness) <= 80_000
+    assert clock.now - t0 < rt.tick_ns(300, dt_s) + 400_000 + 80_000
 
 
 # ---- the realtime section ---------------------------------------------------------------
@@ -107,6 +132,26 @@ def test_two_sections_in_one_process_share_gc_until_the_last_ends() -> None:
     thread.join(10)
     assert gc.isenabled()
     assert gc.get_freeze_count() == 0
+
+
+def test_a_node_thread_started_inside_a_pinned_one_gets_its_own_core() -> None:
+    allowed = os.sched_getaffinity(0)
+    cores: dict[str, int | None] = {}
+
+    def controller() -> None:
+        with rt.realtime_section("controller") as report:
+            cores["controller"] = report.cpu
+
+    with rt.realtime_section("bridge") as report:
+        cores["bridge"] = report.cpu
+        thread = threading.Thread(target=controller)  # inherits the bridge's one core
+        thread.start()
+        thread.join(10)
+    if len(allowed) >= 2:
+        assert cores == {"bridge": sorted(allowed)[0], "controller": sorted(allowed)[1]}
+    else:
+        assert cores == {"bridge": None, "controller": None}
+    assert os.sched_getaffinity(0) == allowed
 
 
 def test_refused_sched_fifo_and_mlockall_are_one_warning_line_each() -> None:

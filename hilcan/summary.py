@@ -12,13 +12,12 @@ from pathlib import Path
 
 import numpy as np
 
+from can_bridge.node import VALVE_TOPIC
 from can_bridge.trace import EVENTS_TOPIC, TRUTH_TOPIC, TraceReader
+from controller.node import TIMELINE_TOPIC
 
-#: The topics of the per-cycle timeline (realtime): the bridge's valve record and the
-#: controller's timeline (spelled here: hilcan reads traces, it does not import the nodes).
-VALVE_TOPIC = "/bridge/valve"
-TIMELINE_TOPIC = "/controller/timeline"
-#: The segments of a command's latency, in order, and how each is computed.
+#: The segments of a command's latency, in order, and how each is computed, from the
+#: realtime timeline: the bridge's valve record and the controller's timeline.
 SEGMENTS = (
     ("sensors to controller", "sensor_sent_ns", "sensors_rx_ns"),
     ("controller decode + law", "sensors_rx_ns", "law_done_ns"),

@@ -41,7 +41,7 @@ import can
 
 from can_bridge.mapping import Mapping
 from can_bridge.protocol import Protocol, RxStatus
-from can_bridge.protocol.frames import from_can_message, to_can_message
+from can_bridge.protocol.frames import SENSORS_VALID, from_can_message, to_can_message
 from can_bridge.rt import (
     CycleCost,
     UnknownFrames,
@@ -61,9 +61,6 @@ STATUS_EVERY_S = 0.1
 MAX_DRAIN = 1024
 #: Realtime: the valve record of each cycle run (which command was applied).
 VALVE_TOPIC = "/bridge/valve"
-#: All sensor-valid flags set (SensorStatus bits 0 and 1: each sensor message
-#: carries two measured signals, one flag each).
-SENSORS_VALID = 0b0011
 
 
 class Mode(enum.StrEnum):

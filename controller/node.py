@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 import can
 
 from can_bridge.protocol import Protocol, RxStatus
-from can_bridge.protocol.frames import from_can_message, to_can_message
+from can_bridge.protocol.frames import SENSORS_VALID, from_can_message, to_can_message
 from can_bridge.rt import CycleCost, UnknownFrames, realtime_section, tick_ns
 from can_bridge.trace import INTERNALS_TOPIC, TraceWriter
 from controller.app import ControlApp
@@ -56,8 +56,6 @@ _TIMELINE_SCHEMA = {
 }
 #: Realtime: at most this many frames are drained at once (a flood cannot hold a cycle).
 MAX_DRAIN = 1024
-#: SensorStatus validity flags of a sensor message: bit0 and bit1, one per measured signal.
-SENSORS_VALID = 0b11
 
 
 class Status(enum.StrEnum):

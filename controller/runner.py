@@ -19,10 +19,9 @@ from can_bridge.scenario import Scenario
 from can_bridge.trace import TraceWriter
 from controller.app import make_app
 from controller.node import ControllerNode, ControllerStats
-from controller.stick_cylinder import make_law
 from hilcan import __version__
 
-__all__ = ["SensorCycleClock", "make_law", "run_controller"]
+__all__ = ["SensorCycleClock", "run_controller"]
 
 
 class SensorCycleClock:
@@ -77,7 +76,7 @@ def run_controller(
     A realtime scenario runs the node's overload policy and real-time hygiene
     (``rt_priority``: the SCHED_FIFO priority to ask for, ``None`` for none).
     """
-    protocol = secure_protocol(load_protocol(scenario.run.plant), scenario.security)
+    protocol = secure_protocol(load_protocol(scenario.protocol_source), scenario.security)
     owns_bus = isinstance(bus, BusConfig)
     the_bus = open_bus(bus) if isinstance(bus, BusConfig) else bus
     trace = TraceWriter(trace_path, profile="hilcan") if trace_path else None

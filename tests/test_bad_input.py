@@ -264,10 +264,10 @@ def test_scenario_problems_through_the_controller_entry_point(tmp_path) -> None:
 
 @pytest.fixture
 def mapping_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
-    """A folder standing in for can_bridge/mappings (the plant's mapping is found by name)."""
+    """A folder standing in for the machines' mappings (a plant's mapping is found by name)."""
     folder = tmp_path / "mappings"
     folder.mkdir()
-    monkeypatch.setattr(can_bridge.mapping, "MAPPING_DIR", folder)
+    monkeypatch.setattr(can_bridge.mapping, "mapping_file", lambda name: folder / f"{name}.toml")
     return folder
 
 
@@ -502,7 +502,7 @@ def test_an_fmu_error_mid_run_is_one_error_naming_the_call(failed_run) -> None:
     err = one_error(proc.returncode, proc.stderr)
     assert "stick_cylinder.fmu: fmi2DoStep returned Error" in err
     assert "became non-finite at t = 0.26" in err  # the FMU's own reason
-    assert f"trace up to the failure: {out}" in proc.stdout
+    assert f"trace up to the failure: {out}" in proc.stderr  # a notice: stderr
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]  # no parts left
 
 

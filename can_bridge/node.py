@@ -405,7 +405,6 @@ class Bridge:
         """Realtime, behind: step the plant through ticks ``first .. due-1`` with no
         sensor set sent and no command taken (the valve holds, its timeout runs on);
         returns ``due``. Counted, and one ``cycles_skipped`` event per run of skips."""
-        cpu_start = time.thread_time_ns()
         for tick in range(first, due):
             self.tick = tick
             self._valve_update(tick, None)
@@ -416,7 +415,6 @@ class Bridge:
         self.stats.cycles = due
         if self.trace is not None:
             self.trace.event(self._log_ns(due), "cycles_skipped", {"first": first, "count": n})
-        self.stats.cost.add(time.thread_time_ns() - cpu_start)
         return due
 
     def _cycle(self, tick: int) -> None:

@@ -167,7 +167,11 @@ class ControllerNode:
         self._later: Counter[int] = Counter()  # sensor frames still waiting in this batch
         # a complete set held back to the end of its batch: (cycle, parts, read at ns)
         self._deferred: tuple[int, dict[str, dict[str, float]] | None, int] | None = None
-        self._batch_ns = 0  # realtime: thread CPU time when this batch's first frame was read
+        # realtime cycle cost: thread CPU time spent on each cycle's frames so far, the
+        # cycle of the sensor frame being handled, and the cycle acted on while handling it
+        self._set_cpu: dict[int, int] = {}
+        self._frame_cycle: int | None = None
+        self._acted: int | None = None
         self._frame_rx_ns = 0  # realtime: when the frame being handled was read (monotonic)
         self._set_rx_ns = 0  # realtime: when the frame completing the set acted on was read
         self._unknown = UnknownFrames(
@@ -271,6 +275,7 @@ class ControllerNode:
         if result.message not in self._sensor_messages:
             return  # the actuator's status: recorded above, not acted on
         cycle = int(result.signals["Cycle"])
+        self._frame_cycle = cycle
         if cycle == self._last_cycle or (self._deferred and cycle == self._deferred[0]):
             return  # a late sibling of the set already answered (e.g. after a corrupt frame)
         status_ok = int(result.signals["SensorStatus"]) & SENSORS_VALID == SENSORS_VALID
@@ -319,8 +324,14 @@ class ControllerNode:
             self._step_invalid(cycle)
         else:
             self._step(cycle, parts)
-        if self.realtime:
-            self.stats.cost.add(time.thread_time_ns() - self._batch_ns)
+        self._acted = cycle
+
+    def _add_cost(self, cycle: int) -> None:
+        """Realtime: the cost of the cycle just acted on (the CPU time of its own frames,
+        law and command; the checks of the sets it overtook are not its cost)."""
+        self.stats.cost.add(self._set_cpu.pop(cycle, 0))
+        for old in [c for c in self._set_cpu if 0 < (cycle - c) % 256 < 128]:
+            del self._set_cpu[old]  # skipped or lost: no cycle to charge
 
     # ---- update + write ---------------------------------------------------------
 
@@ -422,7 +433,6 @@ class ControllerNode:
     def _on_batch(self, first: can.Message) -> None:
         """Realtime: ``first`` and every frame already pending behind it, in order;
         only the newest complete set among them is acted on."""
-        self._batch_ns = time.thread_time_ns()  # the work: CPU time, GIL and waits excluded
         batch = [(first, time.monotonic_ns())]
         while len(batch) < MAX_DRAIN:
             msg = self.bus.recv(timeout=0.0)
@@ -435,9 +445,23 @@ class ControllerNode:
             if msg.arbitration_id in ids:
                 self._later[msg.arbitration_id] -= 1
             self._frame_rx_ns = read_ns
+            self._frame_cycle = self._acted = None
+            cpu = time.thread_time_ns()  # the work: CPU time, GIL and waits excluded
             self._on_frame(msg)
+            self._charge(time.thread_time_ns() - cpu)
         self._later.clear()
         if self._deferred is not None:
             cycle, parts, rx_ns = self._deferred
             self._deferred = None
+            self._frame_cycle = cycle
+            cpu = time.thread_time_ns()
             self._act(cycle, parts, rx_ns)
+            self._charge(time.thread_time_ns() - cpu)
+
+    def _charge(self, cpu_ns: int) -> None:
+        """Add CPU time to the cycle of the frame just handled; close an acted cycle's cost."""
+        if self._frame_cycle is not None:
+            self._set_cpu[self._frame_cycle] = self._set_cpu.get(self._frame_cycle, 0) + cpu_ns
+        if self._acted is not None:
+            self._add_cost(self._acted)
+            self._acted = None

@@ -9,6 +9,9 @@
    and our lateness p99 as a ratio to cyclictest's p99.
 5. Bus load of each shipped DBC, and the frame rate of a recorded run.
 6. Growth of the cycle cost with the number of frames per cycle.
+7. The codec per frame, cantools against the compiled codec, every shipped message; and
+   the transport floor, a bare python-can ping-pong on the loop's buses, with the
+   realtime runs' command latency as a ratio to it (``bench/codec.py``).
 
 Figures are medians over repeats with the baseline measured in the same run;
 these machines are shared and noisy, so read ratios first.
@@ -29,7 +32,7 @@ import sys
 import time
 from pathlib import Path
 
-from bench import floor, fmu_step, loop, sections
+from bench import codec, floor, fmu_step, loop, sections
 from bench.common import write
 from can_bridge.scenario import load_scenario, with_overrides
 
@@ -47,9 +50,9 @@ def run(quick: bool, rt_priority: int | None = None) -> dict[str, object]:
     rt_duration = 5.0 if quick else 60.0
     say = lambda *a: print(*a, file=sys.stderr, flush=True)  # noqa: E731
     results: dict[str, object] = {"quick": quick}
-    say("1/6 FMU step cost ...")
+    say("1/7 FMU step cost ...")
     results["fmu_step"] = {p: fmu_step.bench_plant(p, calls, repeats) for p in fmu_step.PLANTS}
-    say("2/6 closed-loop throughput and hot path ...")
+    say("2/7 closed-loop throughput and hot path ...")
     scenario = with_overrides(load_scenario("pulsed"), duration_s=duration)
     rates = {
         "a_direct_calls": loop.direct(scenario),
@@ -63,9 +66,9 @@ def run(quick: bool, rt_priority: int | None = None) -> dict[str, object]:
         k: (None if v is None else base / v) for k, v in rates.items()
     }
     results["hot_path_us"] = sections.hot_path(calls, repeats)
-    say("3/6 recording overhead ...")
+    say("3/7 recording overhead ...")
     results["recording"] = sections.recording_overhead(duration)
-    say("4/6 realtime at 300 Hz and 1 kHz, each beside the machine's floor (cyclictest) ...")
+    say("4/7 realtime at 300 Hz and 1 kHz, each beside the machine's floor (cyclictest) ...")
     results["realtime"] = []
     for rate in (300.0, 1000.0):
         rt = sections.realtime(rate, rt_duration, rt_priority)
@@ -75,10 +78,15 @@ def run(quick: bool, rt_priority: int | None = None) -> dict[str, object]:
             floor_p99_s = base_floor["p99_us"] / 1e6  # type: ignore[operator]
             rt["lateness_p99_to_cyclictest_p99"] = p99 / rate / max(floor_p99_s, 1e-6)
         results["realtime"].append(rt)
-    say("5/6 bus load ...")
+    say("5/7 bus load ...")
     results["bus_load"] = sections.bus_loads(2.0 if quick else 10.0)
-    say("6/6 growth with frames per cycle ...")
+    say("6/7 growth with frames per cycle ...")
     results["growth"] = sections.growth(calls // 3, repeats)
+    say("7/7 codec per frame and transport floor ...")
+    results["codec"] = codec.codec_costs(calls, repeats)
+    transport = codec.transport_floor(500 if quick else 5000, ok)
+    transport["loop_latency_over_floor"] = codec.latency_ratios(results["realtime"], transport)
+    results["transport_floor"] = transport
     results["wall_s"] = time.monotonic() - t0
     if not ok:
         results["cross_process_skipped"] = why
@@ -130,6 +138,7 @@ def print_table(r: dict) -> None:
         f"linear: {g['linear']} (R² {g['r_squared']:.4f}, max residual "
         f"{g['max_relative_residual']:.1%})"
     )
+    codec.print_report(r["codec"], r["transport_floor"])
     print(f"\nwall time {r['wall_s']:.0f} s")
 
 

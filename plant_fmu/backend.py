@@ -3,6 +3,8 @@
 FMUs as package data. Both ``pip install .`` and ``pip install -e .`` go
 through here, so an install always carries freshly built FMUs. An FMU already
 built from the present sources is kept (``plant_fmu.build.fmu_is_current``).
+The compiled codec (``can_bridge/protocol/_ccodec``, generated from every DBC
+file, ``plant_fmu.build.build_codec``) is built next, every time.
 
 The wheel holds the FMUs' shared libraries, so it is tagged for the platform
 that built it (``py3-none-linux_x86_64``), not ``any``. The sdist holds sources
@@ -17,7 +19,7 @@ from pathlib import Path
 
 from setuptools import build_meta as _setuptools
 
-from plant_fmu.build import build_all
+from plant_fmu.build import build_all, build_codec
 
 get_requires_for_build_wheel = _setuptools.get_requires_for_build_wheel
 get_requires_for_build_sdist = _setuptools.get_requires_for_build_sdist
@@ -37,6 +39,11 @@ def _build_fmus() -> None:
         print(f"hilcan: built {path}", flush=True)
 
 
+def _build_codec() -> None:
+    path = build_codec(say=lambda line: print(f"hilcan: {line}", flush=True))
+    print(f"hilcan: built {path}", flush=True)
+
+
 def _platform_tagged(config_settings: dict | None) -> dict:
     """``config_settings`` with bdist_wheel's ``--plat-name`` set to this platform (the
     FMUs' binaries are this platform's), unless the caller already chose one."""
@@ -51,6 +58,7 @@ def _platform_tagged(config_settings: dict | None) -> dict:
 
 def build_wheel(wheel_directory, config_settings=None, metadata_directory=None):
     _build_fmus()
+    _build_codec()
     return _setuptools.build_wheel(
         wheel_directory, _platform_tagged(config_settings), metadata_directory
     )
@@ -58,4 +66,5 @@ def build_wheel(wheel_directory, config_settings=None, metadata_directory=None):
 
 def build_editable(wheel_directory, config_settings=None, metadata_directory=None):
     _build_fmus()
+    _build_codec()
     return _setuptools.build_editable(wheel_directory, config_settings, metadata_directory)

@@ -33,6 +33,7 @@ __all__ = [
     "le0",
     "one_of",
     "probability",
+    "resolve_file",
     "schema_of",
     "toml_type",
     "type_problem",
@@ -271,3 +272,20 @@ def check_kind_table(
     if set(values) != set(schema):
         return None
     return cls(**values)
+
+
+_PACKAGE_REF = re.compile(r"^([A-Za-z_][A-Za-z0-9_.]*):(?!//)(.+)$")
+
+
+def resolve_file(value: str, folder: Path) -> Path:
+    """A file a configuration names: ``package:path/inside`` (a data file shipped in an
+    installed package, wherever it is installed), else a path relative to ``folder`` (the
+    configuration file's own). The file need not exist."""
+    import importlib.util
+
+    found = _PACKAGE_REF.match(value)
+    if found and len(found.group(1)) > 1:  # not a Windows drive letter
+        spec = importlib.util.find_spec(found.group(1))
+        if spec is not None and spec.submodule_search_locations:
+            return Path(next(iter(spec.submodule_search_locations))) / found.group(2)
+    return folder / Path(value).expanduser()

@@ -414,7 +414,7 @@ def test_sigkill_leaves_the_other_node_safe_and_no_frame_lost(tmp_path: Path, vi
     """Bridge and controller as two processes on the cross-process bus, with `hilcan
     record` listening as an independent witness; one node is killed with SIGKILL one
     second of plant time in. The survivor reaches its safe state, the killed node's
-    trace is recovered by the merge, and every frame the recorder saw on the bus — before
+    trace is finished by its writer process (or recovered by the merge), and every frame the recorder saw on the bus — before
     the kill and after — is in the merged trace, because the survivor recorded it (as tx,
     or as rx of the killed node's frames). The killed node's own file loses only what it
     wrote after its last flush (the writer flushes every 50 ms): measured, and bounded."""
@@ -450,7 +450,10 @@ def test_sigkill_leaves_the_other_node_safe_and_no_frame_lost(tmp_path: Path, vi
     assert proc.returncode == 0, proc.stdout + proc.stderr
     report = merge([tmp_path / "bridge.mcap", tmp_path / "controller.mcap"], tmp_path / "m.mcap")
     names = [i.path.stem for i in report.recovered]
-    assert names == [victim]  # the killed node's file was truncated and recovered
+    # the killed node's trace writer runs in a process of its own, which sees its input end
+    # and finishes the file; were it killed too, the file would be truncated and the merge
+    # would recover it. Either way the file is readable:
+    assert names in ([], [victim])
     merged, recorded = TraceReader(tmp_path / "m.mcap"), TraceReader(tmp_path / "rec.mcap")
 
     def key(f: dict[str, Any]) -> tuple[int, bytes]:

@@ -33,7 +33,7 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
-from can_bridge.tomlcheck import REQUIRED, Checker, Key, check_kind_table, schema_of
+from can_bridge.tomlcheck import REQUIRED, Checker, Key, check_kind_table, resolve_file, schema_of
 from can_bridge.trace.plots import Signal, new_figure, numeric
 from can_bridge.trace.writer import INTERNALS_TOPIC, TRUTH_TOPIC
 from controller.app import AppOutput
@@ -251,20 +251,21 @@ def parse_controller(
 ) -> ArmControllerSpec | None:
     """``[controller]``: the fields of :class:`SlidingModeParams` but ``dt_s``, and the task's.
 
-    ``nominal_urdf`` is resolved against the scenario's folder and must exist.
+    ``nominal_urdf`` is a file relative to the scenario's folder, or ``package:path`` inside
+    an installed package (see :func:`~can_bridge.tomlcheck.resolve_file`); it must exist.
     """
     law_schema = schema_of(SlidingModeParams, exclude=("dt_s",))
     schema = {**law_schema, **_TASK_KEYS}
     values = checker.keys(raw, "controller", schema)
     if set(values) != set(schema) or dt_s is None:
         return None
-    urdf = checker.path.parent / Path(values["nominal_urdf"]).expanduser()
-    if not urdf.is_file():
-        checker.add("controller", "nominal_urdf", f"no such file: {urdf}")
-        return None
     law = SlidingModeParams(dt_s=dt_s, **{k: values[k] for k in law_schema})
     for key, what in law.problems():
         checker.add("controller", key, what)
+    urdf = resolve_file(values["nominal_urdf"], checker.path.parent)
+    if not urdf.is_file():
+        checker.add("controller", "nominal_urdf", f"no such file: {urdf}")
+        return None
     task = {k: values[k] for k in _TASK_KEYS if k != "nominal_urdf"}
     return ArmControllerSpec(law=law, nominal_urdf=urdf.resolve(), **task)
 

@@ -417,7 +417,8 @@ def test_sigkill_leaves_the_other_node_safe_and_no_frame_lost(tmp_path: Path, vi
     trace is finished by its writer process (or recovered by the merge), and every frame
     the recorder saw on the bus — before the kill and after — is in the merged trace,
     because the survivor recorded it (as tx, or as rx of the killed node's frames). The
-    killed node's own file loses only what it wrote after its last flush (the writer flushes every 50 ms): measured, and bounded."""
+    killed node's own file loses only what it wrote after its last flush (the writer
+    flushes every 50 ms): measured, and bounded."""
     from test_swap import in_netns
 
     from can_bridge.trace import FRAMES_TOPIC, merge

@@ -28,10 +28,8 @@ KNOWN_VIOLATIONS: dict[tuple[str, str], str] = {
     # the controller's runner still builds its receive-path faults and tick clock from the
     # bridge side's modules (the one node skeleton is not written yet)
     ("controller/runner.py", "can_bridge.faults"): "fault wrappers not yet injected",
-    ("controller/runner.py", "can_bridge.node"): "tick_ns lives in the bridge node",
     ("controller/runner.py", "can_bridge.scenario"): "the controller reads the whole scenario",
     ("controller/__main__.py", "can_bridge.scenario"): "the controller reads the whole scenario",
-    ("controller/node.py", "can_bridge.node"): "its clock helpers live in the bridge node",
 }
 
 

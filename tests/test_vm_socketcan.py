@@ -35,7 +35,9 @@ needs_vm = pytest.mark.skipif(isinstance(_host, str), reason=str(_host))
 @pytest.fixture(scope="module")
 def guest(request: pytest.FixtureRequest) -> VmResult:
     assert not isinstance(_host, str)
-    result = run_in_vm(f"bash {shlex.quote(str(GUEST_SCRIPT))}", host=_host)
+    # software emulation (no KVM here): the guest script takes 10-15 minutes on a quiet
+    # 2-core machine, more on a loaded one
+    result = run_in_vm(f"bash {shlex.quote(str(GUEST_SCRIPT))}", host=_host, timeout_s=1800.0)
     capture = request.config.pluginmanager.getplugin("capturemanager")
     with capture.global_and_fixture_disabled():
         print(f"\n----- VM guest output ({GUEST_SCRIPT.name}, kernel {result.kernel}) -----")

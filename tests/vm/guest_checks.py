@@ -91,25 +91,27 @@ def frames() -> None:
 
 
 def alone(trace_path: str) -> None:
-    """The bridge alone, cansend a bad-CRC then a valid command: the bad one is dropped
-    and counted, the valid one moves the spool, then the timeout brings it to neutral."""
+    """The bridge alone in realtime, cansend a bad-CRC then a valid command echoing cycle 0:
+    the bad one is dropped and counted; the valid one is decoded but answers a cycle older
+    than the newest sensor set, so the valve ECU drops it as stale and never moves the spool
+    (a command computed from old data is never applied)."""
+    import json
+
     trace = TraceReader(trace_path)
     events = [d for _, _, d in trace.messages([EVENTS_TOPIC])]
     for e in events:
-        print(f"  event {e['kind']}: {e['detail']}")
+        if e["kind"] not in ("deadline_miss", "cycles_skipped"):
+            print(f"  event {e['kind']}: {e['detail']}")
     drops = [e for e in events if e["kind"] == "frame_dropped"]
     check(any(e["detail"]["reason"] == "wrong_crc" for e in drops), "bad CRC dropped, counted")
-    states = [
-        e["detail"]["state"] for e in events if e["kind"] in ("valve_state", "safe_state_entered")
-    ]
-    check(states[:2] == ["DEVICE_ACTIVE", "FAULT_DISABLED"], f"valve states {states}")
-    entered = next(e for e in events if e["kind"] == "safe_state_entered")
-    check(entered["detail"]["reason"] == "TIMEOUT", f"safe state for {entered['detail']}")
     _t_cmd, u = trace.series("/can/decoded/ValveCommand", "SpoolCommand")
-    check(len(u) == 1 and abs(u[0] - 2.0) < 1e-9, f"one valid command of 2.0 V: {u}")
+    check(len(u) == 1 and abs(u[0] - 2.0) < 1e-9, f"one valid command of 2.0 V decoded: {u}")
+    summary = json.loads(trace.metadata()["bridge_summary"]["json"])
+    check(summary["stale_commands"] == 1, f"and dropped as stale: {summary['stale_commands']}")
+    states = [e["detail"]["state"] for e in events if e["kind"] == "valve_state"]
+    check("DEVICE_ACTIVE" not in states, f"the valve never applied it: states {states}")
     _t, spool = trace.series(TRUTH_TOPIC, "spool_position")
-    check(float(np.max(spool)) > 0.1, f"the spool moved (max {np.max(spool):.3f} of 0.4)")
-    check(abs(float(spool[-1])) < 0.02, f"and came back to neutral ({spool[-1]:.4f})")
+    check(float(np.max(np.abs(spool))) < 0.02, f"the spool stayed neutral ({np.max(spool):.4f})")
 
 
 def controller_alone(original: str, replayed: str) -> None:

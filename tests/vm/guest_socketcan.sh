@@ -115,7 +115,7 @@ cosim_kill_controller() { # SIGKILL of the controller process at 1 s: the valve 
     "${checks[@]}" kill /tmp/kill.mcap
 }
 
-bridge_alone_cansend() { # the simulated machine alone; commands from cansend, bad CRC, then valid
+bridge_alone_cansend() { # the machine alone, realtime; cansend: a bad CRC, then a valid but stale command
     cd /tmp || return 1
     local frames bad good bridge status
     frames=$("${checks[@]}" frames) || return 1

@@ -24,7 +24,14 @@ Every message must carry, in the DBC:
   ``NmStationAddress``.
 
 The bus bitrate is the database attribute ``Baudrate`` (cantools exposes it as
-``Database.buses[0].baudrate``).
+``Database.buses[0].baudrate``). A CAN FD protocol declares its messages
+``VFrameFormat = ExtendedCAN_FD`` (cantools' ``Message.is_fd``), each with more than 8
+data bytes (a DLC code's length: 12, 16, 20, 24, 32, 48 or 64; a message of 8 bytes or
+fewer travels as a classic frame, which an FD bus carries too), and the data-phase
+bitrate as the database attribute ``BaudRateCANFD`` (``Baudrate`` is then the nominal,
+arbitration-phase one). Profile 1 protects FD frames too, over all their bytes: its
+CRC-8 does not cover the length, and over a codeword longer than 255 bits it no longer
+detects every 2-bit error (see the README of the FD plant).
 """
 
 from __future__ import annotations
@@ -71,6 +78,10 @@ P01_MAX_DELTA_COUNTER = 14
 P01_DATA_ID_MODE = e2e.p01.E2E_P01_DATAID_BOTH
 
 _EXPECTED_E2E_LAYOUT = {CRC_SIGNAL: (0, 8), COUNTER_SIGNAL: (8, 4)}
+#: Database attribute with the CAN FD data-phase bitrate (bit/s).
+FD_BITRATE_ATTRIBUTE = "BaudRateCANFD"
+#: Data lengths a CAN FD frame can have beyond the classic 8 (DLC codes 9..15).
+FD_LENGTHS = (12, 16, 20, 24, 32, 48, 64)
 _PLANT_NAME = re.compile(r"^[a-z][a-z0-9_]*$")
 
 SignalValue = int | float | str
@@ -238,7 +249,10 @@ class Protocol:
         self._by_name = {m.name: m for m in self.messages}
         self._by_pgn = {m.pgn: m for m in self.messages}
         bus = database.buses[0]
+        #: Nominal (arbitration-phase) bitrate, bit/s.
         self.bitrate: int = int(bus.baudrate)
+        #: CAN FD data-phase bitrate, bit/s; ``None`` for a classic protocol.
+        self.data_bitrate: int | None = _fd_bitrate(database)
 
     def __repr__(self) -> str:
         return f"Protocol({self.name!r}, {len(self.messages)} messages, {self.bitrate} bit/s)"
@@ -737,6 +751,11 @@ def _load_and_validate(path: Path) -> tuple[Database | None, list[MessageSpec], 
         problems.append(f"{where()}: no bus bitrate (database attribute Baudrate)")
     if not database.messages:
         problems.append(f"{where()}: no messages")
+    if any(m.is_fd for m in database.messages) and _fd_bitrate(database) is None:
+        problems.append(
+            f"{where()}: CAN FD messages but no data bitrate "
+            f"(database attribute {FD_BITRATE_ATTRIBUTE})"
+        )
     node_address = {}
     for node in database.nodes:
         attr = node.dbc.attributes.get(NODE_ADDRESS_ATTRIBUTE) if node.dbc else None
@@ -774,6 +793,11 @@ def _message_lines(text: str) -> dict[int, int]:
     return out
 
 
+def _fd_bitrate(database: Database) -> int | None:
+    attr = database.dbc.attributes.get(FD_BITRATE_ATTRIBUTE) if database.dbc else None
+    return int(attr.value) if attr is not None and int(attr.value) > 0 else None
+
+
 def _attribute(message: Message, name: str) -> Any:
     attr = message.dbc.attributes.get(name) if message.dbc else None
     return None if attr is None else attr.value
@@ -783,7 +807,12 @@ def _message_problems(message: Message, node_address: Mapping[str, int]) -> list
     problems = []
     if not message.is_extended_frame:
         problems.append(f"standard 11-bit ID {message.frame_id:#x}; J1939 needs a 29-bit ID")
-    if message.is_fd or not 0 < message.length <= 8:
+    if message.is_fd and message.length not in FD_LENGTHS:
+        problems.append(
+            f"DLC {message.length}: a CAN FD message carries one of "
+            f"{', '.join(map(str, FD_LENGTHS))} bytes (8 or fewer: declare it classic)"
+        )
+    elif not message.is_fd and not 0 < message.length <= 8:
         problems.append(f"DLC {message.length}: classic CAN frames carry 1..8 bytes")
     if message.is_multiplexed():
         problems.append("multiplexed messages are not supported")

@@ -9,7 +9,14 @@ from pathlib import Path
 import pytest
 
 from can_bridge.protocol import bus_load, frame_bits_worst_case, load_protocol
-from can_bridge.protocol.busload import frame_bits_unstuffed, stuff_bits_worst_case
+from can_bridge.protocol.busload import (
+    FD_LENGTHS,
+    fd_frame_bits_unstuffed,
+    fd_frame_bits_worst_case,
+    frame_bits_unstuffed,
+    frame_time_worst_case_s,
+    stuff_bits_worst_case,
+)
 from hilcan.cli import main
 
 PROTO = load_protocol("stick_cylinder")
@@ -271,3 +278,80 @@ def test_cli_reports_a_bad_dbc(tmp_path: Path, capsys: pytest.CaptureFixture[str
     bad.write_text('VERSION ""\n\nBU_: A\n\nBO_ 256 M: 8 A\n SG_ S : 0|8@1+ (1,0) [0|1] "" A\n')
     assert main(["bus-load", "--dbc", str(bad)]) == 1
     assert str(bad) in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- CAN FD
+# ISO 11898-1:2015 FD extended data frame with bit-rate switch, from the field list:
+# nominal: SOF | base ID (11) | SRR | IDE | ID extension (18) | RRS | FDF | res | BRS
+# data:    ESI | DLC (4) | data | stuff count (4) | CRC (17/21) | CRC delimiter
+# nominal: ACK slot | ACK delimiter | EOF (7) | intermission (3)
+# SOF..data are dynamically stuffed; stuff count and CRC carry fixed stuff bits (one before
+# the stuff count, one after every fourth bit), whatever their values: their length does not
+# depend on the CRC's value.
+
+FD_DLC_CODE = {n: c for c, n in enumerate(FD_LENGTHS)}
+
+
+def fd_dynamic_bits(arbitration_id: int, data: bytes) -> tuple[list[int], int]:
+    """SOF..end of data before stuffing, and how many of them are in the nominal phase."""
+    ident = bits_of(arbitration_id, 29)
+    nominal = [0, *ident[:11], 1, 1, *ident[11:], 0, 1, 0, 1]  # ..RRS FDF res BRS
+    data_phase = [0, *bits_of(FD_DLC_CODE[len(data)], 4)]  # ESI, DLC
+    for byte in data:
+        data_phase += bits_of(byte, 8)
+    return nominal + data_phase, len(nominal)
+
+
+def fd_frame_length(arbitration_id: int, data: bytes) -> tuple[int, int]:
+    """(nominal, data) bit times of one real FD frame, stuffing applied bit by bit."""
+    bits, n_nominal = fd_dynamic_bits(arbitration_id, data)
+    wire_nominal = wire_data = 0
+    last, run = None, 0
+    for i, bit in enumerate(bits):
+        run = run + 1 if bit == last else 1
+        last = bit
+        extra = 0
+        if run == 5:
+            extra, last, run = 1, 1 - bit, 1
+        if i < n_nominal:
+            wire_nominal += 1 + extra
+        else:
+            wire_data += 1 + extra
+    fixed = 4 + (17 if len(data) <= 16 else 21)
+    fixed_stuff = len(range(0, fixed, 4))  # before bits 1, 5, 9, ... of the field
+    return wire_nominal + 12, wire_data + fixed + fixed_stuff + 1
+
+
+def test_fd_formula_bounds_every_random_frame_in_each_phase() -> None:
+    rng = random.Random(5)
+    for _ in range(3000):
+        dlc = rng.choice(FD_LENGTHS)
+        arb_id = rng.getrandbits(29)
+        data = rng.randbytes(dlc)
+        nominal, data_bits = fd_frame_length(arb_id, data)
+        lo_n, lo_d = fd_frame_bits_unstuffed(dlc)
+        hi_n, hi_d = fd_frame_bits_worst_case(dlc)
+        assert lo_n <= nominal <= hi_n
+        assert lo_d <= data_bits <= hi_d
+
+
+@pytest.mark.parametrize("dlc", [0, 8, 12, 16, 20, 24, 32, 48, 64])
+def test_fd_formula_is_near_a_stuffing_pattern_frame(dlc: int) -> None:
+    """The best frame of one repeated data byte (e.g. 0x0F: a stuff bit every four bits)
+    after an identifier of zeros comes within a few bits of the bound in each phase (the
+    fixed SRR, IDE, FDF, BRS, ESI bits keep real frames under it)."""
+    nominal, data_bits = max(fd_frame_length(0, bytes([b] * dlc)) for b in range(256))
+    hi_n, hi_d = fd_frame_bits_worst_case(dlc)
+    assert hi_n - 3 <= nominal <= hi_n
+    assert hi_d - 2 <= data_bits <= hi_d, (dlc, data_bits, hi_d)
+
+
+def test_fd_crc_length_and_published_sizes() -> None:
+    assert fd_frame_bits_unstuffed(16)[1] == 5 + 128 + 4 + 17 + 6 + 1
+    assert fd_frame_bits_unstuffed(20)[1] == 5 + 160 + 4 + 21 + 7 + 1
+    assert fd_frame_bits_worst_case(64) == (56, 680)
+    with pytest.raises(ValueError, match="DLC"):
+        fd_frame_bits_worst_case(10)
+    # 192 µs for a 64-byte frame at 1 Mbit/s nominal, 5 Mbit/s data
+    t = frame_time_worst_case_s(64, 1_000_000, fd=True, data_bitrate=5_000_000)
+    assert t == pytest.approx(56e-6 + 680 / 5e6)

@@ -1,6 +1,6 @@
 """Fuzzing with hypothesis: every frame decoder, the E2E Profile 1 check, the J1939 helpers
 and both nodes' frame handlers, fed random identifiers (11/29-bit, out of range), remote,
-error and CAN FD frames, DLCs 0..8 and random payloads.
+error and CAN FD frames, DLCs 0..8 (classic) and up to 64 (FD), and random payloads.
 
 The decoders are fuzzed for every message of every DBC in ``can_bridge/protocol/``, found
 when the tests are collected, so a protocol added later is covered without touching this file.
@@ -13,12 +13,14 @@ The counting contract of both nodes' frame handlers (``Bridge._on_frame``,
 ``ControllerNode._on_frame``): every received frame is exactly one of
 
 - *accepted*: it passed the node's receiver (source address, length, E2E, ranges); not a drop;
-- *not ours*: a classic 29-bit data frame whose PGN is a message of the protocol this node
-  does not consume (the bridge consumes the mapping's command message, the controller the
-  sensor messages and ``ValveStatus``; a node's own broadcasts echoed back are not ours);
-  not a drop;
+- *not ours*: a 29-bit data frame (classic up to 8 bytes, or CAN FD of 12..64) whose PGN
+  is a message of the protocol this node does not consume (the bridge consumes the mapping's
+  command message, the controller the sensor messages and ``ValveStatus``; a node's own
+  broadcasts echoed back are not ours); not a drop;
 - *rejected*: everything else, counted once in ``stats.drops`` under its reason: a standard-ID,
-  remote, error or CAN FD frame, an identifier beyond 29 bits or more than 8 data bytes
+  remote or error frame, an identifier beyond 29 bits, a classic frame of more than 8 data
+  bytes, an FD frame of 8 bytes or fewer (hilcan sends those classic) or of a length no DLC
+  code gives
   (``not_a_29bit_data_frame``), an unknown PGN (``unknown_id``), or a consumed message
   failing its check (the receiver's reason).
 """
@@ -48,6 +50,7 @@ from can_bridge.protocol import (
     available_protocols,
     load_protocol,
 )
+from can_bridge.protocol.busload import FD_LENGTHS
 from can_bridge.protocol.codec import (
     COUNTER_SIGNAL,
     CRC_SIGNAL,
@@ -137,6 +140,11 @@ def identifiers(proto: Protocol) -> st.SearchStrategy[int]:
 
 
 payloads = st.binary(min_size=0, max_size=8)
+#: CAN FD payloads: every length a DLC code gives, and others a bus never delivers.
+fd_payloads = st.one_of(
+    st.sampled_from(FD_LENGTHS).flatmap(lambda n: st.binary(min_size=n, max_size=n)),
+    st.binary(min_size=0, max_size=70),
+)
 
 
 @st.composite
@@ -145,7 +153,7 @@ def raw_messages(draw: st.DrawFn, proto: Protocol) -> can.Message:
     arbitration_id = draw(identifiers(proto))
     remote = draw(st.booleans())
     fd = draw(st.sampled_from([False, False, False, True]))
-    data = b"" if remote else draw(st.binary(min_size=0, max_size=64) if fd else payloads)
+    data = b"" if remote else draw(fd_payloads if fd else payloads)
     return can.Message(
         arbitration_id=arbitration_id,
         is_extended_id=draw(st.sampled_from([True, True, True, False])),
@@ -214,14 +222,16 @@ def p01_crc(data: bytes, data_id: int) -> int:
     return crc8_j1850(bytes([data_id & 0xFF, data_id >> 8]) + data[1:])
 
 
-def classic_29bit(msg: can.Message) -> bool:
+def data_frame_29bit(msg: can.Message) -> bool:
+    """A 29-bit data frame hilcan's protocols can send: classic of 0..8 bytes, or CAN FD of
+    a DLC code's length beyond 8."""
+    n = len(msg.data)
     return (
         msg.is_extended_id
         and not msg.is_remote_frame
         and not msg.is_error_frame
-        and not msg.is_fd
         and 0 <= msg.arbitration_id <= MAX_EXTENDED_ID
-        and len(msg.data) <= 8
+        and ((n > 8 and n in FD_LENGTHS) if msg.is_fd else n <= 8)
     )
 
 
@@ -322,9 +332,11 @@ def test_valid_frames_are_accepted_in_sequence_and_decode_to_what_was_sent(
 def test_every_one_and_two_bit_payload_error_is_rejected(
     plant: str, name: str, data: st.DataObject
 ) -> None:
-    """CRC-8 with the primitive polynomial 0x1D detects every 1- and 2-bit error in a
-    codeword shorter than 255 bits (here at most 16 data-ID + 64 frame bits). A rejected
-    frame leaves the counter state alone: the intact frame is accepted right after."""
+    """CRC-8 with the primitive polynomial 0x1D (period 255) detects every 1-bit error, and
+    every 2-bit error but those whose distance in the codeword (16 data-ID bits, then the
+    frame from byte 1, then the CRC byte 0) is a multiple of 255: none in a codeword shorter
+    than 256 bits (classic frames, CAN FD frames up to 24 bytes). A rejected frame leaves the
+    counter state alone: the intact frame is accepted right after."""
     proto = protocol(plant)
     spec = proto.message(name)
     arb_id, good = proto.sender(name).encode(data.draw(signal_values(spec)))
@@ -337,10 +349,42 @@ def test_every_one_and_two_bit_payload_error_is_rejected(
         st.lists(st.tuples(st.integers(0, nbits - 1), st.integers(0, nbits - 1)), max_size=40)
     )
     for a, b in pairs:
-        if a != b:
+        distance = abs(codeword_position(a, spec.dlc) - codeword_position(b, spec.dlc))
+        if a != b and distance % 255:
             assert receiver.check(arb_id, flip(good, a, b)).status is RxStatus.WRONG_CRC
     assert receiver.check(arb_id, good).ok
     assert receiver.drops[RxStatus.WRONG_CRC] == sum(receiver.drops.values())
+
+
+def codeword_position(bit: int, dlc: int) -> int:
+    """Where frame bit ``bit`` (``flip``'s numbering: byte ``bit // 8``, bit ``bit % 8``
+    from the least significant) enters Profile 1's CRC, most significant bit first: the data
+    ID's 16 bits, bytes 1..dlc-1, then the CRC byte 0 as the remainder."""
+    byte, b = divmod(bit, 8)
+    return 16 + 8 * ((byte - 1) if byte else (dlc - 1)) + (7 - b)
+
+
+LONG_MESSAGES = [(p, n) for p, n in MESSAGES if 16 + 8 * protocol(p).message(n).dlc > 256]
+
+
+@pytest.mark.parametrize(("plant", "name"), LONG_MESSAGES)
+def test_profile1_misses_two_bit_errors_255_apart_in_long_fd_frames(plant: str, name: str) -> None:
+    """The limit of keeping Profile 1 on CAN FD (its README says so): in a frame whose
+    codeword exceeds 255 bits, two flipped bits 255 codeword positions apart pass the CRC-8."""
+    proto = protocol(plant)
+    spec = proto.message(name)
+    values = {s: 0.0 for s in spec.payload_signals}
+    values |= {s: 0 for s in spec.payload_signals if spec.choices(s)}
+    arb_id, good = proto.sender(name).encode(values)
+    a = 8 * 10  # byte 10, bit 0: a data byte well past the E2E header
+    b = next(
+        x
+        for x in range(8 * spec.dlc)
+        if codeword_position(x, spec.dlc) - codeword_position(a, spec.dlc) == 255
+    )
+    result = proto.decode(arb_id, flip(good, a, b))
+    assert result.status is not RxStatus.WRONG_CRC, result
+    assert proto.decode(arb_id, flip(good, a)).status is RxStatus.WRONG_CRC
 
 
 @pytest.mark.parametrize(("plant", "name"), MESSAGES)
@@ -401,9 +445,9 @@ def test_e2e_profile1_check_matches_an_independent_crc8(
 
 @FUZZ
 @given(msg=raw_messages(protocol(PLANTS[0])))
-def test_from_can_message_takes_only_classic_29bit_data_frames(msg: can.Message) -> None:
+def test_from_can_message_takes_only_29bit_data_frames(msg: can.Message) -> None:
     frame = from_can_message(msg)
-    if not classic_29bit(msg):
+    if not data_frame_29bit(msg):
         assert frame is None
         return
     assert frame == (msg.arbitration_id, bytes(msg.data))
@@ -411,9 +455,18 @@ def test_from_can_message_takes_only_classic_29bit_data_frames(msg: can.Message)
 
 
 @FUZZ
-@given(arb_id=st.integers(0, MAX_EXTENDED_ID), data=payloads)
+@given(
+    arb_id=st.integers(0, MAX_EXTENDED_ID),
+    data=st.one_of(
+        payloads,
+        st.sampled_from(FD_LENGTHS[9:]).flatmap(lambda n: st.binary(min_size=n, max_size=n)),
+    ),
+)
 def test_to_and_from_can_message_round_trip(arb_id: int, data: bytes) -> None:
-    assert from_can_message(to_can_message(arb_id, data)) == (arb_id, data)
+    """Up to 8 bytes a classic frame, beyond a CAN FD frame with bit-rate switch."""
+    msg = to_can_message(arb_id, data)
+    assert msg.is_fd == msg.bitrate_switch == (len(data) > 8)
+    assert from_can_message(msg) == (arb_id, data)
 
 
 @settings(max_examples=500, deadline=None, database=None)
@@ -552,8 +605,8 @@ def test_bridge_frame_handler_counts_every_rejected_frame_once(
         before = sum(bridge.stats.drops.values())
         got = bridge._on_frame(msg, tick)
         delta = sum(bridge.stats.drops.values()) - before
-        spec = spec_by_pgn(proto, msg.arbitration_id) if classic_29bit(msg) else None
-        if not classic_29bit(msg):
+        spec = spec_by_pgn(proto, msg.arbitration_id) if data_frame_29bit(msg) else None
+        if not data_frame_29bit(msg):
             assert (got, delta) == (None, 1)
             assert bridge.stats.drops[NOT_A_DATA_FRAME]
         elif spec is None:
@@ -586,8 +639,8 @@ def test_controller_frame_handler_counts_every_rejected_frame_once(
         before = sum(node.stats.drops.values())
         node._on_frame(msg)  # accepted sensor sets run the control program and answer
         delta = sum(node.stats.drops.values()) - before
-        spec = spec_by_pgn(proto, msg.arbitration_id) if classic_29bit(msg) else None
-        if not classic_29bit(msg):
+        spec = spec_by_pgn(proto, msg.arbitration_id) if data_frame_29bit(msg) else None
+        if not data_frame_29bit(msg):
             assert delta == 1
             assert node.stats.drops[NOT_A_DATA_FRAME]
         elif spec is None:

@@ -17,24 +17,36 @@ SENSORS_VALID = 0b0011
 
 #: Data bytes a classic CAN frame carries at most.
 CLASSIC_MAX_DLC = 8
+#: Data bytes a CAN FD frame carries at most.
+FD_MAX_DLC = 64
+#: The lengths a CAN FD frame can have (DLC codes 0..15).
+FD_LENGTHS = frozenset((*range(CLASSIC_MAX_DLC + 1), 12, 16, 20, 24, 32, 48, 64))
 
 
 def to_can_message(arbitration_id: int, data: bytes, timestamp: float = 0.0) -> can.Message:
     """A 29-bit data frame for ``(arbitration_id, data)`` as returned by ``Sender.encode``.
+
+    A payload of more than 8 bytes (a CAN FD message of the DBC) goes as a CAN FD frame with
+    bit-rate switch; 8 bytes or fewer as a classic frame, which a CAN FD bus carries as well.
+    The DBC check (:mod:`can_bridge.protocol.codec`) makes every FD message longer than 8
+    bytes, so the frame format follows from the DBC's DLC alone.
 
     Parameters
     ----------
     arbitration_id : int
         29-bit identifier.
     data : bytes
-        Payload, 0..8 bytes.
+        Payload: 0..8 bytes (classic), or 12, 16, 20, 24, 32, 48 or 64 (CAN FD).
     timestamp : float
         Seconds, as python-can uses it.
     """
+    fd = len(data) > CLASSIC_MAX_DLC
     return can.Message(
         arbitration_id=arbitration_id,
         data=data,
         is_extended_id=True,
+        is_fd=fd,
+        bitrate_switch=fd,
         timestamp=timestamp,
         check=True,
     )
@@ -43,18 +55,21 @@ def to_can_message(arbitration_id: int, data: bytes, timestamp: float = 0.0) -> 
 def from_can_message(message: can.Message) -> tuple[int, bytes] | None:
     """``(arbitration_id, data)`` of a received frame, or ``None`` if it cannot be ours.
 
-    Standard-ID, remote, error and CAN FD frames return ``None`` (the protocol
-    uses classic 29-bit data frames only), and so do frames no classic bus can
-    carry but a python-can ``Message`` built without checks can (an identifier
-    outside 0..0x1FFFFFFF, more than 8 data bytes); the caller counts them.
+    Standard-ID, remote and error frames return ``None``, and so do frames no bus can
+    carry but a python-can ``Message`` built without checks can (an identifier outside
+    0..0x1FFFFFFF, a classic frame of more than 8 data bytes, an FD frame of a length no
+    DLC code gives or of more than 64 bytes), and CAN FD frames of 8 bytes or fewer (the
+    protocols send those as classic frames, see :func:`to_can_message`); the caller counts
+    them.
     """
+    n = len(message.data)
     if (
         not message.is_extended_id
         or message.is_remote_frame
         or message.is_error_frame
-        or message.is_fd
         or not 0 <= message.arbitration_id <= MAX_EXTENDED_ID
-        or len(message.data) > CLASSIC_MAX_DLC
+        or (message.is_fd and (n <= CLASSIC_MAX_DLC or n not in FD_LENGTHS))
+        or (not message.is_fd and n > CLASSIC_MAX_DLC)
     ):
         return None
     return message.arbitration_id, bytes(message.data)

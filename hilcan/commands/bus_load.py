@@ -97,9 +97,11 @@ def run(args: argparse.Namespace) -> int:
     if args.standard_bitrates:
         bitrates += [b for b in STANDARD_BITRATES if b not in bitrates]
     loads = [bus_load(protocol, b) for b in bitrates]
+    data_rate = getattr(protocol, "data_bitrate", None)
+    fd = f", CAN FD data phase {data_rate} bit/s (bit-rate switch)" if data_rate else ""
     title = (
         f"protocol {protocol.name} ({protocol.path}); declared bitrate "
-        f"{protocol.bitrate} bit/s; 29-bit data frames, worst-case bit stuffing, "
+        f"{protocol.bitrate} bit/s{fd}; 29-bit data frames, worst-case bit stuffing, "
         f"exact cycle times"
     )
     print(format_table(loads, title))

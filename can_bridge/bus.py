@@ -117,12 +117,20 @@ def default_config() -> BusConfig:
     return BusConfig(**EMBEDDED)
 
 
-def open_bus(config: BusConfig, *, receive_own_messages: bool = False) -> can.BusABC:
-    """Open a bus; any failure is a BusError that says which bus and what to try."""
+def open_bus(
+    config: BusConfig, *, receive_own_messages: bool = False, fd: bool = False
+) -> can.BusABC:
+    """Open a bus; any failure is a BusError that says which bus and what to try.
+
+    ``fd=True`` (a CAN FD protocol) opens ``socketcan`` and ``udp_multicast`` with CAN FD
+    frames enabled (python-can's ``fd``); python-can's ``virtual`` bus carries them anyway.
+    """
     cfg = config.resolved()
     if not cfg.get("interface"):
         raise BusError(f"no CAN interface configured: {_NO_INTERFACE}")
     kwargs = dict(cfg)
+    if kwargs.get("interface") in ("udp_multicast", "socketcan") and fd:
+        kwargs["fd"] = True
     if kwargs.get("interface") == "udp_multicast":
         kwargs.setdefault("fd", False)
     if receive_own_messages:

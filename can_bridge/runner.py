@@ -68,7 +68,8 @@ def run_bridge(
     fmu_file, protocol, mapping = prepare(scenario, fmu)
     outputs = _variables(scenario, fmu_file, "output")
     owns_bus = isinstance(bus, BusConfig)
-    the_bus = open_bus(bus) if isinstance(bus, BusConfig) else bus
+    fd = getattr(protocol, "data_bitrate", None) is not None
+    the_bus = open_bus(bus, fd=fd) if isinstance(bus, BusConfig) else bus
     trace = TraceWriter(trace_path, profile="hilcan") if trace_path else None
     nodes: list[Bridge] = []  # the bridge, once built: the fault clock and time stamps
 

@@ -73,7 +73,8 @@ def run_controller(
     """Serve the loop until ``max_cycles`` cycles, a stop, or ``idle_exit_s`` of silence."""
     protocol = secure_protocol(load_protocol(scenario.protocol_source), scenario.security)
     owns_bus = isinstance(bus, BusConfig)
-    the_bus = open_bus(bus) if isinstance(bus, BusConfig) else bus
+    fd = getattr(protocol, "data_bitrate", None) is not None
+    the_bus = open_bus(bus, fd=fd) if isinstance(bus, BusConfig) else bus
     trace = TraceWriter(trace_path, profile="hilcan") if trace_path else None
     app = make_app(scenario)
     clock = SensorCycleClock(protocol, scenario.dt_s, app.sensor_messages)

@@ -355,3 +355,29 @@ def test_fd_crc_length_and_published_sizes() -> None:
     # 192 µs for a 64-byte frame at 1 Mbit/s nominal, 5 Mbit/s data
     t = frame_time_worst_case_s(64, 1_000_000, fd=True, data_bitrate=5_000_000)
     assert t == pytest.approx(56e-6 + 680 / 5e6)
+
+
+def test_payload_arm_fd_protocol_at_500_hz_stays_under_60_percent() -> None:
+    """The issue's case: q, q̇ and the wrist wrench at 500 Hz with the torque command answer
+    it. In classic 8-byte frames (12 of them, 160 bits worst case) that is 192 % of 500
+    kbit/s; as CAN FD frames with bit-rate switch at 1 / 5 Mbit/s it is well under 60 %."""
+    proto = load_protocol("payload_arm")
+    assert proto.data_bitrate == 5_000_000
+    load = bus_load(proto)
+    assert all(m.is_fd for m in load.messages)
+    assert load.load <= 0.60
+    expected = sum(
+        frame_time_worst_case_s(s.dlc, 1_000_000, fd=True, data_bitrate=5_000_000)
+        * 1e6
+        / s.cycle_time_us
+        for s in proto.messages
+    )
+    assert load.load == pytest.approx(expected)
+    assert 12 * frame_bits_worst_case(8) * 500 / 500_000 == pytest.approx(1.92)
+
+
+def test_bus_load_command_names_the_fd_data_phase(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bus-load", "--plant", "payload_arm"]) == 0
+    out = capsys.readouterr().out
+    assert "CAN FD data phase 5000000 bit/s" in out
+    assert "ArmJoints" in out

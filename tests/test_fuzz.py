@@ -31,7 +31,7 @@ import contextlib
 import functools
 import itertools
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import can
 import e2e.p01
@@ -519,10 +519,20 @@ def test_j1939_make_id_raises_only_value_error_and_split_recovers_fields(
 
 
 @pytest.fixture(scope="module")
-def trace(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TraceWriter]:
-    """Both nodes record what they receive, so the recorder is fuzzed with them."""
-    with TraceWriter(tmp_path_factory.mktemp("fuzz") / "nodes.mcap", flush_interval_s=0) as w:
-        yield w
+def trace(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Callable[[str], TraceWriter]]:
+    """Both nodes record what they receive, so the recorder is fuzzed with them: one trace
+    per plant, as a run has (two plants' messages of one name have different signals)."""
+    folder = tmp_path_factory.mktemp("fuzz")
+    with contextlib.ExitStack() as stack:
+        writers: dict[str, TraceWriter] = {}
+
+        def of(plant: str) -> TraceWriter:
+            if plant not in writers:
+                writer = TraceWriter(folder / f"{plant}.mcap", flush_interval_s=0)
+                writers[plant] = stack.enter_context(writer)
+            return writers[plant]
+
+        yield of
 
 
 @pytest.fixture(scope="module")
@@ -594,10 +604,10 @@ def test_bridge_frame_handler_counts_every_rejected_frame_once(
     plant: str,
     data: st.DataObject,
     plants: dict[str, PlantInstance],
-    trace: TraceWriter,
+    trace: Callable[[str], TraceWriter],
 ) -> None:
     proto = protocol(plant)
-    bridge = make_bridge(plant, plants[plant], trace)
+    bridge = make_bridge(plant, plants[plant], trace(plant))
     command = bridge.mapping.command
     shadow = proto.receiver(command)  # the same checks with the same history: accepted?
     script = data.draw(frame_scripts(proto, (command,)))
@@ -628,10 +638,13 @@ def test_bridge_frame_handler_counts_every_rejected_frame_once(
 @HEAVY
 @given(data=st.data())
 def test_controller_frame_handler_counts_every_rejected_frame_once(
-    plant: str, data: st.DataObject, controller_bus: can.BusABC, trace: TraceWriter
+    plant: str,
+    data: st.DataObject,
+    controller_bus: can.BusABC,
+    trace: Callable[[str], TraceWriter],
 ) -> None:
     proto = protocol(plant)
-    node = make_controller(plant, controller_bus, trace)
+    node = make_controller(plant, controller_bus, trace(plant))
     consumed = consumed_by(node)
     shadow = proto.receivers(list(consumed))
     script = data.draw(frame_scripts(proto, consumed))

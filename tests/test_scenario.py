@@ -34,6 +34,8 @@ DT_S = 1.0 / 300.0
 SHIPPED = ("environment_id", "faults_command_loss", "position_noise", "pulsed", "sinusoid_contact")
 #: The two-link arm's scenarios (checked in tests/test_arm_control.py).
 SHIPPED_ARM = ("arm_circle", "arm_s5_corner")
+#: The payload arm's scenarios (checked in tests/test_payload_control.py).
+SHIPPED_PAYLOAD = ("payload_impulse", "payload_impulse_conventional", "payload_static_hold")
 
 VALID = """\
 name = "t"
@@ -70,7 +72,7 @@ def one_problem(path: Path, line: int, label: str) -> str:
 
 
 def test_the_shipped_scenarios_are_listed() -> None:
-    assert tuple(list_scenarios()) == tuple(sorted(SHIPPED + SHIPPED_ARM))
+    assert tuple(list_scenarios()) == tuple(sorted(SHIPPED + SHIPPED_ARM + SHIPPED_PAYLOAD))
     assert DEFAULT_SCENARIO in list_scenarios()
 
 

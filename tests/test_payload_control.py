@@ -288,3 +288,23 @@ def test_presets_draw(impulse_run: tuple[Path, dict[str, object]], tmp_path: Pat
     for name in ("aghili_fig4", "aghili_fig3", "payload_wrench"):
         path = save_png(draw(name, reader), tmp_path / f"{name}.png")
         assert path.stat().st_size > 10_000
+
+
+def test_the_external_force_estimate_follows_the_applied_wrench(
+    impulse_run: tuple[Path, dict[str, object]],
+) -> None:
+    """Aghili Fig 3: the controller's estimate of f_ext (from the sensor through (2)) against
+    the wrench the plant applied over the step the sample closes, within the sensor noise."""
+    reader = TraceReader(impulse_run[0])
+    for truth, estimate, tol in (
+        ("f_applied_x_N", "fext_f_x_n", 1.0),
+        ("m_applied_x_N_m", "fext_m_x_n_m", 0.1),
+    ):
+        t_truth, applied = reader.series(TRUTH_TOPIC, truth)
+        t_int, est = reader.series(INTERNALS_TOPIC, estimate)
+        _, i_truth, i_int = np.intersect1d(t_truth, t_int, return_indices=True)
+        applied, est = applied[i_truth], est[i_int]
+        error = est[1:] - applied[:-1]  # sample k sees the wrench of step k-1
+        assert np.sqrt(np.mean(error**2)) < tol / 2, truth
+        assert np.max(np.abs(error)) < 2 * tol, truth
+        assert np.max(est) == pytest.approx(np.max(applied), rel=0.05)

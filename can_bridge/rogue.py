@@ -424,7 +424,8 @@ def run_rogue(
 
     _, protocol, mapping = prepare(scenario)
     owns_bus = isinstance(bus, BusConfig)
-    the_bus = open_bus(bus) if isinstance(bus, BusConfig) else bus
+    fd = getattr(protocol, "data_bitrate", None) is not None
+    the_bus = open_bus(bus, fd=fd) if isinstance(bus, BusConfig) else bus
     trace = TraceWriter(trace_path, profile="hilcan") if trace_path else None
     try:
         node = RogueNode(

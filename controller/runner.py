@@ -78,7 +78,8 @@ def run_controller(
     """
     protocol = secure_protocol(load_protocol(scenario.protocol_source), scenario.security)
     owns_bus = isinstance(bus, BusConfig)
-    the_bus = open_bus(bus) if isinstance(bus, BusConfig) else bus
+    fd = getattr(protocol, "data_bitrate", None) is not None
+    the_bus = open_bus(bus, fd=fd) if isinstance(bus, BusConfig) else bus
     trace = (
         TraceWriter.for_mode(trace_path, scenario.run.mode.value, profile="hilcan")
         if trace_path

@@ -41,6 +41,8 @@ SHIPPED = (
 )
 #: The two-link arm's scenarios (checked in tests/test_arm_control.py).
 SHIPPED_ARM = ("arm_circle", "arm_s5_corner")
+#: The payload arm's scenarios (checked in tests/test_payload_control.py).
+SHIPPED_PAYLOAD = ("payload_impulse", "payload_impulse_conventional", "payload_static_hold")
 
 VALID = """\
 name = "t"
@@ -77,7 +79,7 @@ def one_problem(path: Path, line: int, label: str) -> str:
 
 
 def test_the_shipped_scenarios_are_listed() -> None:
-    assert tuple(list_scenarios()) == tuple(sorted(SHIPPED + SHIPPED_ARM))
+    assert tuple(list_scenarios()) == tuple(sorted(SHIPPED + SHIPPED_ARM + SHIPPED_PAYLOAD))
     assert DEFAULT_SCENARIO in list_scenarios()
 
 

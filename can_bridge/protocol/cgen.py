@@ -99,8 +99,8 @@ def unsupported(message: Message) -> str | None:
     """Why the compiled codec does not take ``message``, or ``None`` if it does."""
     if message.is_multiplexed() or message.is_container:
         return "multiplexed or container message"
-    if message.is_fd or not 0 < message.length <= 8:
-        return f"DLC {message.length} (classic CAN only)"
+    if not 0 < message.length <= 64:
+        return f"DLC {message.length} (a CAN or CAN FD frame carries 1..64 bytes)"
     if data_id(message) is None:
         return f"no {DATA_ID_ATTRIBUTE}"
     names = {s.name: s for s in message.signals}

@@ -173,7 +173,7 @@ static PyObject *Codec_encode(CodecObject *self, PyObject *const *args, Py_ssize
     if (!raws_of(self, args[0], counter, raw)) {
         Py_RETURN_NONE;
     }
-    uint8_t frame[8] = {0};
+    uint8_t frame[64] = {0}; /* CAN FD: up to 64 data bytes */
     const hc_message *m = self->msg;
     if (m->pack(frame, raw) < 0) {
         Py_RETURN_NONE;
@@ -479,9 +479,9 @@ static PyObject *hc_p01_protect_py(PyObject *module, PyObject *args)
     if (!PyArg_ParseTuple(args, "w*i:p01_protect", &view, &data_id)) {
         return NULL;
     }
-    if (view.len < 2 || view.len > 8 || data_id < 0 || data_id > 0xFFFF) {
+    if (view.len < 2 || view.len > 64 || data_id < 0 || data_id > 0xFFFF) {
         PyBuffer_Release(&view);
-        PyErr_SetString(PyExc_ValueError, "a 2..8-byte frame and a 16-bit data ID");
+        PyErr_SetString(PyExc_ValueError, "a 2..64-byte frame and a 16-bit data ID");
         return NULL;
     }
     hc_p01_protect(view.buf, (size_t)view.len, (uint16_t)data_id);
@@ -502,9 +502,9 @@ static PyObject *hc_p01_check_py(PyObject *module, PyObject *args)
     if (!PyArg_ParseTuple(args, "y*i:p01_check", &view, &data_id)) {
         return NULL;
     }
-    if (view.len < 2 || view.len > 8 || data_id < 0 || data_id > 0xFFFF) {
+    if (view.len < 2 || view.len > 64 || data_id < 0 || data_id > 0xFFFF) {
         PyBuffer_Release(&view);
-        PyErr_SetString(PyExc_ValueError, "a 2..8-byte frame and a 16-bit data ID");
+        PyErr_SetString(PyExc_ValueError, "a 2..64-byte frame and a 16-bit data ID");
         return NULL;
     }
     int ok = hc_p01_check(view.buf, (size_t)view.len, (uint16_t)data_id);

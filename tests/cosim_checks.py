@@ -4,6 +4,7 @@ the SocketCAN VM test (tests/vm/guest_checks.py): the same oracle either way."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 
@@ -47,3 +48,15 @@ def safe_state_after_kill(trace: TraceReader, kill_at_s: float, timeout_s: float
     after = t > t_safe + 0.3
     assert np.all(np.abs(spool_in[after]) < 0.02)
     return delay
+
+
+def run_lockstep(name: str | Path, tmp_path: Path) -> Path:
+    """One shipped (or given) scenario in lockstep on its own virtual bus; its trace."""
+    from can_bridge.bus import BusConfig
+    from can_bridge.scenario import load_scenario
+    from hilcan import launcher
+
+    scenario = load_scenario(name)
+    out = tmp_path / f"{scenario.name}.mcap"
+    config = BusConfig(interface="virtual", channel=f"hilcan-test-{scenario.name}")
+    return launcher.run(scenario, config, out, show_progress=False, say=lambda _: None).trace

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cosim_checks import run_lockstep
 
-from can_bridge.bus import BusConfig
 from can_bridge.scenario import load_scenario
 from can_bridge.trace import TraceReader
 from can_bridge.trace.plots import save_png
@@ -98,11 +98,8 @@ def test_arm_scenario_problems_name_file_and_line(tmp_path: Path) -> None:
 
 
 def _run(name: str | Path, tmp_path: Path) -> tuple[Path, dict[str, object]]:
-    scenario = load_scenario(name)
-    out = tmp_path / f"{scenario.name}.mcap"
-    config = BusConfig(interface="virtual", channel=f"hilcan-test-{scenario.name}")
-    result = launcher.run(scenario, config, out, show_progress=False, say=lambda _: None)
-    return result.trace, run_metrics(TraceReader(result.trace))
+    trace = run_lockstep(name, tmp_path)
+    return trace, run_metrics(TraceReader(trace))
 
 
 @pytest.fixture(scope="module")

@@ -30,6 +30,7 @@ import pytest
 from fmpy import read_model_description
 from fmpy.validation import validate_fmu
 from scipy import signal
+from test_cosim import netns_prefix
 
 from can_bridge.bus import BusConfig
 from can_bridge.protocol import load_protocol
@@ -229,23 +230,9 @@ def check_speed_tracking(trace: TraceReader) -> None:
 # ---- the runs -------------------------------------------------------------------------------
 
 
-def netns() -> list[str]:
-    """A private network namespace with multicast on loopback (DESIGN: udp_multicast only there)."""
-    if shutil.which("unshare") is None or shutil.which("ip") is None:
-        pytest.fail("unshare and ip (util-linux, iproute2) are needed; .ci/run installs them")
-    return [
-        "unshare",
-        "-rn",
-        "sh",
-        "-c",
-        'ip link set lo up multicast on && ip route add 224.0.0.0/4 dev lo && exec "$@"',
-        "netns",
-    ]
-
-
 def hilcan_run_two_processes(scenario: Path, out: Path, *extra: str) -> dict[str, object]:
     cmd = [
-        *netns(),
+        *netns_prefix(),
         sys.executable,
         "-m",
         "hilcan",

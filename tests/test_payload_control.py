@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cosim_checks import run_lockstep
 
-from can_bridge.bus import BusConfig
 from can_bridge.scenario import load_scenario
 from can_bridge.trace import INTERNALS_TOPIC, TRUTH_TOPIC, TraceReader
 from can_bridge.trace.plots import save_png
@@ -190,11 +190,8 @@ def test_target_velocity_integrates_the_impedance_exactly() -> None:
 
 
 def _run(name: str | Path, tmp_path: Path) -> tuple[Path, dict[str, object]]:
-    scenario = load_scenario(name)
-    out = tmp_path / f"{scenario.name}.mcap"
-    config = BusConfig(interface="virtual", channel=f"hilcan-test-{scenario.name}")
-    result = launcher.run(scenario, config, out, show_progress=False, say=lambda _: None)
-    return result.trace, run_metrics(TraceReader(result.trace))
+    trace = run_lockstep(name, tmp_path)
+    return trace, run_metrics(TraceReader(trace))
 
 
 @pytest.fixture(scope="module")

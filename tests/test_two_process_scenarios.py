@@ -10,31 +10,18 @@ crashed the two-link arm (``with_overrides`` assumed the cylinder's controller).
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from test_cosim import netns_prefix
 
 from can_bridge.scenario import list_scenarios, load_scenario
 from can_bridge.trace import FRAMES_TOPIC, INTERNALS_TOPIC, TRUTH_TOPIC, TraceReader
 
 #: Plant time each scenario runs here, s: short, but past its faults' windows.
 SHORT_S = 2.0
-
-
-def _netns() -> list[str]:
-    if shutil.which("unshare") is None or shutil.which("ip") is None:
-        pytest.fail("unshare and ip (util-linux, iproute2) are needed; .ci/run installs them")
-    return [
-        "unshare",
-        "-rn",
-        "sh",
-        "-c",
-        'ip link set lo up multicast on && ip route add 224.0.0.0/4 dev lo && exec "$@"',
-        "netns",
-    ]
 
 
 @pytest.mark.slow
@@ -44,7 +31,7 @@ def test_every_shipped_scenario_runs_across_two_processes(name: str, tmp_path: P
     duration = min(scenario.run.duration_s, SHORT_S)
     out = tmp_path / f"{name}.mcap"
     cmd = [
-        *_netns(),
+        *netns_prefix(),
         sys.executable,
         "-m",
         "hilcan",

@@ -20,7 +20,8 @@ Not in the default run, each alone with ``--only``: ``fuzz`` (10^6 random frames
 running bridge and controller, every bad frame counted; ``bench/fuzz.py``), ``soak``
 (10^6 lockstep cycles with recording, memory and file descriptors; ``bench/soak.py``),
 ``trace`` and ``trace-soak`` (what the trace costs the loop, and a recorded hour's memory;
-``bench/trace.py``) and ``sweep`` (a 64-run sweep on 1 vs 2 workers, and each engine's
+``bench/trace.py``), ``profile`` (the lockstep loop per operation and ``hilcan run``'s wall
+time by phase; ``bench/profile_ops.py``) and ``sweep`` (a 64-run sweep on 1 vs 2 workers, and each engine's
 per-run overhead; ``bench/sweep.py``).
 """
 
@@ -173,8 +174,9 @@ def add_only_arguments(parser: argparse.ArgumentParser) -> None:
         help="run one long benchmark not in the default set: fuzz (random frames into a "
         "running loop), soak (lockstep cycles with recording; memory and descriptors), trace "
         "(trace cost per call on the loop, before/after, and lockstep slowdown), trace-soak "
-        "(one recorded hour at 300 Hz; memory) or sweep (a sweep's speed-up on 1 vs 2 "
-        "workers, each engine's per-run overhead)",
+        "(one recorded hour at 300 Hz; memory), sweep (a sweep's speed-up on 1 vs 2 "
+        "workers, each engine's per-run overhead) or profile (the one-process lockstep loop "
+        "per operation, traced and untraced, and the default `hilcan run`'s wall time by phase)",
     )
     parser.add_argument(
         "--frames", type=int, metavar="N", help="--only fuzz: random frames (default 10^6)"
@@ -189,14 +191,20 @@ def add_only_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 #: The benchmarks ``--only`` runs, none of them part of the default run.
-ONLY = ("fuzz", "soak", "trace", "trace-soak", "sweep")
+ONLY = ("fuzz", "soak", "trace", "trace-soak", "sweep", "profile")
 
 
 def run_only(args: argparse.Namespace) -> int:
     """One of :data:`ONLY`: its report, ``<name>.json``; non-zero when it failed."""
     say = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
     size = 10_000 if args.quick else 1_000_000
-    if args.only in ("trace", "trace-soak"):
+    if args.only == "profile":
+        from bench import profile_ops
+
+        r = profile_ops.run_all(args.quick)
+        profile_ops.print_report(r)
+        ok = "error" not in r["hilcan_run"]
+    elif args.only in ("trace", "trace-soak"):
         from bench import trace
 
         if args.only == "trace":

@@ -16,20 +16,62 @@ wall-clock anchor plus plant time in lockstep, the receive time in realtime, as 
     ``kind`` and free-form ``detail``.
 """
 
-from ._schema import CLOCK_METADATA
-from ._sink import TRACE_METADATA
-from .reader import TraceAttachment, TraceClock, TraceReader
-from .repair import MergedInput, MergeReport, RecoveryReport, merge, recover
-from .writer import (
-    DECODED_PREFIX,
-    DEFAULT_BUFFER_RECORDS,
-    DEFAULT_FLUSH_INTERVAL_S,
-    EVENTS_TOPIC,
-    FRAMES_TOPIC,
-    INTERNALS_TOPIC,
-    TRUTH_TOPIC,
-    TraceWriter,
-)
+import importlib
+from typing import TYPE_CHECKING, Any
+
+#: Where each public name lives. They are imported on first use (PEP 562), so that the
+#: trace's writer process (``python -m can_bridge.trace._child``) loads only what it uses,
+#: not the reader's numpy nor the merge's mcap reader.
+_LOCATIONS = {
+    "CLOCK_METADATA": "_schema",
+    "TRACE_METADATA": "_sink",
+    "TraceAttachment": "reader",
+    "TraceClock": "reader",
+    "TraceReader": "reader",
+    "MergedInput": "repair",
+    "MergeReport": "repair",
+    "RecoveryReport": "repair",
+    "merge": "repair",
+    "recover": "repair",
+    "DECODED_PREFIX": "writer",
+    "DEFAULT_BUFFER_RECORDS": "writer",
+    "DEFAULT_FLUSH_INTERVAL_S": "writer",
+    "EVENTS_TOPIC": "writer",
+    "FRAMES_TOPIC": "writer",
+    "INTERNALS_TOPIC": "writer",
+    "TRUTH_TOPIC": "writer",
+    "TraceWriter": "writer",
+}
+
+if TYPE_CHECKING:
+    from ._schema import CLOCK_METADATA
+    from ._sink import TRACE_METADATA
+    from .reader import TraceAttachment, TraceClock, TraceReader
+    from .repair import MergedInput, MergeReport, RecoveryReport, merge, recover
+    from .writer import (
+        DECODED_PREFIX,
+        DEFAULT_BUFFER_RECORDS,
+        DEFAULT_FLUSH_INTERVAL_S,
+        EVENTS_TOPIC,
+        FRAMES_TOPIC,
+        INTERNALS_TOPIC,
+        TRUTH_TOPIC,
+        TraceWriter,
+    )
+
+
+def __getattr__(name: str) -> Any:
+    module = _LOCATIONS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_LOCATIONS})
+
 
 __all__ = [
     "CLOCK_METADATA",

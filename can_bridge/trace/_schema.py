@@ -12,10 +12,9 @@ from __future__ import annotations
 import datetime
 import json
 import math
+import sys
 from collections.abc import Mapping
 from typing import Any, Literal
-
-import numpy as np
 
 from hilcan.errors import TraceError
 
@@ -136,7 +135,7 @@ def infer_fields(values: Mapping[str, Any], where: str) -> dict[str, FieldType]:
     fields: dict[str, FieldType] = {}
     for name, value in values.items():
         _check_name(name, where)
-        if isinstance(value, np.generic):
+        if isinstance(value, _numpy_types()):
             value = value.item()
         if isinstance(value, bool):
             fields[name] = "boolean"
@@ -190,9 +189,10 @@ def conform(
             f"(missing {missing}, unexpected {extra})"
         )
     out: dict[str, Any] = {}
+    numpy_types = _numpy_types()
     for name, value in values.items():
         kind = fields[name]
-        if isinstance(value, np.generic):
+        if isinstance(value, numpy_types):
             value = value.item()
         if kind == "number":
             if isinstance(value, float):
@@ -215,9 +215,18 @@ def conform(
     return out
 
 
+def _numpy_types(*, array: bool = False) -> tuple[type, ...]:
+    """numpy's scalar type (and its array type), when numpy is loaded: no value can be one
+    otherwise, and the trace's writer process starts faster without it."""
+    np = sys.modules.get("numpy")
+    if np is None:
+        return ()
+    return (np.generic, np.ndarray) if array else (np.generic,)
+
+
 def jsonable(value: Any) -> Any:
     """Convert free-form event detail to JSON-ready data (non-finite floats → None)."""
-    if isinstance(value, np.generic | np.ndarray):
+    if isinstance(value, _numpy_types(array=True)):
         value = value.tolist()
     if isinstance(value, float):
         return value if math.isfinite(value) else None

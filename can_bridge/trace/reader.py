@@ -24,6 +24,7 @@ from mcap.reader import SeekingReader
 
 from hilcan.errors import TraceError
 
+from . import _mcapread
 from ._mcapfile import inspect
 from ._schema import CLOCK_METADATA
 
@@ -46,6 +47,13 @@ with contextlib.suppress(ImportError):  # zstandard is optional
 
 _PATH = re.compile(r"[^.\[\]]+(?:\.[^.\[\]]+|\[\d+\])*")
 _PATH_PART = re.compile(r"([^.\[\]]+)|\[(\d+)\]")
+
+
+#: Uncompressed chunk bytes a reader keeps unpacked between calls (a ten-second run's trace
+#: is a few MB; an hour's is read anew each time).
+CHUNK_CACHE_BYTES = 64 * 1024 * 1024
+#: :meth:`TraceReader.series` keeps the decoded messages of its last topic up to this many.
+SERIES_CACHE_MESSAGES = 100_000
 
 
 @dataclass(frozen=True)
@@ -98,6 +106,11 @@ class TraceReader:
             self._summary = reader.get_summary()
             self.clock = _clock(reader) if self._has_clock() else None
         self._publish = self.clock is not None
+        # the chunks read so far (a summary reads the file topic by topic), within a budget
+        self._chunks = _mcapread.ChunkCache(CHUNK_CACHE_BYTES)
+        # series(): the decoded messages of the topic it read last, when they are few (a
+        # summary takes one topic field after field)
+        self._series_topic: tuple[str, list[tuple[str, int, dict[str, Any]]]] | None = None
 
     def topics(self) -> dict[str, int]:
         """Message count per topic, sorted by topic."""
@@ -167,7 +180,7 @@ class TraceReader:
         values: list[Any] = []
         found = False
         first: dict[str, Any] | None = None
-        for _, log_time, message in self.messages([topic]):
+        for _, log_time, message in self._series_messages(topic):
             first = first if first is not None else message
             value = _lookup(message, parts)
             found = found or value is not None
@@ -201,6 +214,16 @@ class TraceReader:
 
     # -- internals -------------------------------------------------------------------------
 
+    def _series_messages(self, topic: str) -> Iterable[tuple[str, int, dict[str, Any]]]:
+        """:meth:`messages` of one topic, kept for the next call when they are few."""
+        if self._series_topic is not None and self._series_topic[0] == topic:
+            return self._series_topic[1]
+        if self.topics().get(topic, 0) > SERIES_CACHE_MESSAGES:
+            return self.messages([topic])
+        messages = list(self.messages([topic]))
+        self._series_topic = (topic, messages)
+        return messages
+
     def _has_clock(self) -> bool:
         if self._summary is None:
             return False
@@ -225,6 +248,22 @@ class TraceReader:
     def _raw_messages(self, topics: Iterable[str] | None) -> Iterator[tuple[str, int, bytes]]:
         wanted = None if topics is None else list(topics)
         publish = self._publish
+        summary = self._summary
+        if summary is not None and _mcapread.readable(summary):
+            # the chunks through their indexes, records unpacked with struct (same order)
+            names = {i: c.topic for i, c in summary.channels.items()}
+            ids = None if wanted is None else [i for i, t in names.items() if t in wanted]
+            with open(self.path, "rb") as stream:
+                try:
+                    for log_time, publish_time, channel, _, data in _mcapread.iter_messages(
+                        stream, summary, ids, self._chunks
+                    ):
+                        yield names[channel], publish_time if publish else log_time, data
+                except _DAMAGED as exc:
+                    raise TraceError(
+                        f"{self.path}: damaged MCAP file: {type(exc).__name__}: {exc}"
+                    ) from exc
+            return
         with self._open() as reader:
             for _, channel, message in reader.iter_messages(topics=wanted, log_time_order=True):
                 t = message.publish_time if publish else message.log_time

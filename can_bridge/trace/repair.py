@@ -21,6 +21,7 @@ from mcap.writer import Writer
 from hilcan import __version__
 from hilcan.errors import TraceError
 
+from . import _mcapread
 from ._mcapfile import Compression, Scanner, compression_type, inspect
 from ._schema import CLOCK_METADATA, clock_metadata
 
@@ -328,7 +329,8 @@ def merge(
                 report = recover(path, Path(tmp) / f"{index}.mcap", compression="none")
             sources.append(report.output if report else path)
             recoveries.append(report)
-        readers = [make_reader(stack.enter_context(open(s, "rb"))) for s in sources]
+        streams = [stack.enter_context(open(s, "rb")) for s in sources]
+        readers = [make_reader(stream) for stream in streams]
         headers = [r.get_header() for r in readers]
         header = Header(
             profile=headers[0].profile if headers else "", library=f"hilcan {__version__} merge"
@@ -356,12 +358,12 @@ def merge(
             for name, data in (extra_metadata or {}).items():
                 copy.metadata(name, data)
             channel_ids: dict[tuple[int, int], int] = {}
-            streams = [
-                _tagged(index, reader, common if rebase[index] else None)
-                for index, reader in enumerate(readers)
+            tagged = [
+                _tagged(index, reader, stream, common if rebase[index] else None)
+                for index, (reader, stream) in enumerate(zip(readers, streams, strict=True))
             ]
             for index, schema, channel, message, log_time in heapq.merge(
-                *streams, key=lambda item: item[4]
+                *tagged, key=lambda item: item[4]
             ):
                 key = (index, channel.id)
                 if key not in channel_ids:
@@ -381,13 +383,29 @@ def merge(
 
 
 def _tagged(
-    index: int, reader: McapReader, anchor_ns: int | None
+    index: int, reader: McapReader, stream: BinaryIO, anchor_ns: int | None
 ) -> Iterator[tuple[int, Schema | None, Channel, Message, int]]:
     """Messages of one input with their log time in the merged file (re-anchored when
-    ``anchor_ns`` is given: anchor + publish time, i.e. + plant time)."""
-    for schema, channel, message in reader.iter_messages(log_time_order=True):
-        t = message.log_time if anchor_ns is None else anchor_ns + message.publish_time
-        yield index, schema, channel, message, t
+    ``anchor_ns`` is given: anchor + publish time, i.e. + plant time). An indexed input is
+    read chunk by chunk (:mod:`._mcapread`, the same order as mcap's reader gives)."""
+    summary = reader.get_summary()
+    if summary is None or not _mcapread.readable(summary):
+        for schema, channel, message in reader.iter_messages(log_time_order=True):
+            t = message.log_time if anchor_ns is None else anchor_ns + message.publish_time
+            yield index, schema, channel, message, t
+        return
+    channels, schemas = summary.channels, summary.schemas
+    for log_time, publish, channel_id, sequence, data in _mcapread.iter_messages(stream, summary):
+        channel = channels[channel_id]
+        message = Message(
+            channel_id=channel_id,
+            log_time=log_time,
+            data=data,
+            publish_time=publish,
+            sequence=sequence,
+        )
+        t = log_time if anchor_ns is None else anchor_ns + publish
+        yield index, schemas.get(channel.schema_id), channel, message, t
 
 
 def _clock_of(reader: McapReader) -> dict[str, str] | None:

@@ -1,0 +1,183 @@
+"""Read the messages of an indexed MCAP file chunk by chunk, without building record objects.
+
+``mcap``'s :class:`~mcap.reader.SeekingReader` parses every record of a chunk into a
+dataclass through a byte stream and orders them through a heap of Python objects; a
+summary or a merge of a ten-second run spends seconds there. :func:`iter_messages` reads
+the same chunks (found through the summary's chunk indexes), unpacks each message record
+with one ``struct`` call, and yields plain tuples in the order the seeking reader gives
+with ``log_time_order=True``: by log time, then by the offset of the chunk in the file,
+then by the position in the chunk. Chunks that do not overlap in time (what a hilcan
+writer makes) pass straight through; overlapping ones go through a heap.
+
+A file without chunk indexes is not read here (:func:`readable` says so): the caller
+falls back to ``mcap``'s reader.
+"""
+
+from __future__ import annotations
+
+import heapq
+import struct
+from collections.abc import Collection, Iterator
+from typing import BinaryIO
+
+from mcap.records import ChunkIndex
+from mcap.reader import Summary
+
+_RECORD_HEAD = struct.Struct("<BQ")
+#: Chunk record after its opcode and length: start, end, uncompressed size, CRC.
+_CHUNK_HEAD = struct.Struct("<QQQI")
+_U32 = struct.Struct("<I")
+_U64 = struct.Struct("<Q")
+#: Message record body up to its data: channel id, sequence, log time, publish time.
+_MESSAGE_HEAD = struct.Struct("<HIQQ")
+_OP_MESSAGE = 0x05
+
+#: ``(log_time, publish_time, channel_id, sequence, data)``
+RawMessage = tuple[int, int, int, int, bytes]
+
+
+def readable(summary: Summary | None) -> bool:
+    """True when the file has the chunk indexes :func:`iter_messages` reads by."""
+    return summary is not None and bool(summary.chunk_indexes)
+
+
+class ChunkCache:
+    """The unpacked messages of the chunks read so far, up to ``budget_bytes`` of data.
+
+    A reader that reads a file several times over (a summary takes one topic after another)
+    then decompresses and unpacks each chunk once.
+    """
+
+    def __init__(self, budget_bytes: int) -> None:
+        self.budget_bytes = budget_bytes
+        self.chunks: dict[int, list[RawMessage]] = {}
+        self._used = 0
+
+    def get(self, stream: BinaryIO, chunk: ChunkIndex) -> list[RawMessage]:
+        """Every message of ``chunk``, from the cache or read (and kept while room is left)."""
+        messages = self.chunks.get(chunk.chunk_start_offset)
+        if messages is None:
+            messages = _chunk_messages(stream, chunk, None)
+            if self._used + chunk.uncompressed_size <= self.budget_bytes:
+                self.chunks[chunk.chunk_start_offset] = messages
+                self._used += chunk.uncompressed_size
+        return messages
+
+
+def iter_messages(
+    stream: BinaryIO,
+    summary: Summary,
+    channel_ids: Collection[int] | None = None,
+    cache: ChunkCache | None = None,
+) -> Iterator[RawMessage]:
+    """The messages of an indexed file in log-time order (ties: file order).
+
+    Parameters
+    ----------
+    stream
+        The file, opened for binary reading (seekable).
+    summary
+        Its summary (``readable(summary)`` must hold).
+    channel_ids
+        Only messages of these channels; all when None.
+    cache
+        Chunks already read, and where to keep those read now.
+
+    Raises
+    ------
+    ValueError, struct.error
+        A chunk is damaged or uses a compression not available here.
+    """
+    chunks = [
+        c
+        for c in summary.chunk_indexes
+        if channel_ids is None
+        or not c.message_index_offsets
+        or any(i in c.message_index_offsets for i in channel_ids)
+    ]
+    chunks.sort(key=lambda c: (c.message_start_time, c.chunk_start_offset))
+    wanted = None if channel_ids is None else frozenset(channel_ids)
+    pending: list[tuple[int, int, int, int, int, int, bytes]] = []
+    for n, chunk in enumerate(chunks):
+        bound = (chunk.message_start_time, chunk.chunk_start_offset)
+        while pending and pending[0][:2] < bound:
+            log_time, _, _, publish, channel, sequence, data = heapq.heappop(pending)
+            yield log_time, publish, channel, sequence, data
+        if cache is None:
+            messages = _chunk_messages(stream, chunk, wanted)
+        else:
+            messages = cache.get(stream, chunk)
+            if wanted is not None:
+                messages = [m for m in messages if m[2] in wanted]
+            else:
+                messages = list(messages)
+        following = chunks[n + 1] if n + 1 < len(chunks) else None
+        apart = following is None or (chunk.message_end_time, chunk.chunk_start_offset) < (
+            following.message_start_time,
+            following.chunk_start_offset,
+        )
+        if not pending and apart:
+            # nothing else can come between: the chunk's own order (stable by log time)
+            messages.sort(key=_log_time)
+            yield from messages
+            continue
+        offset = chunk.chunk_start_offset
+        for index, (log_time, publish, channel, sequence, data) in enumerate(messages):
+            heapq.heappush(pending, (log_time, offset, index, publish, channel, sequence, data))
+    while pending:
+        log_time, _, _, publish, channel, sequence, data = heapq.heappop(pending)
+        yield log_time, publish, channel, sequence, data
+
+
+def _log_time(message: RawMessage) -> int:
+    return message[0]
+
+
+def _chunk_messages(
+    stream: BinaryIO, chunk: ChunkIndex, wanted: frozenset[int] | None
+) -> list[RawMessage]:
+    """The message records of one chunk, in file order."""
+    stream.seek(chunk.chunk_start_offset)
+    record = stream.read(chunk.chunk_length)
+    if len(record) < chunk.chunk_length:
+        raise ValueError(f"chunk at byte {chunk.chunk_start_offset} is cut off")
+    pos = _RECORD_HEAD.size
+    _, _, size, _ = _CHUNK_HEAD.unpack_from(record, pos)
+    pos += _CHUNK_HEAD.size
+    (name_length,) = _U32.unpack_from(record, pos)
+    pos += _U32.size
+    compression = record[pos : pos + name_length].decode()
+    pos += name_length
+    (records_length,) = _U64.unpack_from(record, pos)
+    pos += _U64.size
+    packed = record[pos : pos + records_length]
+    if compression == "zstd":
+        import zstandard
+
+        raw = zstandard.decompress(packed, max_output_size=size)
+    elif compression == "lz4":
+        import lz4.frame
+
+        raw = lz4.frame.decompress(packed)
+    elif compression == "":
+        raw = packed
+    else:
+        raise ValueError(f"unsupported chunk compression {compression!r}")
+    if len(raw) != size:
+        raise ValueError(f"chunk at byte {chunk.chunk_start_offset}: size mismatch")
+    out: list[RawMessage] = []
+    head, unpack_head, unpack = _RECORD_HEAD.size, _RECORD_HEAD.unpack_from, _MESSAGE_HEAD.unpack_from
+    body = _MESSAGE_HEAD.size
+    pos, end = 0, len(raw)
+    while pos < end:
+        opcode, length = unpack_head(raw, pos)
+        start = pos + head
+        pos = start + length
+        if pos > end:
+            raise ValueError(f"chunk at byte {chunk.chunk_start_offset}: a record overruns it")
+        if opcode != _OP_MESSAGE:
+            continue
+        channel, sequence, log_time, publish = unpack(raw, start)
+        if wanted is None or channel in wanted:
+            out.append((log_time, publish, channel, sequence, raw[start + body : pos]))
+    return out

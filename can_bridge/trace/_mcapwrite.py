@@ -102,20 +102,29 @@ class McapStream:
         self._schemas.append(schema)
         self._emit_record(schema)
 
-    def channel(self, channel_id: int, topic: str, message_encoding: str, schema_id: int) -> None:
+    def channel(
+        self,
+        channel_id: int,
+        topic: str,
+        message_encoding: str,
+        schema_id: int,
+        metadata: Mapping[str, str] | None = None,
+    ) -> None:
         """Write a Channel record (outside chunks)."""
         channel = Channel(
             id=channel_id,
             topic=topic,
             message_encoding=message_encoding,
             schema_id=schema_id,
-            metadata={},
+            metadata=dict(metadata or {}),
         )
         self._channels.append(channel)
         self._counts[channel_id] = 0
         self._emit_record(channel)
 
-    def message(self, channel_id: int, log_time: int, publish_time: int, data: bytes) -> None:
+    def message(
+        self, channel_id: int, log_time: int, publish_time: int, data: bytes, sequence: int = 0
+    ) -> None:
         """Append one Message record to the open chunk (closing it past ``chunk_size``)."""
         chunk = self._chunk
         entries = self._chunk_index.get(channel_id)
@@ -123,7 +132,7 @@ class McapStream:
             entries = self._chunk_index[channel_id] = bytearray()
         entries += _INDEX_ENTRY.pack(log_time, len(chunk))
         chunk += _MESSAGE.pack(
-            Opcode.MESSAGE, _MESSAGE_BODY + len(data), channel_id, 0, log_time, publish_time
+            Opcode.MESSAGE, _MESSAGE_BODY + len(data), channel_id, sequence, log_time, publish_time
         )
         chunk += data
         if self._chunk_messages == 0:
@@ -143,18 +152,26 @@ class McapStream:
         length = self._emit_record(Metadata(name=name, metadata=dict(data)))
         self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
 
-    def attachment(self, name: str, media_type: str, data: bytes, log_time: int) -> None:
-        """Write an Attachment record."""
+    def attachment(
+        self,
+        name: str,
+        media_type: str,
+        data: bytes,
+        log_time: int,
+        create_time: int | None = None,
+    ) -> None:
+        """Write an Attachment record (created at ``log_time`` unless ``create_time`` says)."""
         offset = self._offset
+        create_time = log_time if create_time is None else create_time
         record = Attachment(
-            create_time=log_time, log_time=log_time, name=name, media_type=media_type, data=data
+            create_time=create_time, log_time=log_time, name=name, media_type=media_type, data=data
         )
         length = self._emit_record(record)
         self._attachment_indexes.append(
             AttachmentIndex(
                 offset=offset,
                 length=length,
-                create_time=log_time,
+                create_time=create_time,
                 log_time=log_time,
                 data_size=len(data),
                 name=name,

@@ -16,14 +16,18 @@ from typing import Any, BinaryIO
 from mcap.exceptions import McapError
 from mcap.reader import McapReader, make_reader
 from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
-from mcap.writer import Writer
 
 from hilcan import __version__
 from hilcan.errors import TraceError
 
 from . import _mcapread
 from ._mcapfile import Compression, Scanner, compression_type, inspect
+from ._mcapwrite import McapStream
 from ._schema import CLOCK_METADATA, clock_metadata
+
+
+#: Uncompressed bytes per chunk of a merged or recovered file (mcap's writer's default).
+_CHUNK_SIZE = 1024 * 1024
 
 
 @dataclass(frozen=True)
@@ -90,7 +94,8 @@ class _Copy:
     def __init__(
         self, stream: BinaryIO, header: Header, compression: Compression, path: Path
     ) -> None:
-        self.writer = Writer(stream, compression=compression_type(compression, path))
+        # the trace writer's own file writer: a struct.pack per message, memory flat
+        self.writer = McapStream(stream, path, compression_type(compression, path), _CHUNK_SIZE)
         self.writer.start(profile=header.profile, library=header.library)
         self._schemas: dict[tuple[str, str, bytes], int] = {}
         self._channels: dict[tuple[str, str, int, tuple[tuple[str, str], ...]], int] = {}
@@ -107,9 +112,8 @@ class _Copy:
             return 0
         key = (schema.name, schema.encoding, bytes(schema.data))
         if key not in self._schemas:
-            self._schemas[key] = self.writer.register_schema(
-                name=schema.name, encoding=schema.encoding, data=bytes(schema.data)
-            )
+            schema_id = self._schemas[key] = len(self._schemas) + 1
+            self.writer.schema(schema_id, schema.name, schema.encoding, bytes(schema.data))
         return self._schemas[key]
 
     def channel(self, channel: Channel, schema_id: int, origin: str) -> int:
@@ -122,41 +126,50 @@ class _Copy:
                     f"topic {channel.topic!r} in {origin} has another schema or encoding than "
                     "in an earlier input; both channels kept"
                 )
-            self._channels[key] = self.writer.register_channel(
-                topic=channel.topic,
-                message_encoding=channel.message_encoding,
-                schema_id=schema_id,
-                metadata=dict(channel.metadata),
+            channel_id = self._channels[key] = len(self._channels) + 1
+            self.writer.channel(
+                channel_id,
+                channel.topic,
+                channel.message_encoding,
+                schema_id,
+                channel.metadata,
             )
         return self._channels[key]
 
     def message(self, channel_id: int, message: Message, log_time: int | None = None) -> None:
-        self.writer.add_message(
+        self.writer.message(
             channel_id,
-            log_time=message.log_time if log_time is None else log_time,
-            data=bytes(message.data),
-            publish_time=message.publish_time,
-            sequence=message.sequence,
+            message.log_time if log_time is None else log_time,
+            message.publish_time,
+            bytes(message.data),
+            message.sequence,
         )
         self.messages += 1
+
+    def finish(self) -> None:
+        """Summary, indexes and footer; the index spill is dropped whatever happens."""
+        try:
+            self.writer.finish()
+        finally:
+            self.writer.discard()
 
     def metadata(self, name: str, data: Mapping[str, str]) -> None:
         key = (name, tuple(sorted(data.items())))
         if key not in self._metadata:
             self._metadata.add(key)
-            self.writer.add_metadata(name, dict(data))
+            self.writer.metadata(name, dict(data))
             self.metadata_count += 1
 
     def attachment(self, attachment: Attachment) -> None:
         key = (attachment.name, attachment.media_type, bytes(attachment.data))
         if key not in self._attachments:
             self._attachments.add(key)
-            self.writer.add_attachment(
-                create_time=attachment.create_time,
-                log_time=attachment.log_time,
-                name=attachment.name,
-                media_type=attachment.media_type,
-                data=bytes(attachment.data),
+            self.writer.attachment(
+                attachment.name,
+                attachment.media_type,
+                bytes(attachment.data),
+                attachment.log_time,
+                attachment.create_time,
             )
             self.attachment_count += 1
 
@@ -250,7 +263,7 @@ def recover(
                 copy.metadata(item.name, item.metadata)
             elif isinstance(item, Attachment):
                 copy.attachment(item)
-        copy.writer.finish()
+        copy.finish()
     end = scanner.end
     assert end is not None
     return RecoveryReport(
@@ -370,7 +383,7 @@ def merge(
                     channel_ids[key] = copy.channel(channel, copy.schema(schema), str(paths[index]))
                 copy.message(channel_ids[key], message, log_time)
                 counts[index] += 1
-            copy.writer.finish()
+            copy.finish()
     return MergeReport(
         output=out_path,
         messages=copy.messages,

@@ -5,7 +5,9 @@
 (c) bridge and controller as two processes over ``udp_multicast`` inside a private
     network namespace (the cross-process bus these machines have; see DESIGN).
 
-Each with the MCAP trace (as ``hilcan run`` records it); (b) also without.
+Each with the MCAP trace (as ``hilcan run`` records it); (b) also without. Each rate is
+the loop's own, as (a)'s is: cycles over the wall time of the bridge's loop (for (c) the
+bridge's summary ``wall_s``); (b) traced also end to end, set-up and teardown included.
 """
 
 from __future__ import annotations
@@ -48,6 +50,14 @@ def direct(scenario) -> float:
 
 
 def one_process(scenario, traced: bool, tmp: Path) -> float:
+    """Cycles per second of (b)'s loop: the bridge's cycles over its loop's wall time, as
+    (a) times its loop alone (set-up and teardown, the FMU's extraction and the trace
+    writers' start and finish, are in :func:`one_process_rates`' end-to-end figure)."""
+    return one_process_rates(scenario, traced, tmp)["loop"]
+
+
+def one_process_rates(scenario, traced: bool, tmp: Path) -> dict[str, float]:
+    """(b)'s loop rate (``"loop"``) and its rate with set-up and teardown (``"end_to_end"``)."""
     channel = f"bench-{time.monotonic_ns()}"
     bb, cb = (
         can.Bus(interface="virtual", channel=channel),
@@ -67,11 +77,11 @@ def one_process(scenario, traced: bool, tmp: Path) -> float:
     ready.wait(10)
     t0 = time.perf_counter()
     stats = run_bridge(scenario, bb, tmp / "b.mcap" if traced else None)
-    rate = stats.cycles / (time.perf_counter() - t0)
+    end_to_end = stats.cycles / (time.perf_counter() - t0)
     ct.join(10)
     bb.shutdown()
     cb.shutdown()
-    return rate
+    return {"loop": stats.cycles / stats.wall_s, "end_to_end": end_to_end}
 
 
 def one_process_rate(scenario, traced: bool) -> float:
@@ -126,9 +136,11 @@ def main(argv: list[str] | None = None) -> int:
     duration = 2.0 if args.quick else 10.0
     scenario = with_overrides(load_scenario("pulsed"), duration_s=duration)
     with tempfile.TemporaryDirectory() as tmp:
+        traced = one_process_rates(scenario, True, Path(tmp))
         rows = {
             "a_direct_calls": direct(scenario),
-            "b_one_process_virtual_traced": one_process(scenario, True, Path(tmp)),
+            "b_one_process_virtual_traced": traced["loop"],
+            "b_one_process_virtual_traced_end_to_end": traced["end_to_end"],
             "b_one_process_virtual_untraced": one_process(scenario, False, Path(tmp)),
             "c_two_processes_udp_multicast_traced": two_processes(duration, Path(tmp)),
         }

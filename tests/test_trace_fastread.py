@@ -4,6 +4,7 @@ order mcap's own seeking reader gives them, chunks overlapping in time or not.""
 from __future__ import annotations
 
 import json
+import math
 import random
 from pathlib import Path
 
@@ -69,3 +70,31 @@ def test_merge_of_overlapping_inputs_is_in_log_time_order(tmp_path: Path) -> Non
     assert len(merged) == 600
     assert [t for _, t, _ in merged] == sorted(t for _, t, _ in merged)
     assert merged == _mcap_order(tmp_path / "m.mcap", None)  # mcap reads it back alike
+
+
+def test_record_template_gives_the_json_encoders_bytes() -> None:
+    """The writer's per-shape template writes what the compact JSON encoder writes, and
+    gives up (None) on a non-finite float, which the full check then leaves out."""
+    from can_bridge.trace._schema import encode
+    from can_bridge.trace._sink import record_format
+
+    rng = random.Random(11)
+    values: dict[str, object] = {
+        "x": 0.1,
+        "tiny": 5e-324,
+        "big": 1.7976931348623157e308,
+        "neg_zero": -0.0,
+        "k": -(2**70),
+        "flag": True,
+        "off": False,
+        "text": 'a "quoted" \\ é %s %% \n',
+        "50%": rng.random(),
+    }
+    fmt = record_format(tuple(values), tuple(map(type, values.values())))
+    expected = encode({"timestamp": {"sec": 12, "nsec": 345}, **values}).decode()
+    assert fmt(12, 345, values) == expected
+    floats = {f"f{k}": rng.uniform(-1e9, 1e9) for k in range(16)}
+    fmt = record_format(tuple(floats), (float,) * 16)
+    assert fmt(0, 7, floats) == encode({"timestamp": {"sec": 0, "nsec": 7}, **floats}).decode()
+    assert fmt(0, 7, {**floats, "f3": math.nan}) is None
+    assert fmt(0, 7, {**floats, "f0": -math.inf}) is None

@@ -16,8 +16,10 @@ kind:
 
 from __future__ import annotations
 
+import json
 import logging
-from collections.abc import Callable, Iterable
+import math
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -37,20 +39,73 @@ FRAME, RECORD, EVENT, REGISTER, METADATA, ATTACH, FLUSH, NOTES = range(8)
 TRACE_METADATA = "hilcan.trace"
 """Name of the metadata record with the records a writer dropped or rejected (when any)."""
 
+#: The JSON text of each byte value.
+_BYTES = tuple(str(b) for b in range(256))
 #: Value types a record's fast path accepts as they are (numpy scalars take the full check).
 _PLAIN = frozenset((float, int, bool, str))
 
 
 class _Channel:
-    __slots__ = ("channel_id", "fields", "shape", "topic")
+    __slots__ = ("channel_id", "fields", "format", "shape", "topic")
 
     def __init__(self, topic: str, channel_id: int, fields: dict[str, FieldType] | None) -> None:
         self.topic = topic
         self.channel_id = channel_id
         self.fields = fields
         # Field names and value types of the last record that passed the full check: a
-        # record of the same shape needs no per-field check (the fast path).
+        # record of the same shape needs no per-field check (the fast path), and is
+        # formatted by the shape's template.
         self.shape: tuple[tuple[str, ...], tuple[type, ...]] | None = None
+        self.format: Callable[[int, int, Mapping[str, Any]], str | None] | None = None
+
+
+def record_format(
+    names: tuple[str, ...], types: tuple[type, ...]
+) -> Callable[[int, int, Mapping[str, Any]], str | None]:
+    """The JSON text of a record of one shape, from a %-template made once per shape.
+
+    ``format(sec, nsec, values)`` gives the text the compact JSON encoder would give for
+    ``{"timestamp": {"sec": sec, "nsec": nsec}, **values}`` (floats by their ``repr``, as
+    the encoder does), or ``None`` when a float is not finite (the caller's full check
+    then leaves it out). ``values`` must have the shape's keys, in order, and value types.
+    """
+    parts = ['{"timestamp":{"sec":%d,"nsec":%d}']
+    floats, flags, texts = [], [], []
+    for i, (name, kind) in enumerate(zip(names, types, strict=True)):
+        key = json.dumps(name).replace("%", "%%")
+        if kind is float:
+            parts.append(f"{key}:%r")
+            floats.append(i)
+        elif kind is int:
+            parts.append(f"{key}:%d")
+        else:
+            parts.append(f"{key}:%s")
+            (flags if kind is bool else texts).append(i)
+    template = ",".join(parts) + "}"
+    isfinite = math.isfinite
+    if len(floats) == len(names):
+
+        def all_floats(sec: int, nsec: int, values: Mapping[str, Any]) -> str | None:
+            v = tuple(values.values())
+            if not all(map(isfinite, v)):
+                return None
+            return template % (sec, nsec, *v)
+
+        return all_floats
+    quote = json.dumps
+
+    def mixed(sec: int, nsec: int, values: Mapping[str, Any]) -> str | None:
+        v = list(values.values())
+        for i in floats:
+            if not isfinite(v[i]):
+                return None
+        for i in flags:
+            v[i] = "true" if v[i] else "false"
+        for i in texts:
+            v[i] = quote(v[i])
+        return template % (sec, nsec, *v)
+
+    return mixed
 
 
 class Sink:
@@ -128,24 +183,23 @@ class Sink:
                 payload = (
                     f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"id":{arb_id},'
                     f'"extended":{"true" if extended else "false"},"dlc":{len(data)},'
-                    f'"data":[{",".join(map(str, data))}],"direction":"{direction}",'
+                    f'"data":[{",".join([_BYTES[b] for b in data])}],"direction":"{direction}",'
                     f'"node":{name}}}'
                 ).encode()
             elif kind == RECORD:
                 _, channel_id, t, log_t, values = item
                 entry = channels[channel_id]
                 sec, nsec = divmod(t, 1_000_000_000)
-                message: dict[str, Any] = {"timestamp": {"sec": sec, "nsec": nsec}}
                 shape = (tuple(values), tuple(map(type, values.values())))
                 payload = b""
                 if shape == entry.shape:
-                    message.update(values)
-                    try:
-                        payload = dumps(message)
-                    except ValueError:  # a NaN: the full check below leaves it out
-                        message = {"timestamp": message["timestamp"]}
+                    assert entry.format is not None
+                    text = entry.format(sec, nsec, values)
+                    if text is not None:  # else a NaN: the full check below leaves it out
+                        payload = text.encode()
                 if not payload:
                     assert entry.fields is not None
+                    message: dict[str, Any] = {"timestamp": {"sec": sec, "nsec": nsec}}
                     try:
                         message.update(
                             _schema.conform(values, entry.fields, f"{self.path}: {entry.topic}")
@@ -155,6 +209,7 @@ class Sink:
                         continue
                     if all(type_ in _PLAIN for type_ in shape[1]):
                         entry.shape = shape
+                        entry.format = record_format(*shape)
                     payload = dumps(message)
             elif kind == EVENT:
                 _, channel_id, t, log_t, event_kind, detail = item

@@ -21,8 +21,8 @@ running bridge and controller, every bad frame counted; ``bench/fuzz.py``), ``so
 (10^6 lockstep cycles with recording, memory and file descriptors; ``bench/soak.py``),
 ``trace`` and ``trace-soak`` (what the trace costs the loop, and a recorded hour's memory;
 ``bench/trace.py``), ``profile`` (the lockstep loop per operation and ``hilcan run``'s wall
-time by phase; ``bench/profile_ops.py``) and ``sweep`` (a 64-run sweep on 1 vs 2 workers, and each engine's
-per-run overhead; ``bench/sweep.py``).
+time by phase; ``bench/profile_ops.py``) and ``sweep`` (a 64-run sweep on 1 vs 2 workers,
+and each engine's per-run overhead; ``bench/sweep.py``).
 """
 
 from __future__ import annotations

@@ -39,7 +39,7 @@ import tempfile
 import threading
 import time
 from collections import defaultdict
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -212,8 +212,9 @@ def one_process(duration_s: float, traced: bool, timer: OpTimer | None) -> dict[
         threading.current_thread().name = "bridge"
         try:
             t0 = time.perf_counter()
-            stats = run_bridge(scenario, bridge_bus, tmp / "b.mcap" if traced else None,
-                               on_ready=on_bridge)
+            stats = run_bridge(
+                scenario, bridge_bus, tmp / "b.mcap" if traced else None, on_ready=on_bridge
+            )
             end_to_end_s = time.perf_counter() - t0
         finally:
             threading.current_thread().name = "MainThread"
@@ -335,6 +336,10 @@ def _child_run(out: Path) -> None:
         report.write(json.dumps({"code": code, "spawn_ns": start_ns, **marks}) + "\n")
 
 
+def _between(marks: dict[str, int], start: str, end: str) -> float:
+    return (marks[end] - marks[start]) / 1e9
+
+
 def run_profile(repeats: int) -> dict[str, Any]:
     """Wall time of the default ``hilcan run`` by phase (medians over ``repeats``)."""
     rows: dict[str, list[float]] = defaultdict(list)
@@ -352,7 +357,13 @@ def run_profile(repeats: int) -> dict[str, Any]:
             }
             t0 = time.perf_counter()
             proc = subprocess.Popen(
-                [sys.executable, "-m", "bench.profile_ops", "--child-run", str(Path(tmp) / "r.mcap")],
+                [
+                    sys.executable,
+                    "-m",
+                    "bench.profile_ops",
+                    "--child-run",
+                    str(Path(tmp) / "r.mcap"),
+                ],
                 pass_fds=(write_end,),
                 env=env,
                 stdout=subprocess.DEVNULL,
@@ -367,8 +378,8 @@ def run_profile(repeats: int) -> dict[str, Any]:
             wall = time.perf_counter() - t0
         if proc.returncode != 0 or not line:
             return {"error": err[-2000:]}
-        m = json.loads(line)
-        s = lambda a, b: (m[b] - m[a]) / 1e9  # noqa: E731
+        marks = json.loads(line)
+        s = functools.partial(_between, marks)
         rows["wall"].append(wall)
         rows["imports"].append(s("spawn_ns", "imported"))
         rows["set-up"].append(s("imported", "loop_start"))
@@ -404,15 +415,21 @@ def run_all(quick: bool) -> dict[str, Any]:
 
 
 def print_report(r: dict[str, Any]) -> None:
-    print(f"\n== one-process lockstep loop, per operation (load average {r['load_average_before']})")
+    print(
+        f"\n== one-process lockstep loop, per operation (load average {r['load_average_before']})"
+    )
     loop = r["loop"]
     for kind in ("untraced", "traced"):
         x = loop[kind]
         print(
-            f"  {kind}: loop {x['loop_cycles_per_s']:.0f} cycles/s (timed {x['loop_cycles_per_s_timed']:.0f}); "
+            f"  {kind}: loop {x['loop_cycles_per_s']:.0f} cycles/s "
+            f"(timed {x['loop_cycles_per_s_timed']:.0f}); "
             f"end to end with set-up {x['end_to_end_cycles_per_s']:.0f}"
         )
-        print("    CPU µs/cycle: " + ", ".join(f"{k} {v:.1f}" for k, v in x["cpu_us_per_cycle"].items()))
+        print(
+            "    CPU µs/cycle: "
+            + ", ".join(f"{k} {v:.1f}" for k, v in x["cpu_us_per_cycle"].items())
+        )
         for node in ("bridge", "controller"):
             rows = x["us_per_cycle"].get(node, {})
             print(f"    {node:10} {'µs/cycle':>38} {'wall':>8} {'cpu':>8}")

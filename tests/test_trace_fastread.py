@@ -12,8 +12,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from can_bridge.trace import TraceReader, merge
-from can_bridge.trace import _mcapread
+from can_bridge.trace import TraceReader, _mcapread, merge
 
 TOPICS = ("/a", "/b", "/c")
 

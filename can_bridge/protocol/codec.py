@@ -96,6 +96,10 @@ SignalValue = int | float | str
 """A physical signal value (float or int), or a value-table name such as ``"ACTIVE"``."""
 
 
+#: Identifiers whose lookup a protocol (or a receiver set) keeps, at most.
+_MATCH_CACHE = 1024
+
+
 class RxStatus(enum.StrEnum):
     """Outcome of checking one received frame."""
 
@@ -210,6 +214,10 @@ class MessageSpec:
     payload_signals: tuple[str, ...]
     db_message: Message = field(repr=False, compare=False)
     codec: CompiledCodec | None = field(default=None, repr=False, compare=False)
+    #: signal_range()'s answers (the nodes ask once per signal and cycle)
+    _ranges: dict[str, tuple[float, float, str]] = field(
+        default_factory=dict, init=False, repr=False, compare=False
+    )
 
     def choices(self, signal: str) -> dict[int, str]:
         """Value table of ``signal`` (``{}`` if it has none)."""
@@ -218,8 +226,11 @@ class MessageSpec:
 
     def signal_range(self, signal: str) -> tuple[float, float, str]:
         """``(minimum, maximum, unit)`` of ``signal`` in physical units."""
-        sig = self.db_message.get_signal_by_name(signal)
-        return float(sig.minimum), float(sig.maximum), sig.unit or ""
+        known = self._ranges.get(signal)
+        if known is None:
+            sig = self.db_message.get_signal_by_name(signal)
+            known = self._ranges[signal] = (float(sig.minimum), float(sig.maximum), sig.unit or "")
+        return known
 
 
 @dataclass(frozen=True, slots=True)
@@ -273,6 +284,8 @@ class Protocol:
         self.compiled: bool = any(m.codec is not None for m in self.messages)
         #: CAN FD data-phase bitrate, bit/s; ``None`` for a classic protocol.
         self.data_bitrate: int | None = _fd_bitrate(database)
+        # lookup()'s answers by identifier (a frame is looked up several times on its way)
+        self._matches: dict[int, FrameMatch] = {}
 
     def __repr__(self) -> str:
         return f"Protocol({self.name!r}, {len(self.messages)} messages, {self.bitrate} bit/s)"
@@ -295,9 +308,15 @@ class Protocol:
 
     def lookup(self, arbitration_id: int) -> FrameMatch:
         """Find the message for a 29-bit identifier by its PGN (SA and priority masked off)."""
+        match = self._matches.get(arbitration_id)
+        if match is not None:
+            return match
         ident = split_id(arbitration_id)
         spec = self._by_pgn.get(ident.pgn) if 0 <= arbitration_id <= MAX_EXTENDED_ID else None
-        return FrameMatch(spec, ident.priority, ident.pgn, ident.source_address)
+        match = FrameMatch(spec, ident.priority, ident.pgn, ident.source_address)
+        if spec is not None and len(self._matches) < _MATCH_CACHE:  # a flood of unknown
+            self._matches[arbitration_id] = match  # identifiers is not kept
+        return match
 
     def sender(self, name: str) -> Sender:
         """A :class:`Sender` for message ``name``."""
@@ -609,6 +628,7 @@ class ReceiverSet:
         self.protocol = protocol
         self.by_name: dict[str, Receiver] = {}
         self._by_pgn: dict[int, Receiver] = {}
+        self._by_id: dict[int, Receiver] = {}  # the receiver of each identifier seen
         for r in receivers:
             self.by_name[r.spec.name] = r
             self._by_pgn[r.spec.pgn] = r
@@ -619,9 +639,12 @@ class ReceiverSet:
 
     def check(self, arbitration_id: int, data: bytes | bytearray | memoryview) -> RxResult:
         """Check one frame with the receiver of its PGN (``UNKNOWN_ID`` if none)."""
-        receiver = None
-        if isinstance(arbitration_id, int) and 0 <= arbitration_id <= MAX_EXTENDED_ID:
-            receiver = self._by_pgn.get(split_id(arbitration_id).pgn)
+        receiver = self._by_id.get(arbitration_id)
+        if receiver is None and isinstance(arbitration_id, int):
+            if 0 <= arbitration_id <= MAX_EXTENDED_ID:
+                receiver = self._by_pgn.get(split_id(arbitration_id).pgn)
+            if receiver is not None and len(self._by_id) < _MATCH_CACHE:
+                self._by_id[arbitration_id] = receiver
         if receiver is None:
             self.unknown += 1
             return _unknown(arbitration_id)

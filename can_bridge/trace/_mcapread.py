@@ -20,8 +20,8 @@ import struct
 from collections.abc import Collection, Iterator
 from typing import BinaryIO
 
-from mcap.records import ChunkIndex
 from mcap.reader import Summary
+from mcap.records import ChunkIndex
 
 _RECORD_HEAD = struct.Struct("<BQ")
 #: Chunk record after its opcode and length: start, end, uncompressed size, CRC.
@@ -166,7 +166,11 @@ def _chunk_messages(
     if len(raw) != size:
         raise ValueError(f"chunk at byte {chunk.chunk_start_offset}: size mismatch")
     out: list[RawMessage] = []
-    head, unpack_head, unpack = _RECORD_HEAD.size, _RECORD_HEAD.unpack_from, _MESSAGE_HEAD.unpack_from
+    head, unpack_head, unpack = (
+        _RECORD_HEAD.size,
+        _RECORD_HEAD.unpack_from,
+        _MESSAGE_HEAD.unpack_from,
+    )
     body = _MESSAGE_HEAD.size
     pos, end = 0, len(raw)
     while pos < end:

@@ -25,7 +25,6 @@ from ._mcapfile import Compression, Scanner, compression_type, inspect
 from ._mcapwrite import McapStream
 from ._schema import CLOCK_METADATA, clock_metadata
 
-
 #: Uncompressed bytes per chunk of a merged or recovered file (mcap's writer's default).
 _CHUNK_SIZE = 1024 * 1024
 

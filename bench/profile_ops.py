@@ -305,6 +305,7 @@ def _child_run(out: Path) -> None:
     import hilcan.launcher
 
     marks["imported"] = time.time_ns()
+    cpu: dict[str, int] = {"imported": time.process_time_ns()}
     import can_bridge.node
     import hilcan.summary
 
@@ -314,10 +315,12 @@ def _child_run(out: Path) -> None:
         @functools.wraps(inner)
         def wrapper(*args: Any, **kwargs: Any) -> Any:
             marks.setdefault(start, time.time_ns())
+            cpu.setdefault(start, time.process_time_ns())
             try:
                 return inner(*args, **kwargs)
             finally:
                 marks[end] = time.time_ns()
+                cpu[end] = time.process_time_ns()
 
         setattr(owner, attr, wrapper)
 
@@ -332,8 +335,9 @@ def _child_run(out: Path) -> None:
         finally:
             sys.stdout = saved
     marks["exit"] = time.time_ns()
+    cpu["exit"] = time.process_time_ns()
     with os.fdopen(int(os.environ["HILCAN_PROFILE_FD"]), "w") as report:
-        report.write(json.dumps({"code": code, "spawn_ns": start_ns, **marks}) + "\n")
+        report.write(json.dumps({"code": code, "spawn_ns": start_ns, **marks, "cpu": cpu}) + "\n")
 
 
 def _between(marks: dict[str, int], start: str, end: str) -> float:
@@ -388,6 +392,16 @@ def run_profile(repeats: int) -> dict[str, Any]:
         rows["merge"].append(s("merge_start", "merge_end"))
         rows["summary"].append(s("summary_start", "summary_end"))
         rows["exit"].append(wall - s("spawn_ns", "exit"))
+        # the process's CPU time by phase (what other load on the machine disturbs less;
+        # the trace's writer processes, running beside, are not in it)
+        c = functools.partial(_between, {**marks["cpu"], "start": 0})
+        rows["cpu imports"].append(c("start", "imported"))
+        rows["cpu set-up"].append(c("imported", "loop_start"))
+        rows["cpu loop"].append(c("loop_start", "loop_end"))
+        rows["cpu teardown"].append(c("loop_end", "merge_start"))
+        rows["cpu merge"].append(c("merge_start", "merge_end"))
+        rows["cpu summary"].append(c("summary_start", "summary_end"))
+        rows["cpu total"].append(c("start", "exit"))
     med = {k: statistics.median(v) for k, v in rows.items()}
     return {
         "repeats": repeats,
@@ -395,6 +409,7 @@ def run_profile(repeats: int) -> dict[str, Any]:
         "samples": dict(rows),
         "outside_loop_s": med["wall"] - med["loop"],
         "outside_loop_share": 1.0 - med["loop"] / med["wall"],
+        "outside_loop_cpu_share": 1.0 - med["cpu loop"] / med["cpu total"],
     }
 
 
@@ -451,6 +466,11 @@ def print_report(r: dict[str, Any]) -> None:
         print(
             f"  outside the loop {run['outside_loop_s']:.2f} s = "
             f"{run['outside_loop_share']:.0%} of the wall time"
+        )
+        print(
+            "  CPU time of the process (s): "
+            + ", ".join(f"{k[4:]} {v:.2f}" for k, v in s.items() if k.startswith("cpu "))
+            + f"; outside the loop {run['outside_loop_cpu_share']:.0%} of it"
         )
     print(f"  load average after: {r['load_average_after']}")
 

@@ -24,8 +24,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-from mcap.writer import CompressionType
-
 from ._sink import FLUSH, Sink
 
 _LENGTH = struct.Struct("<I")
@@ -59,7 +57,7 @@ def main(argv: list[str]) -> int:
         sink = Sink(
             stream,
             path,
-            CompressionType[cfg["compression"]],
+            cfg["compression"],  # the name: mcap's writer module is not loaded here
             cfg["chunk_size"],
             profile=cfg["profile"],
             library=cfg["library"],

@@ -14,7 +14,7 @@ import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO, Literal
+from typing import TYPE_CHECKING, BinaryIO, Literal
 
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
@@ -27,9 +27,11 @@ from mcap.records import (
     Metadata,
     Schema,
 )
-from mcap.writer import CompressionType
 
 from hilcan.errors import TraceError
+
+if TYPE_CHECKING:  # imported where used: the trace's writer process never needs it
+    from mcap.writer import CompressionType
 
 MAGIC = b"\x89MCAP0\r\n"
 _RECORD_HEAD = struct.Struct("<BQ")
@@ -58,6 +60,8 @@ def compression_type(choice: Compression, path: Path) -> CompressionType:
     if not available[choice]:
         package = "zstandard" if choice == "zstd" else choice
         raise TraceError(f"{path}: compression {choice!r} needs `pip install {package}`")
+    from mcap.writer import CompressionType
+
     return {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}.get(
         choice, CompressionType.NONE
     )

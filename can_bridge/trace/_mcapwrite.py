@@ -24,7 +24,7 @@ import tempfile
 import zlib
 from collections.abc import Mapping
 from pathlib import Path
-from typing import BinaryIO
+from typing import TYPE_CHECKING, BinaryIO
 
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
@@ -41,9 +41,11 @@ from mcap.records import (
     Statistics,
     SummaryOffset,
 )
-from mcap.writer import CompressionType
 
 from ._mcapfile import MAGIC
+
+if TYPE_CHECKING:  # not imported at run time: the writer process starts faster without it
+    from mcap.writer import CompressionType
 
 #: Message record: opcode, length, channel id, sequence, log time, publish time (then data).
 _MESSAGE = struct.Struct("<BQHIQQ")
@@ -68,10 +70,15 @@ class McapStream:
     """
 
     def __init__(
-        self, stream: BinaryIO, path: Path, compression: CompressionType, chunk_size: int
+        self,
+        stream: BinaryIO,
+        path: Path,
+        compression: CompressionType | str,
+        chunk_size: int,
     ) -> None:
         self._out = stream
-        self._compression = compression
+        # "ZSTD", "LZ4" or "NONE": mcap's CompressionType, or its name
+        self._compression: str = getattr(compression, "name", compression)
         self._chunk_size = chunk_size
         self._offset = 0
         self._schemas: list[Schema] = []
@@ -184,11 +191,11 @@ class McapStream:
         if self._chunk_messages == 0:
             return
         raw = bytes(self._chunk)
-        if self._compression is CompressionType.LZ4:
+        if self._compression == "LZ4":
             import lz4.frame
 
             name, packed = "lz4", lz4.frame.compress(raw)
-        elif self._compression is CompressionType.ZSTD:
+        elif self._compression == "ZSTD":
             import zstandard
 
             name, packed = "zstd", zstandard.compress(raw)

@@ -21,16 +21,18 @@ import logging
 import math
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import TYPE_CHECKING, Any, BinaryIO
 
 from mcap.well_known import MessageEncoding, SchemaEncoding
-from mcap.writer import CompressionType
 
 from hilcan.errors import TraceError
 
 from . import _schema
 from ._mcapwrite import McapStream
 from ._schema import CLOCK_METADATA, FieldType, clock_metadata
+
+if TYPE_CHECKING:
+    from mcap.writer import CompressionType
 
 log = logging.getLogger("can_bridge.trace.writer")
 
@@ -133,7 +135,7 @@ class Sink:
         self,
         stream: BinaryIO,
         path: Path,
-        compression: CompressionType,
+        compression: CompressionType | str,
         chunk_size: int,
         *,
         profile: str,

@@ -114,3 +114,26 @@ def test_cyclictest_floor_runs_here_or_says_why() -> None:
         return
     assert r["samples"] == 500
     assert 0 <= r["p50_us"] <= r["p99_us"] <= r["p999_us"] <= max(r["max_us"], r["p999_us"])
+
+
+def test_profile_times_each_operation_where_it_runs_and_unwraps_after() -> None:
+    """`hilcan bench --only profile`'s loop section: both nodes' operations are timed on their
+    own threads, the trace's calls only when traced, and every wrapper is gone afterwards."""
+    from bench.profile_ops import loop_profile
+    from can_bridge.protocol import codec
+    from can_bridge.trace import TraceWriter
+
+    before = (codec.Sender.encode, codec.Receiver.check, TraceWriter.frame)
+    r = loop_profile(0.3, 1)
+    assert (codec.Sender.encode, codec.Receiver.check, TraceWriter.frame) == before
+    for kind in ("untraced", "traced"):
+        ops = r[kind]["us_per_cycle"]
+        for node in ("bridge", "controller"):
+            assert ops[node]["encode wall"] > 0
+            assert ops[node]["bus recv (incl. waiting) wall"] > 0
+            assert ("trace calls wall" in ops[node]) == (kind == "traced")
+        assert ops["bridge"]["FMU set + step + get wall"] > 0
+        assert ops["controller"]["control app step (law) wall"] > 0
+        assert r[kind]["loop_cycles_per_s"] > 0
+    assert r["traced"]["cpu_us_per_cycle"]["trace writer processes"] > 0
+    assert r["untraced"]["cpu_us_per_cycle"]["trace writer processes"] == 0

@@ -639,7 +639,9 @@ class ReceiverSet:
 
     def check(self, arbitration_id: int, data: bytes | bytearray | memoryview) -> RxResult:
         """Check one frame with the receiver of its PGN (``UNKNOWN_ID`` if none)."""
-        receiver = self._by_id.get(arbitration_id)
+        receiver = None
+        if isinstance(arbitration_id, int):
+            receiver = self._by_id.get(arbitration_id)
         if receiver is None and isinstance(arbitration_id, int):
             if 0 <= arbitration_id <= MAX_EXTENDED_ID:
                 receiver = self._by_pgn.get(split_id(arbitration_id).pgn)

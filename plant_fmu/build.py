@@ -67,6 +67,7 @@ UNITS: dict[str, dict[str, int]] = {
     "rad": {"rad": 1},
     "rad/s": {"rad": 1, "s": -1},
     "rad/s2": {"rad": 1, "s": -2},
+    "rad/m": {"rad": 1, "m": -1},
     "Hz": {"s": -1},
 }
 
@@ -105,6 +106,9 @@ class Plant:
     default_step_s: float
     integrator: str = "rk4"
     urdf: str | None = None  # the URDF the build turns into hc_urdf.h (urdf_cxx)
+    #: Shared physics components the plant uses, by name: ``fmi/<name>.c`` and ``.h``, compiled
+    #: as C99 into the plant's binary and shipped with its sources.
+    components: list[str] = field(default_factory=list)
     variables: list[Variable] = field(default_factory=list)
 
     def index_of(self, name: str) -> int:
@@ -137,9 +141,18 @@ class Plant:
     def source_paths(self) -> list[Path]:
         return [self.folder / s for s in self.sources]
 
+    def component_paths(self) -> list[Path]:
+        """The shared components' sources and headers (``fmi/<name>.c``, ``fmi/<name>.h``)."""
+        return [FMI_DIR / f"{c}{ext}" for c in self.components for ext in (".c", ".h")]
+
     def input_paths(self) -> list[Path]:
-        """The plant's own files the binary is made from: sources and the URDF."""
-        return [*self.source_paths(), *([self.folder / self.urdf] if self.urdf else [])]
+        """The files the binary is made from besides the plumbing: the plant's sources, its
+        URDF and the shared components it uses."""
+        return [
+            *self.source_paths(),
+            *([self.folder / self.urdf] if self.urdf else []),
+            *self.component_paths(),
+        ]
 
 
 def plumbing_paths() -> list[Path]:
@@ -175,7 +188,12 @@ def load_plant(name: str) -> Plant:
         default_step_s=float(model.get("default_step_s", 1e-3)),
         integrator=model.get("integrator", "rk4"),
         urdf=model.get("urdf"),
+        components=list(model.get("components", [])),
     )
+    for comp in plant.components:
+        for ext in (".c", ".h"):
+            if not (FMI_DIR / f"{comp}{ext}").is_file():
+                problems.append(f"{path}: component {comp!r} has no {FMI_DIR / (comp + ext)}")
     if plant.integrator not in _INTEGRATORS:
         problems.append(f"{path}: [model] integrator must be one of {_INTEGRATORS}")
     if plant.urdf is not None and not (folder / plant.urdf).is_file():
@@ -273,6 +291,7 @@ def model_description(plant: Plant, guid: str, version: str) -> str:
         '    providesDirectionalDerivative="false">',
         "    <SourceFiles>",
         '      <File name="hc_fmi2.c"/>',
+        *[f"      <File name={q(c + '.c')}/>" for c in plant.components],
         *[f"      <File name={q(s)}/>" for s in plant.sources],
         "    </SourceFiles>",
         "  </CoSimulation>",
@@ -469,7 +488,7 @@ def build_fmu(
         work = Path(tmp)
         src = work / "sources"
         src.mkdir()
-        for p in [*plumbing_paths(), *plant.source_paths()]:
+        for p in [*plumbing_paths(), *plant.source_paths(), *plant.component_paths()]:
             shutil.copy2(p, src / p.name)
         (src / "hc_vars.h").write_text(vars_header(plant, guid))
         if plant.urdf:
@@ -480,24 +499,14 @@ def build_fmu(
         cc = find_compiler(cxx=False)
         warn = warning_flags()
         objs = []
-        plumbing = src / "hc_fmi2.c"
-        obj = work / "hc_fmi2.o"
-        _run(
-            [
-                cc,
-                "-std=c99",
-                "-O2",
-                "-fPIC",
-                *warn,
-                f"-I{src}",
-                "-c",
-                str(plumbing),
-                "-o",
-                str(obj),
-            ],
-            f"compiling {plumbing.name} for {name}",
-        )
-        objs.append(obj)
+        for c_source in ["hc_fmi2.c", *(f"{c}.c" for c in plant.components)]:
+            obj = work / (Path(c_source).stem + ".o")
+            _run(
+                [cc, "-std=c99", "-O2", "-fPIC", *warn, f"-I{src}", "-c", str(src / c_source)]
+                + ["-o", str(obj)],
+                f"compiling {c_source} for {name}",
+            )
+            objs.append(obj)
         cxx_flags: list[str] = []
         if plant.is_cxx:
             cxx_flags = [*PINOCCHIO_DEFINES, *[f"-isystem{d}" for d in pinocchio_include_dirs()]]

@@ -501,11 +501,8 @@ def build_fmu(
         objs = []
         for c_source in ["hc_fmi2.c", *(f"{c}.c" for c in plant.components)]:
             obj = work / (Path(c_source).stem + ".o")
-            _run(
-                [cc, "-std=c99", "-O2", "-fPIC", *warn, f"-I{src}", "-c", str(src / c_source)]
-                + ["-o", str(obj)],
-                f"compiling {c_source} for {name}",
-            )
+            cmd = [cc, "-std=c99", "-O2", "-fPIC", *warn, f"-I{src}", "-c", str(src / c_source)]
+            _run([*cmd, "-o", str(obj)], f"compiling {c_source} for {name}")
             objs.append(obj)
         cxx_flags: list[str] = []
         if plant.is_cxx:

@@ -70,6 +70,7 @@ from typing import Any
 import hilcan
 from can_bridge.faults import COUNTER_POLICIES, ROGUE_KINDS, SILENT_NODES, RogueSpec, RxFaults
 from can_bridge.machines import NAME_RE, Machine, load_machine
+from can_bridge.protocol.secoc import SecuritySpec, check_security
 from can_bridge.tomlcheck import (
     REQUIRED,
     TOML_ERROR_RE,
@@ -194,37 +195,6 @@ class BridgeSpec:
     """
 
     command_timeout_s: float = 0.05
-
-
-@dataclass(frozen=True)
-class SecuritySpec:
-    """``[security]``: the authenticated command profile (see :mod:`can_bridge.protocol.secoc`).
-
-    Off unless the scenario names where the key is. The key itself is never in
-    the scenario (whose text goes into the trace), only its file or variable.
-
-    Attributes
-    ----------
-    command_key_file : str or None
-        File holding the 128-bit command key (16 raw bytes or 32 hex digits),
-        resolved against the scenario's folder.
-    command_key_env : str or None
-        Environment variable holding the key as 32 hex digits (instead of a file).
-    freshness_window : int
-        How many frames a command's freshness value may be ahead of the last
-        accepted one: the longest command outage the valve ECU recovers from
-        (300: 1 s at 300 Hz). Each 15 frames of window is one more MAC a
-        receiver tries on a frame that is not authentic.
-    """
-
-    command_key_file: str | None = None
-    command_key_env: str | None = None
-    freshness_window: int = 300
-
-    @property
-    def enabled(self) -> bool:
-        """``True`` when commands are authenticated."""
-        return self.command_key_file is not None or self.command_key_env is not None
 
 
 @dataclass(frozen=True)
@@ -512,19 +482,6 @@ _MAX_EXTENDED_ID = 0x1FFFFFFF
 _BRIDGE_KEYS: dict[str, Key] = {"command_timeout_s": Key(float, BridgeSpec.command_timeout_s, gt0)}
 
 
-def _window(v: int) -> str | None:
-    from can_bridge.protocol.secoc import MAX_FRESHNESS_WINDOW
-
-    if 1 <= v <= MAX_FRESHNESS_WINDOW:
-        return None
-    return f"must be 1..{MAX_FRESHNESS_WINDOW} frames, got {v!r}"
-
-
-_SECURITY_KEYS: dict[str, Key] = {
-    "command_key_file": Key(str, None),
-    "command_key_env": Key(str, None),
-    "freshness_window": Key(int, SecuritySpec.freshness_window, _window),
-}
 _TOP_KEYS: dict[str, Key] = {
     "name": Key(str, None),
     "description": Key(str, ""),
@@ -607,47 +564,6 @@ def _check_plant_parameters(
             continue
         out[key] = float(value) if want is float else value
     return out
-
-
-def _check_security(
-    checker: Checker, raw: dict[str, Any], folder: Path, plant_name: str | None
-) -> SecuritySpec:
-    """``[security]``: one key source that yields a 128-bit key, for a plant with a layout."""
-    values = checker.keys(raw, "security", _SECURITY_KEYS)
-    if not raw:
-        return SecuritySpec()
-    from can_bridge.protocol.secoc import key_problem, overlay_path, secured_plants
-
-    file, env = values.get("command_key_file"), values.get("command_key_env")
-    if file is not None and env is not None:
-        checker.add(
-            "security", "command_key_env", "give command_key_file or command_key_env, not both"
-        )
-        return SecuritySpec()
-    if file is None and env is None:
-        if "command_key_file" not in raw and "command_key_env" not in raw:
-            checker.add(
-                "security",
-                None,
-                "needs command_key_file (a key file) or command_key_env (a variable holding "
-                "the key); the key itself never goes into a scenario",
-            )
-        return SecuritySpec()
-    if file is not None:
-        file = str(folder / Path(file).expanduser())
-    problem = key_problem(file=file, env=env)
-    if problem is not None:
-        checker.add(
-            "security", "command_key_file" if file is not None else "command_key_env", problem
-        )
-    if plant_name is not None and not overlay_path(plant_name).is_file():
-        checker.add(
-            "security",
-            None,
-            f"plant {plant_name!r} has no authenticated command layout "
-            f"({overlay_path(plant_name)}); plants with one: {', '.join(secured_plants())}",
-        )
-    return SecuritySpec(file, env, values.get("freshness_window", SecuritySpec.freshness_window))
 
 
 def _message_names(plant_name: str | None) -> set[str] | None:
@@ -956,7 +872,7 @@ def _parse(
         checker, checker.table(data, "faults"), protocol_source, run.get("duration_s")
     )
     bridge = checker.keys(checker.table(data, "bridge"), "bridge", _BRIDGE_KEYS)
-    security = _check_security(
+    security = check_security(
         checker, checker.table(data, "security"), path.parent, run.get("plant")
     )
 

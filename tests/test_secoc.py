@@ -21,11 +21,12 @@ from can_bridge.protocol.frames import from_can_message, to_can_message
 from can_bridge.protocol.secoc import (
     CommandKey,
     SecuredProtocol,
+    SecuritySpec,
     read_key,
     secured_layout,
 )
 from can_bridge.runner import run_bridge
-from can_bridge.scenario import SCENARIO_DIR, SecuritySpec, load_scenario, with_overrides
+from can_bridge.scenario import SCENARIO_DIR, load_scenario, with_overrides
 from can_bridge.trace import INTERNALS_TOPIC, TRUTH_TOPIC, TraceReader
 from controller.design import steady_state_ratio
 from controller.runner import run_controller

@@ -50,7 +50,7 @@ import string
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Any
 
 import e2e.p01
 
@@ -69,10 +69,8 @@ from can_bridge.protocol.codec import (
     SignalValue,
     load_protocol,
 )
+from can_bridge.tomlcheck import Checker, Key
 from hilcan.errors import ConfigError, ProtocolError
-
-if TYPE_CHECKING:
-    from can_bridge.scenario import SecuritySpec
 
 log = logging.getLogger(__name__)
 
@@ -86,6 +84,94 @@ FRESHNESS_BYTES = 8
 MAX_FRESHNESS_WINDOW = 15 * 256
 #: Shortest truncated MAC an overlay may declare, bits.
 MIN_MAC_BITS = 24
+
+
+# --------------------------------------------------------------------------- [security]
+
+
+@dataclass(frozen=True)
+class SecuritySpec:
+    """``[security]``: the authenticated command profile (this module's profile).
+
+    Off unless the scenario names where the key is. The key itself is never in
+    the scenario (whose text goes into the trace), only its file or variable.
+
+    Attributes
+    ----------
+    command_key_file : str or None
+        File holding the 128-bit command key (16 raw bytes or 32 hex digits),
+        resolved against the scenario's folder.
+    command_key_env : str or None
+        Environment variable holding the key as 32 hex digits (instead of a file).
+    freshness_window : int
+        How many frames a command's freshness value may be ahead of the last
+        accepted one: the longest command outage the valve ECU recovers from
+        (300: 1 s at 300 Hz). Each 15 frames of window is one more MAC a
+        receiver tries on a frame that is not authentic.
+    """
+
+    command_key_file: str | None = None
+    command_key_env: str | None = None
+    freshness_window: int = 300
+
+    @property
+    def enabled(self) -> bool:
+        """``True`` when commands are authenticated."""
+        return self.command_key_file is not None or self.command_key_env is not None
+
+
+def _window(v: int) -> str | None:
+    if 1 <= v <= MAX_FRESHNESS_WINDOW:
+        return None
+    return f"must be 1..{MAX_FRESHNESS_WINDOW} frames, got {v!r}"
+
+
+_SECURITY_KEYS: dict[str, Key] = {
+    "command_key_file": Key(str, None),
+    "command_key_env": Key(str, None),
+    "freshness_window": Key(int, SecuritySpec.freshness_window, _window),
+}
+
+
+def check_security(
+    checker: Checker, raw: dict[str, Any], folder: Path, plant_name: str | None
+) -> SecuritySpec:
+    """A scenario's ``[security]`` checked into a :class:`SecuritySpec`: one key source
+    that yields a 128-bit key, for a plant with an authenticated layout (problems go to
+    ``checker``; ``folder`` resolves a relative key file)."""
+    values = checker.keys(raw, "security", _SECURITY_KEYS)
+    if not raw:
+        return SecuritySpec()
+    file, env = values.get("command_key_file"), values.get("command_key_env")
+    if file is not None and env is not None:
+        checker.add(
+            "security", "command_key_env", "give command_key_file or command_key_env, not both"
+        )
+        return SecuritySpec()
+    if file is None and env is None:
+        if "command_key_file" not in raw and "command_key_env" not in raw:
+            checker.add(
+                "security",
+                None,
+                "needs command_key_file (a key file) or command_key_env (a variable holding "
+                "the key); the key itself never goes into a scenario",
+            )
+        return SecuritySpec()
+    if file is not None:
+        file = str(folder / Path(file).expanduser())
+    problem = key_problem(file=file, env=env)
+    if problem is not None:
+        checker.add(
+            "security", "command_key_file" if file is not None else "command_key_env", problem
+        )
+    if plant_name is not None and not overlay_path(plant_name).is_file():
+        checker.add(
+            "security",
+            None,
+            f"plant {plant_name!r} has no authenticated command layout "
+            f"({overlay_path(plant_name)}); plants with one: {', '.join(secured_plants())}",
+        )
+    return SecuritySpec(file, env, values.get("freshness_window", SecuritySpec.freshness_window))
 
 
 # --------------------------------------------------------------------------- the key
@@ -401,7 +487,7 @@ class SecuredProtocol(Protocol):
     freshness_window : int
         Frames ahead of the last accepted one a receiver accepts, 1 ..
         :data:`MAX_FRESHNESS_WINDOW` (a scenario's default:
-        :attr:`~can_bridge.scenario.SecuritySpec.freshness_window`).
+        :attr:`SecuritySpec.freshness_window`).
 
     Raises
     ------

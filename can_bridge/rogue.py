@@ -5,7 +5,7 @@ E2E data IDs — and hears every frame on the bus. It reads the plant time from
 the sensor frames it hears (their ``Cycle``), so the windows of its attacks are
 in plant time like every other fault's (a window selects the genuine frames it
 answers; each frame is stamped with the plant time it was sent at).
-What each kind sends is described by :class:`~can_bridge.faults.RogueSpec`:
+What each kind sends is described by :class:`~can_bridge.busfaults.RogueSpec`:
 
 - ``insert``: valid-looking frames (right ID and layout) without valid E2E
   protection (CRC over the wrong data ID, its own counter), or from a foreign
@@ -25,7 +25,7 @@ its plant time, ID and payload (a flood: one event per burst, with the number of
 frames).
 
 ``silence`` entries are not the rogue's business: the silent node applies them
-to its own transmit path (:func:`can_bridge.faults.mute_tx`).
+to its own transmit path (:func:`can_bridge.busfaults.mute_tx`).
 
 Run it alone with ``python -m can_bridge.rogue --scenario FILE [bus flags]``
 (the launcher does that for two-process runs).
@@ -56,7 +56,7 @@ from can_bridge.bus import (
     open_bus,
     stop_on_sigterm,
 )
-from can_bridge.faults import RogueSpec
+from can_bridge.busfaults import RogueSpec
 from can_bridge.node import tick_ns
 from can_bridge.protocol import Protocol, RxResult
 from can_bridge.protocol.busload import frame_bits_worst_case

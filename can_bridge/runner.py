@@ -12,7 +12,7 @@ from pathlib import Path
 import can
 
 from can_bridge.bus import BusConfig, close_node_io, open_bus
-from can_bridge.faults import mute_tx, silences, wrap_rx
+from can_bridge.busfaults import mute_tx, silences, wrap_rx
 from can_bridge.mapping import Mapping, load_mapping
 from can_bridge.node import Bridge, BridgeStats
 from can_bridge.protocol import Protocol, load_protocol

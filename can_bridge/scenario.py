@@ -41,13 +41,13 @@ has a default)::
     freshness_window = 300           # frames a command may be ahead of the last accepted one
 
 The receive-path fault rules of ``[faults] bridge_rx`` and ``controller_rx``
-(keys, defaults, what each fault does) are documented in :mod:`can_bridge.faults`;
+(keys, defaults, what each fault does) are documented in :mod:`can_bridge.busfaults`;
 each rule is checked here like any other key: ``drop_p`` etc. in 0..1,
 ``burst_every > burst_n``, ``start_s < stop_s`` and before the end of the run,
 ``ids`` DBC message names of the plant's protocol or 29-bit identifiers.
 The ``[faults] rogue`` entries (a rogue node on the bus: insert, masquerade,
 replay, flood; and a node that goes silent) are described by
-:class:`can_bridge.faults.RogueSpec`; each entry's keys are checked for its
+:class:`can_bridge.busfaults.RogueSpec`; each entry's keys are checked for its
 ``kind``. :func:`with_faults` adds ``[faults]`` keys given on the command line.
 """
 
@@ -68,7 +68,7 @@ from types import MappingProxyType
 from typing import Any
 
 import hilcan
-from can_bridge.faults import COUNTER_POLICIES, ROGUE_KINDS, SILENT_NODES, RogueSpec, RxFaults
+from can_bridge.busfaults import COUNTER_POLICIES, ROGUE_KINDS, SILENT_NODES, RogueSpec, RxFaults
 from can_bridge.machines import NAME_RE, Machine, load_machine
 from can_bridge.protocol.secoc import SecuritySpec, check_security
 from can_bridge.tomlcheck import (

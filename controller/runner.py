@@ -10,7 +10,7 @@ from pathlib import Path
 import can
 
 from can_bridge.bus import BusConfig, close_node_io, open_bus
-from can_bridge.faults import mute_tx, silences, wrap_rx
+from can_bridge.busfaults import mute_tx, silences, wrap_rx
 from can_bridge.protocol import Protocol, load_protocol
 from can_bridge.protocol.frames import from_can_message
 from can_bridge.protocol.secoc import secure_protocol

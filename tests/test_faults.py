@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from can_bridge.bus import BusConfig
-from can_bridge.faults import FaultyBus, RxFaults
+from can_bridge.busfaults import FaultyBus, RxFaults
 from can_bridge.protocol import load_protocol
 from can_bridge.scenario import Scenario, load_scenario, with_overrides
 from can_bridge.trace import EVENTS_TOPIC, TRUTH_TOPIC, TraceReader

@@ -27,7 +27,6 @@ KNOWN_VIOLATIONS: dict[tuple[str, str], str] = {
     ("can_bridge/scenario.py", "controller.app"): "scenario parsing is not yet split per side",
     # the controller's runner still builds its receive-path faults and tick clock from the
     # bridge side's modules (the one node skeleton is not written yet)
-    ("controller/runner.py", "can_bridge.faults"): "fault wrappers not yet injected",
     ("controller/runner.py", "can_bridge.scenario"): "the controller reads the whole scenario",
     ("controller/__main__.py", "can_bridge.scenario"): "the controller reads the whole scenario",
 }

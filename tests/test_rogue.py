@@ -18,7 +18,7 @@ from typing import Any
 import can
 import pytest
 
-from can_bridge.faults import RogueSpec, SilentBus
+from can_bridge.busfaults import RogueSpec, SilentBus
 from can_bridge.protocol import RxStatus, load_protocol
 from can_bridge.protocol.frames import from_can_message, to_can_message
 from can_bridge.rogue import RogueNode

@@ -35,7 +35,7 @@ from pathlib import Path
 
 from bench import codec, floor, fmu_step, loop, sections
 from bench.common import write
-from can_bridge.scenario import load_scenario, with_overrides
+from hilcan.scenario import load_scenario, with_overrides
 
 
 def _fmt(x: object) -> str:

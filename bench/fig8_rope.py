@@ -40,10 +40,10 @@ import numpy as np
 from scipy.optimize import brentq
 
 from can_bridge.bus import BusConfig
-from can_bridge.scenario import Scenario, load_scenario, with_overrides
 from can_bridge.trace import TraceReader
 from hilcan import launcher
 from hilcan.commands.identify import identify_environment
+from hilcan.scenario import Scenario, load_scenario, with_overrides
 from hilcan.summary import summarise
 
 #: The paper's figures (eq 42 and eq 37): the oracle.

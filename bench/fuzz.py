@@ -57,10 +57,10 @@ from can_bridge.protocol import MessageSpec, Protocol, RxStatus
 from can_bridge.protocol.frames import from_can_message
 from can_bridge.protocol.j1939 import MAX_EXTENDED_ID, make_id, split_id
 from can_bridge.runner import prepare, run_bridge
-from can_bridge.scenario import Scenario, load_scenario, with_overrides
 from controller.app import make_app
 from controller.node import ControllerNode
 from controller.runner import run_controller
+from hilcan.scenario import Scenario, load_scenario, with_overrides
 
 #: What a node's ``stats.drops`` calls a frame that is not a classic 29-bit data frame.
 NOT_A_DATA_FRAME = "not_a_29bit_data_frame"

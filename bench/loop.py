@@ -23,9 +23,9 @@ import can
 
 from bench.common import write
 from can_bridge.runner import run_bridge
-from can_bridge.scenario import load_scenario, with_overrides
 from controller.plants.stick_cylinder import make_law
 from controller.runner import run_controller
+from hilcan.scenario import load_scenario, with_overrides
 from plant_fmu import fmu_path
 from plant_fmu.runtime import PlantInstance
 

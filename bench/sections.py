@@ -23,10 +23,10 @@ from bench.common import per_call_us
 from can_bridge.bus import BusConfig
 from can_bridge.protocol import available_protocols, bus_load, load_protocol
 from can_bridge.protocol.frames import to_can_message
-from can_bridge.scenario import load_scenario, with_overrides
 from can_bridge.trace import TraceReader, TraceWriter
 from controller.plants.stick_cylinder import make_law
 from hilcan import launcher
+from hilcan.scenario import load_scenario, with_overrides
 from plant_fmu import fmu_path
 from plant_fmu.runtime import PlantInstance
 
@@ -54,7 +54,7 @@ def _run_in_netns(out: Path, overrides: str, run_kwargs: str, timeout_s: float) 
     code = (
         "import json; from pathlib import Path;"
         "from can_bridge.bus import BusConfig;"
-        "from can_bridge.scenario import load_scenario, with_overrides;"
+        "from hilcan.scenario import load_scenario, with_overrides;"
         "from hilcan import launcher;"
         f"sc = with_overrides(load_scenario('pulsed'), {overrides});"
         "r = launcher.run(sc, BusConfig(interface='udp_multicast'), "

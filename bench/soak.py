@@ -36,8 +36,8 @@ from mcap.reader import make_reader
 
 from bench.common import write
 from bench.fuzz import lockstep_pair
-from can_bridge.scenario import load_scenario, with_overrides
 from can_bridge.trace import merge
+from hilcan.scenario import load_scenario, with_overrides
 
 #: Share of the run before the growth fit starts.
 WARM_UP = 0.1

@@ -24,11 +24,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from can_bridge.bus import BusConfig
-from can_bridge.scenario import load_scenario
 from can_bridge.trace import TRUTH_TOPIC, TraceReader
 from controller.stability import analyse, oscillation_ratio
 from hilcan import launcher
 from hilcan.commands.analyze import loop_parameters
+from hilcan.scenario import load_scenario
 
 #: Late/early peak-to-peak ratio of the force below which a run counts as settled.
 SETTLED_RATIO = 0.3

@@ -155,7 +155,7 @@ def _runners_use(writer: type | None) -> Iterator[None]:
 def lockstep_slowdown(duration_s: float, repeats: int) -> dict[str, Any]:
     """One-process lockstep cycles/s: untraced, traced, traced with the baseline writer."""
     from bench.loop import one_process_rate
-    from can_bridge.scenario import load_scenario, with_overrides
+    from hilcan.scenario import load_scenario, with_overrides
 
     scenario = with_overrides(load_scenario("pulsed"), duration_s=duration_s)
     old = baseline_writer()

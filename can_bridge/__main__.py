@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
 from pathlib import Path
 
@@ -20,8 +19,8 @@ from can_bridge.bus import (
 )
 from can_bridge.progress import Progress
 from can_bridge.runner import prepare, run_bridge
-from can_bridge.scenario import add_scenario_arguments, scenario_from_args
-from hilcan.errors import HilcanError
+from can_bridge.scenario import ReadProgram, add_scenario_arguments, scenario_from_args
+from can_bridge.skeleton import node_main
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -54,8 +53,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_bus_arguments(parser)
 
 
-def run(args: argparse.Namespace) -> int:
-    scenario = scenario_from_args(args, args.mode)
+def run(args: argparse.Namespace, read_program: ReadProgram | None = None) -> int:
+    """Run the bridge the flags of :func:`add_arguments` ask for; returns the exit code.
+
+    ``read_program`` reads the scenario's ``[controller]`` and ``[trajectory]`` too
+    (``hilcan bridge`` checks the whole file); without it the bridge reads its own
+    sections only.
+    """
+    scenario = scenario_from_args(args, args.mode, read_program)
     prepare(scenario, args.fmu)  # every mapping/DBC/FMU problem before a bus is opened
     bus = config_from_args(args)
     if not bus.kwargs():
@@ -81,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
             on_ready=on_ready,
             rt_priority=getattr(args, "rt_priority", None),
         )
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # `hilcan bridge` calls run() itself
         return 130
     s = stats.as_dict()
     if args.progress == "machine":
@@ -96,21 +101,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``python -m can_bridge``: the bridge alone on a bus."""
     parser = argparse.ArgumentParser(prog="python -m can_bridge", description=__doc__)
-    parser.add_argument("--debug", action="store_true")
     add_arguments(parser)
-    args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=logging.DEBUG if args.debug else logging.WARNING,
-        format="%(levelname)s %(name)s: %(message)s",
-    )
-    try:
-        return run(args)
-    except HilcanError as exc:
-        if args.debug:
-            raise
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    return node_main(parser, run, argv)
 
 
 if __name__ == "__main__":

@@ -48,23 +48,17 @@ from typing import Any
 import can
 import e2e.p01
 
-from can_bridge.bus import (
-    BusConfig,
-    add_bus_arguments,
-    close_node_io,
-    config_from_args,
-    open_bus,
-    stop_on_sigterm,
-)
+from can_bridge.bus import BusConfig, add_bus_arguments, config_from_args, stop_on_sigterm
 from can_bridge.busfaults import RogueSpec
 from can_bridge.node import tick_ns
 from can_bridge.protocol import Protocol, RxResult
 from can_bridge.protocol.busload import frame_bits_worst_case
 from can_bridge.protocol.codec import P01_COUNTER_MODULUS, P01_DATA_ID_MODE, MessageSpec, Sender
-from can_bridge.protocol.frames import from_can_message, to_can_message
+from can_bridge.protocol.frames import CycleUnwrap, from_can_message, to_can_message
 from can_bridge.scenario import Scenario, add_scenario_arguments, scenario_from_args
+from can_bridge.skeleton import NodeIO, node_main
 from can_bridge.trace import TraceWriter
-from hilcan.errors import ConfigError, HilcanError
+from hilcan.errors import ConfigError
 
 __all__ = ["ATTACK_KINDS", "RogueNode", "RogueStats", "needs_rogue", "run_rogue"]
 
@@ -171,8 +165,7 @@ class RogueNode:
         self.idle_exit_s = idle_exit_s
         self.stats = RogueStats()
         self.sensor_messages = frozenset(sensor_messages)
-        self.tick: int | None = None  # plant time, from the sensors' Cycle
-        self._last_cycle: int | None = None
+        self._cycles = CycleUnwrap()  # plant time, from the sensors' Cycle
         self._sent: collections.deque[tuple[int, bytes]] = collections.deque(maxlen=_OWN_MEMORY)
         self._stop = threading.Event()
         self.attacks: list[_Attack] = []
@@ -284,21 +277,18 @@ class RogueNode:
                 self.stats.genuine_seen += 1
                 self._on_genuine(attack, arb_id, data, result)
 
+    @property
+    def tick(self) -> int | None:
+        """The plant tick heard (the sensors' Cycle unwrapped), None before the first."""
+        return self._cycles.tick
+
     def _advance(self, result: RxResult) -> bool:
         """Unwrap the sensors' Cycle into the plant tick; True on a new cycle."""
         cycle = result.signals.get("Cycle")
         if not isinstance(cycle, int | float):
             return False
-        cycle = int(cycle)
-        if self._last_cycle is None:
-            self.tick = cycle
-        else:
-            step = (cycle - self._last_cycle) % 256
-            if step == 0:
-                return False
-            self.tick = (self.tick or 0) + step
-        self._last_cycle = cycle
-        return True
+        first = self._cycles.tick is None
+        return self._cycles.update(int(cycle)) > 0 or first
 
     def _on_genuine(self, attack: _Attack, arb_id: int, data: bytes, result: RxResult) -> None:
         spec = attack.spec
@@ -423,35 +413,27 @@ def run_rogue(
     from can_bridge.runner import prepare  # the bridge's assembly: FMU, DBC, mapping
 
     _, protocol, mapping = prepare(scenario)
-    owns_bus = isinstance(bus, BusConfig)
-    fd = getattr(protocol, "data_bitrate", None) is not None
-    the_bus = open_bus(bus, fd=fd) if isinstance(bus, BusConfig) else bus
-    trace = TraceWriter(trace_path, profile="hilcan") if trace_path else None
-    try:
+    with NodeIO(bus, protocol, trace_path, node="rogue") as io:
         node = RogueNode(
             protocol,
-            the_bus,
+            io.bus,
             scenario.faults.rogue,
             sensor_messages=[s.message for s in mapping.sensors],
             command_message=mapping.command,
             command_signals=[sig for sig, _ in mapping.command_signals],
             dt_s=scenario.dt_s,
-            trace=trace,
+            trace=io.trace,
             idle_exit_s=idle_exit_s,
         )
-        if trace is not None:
-            trace.metadata(
-                "rogue",
-                {"entries": json.dumps([a.spec.__dict__ for a in node.attacks], default=str)},
-            )
+        io.metadata(
+            "rogue",
+            {"entries": json.dumps([a.spec.__dict__ for a in node.attacks], default=str)},
+        )
         if on_ready is not None:
             on_ready(node)
         stats = node.run()
-        if trace is not None:
-            trace.metadata("rogue_summary", {"json": json.dumps(stats.as_dict())})
+        io.summary("rogue_summary", stats.as_dict(), trace_dropped=False)
         return stats
-    finally:
-        close_node_io(trace, the_bus, the_bus, owns_bus)
 
 
 class RogueThread:
@@ -511,9 +493,7 @@ class RogueThread:
 # --------------------------------------------------------------------------- python -m
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``python -m can_bridge.rogue``: the scenario's rogue node alone on a bus."""
-    parser = argparse.ArgumentParser(prog="python -m can_bridge.rogue", description=__doc__)
+def _add_arguments(parser: argparse.ArgumentParser) -> None:
     add_scenario_arguments(parser)
     parser.add_argument(
         "--idle-exit",
@@ -523,34 +503,30 @@ def main(argv: list[str] | None = None) -> int:
         help="exit after S seconds without a frame, once the machine has been heard",
     )
     parser.add_argument("--ready", action="store_true", help="print 'ready' once listening")
-    parser.add_argument("--debug", action="store_true")
     add_bus_arguments(parser)
-    args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=logging.DEBUG if args.debug else logging.WARNING,
-        format="%(levelname)s %(name)s: %(message)s",
-    )
+
+
+def _run(args: argparse.Namespace) -> int:
     on_ready = stop_on_sigterm(say_ready=args.ready)
-    try:
-        scenario = scenario_from_args(args)
-        if not needs_rogue(scenario):
-            raise ConfigError(f"scenario {scenario.name!r} has no [faults] rogue attack")
-        stats = run_rogue(
-            scenario,
-            config_from_args(args),
-            args.trace,
-            idle_exit_s=args.idle_exit,
-            on_ready=on_ready,
-        )
-    except KeyboardInterrupt:
-        return 130
-    except HilcanError as exc:
-        if args.debug:
-            raise
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    scenario = scenario_from_args(args)
+    if not needs_rogue(scenario):
+        raise ConfigError(f"scenario {scenario.name!r} has no [faults] rogue attack")
+    stats = run_rogue(
+        scenario,
+        config_from_args(args),
+        args.trace,
+        idle_exit_s=args.idle_exit,
+        on_ready=on_ready,
+    )
     print(f"rogue: {json.dumps(stats.as_dict()['frames_sent'])}", file=sys.stderr)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m can_bridge.rogue``: the scenario's rogue node alone on a bus."""
+    parser = argparse.ArgumentParser(prog="python -m can_bridge.rogue", description=__doc__)
+    _add_arguments(parser)
+    return node_main(parser, _run, argv)
 
 
 if __name__ == "__main__":

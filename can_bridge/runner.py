@@ -4,21 +4,20 @@ checked mapping, the bus and the trace. Used by ``python -m can_bridge``
 
 from __future__ import annotations
 
-import json
 import logging
 from collections.abc import Callable
 from pathlib import Path
 
 import can
 
-from can_bridge.bus import BusConfig, close_node_io, open_bus
-from can_bridge.busfaults import mute_tx, silences, wrap_rx
+from can_bridge.bus import BusConfig
+from can_bridge.busfaults import silences
 from can_bridge.mapping import Mapping, load_mapping
 from can_bridge.node import Bridge, BridgeStats
 from can_bridge.protocol import Protocol, load_protocol
 from can_bridge.protocol.secoc import secure_protocol
 from can_bridge.scenario import Scenario
-from can_bridge.trace import TraceWriter
+from can_bridge.skeleton import LateClock, NodeIO
 from hilcan import __version__
 from hilcan.errors import FmuError
 from plant_fmu import fmu_path, load_plant
@@ -67,37 +66,17 @@ def run_bridge(
     """Run the bridge for the scenario (``n_cycles`` defaults to its duration)."""
     fmu_file, protocol, mapping = prepare(scenario, fmu)
     outputs = _variables(scenario, fmu_file, "output")
-    owns_bus = isinstance(bus, BusConfig)
-    fd = getattr(protocol, "data_bitrate", None) is not None
-    the_bus = open_bus(bus, fd=fd) if isinstance(bus, BusConfig) else bus
-    trace = (
-        TraceWriter.for_mode(trace_path, scenario.run.mode.value, profile="hilcan")
-        if trace_path
-        else None
-    )
-    nodes: list[Bridge] = []  # the bridge, once built: the fault clock and time stamps
-
-    def on_fault(kind: str, detail: dict[str, object]) -> None:
-        log.debug("bridge rx fault %s %s", kind, detail)
-        if trace is not None and nodes:
-            trace.event(nodes[0].now_ns(), "fault_injected", {"fault": kind, **detail})
-
-    node_bus = wrap_rx(
-        the_bus,
-        scenario.faults.bridge_rx,
+    clock = LateClock(scenario.dt_s)  # the bridge, once built: the fault clock and time stamps
+    with NodeIO(  # noqa: SIM117 (the plant instance opens inside the node's I/O, apart)
+        bus,
         protocol,
-        on_fault,
-        clock=lambda: nodes[0].tick * scenario.dt_s if nodes else 0.0,
-        close_inner=owns_bus,
-    )
-    node_bus = mute_tx(  # [faults] rogue silence entries: this node sends nothing
-        node_bus,
-        silences(scenario.faults.rogue, "bridge"),
-        on_fault,
-        clock=lambda: nodes[0].tick * scenario.dt_s if nodes else 0.0,
-        close_inner=owns_bus or node_bus is not the_bus,
-    )
-    try:
+        trace_path,
+        node="bridge",
+        mode=scenario.run.mode.value,
+        rx_rules=scenario.faults.bridge_rx,
+        silences=silences(scenario.faults.rogue, "bridge"),
+        clock=clock,
+    ) as io:
         with PlantInstance(
             fmu_file,
             scenario.dt_s,
@@ -106,50 +85,46 @@ def run_bridge(
             dict(scenario.plant_parameters),
             instance_name="bridge",
         ) as plant:
-            if trace is not None:
-                trace.metadata(
-                    "bridge",
-                    {
-                        "hilcan": __version__,
-                        "fmu": str(fmu_file),
-                        "fmu_guid": plant.guid,
-                        "mode": scenario.run.mode.value,
-                        "dt_s": repr(scenario.dt_s),
-                    },
-                )
+            io.metadata(
+                "bridge",
+                {
+                    "hilcan": __version__,
+                    "fmu": str(fmu_file),
+                    "fmu_guid": plant.guid,
+                    "mode": scenario.run.mode.value,
+                    "dt_s": repr(scenario.dt_s),
+                },
+            )
+            if io.trace is not None:
                 params = {
                     name: repr(plant.get(name))
                     for name in _variables(scenario, fmu_file, "parameter")
                 }
-                trace.metadata("plant_parameters", params)
-                trace.attach(protocol.path.name, protocol.path.read_bytes(), "text/x-dbc")
-                trace.attach(mapping.path.name, mapping.path.read_bytes(), "application/toml")
-                trace.attach(scenario.path.name, scenario.source_text.encode(), "application/toml")
+                io.metadata("plant_parameters", params)
+            io.attach(protocol.path.name, protocol.path.read_bytes(), "text/x-dbc")
+            io.attach(mapping.path.name, mapping.path.read_bytes(), "application/toml")
+            io.attach(scenario.path.name, scenario.source_text.encode(), "application/toml")
             bridge = Bridge(
                 plant,
                 protocol,
                 mapping,
-                node_bus,
+                io.bus,
                 mode=scenario.run.mode.value,
                 dt_s=scenario.dt_s,
                 command_timeout_s=scenario.bridge.command_timeout_s,
                 lockstep_wait_s=lockstep_wait_s,
                 rt_priority=rt_priority,
-                trace=trace,
+                trace=io.trace,
             )
-            nodes.append(bridge)
+            clock.attach(bridge)
             if on_ready is not None:
                 on_ready(bridge)
             try:
                 stats = bridge.run(scenario.n_ticks if n_cycles is None else n_cycles, progress)
             except FmuError as exc:  # the trace keeps why it ends here, and when
-                if trace is not None:
+                if io.trace is not None:
                     detail = {"function": exc.function, "status": exc.status, "message": str(exc)}
-                    trace.event(bridge.now_ns(), "fmu_error", detail)
+                    io.trace.event(bridge.now_ns(), "fmu_error", detail)
                 raise
-            if trace is not None:
-                summary = {**stats.as_dict(), "trace_dropped": trace.dropped}
-                trace.metadata("bridge_summary", {"json": json.dumps(summary)})
+            io.summary("bridge_summary", stats.as_dict())
             return stats
-    finally:
-        close_node_io(trace, node_bus, the_bus, owns_bus)

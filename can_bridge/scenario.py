@@ -49,6 +49,13 @@ The ``[faults] rogue`` entries (a rogue node on the bus: insert, masquerade,
 replay, flood; and a node that goes silent) are described by
 :class:`can_bridge.busfaults.RogueSpec`; each entry's keys are checked for its
 ``kind``. :func:`with_faults` adds ``[faults]`` keys given on the command line.
+
+This module is the bridge's reading of a scenario: it checks ``[plant]`` against the
+plant's declaration and ``[bridge]``, and with :mod:`can_bridge.sections` and
+:mod:`can_bridge.faultspec` every section both nodes read. ``[controller]`` and
+``[trajectory]`` are the control program's: :func:`load_scenario` hands them to the
+``read_program`` it is given (the composition root, :mod:`hilcan.scenario`, gives the
+plant's control program), and without one keeps them as plain tables.
 """
 
 from __future__ import annotations
@@ -56,34 +63,32 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import difflib
-import enum
 import json
-import math
-import re
-import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
-import hilcan
-from can_bridge.busfaults import COUNTER_POLICIES, ROGUE_KINDS, SILENT_NODES, RogueSpec, RxFaults
-from can_bridge.machines import NAME_RE, Machine, load_machine
+from can_bridge.faultspec import FaultSpec, check_faults
+from can_bridge.machines import Machine, load_machine
 from can_bridge.protocol.secoc import SecuritySpec, check_security
-from can_bridge.tomlcheck import (
-    REQUIRED,
-    TOML_ERROR_RE,
-    Checker,
-    Key,
-    ge0,
-    gt0,
-    one_of,
-    probability,
-    toml_type,
-    type_problem,
+from can_bridge.sections import (
+    DEFAULT_SCENARIO,
+    SCENARIO_DIR,
+    RunMode,
+    RunSpec,
+    add_scenario_arguments,
+    check_top,
+    list_scenarios,
+    raise_problems,
+    read_run,
+    read_toml,
+    scenario_path,
+    with_faults,
+    with_overrides,
 )
-from controller.app import plant_module
+from can_bridge.tomlcheck import Checker, Key, gt0, type_problem
 from hilcan.errors import BuildError, ConfigError, FmuError
 from plant_fmu import PLANTS, load_plant
 from plant_fmu.runtime import fmu_variables
@@ -93,94 +98,25 @@ __all__ = [
     "SCENARIO_DIR",
     "BridgeSpec",
     "FaultSpec",
+    "ReadProgram",
     "RunMode",
     "RunSpec",
     "Scenario",
     "SecuritySpec",
+    "add_scenario_arguments",
     "list_scenarios",
     "load_scenario",
+    "scenario_from_args",
     "scenario_from_text",
     "scenario_path",
     "with_faults",
+    "with_overrides",
 ]
 
-#: Folder of the shipped scenarios (``hilcan/scenarios/<name>.toml``).
-SCENARIO_DIR: Path = Path(hilcan.__file__).parent / "scenarios"
-
-#: The scenario ``hilcan run`` uses without ``--scenario``: Fig 8 of Salcudean et al., the
-#: shortest run that exercises contact, the impedance law and its steady-state accuracy.
-DEFAULT_SCENARIO: str = "pulsed"
-
-
-class RunMode(enum.Enum):
-    """How the co-simulation advances time."""
-
-    #: Bridge and controller step tick by tick, each waiting for the other: as fast as possible.
-    LOCKSTEP = "lockstep"
-    #: Ticks are paced by the wall clock at ``rate_hz``.
-    REALTIME = "realtime"
-
-
-@dataclass(frozen=True)
-class RunSpec:
-    """``[run]``: which plant, how long and how fast.
-
-    Attributes
-    ----------
-    plant : str
-        Plant name, one of ``plant_fmu.PLANTS``.
-    duration_s : float
-        Duration of the run, s (a whole number of ticks).
-    rate_hz : float
-        Control and bus rate, Hz; one tick is ``1 / rate_hz``.
-    mode : RunMode
-        Lockstep or real time.
-    app : str or None
-        The user's own control program, ``module`` or ``module:attribute`` (see
-        :func:`controller.app.load_program`), instead of the plant's shipped one.
-    machine : Path or None
-        The user's own machine folder (FMU, DBC, mapping: :func:`can_bridge.machines.load_machine`)
-        instead of the shipped plant's.
-    """
-
-    plant: str = "stick_cylinder"
-    duration_s: float = 10.0
-    rate_hz: float = 300.0
-    mode: RunMode = RunMode.LOCKSTEP
-    app: str | None = None
-    machine: Path | None = None
-
-    @property
-    def dt_s(self) -> float:
-        """Tick period ``1 / rate_hz``, s."""
-        return 1.0 / self.rate_hz
-
-    @property
-    def n_ticks(self) -> int:
-        """Number of ticks of the run; the last tick is ``n_ticks`` (``t = duration_s``)."""
-        return round(self.duration_s * self.rate_hz)
-
-
-@dataclass(frozen=True)
-class FaultSpec:
-    """``[faults]``: faults to inject, for tests; none by default.
-
-    Attributes
-    ----------
-    kill_controller_at_s : float or None
-        Stop the controller node at this time, s (within the run), or never.
-    bridge_rx : tuple of RxFaults
-        Fault rules on the bridge's receive path, applied in order.
-    controller_rx : tuple of RxFaults
-        Fault rules on the controller's receive path, applied in order.
-    rogue : tuple of RogueSpec
-        The rogue node's attacks and the nodes' silences.
-    """
-
-    kill_controller_at_s: float | None = None
-    bridge_rx: tuple[RxFaults, ...] = ()
-    controller_rx: tuple[RxFaults, ...] = ()
-    rogue: tuple[RogueSpec, ...] = ()
+#: What reads a scenario's ``[controller]`` and ``[trajectory]``:
+#: ``read_program(checker, data, run, presets)`` returns ``(program, controller,
+#: trajectory)``, every problem gone to ``checker`` (see :func:`controller.app.read_program`).
+ReadProgram = Callable[..., tuple[Any, Any, Any]]
 
 
 @dataclass(frozen=True)
@@ -233,6 +169,10 @@ class Scenario:
     presets : tuple of str
         The plot presets of the plant that show what this scenario is about
         (``hilcan run --plot``, ``hilcan trace plot`` with no option).
+    program : object or None
+        The control program that read ``[controller]`` and ``[trajectory]`` (the
+        plant's ``controller/plants/<plant>.py`` or ``[run] app``); None when they were
+        kept as plain tables (the bridge's own reading).
     """
 
     name: str
@@ -248,6 +188,7 @@ class Scenario:
     security: SecuritySpec = field(default_factory=SecuritySpec)
     fault_args: tuple[str, ...] = ()
     presets: tuple[str, ...] = ()
+    program: Any = field(default=None, repr=False)
 
     @property
     def dt_s(self) -> float:
@@ -271,11 +212,6 @@ class Scenario:
         machine = self.machine
         return self.run.plant if machine is None else str(machine.protocol)
 
-    @property
-    def program(self) -> Any:
-        """The control program: the plant's (``controller/plants/<plant>.py``) or ``[run] app``."""
-        return plant_module(self.run.plant, self.run.app, self.path.parent)
-
     def make_trajectory(self) -> Any:
         """The nominal trajectory at this scenario's tick period and duration.
 
@@ -283,7 +219,14 @@ class Scenario:
         -------
         Trajectory
             The reference by tick, as the plant's module makes it.
+
+        Raises
+        ------
+        ConfigError
+            The scenario was read without its control program.
         """
+        if self.program is None:
+            raise ConfigError(f"scenario {self.name!r} was read without its control program")
         return self.program.make_trajectory(self.trajectory, self.dt_s, self.n_ticks)
 
     def to_dict(self) -> dict[str, Any]:
@@ -295,7 +238,10 @@ class Scenario:
             ``name``, ``description``, ``path`` and one entry per section
             (``run`` also gives ``dt_s`` and ``n_ticks``); enums as their values.
         """
-        controller = self.program.controller_to_dict(self.controller)
+        if self.program is None:  # read without its control program: the tables as they are
+            controller = dict(self.controller)
+        else:
+            controller = self.program.controller_to_dict(self.controller)
         if isinstance(self.trajectory, Mapping):  # a user's program: [trajectory] as it is
             trajectory = dict(self.trajectory)
         else:
@@ -341,174 +287,7 @@ class Scenario:
         return out
 
 
-# --------------------------------------------------------------------------- finding files
-
-
-def list_scenarios() -> list[str]:
-    """Names of the shipped scenarios.
-
-    Returns
-    -------
-    list of str
-        Stems of ``hilcan/scenarios/*.toml``, sorted.
-    """
-    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
-
-
-def scenario_path(path_or_name: str | Path) -> Path:
-    """The file a scenario argument designates.
-
-    Parameters
-    ----------
-    path_or_name : str or Path
-        A ``Path``, a string with a ``/`` or ending in ``.toml`` (a file), or
-        the name of a shipped scenario (``"pulsed"``).
-
-    Returns
-    -------
-    Path
-        The file; not checked for existence when given as a path.
-
-    Raises
-    ------
-    ConfigError
-        A name that is not a shipped scenario.
-    """
-    if isinstance(path_or_name, Path):
-        return path_or_name
-    text = str(path_or_name)
-    if "/" in text or "\\" in text or text.endswith(".toml"):
-        return Path(text)
-    path = SCENARIO_DIR / f"{text}.toml"
-    if not path.is_file():
-        raise ConfigError(
-            f"unknown scenario {text!r}; shipped scenarios: {', '.join(list_scenarios())} "
-            "(or give the path of a .toml file)"
-        )
-    return path
-
-
-_RUN_KEYS: dict[str, Key] = {
-    "plant": Key(
-        str,
-        RunSpec.plant,
-        lambda v: None if NAME_RE.match(v) else f"{v!r} is not a plant name (letters, digits, _)",
-    ),
-    "duration_s": Key(float, RunSpec.duration_s, gt0),
-    "rate_hz": Key(float, RunSpec.rate_hz, gt0),
-    "mode": Key(str, RunSpec.mode.value, one_of(*(m.value for m in RunMode))),
-    "app": Key(str, None),
-    "machine": Key(str, None),
-}
-
-_RX_RULES = ("bridge_rx", "controller_rx")
-_FAULT_KEYS: dict[str, Key] = {
-    "kill_controller_at_s": Key(float, None, ge0),
-    **{name: Key(dict, ()) for name in _RX_RULES},  # checked by _check_rx_rules
-    "rogue": Key(list, ()),  # checked by _check_rogue
-}
-_ROGUE_COMMON = ("kind", "start_s", "stop_s")
-
-
-def _rate(v: object) -> str | None:
-    return type_problem(v, float) or gt0(v)  # type: ignore[arg-type]
-
-
-def _flood_rate(v: object) -> str | None:
-    if v == "max":
-        return None
-    problem = _rate(v)
-    return None if problem is None else f'{problem} (or "max": as fast as the rogue can send)'
-
-
-#: Keys of a ``[faults] rogue`` entry beyond kind/start_s/stop_s, by kind.
-_ROGUE_KIND_KEYS: dict[str, tuple[str, ...]] = {
-    "insert": ("rate_hz", "message", "source_address", "signals", "data_id"),
-    "masquerade": ("rate_hz", "message", "signals", "counter"),
-    "replay": ("rate_hz", "message", "replay_from_s"),
-    "flood": ("rate_hz", "id", "dlc"),
-    "silence": ("node",),
-}
-_ROGUE_DEFAULTS = RogueSpec(kind="insert")
-_ROGUE_KEYS: dict[str, Key] = {
-    "kind": Key(str, REQUIRED, one_of(*ROGUE_KINDS)),
-    "start_s": Key(float, _ROGUE_DEFAULTS.start_s, ge0),
-    "rate_hz": Key(object, _ROGUE_DEFAULTS.rate_hz, _rate),
-    "stop_s": Key(float, _ROGUE_DEFAULTS.stop_s, ge0),
-    "message": Key(str, _ROGUE_DEFAULTS.message),
-    "source_address": Key(
-        int,
-        _ROGUE_DEFAULTS.source_address,
-        lambda v: None if 0 <= v <= 0xFF else f"must be a J1939 source address 0..255, got {v!r}",
-    ),
-    "signals": Key(dict, {}),
-    "data_id": Key(
-        int,
-        _ROGUE_DEFAULTS.data_id,
-        lambda v: None if 0 <= v <= 0xFFFF else f"must be a 16-bit data ID 0..65535, got {v!r}",
-    ),
-    "counter": Key(str, _ROGUE_DEFAULTS.counter, one_of(*COUNTER_POLICIES)),
-    "replay_from_s": Key(float, _ROGUE_DEFAULTS.replay_from_s, ge0),
-    "id": Key(
-        int,
-        _ROGUE_DEFAULTS.id,
-        lambda v: None if 0 <= v <= 0x1FFFFFFF else f"{v:#x} is not a 29-bit identifier",
-    ),
-    "dlc": Key(
-        int,
-        _ROGUE_DEFAULTS.dlc,
-        lambda v: None if 0 <= v <= 8 else f"must be 0..8 data bytes, got {v!r}",
-    ),
-    "node": Key(str, _ROGUE_DEFAULTS.node, one_of(*SILENT_NODES)),
-}
-_RX_DEFAULTS = RxFaults()
-_RX_KEYS: dict[str, Key] = {
-    "drop_p": Key(float, _RX_DEFAULTS.drop_p, probability),
-    "burst_n": Key(int, _RX_DEFAULTS.burst_n, ge0),
-    "burst_every": Key(int, _RX_DEFAULTS.burst_every, ge0),
-    "delay_s": Key(float, _RX_DEFAULTS.delay_s, ge0),
-    "delay_p": Key(float, _RX_DEFAULTS.delay_p, probability),
-    "repeat_p": Key(float, _RX_DEFAULTS.repeat_p, probability),
-    "duplicate_p": Key(float, _RX_DEFAULTS.duplicate_p, probability),
-    "reorder_p": Key(float, _RX_DEFAULTS.reorder_p, probability),
-    "bitflip_p": Key(float, _RX_DEFAULTS.bitflip_p, probability),
-    "bitflip_bits": Key(int, _RX_DEFAULTS.bitflip_bits, gt0),
-    "ids": Key(list, _RX_DEFAULTS.ids),
-    "start_s": Key(float, _RX_DEFAULTS.start_s, ge0),
-    "stop_s": Key(float, _RX_DEFAULTS.stop_s, ge0),
-    "seed": Key(int, _RX_DEFAULTS.seed),
-}
-_MAX_EXTENDED_ID = 0x1FFFFFFF
 _BRIDGE_KEYS: dict[str, Key] = {"command_timeout_s": Key(float, BridgeSpec.command_timeout_s, gt0)}
-
-
-_TOP_KEYS: dict[str, Key] = {
-    "name": Key(str, None),
-    "description": Key(str, ""),
-    "presets": Key(list, ()),
-}
-_SECTIONS = ("run", "plant", "controller", "trajectory", "faults", "bridge", "security")
-
-
-def _check_reference(
-    checker: Checker,
-    check: Callable[..., None],
-    trajectory: Any,
-    protocol_source: str | None,
-    dt_s: float,
-    run: dict[str, Any],
-) -> None:
-    """The control program checks its reference against the machine's protocol."""
-    from can_bridge.protocol import load_protocol
-    from hilcan.errors import HilcanError
-
-    if protocol_source is None or "duration_s" not in run:
-        return
-    try:
-        protocol = load_protocol(protocol_source)
-    except HilcanError:
-        return  # a broken protocol is reported where the run opens it
-    check(checker, trajectory, protocol, dt_s, round(run["duration_s"] / dt_s))
 
 
 def _check_plant_parameters(
@@ -566,314 +345,33 @@ def _check_plant_parameters(
     return out
 
 
-def _message_names(plant_name: str | None) -> set[str] | None:
-    """Names of the messages of the plant's protocol, or None if it cannot be read."""
-    from can_bridge.protocol import load_protocol  # the DBC is read only when ids name messages
-    from hilcan.errors import HilcanError
-
-    if plant_name is None:
-        return None
-    try:
-        return {m.name for m in load_protocol(plant_name).messages}
-    except HilcanError:
-        return None
-
-
-def _check_window(
-    checker: Checker, label: str, values: dict[str, Any], duration_s: float | None
-) -> None:
-    """A fault's ``start_s``/``stop_s``: stop after start, start before the end of the run."""
-    start_s, stop_s = values.get("start_s"), values.get("stop_s")
-    if start_s is not None and stop_s is not None and stop_s <= start_s:
-        checker.add(
-            "faults", f"{label}.stop_s", f"{stop_s!r} s is not after start_s = {start_s!r} s"
-        )
-    if start_s is not None and duration_s is not None and start_s >= duration_s:
-        checker.add(
-            "faults",
-            f"{label}.start_s",
-            f"{start_s!r} s is not before the end of the run ({duration_s!r} s)",
-        )
-
-
-def _check_rx_rules(
-    checker: Checker,
-    name: str,
-    raw: object,
-    plant_name: str | None,
-    duration_s: float | None,
-) -> tuple[RxFaults, ...]:
-    """``[faults] bridge_rx`` / ``controller_rx``: a table or an array of tables of rules."""
-    if isinstance(raw, dict):
-        tables, labels = [raw], [name]
-    elif isinstance(raw, list):
-        tables, labels = raw, [f"{name}[{n}]" for n in range(len(raw))]
-    else:
-        checker.add("faults", name, f"must be a table or an array of tables, got {toml_type(raw)}")
-        return ()
-    rules: list[RxFaults] = []
-    for table, label in zip(tables, labels, strict=True):
-        if not isinstance(table, dict):
-            checker.add("faults", label, f"must be a table, got {toml_type(table)}")
-            continue
-        before = len(checker.problems)
-        values = checker.keys(
-            table, "faults", _RX_KEYS, what=f" of a {name} rule", prefix=f"{label}."
-        )
-        ids = values.get("ids")
-        if ids is not None:
-            known = _message_names(plant_name) if any(isinstance(i, str) for i in ids) else set()
-            for item in ids:
-                if isinstance(item, str):
-                    if known is not None and item not in known:
-                        checker.add(
-                            "faults",
-                            f"{label}.ids",
-                            f"{item!r} is not a message of the {plant_name!r} protocol "
-                            f"(it has {', '.join(sorted(known))})",
-                        )
-                elif isinstance(item, bool) or not isinstance(item, int):
-                    checker.add(
-                        "faults",
-                        f"{label}.ids",
-                        f"must hold message names or integer IDs, got {toml_type(item)} {item!r}",
-                    )
-                elif not 0 <= item <= _MAX_EXTENDED_ID:
-                    checker.add("faults", f"{label}.ids", f"{item:#x} is not a 29-bit identifier")
-            values["ids"] = tuple(ids)
-        burst_n, burst_every = values.get("burst_n", 0), values.get("burst_every", 0)
-        if burst_n > 0 and burst_every <= burst_n:
-            checker.add(
-                "faults",
-                f"{label}.burst_every",
-                f"must be greater than burst_n = {burst_n} (a burst of {burst_n} frames "
-                f"every burst_every frames), got {burst_every!r}",
-            )
-        _check_window(checker, label, values, duration_s)
-        if len(checker.problems) == before:
-            rules.append(RxFaults(**values))
-    return tuple(rules)
-
-
-def _protocol_message(plant_name: str | None, name: str | None) -> Any:
-    """The spec of message ``name`` (default: the plant's command message), or None."""
-    from can_bridge.mapping import mapping_path  # read only when a rogue entry needs it
-    from can_bridge.protocol import load_protocol
-    from hilcan.errors import HilcanError
-
-    if plant_name is None:
-        return None
-    try:
-        protocol = load_protocol(plant_name)
-        if name is None:
-            mapping = tomllib.loads(mapping_path(plant_name).read_text(encoding="utf-8"))
-            name = mapping["valve_ecu"]["command"]
-        return protocol.message(str(name))
-    except (HilcanError, OSError, KeyError, tomllib.TOMLDecodeError):
-        return None
-
-
-def _check_rogue(
-    checker: Checker, raw: object, plant_name: str | None, duration_s: float | None
-) -> tuple[RogueSpec, ...]:
-    """``[faults] rogue``: an array of tables, each checked for the keys of its kind."""
-    if isinstance(raw, dict):
-        raw = [raw]
-    if not isinstance(raw, list):
-        checker.add("faults", "rogue", f"must be an array of tables, got {toml_type(raw)}")
-        return ()
-    entries: list[RogueSpec] = []
-    for n, table in enumerate(raw):
-        label = f"rogue[{n}]"
-        if not isinstance(table, dict):
-            checker.add("faults", label, f"must be a table, got {toml_type(table)}")
-            continue
-        kind = table.get("kind")
-        if kind is None:
-            checker.add("faults", f"{label}.kind", f"missing: one of {', '.join(ROGUE_KINDS)}")
-            continue
-        problem = type_problem(kind, str) or one_of(*ROGUE_KINDS)(kind)
-        if problem is not None:
-            checker.add("faults", f"{label}.kind", problem)
-            continue
-        before = len(checker.problems)
-        schema = {k: _ROGUE_KEYS[k] for k in (*_ROGUE_COMMON, *_ROGUE_KIND_KEYS[kind])}
-        if kind == "flood":
-            schema["rate_hz"] = Key(object, None, _flood_rate)
-        article = "an" if kind[0] in "aeiou" else "a"
-        values = checker.keys(
-            table, "faults", schema, what=f" of {article} {kind} entry", prefix=f"{label}."
-        )
-        if isinstance(values.get("rate_hz"), int | float):
-            values["rate_hz"] = float(values["rate_hz"])
-        _check_window(checker, label, values, duration_s)
-        replay_from, start_s = values.get("replay_from_s"), values.get("start_s")
-        if kind == "replay" and None not in (replay_from, start_s) and replay_from >= start_s:
-            checker.add(
-                "faults",
-                f"{label}.replay_from_s",
-                f"{replay_from!r} s is not before start_s = {start_s!r} s: the frames "
-                "replayed are start_s - replay_from_s old",
-            )
-        if "message" in schema and plant_name is not None:
-            spec = _protocol_message(plant_name, values.get("message"))
-            if spec is None and values.get("message") is not None:
-                known = _message_names(plant_name) or set()
-                checker.add(
-                    "faults",
-                    f"{label}.message",
-                    f"{values['message']!r} is not a message of the {plant_name!r} protocol "
-                    f"(it has {', '.join(sorted(known))})",
-                )
-            for sig, value in dict(values.get("signals", {})).items():
-                problem = _signal_problem(spec, sig, value)
-                if problem is not None:
-                    checker.add("faults", f"{label}.signals", problem)
-        values["signals"] = tuple(dict(values.get("signals", {})).items())
-        if len(checker.problems) == before:
-            entries.append(RogueSpec(**values))
-    return tuple(entries)
-
-
-def _signal_problem(spec: Any, name: str, value: object) -> str | None:
-    """Why ``value`` cannot be signal ``name`` of message ``spec``, or None."""
-    if spec is None:
-        return None
-    if name not in spec.payload_signals:
-        return (
-            f"{name!r} is not a signal {spec.name} lets a sender set "
-            f"(it has {', '.join(spec.payload_signals)})"
-        )
-    if isinstance(value, str):
-        choices = spec.choices(name)
-        if value not in choices.values():
-            return f"{name} = {value!r} is not in its value table ({', '.join(choices.values())})"
-        return None
-    problem = type_problem(value, float)
-    if problem is not None:
-        return f"{name} {problem}"
-    lo, hi, unit = spec.signal_range(name)
-    if not lo <= value <= hi:
-        return f"{name} = {value!r} is outside its range {lo:g}..{hi:g} {unit}".rstrip()
-    return None
-
-
-def _check_faults(
-    checker: Checker, raw_faults: dict[str, Any], plant_name: str | None, duration_s: float | None
-) -> dict[str, Any]:
-    """``[faults]``: the section's keys, rules and rogue entries, as FaultSpec fields."""
-    faults = checker.keys(raw_faults, "faults", _FAULT_KEYS, ignore=(*_RX_RULES, "rogue"))
-    for name in _RX_RULES:
-        faults[name] = _check_rx_rules(
-            checker, name, raw_faults.get(name, []), plant_name, duration_s
-        )
-    faults["rogue"] = _check_rogue(checker, raw_faults.get("rogue", []), plant_name, duration_s)
-    kill_s = faults.get("kill_controller_at_s")
-    if kill_s is not None and duration_s is not None and kill_s >= duration_s:
-        checker.add(
-            "faults",
-            "kill_controller_at_s",
-            f"{kill_s!r} s is not before the end of the run ({duration_s!r} s)",
-        )
-    return faults
-
-
 def _parse(
-    path: Path, text: str, app: str | None = None, machine: str | Path | None = None
+    path: Path,
+    text: str,
+    app: str | None = None,
+    machine: str | Path | None = None,
+    read_program: ReadProgram | None = None,
 ) -> Scenario:
-    checker = Checker(path, text)
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        found = TOML_ERROR_RE.search(str(exc))
-        line = int(found.group(1)) if found else checker.lines.last
-        message = TOML_ERROR_RE.sub("", str(exc)).strip()
-        column = f" (column {found.group(2)})" if found else ""
-        raise ConfigError(
-            f"{path}: invalid TOML", [f"{path}:{line}: TOML syntax error: {message}{column}"]
-        ) from exc
-
-    for key, value in data.items():
-        if key not in _SECTIONS and key not in _TOP_KEYS:
-            close = difflib.get_close_matches(key, [*_SECTIONS, *_TOP_KEYS], n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
-            label = f"[{key}]" if isinstance(value, dict) else key
-            known = ", ".join([*_TOP_KEYS, *(f"[{s}]" for s in _SECTIONS)])
-            line = checker.lines.of(key)
-            checker.problems.append(
-                (line, f"{path}:{line}: {label}: unknown section or key (known: {known}){hint}")
-            )
-    top = checker.keys({k: v for k, v in data.items() if k in _TOP_KEYS}, None, _TOP_KEYS)
-
-    run = checker.keys(checker.table(data, "run"), "run", _RUN_KEYS)
-    if app is not None:  # --app: the user's control program instead of the file's
-        run["app"] = app
-    if machine is not None:  # --machine: the user's machine folder
-        run["machine"] = str(Path(machine).resolve())
-    own: Machine | None = None
-    if run.get("machine") is not None:
-        try:
-            own = load_machine(path.parent / Path(run["machine"]).expanduser())
-        except ConfigError as exc:
-            checker.add("run", "machine", "; ".join([str(exc), *exc.problems]))
-            run.pop("machine")
-    elif run.get("plant") is not None and run["plant"] not in PLANTS:
-        checker.add(
-            "run",
-            "plant",
-            f"unknown plant {run['plant']!r}; known: {', '.join(PLANTS)} (or give [run] machine, "
-            "a folder with your FMU, DBC and mapping)",
-        )
-        run.pop("plant")
-    protocol_source = str(own.protocol) if own is not None else run.get("plant")
-    dt_s: float | None = 1.0 / run["rate_hz"] if "rate_hz" in run else None
-    if dt_s is not None and "duration_s" in run:
-        ticks = run["duration_s"] * run["rate_hz"]
-        if abs(ticks - round(ticks)) > 1e-9 * max(1.0, ticks):
-            checker.add(
-                "run",
-                "duration_s",
-                f"{run['duration_s']!r} s is not a whole number of ticks at "
-                f"{run['rate_hz']!r} Hz ({ticks:.6g} ticks)",
-            )
-
+    checker, data = read_toml(path, text)
+    top = check_top(checker, data)
+    run = read_run(checker, data, app, machine, known_plants=PLANTS)
+    protocol_source = run.protocol_source
+    dt_s = run.dt_s
     plant_parameters = _check_plant_parameters(
-        checker, checker.table(data, "plant"), run.get("plant"), own
+        checker, checker.table(data, "plant"), run.values.get("plant"), run.machine
     )
-    # the plant's own control program checks its [controller] and [trajectory] sections
-    # (an unknown plant is already a problem; its sections are checked as the default
-    # plant's, so that a file's other mistakes are still all reported at once)
-    controller = trajectory = None
-    plant = run.get("plant", RunSpec.plant)
-    if plant is not None:
-        try:
-            module = plant_module(plant, run.get("app"), path.parent)
-        except ConfigError as exc:
-            checker.add("run", "app" if run.get("app") else "plant", str(exc))
-            module = plant_module(RunSpec.plant)
-        controller = module.parse_controller(checker, checker.table(data, "controller"), dt_s)
-        if "trajectory" in data:
-            trajectory = module.parse_trajectory(checker, checker.table(data, "trajectory"), dt_s)
-        else:
-            checker.add("trajectory", None, "missing: every scenario needs a nominal trajectory")
-        check_reference = getattr(module, "check_reference", None)
-        if trajectory is not None and check_reference is not None and dt_s is not None:
-            _check_reference(checker, check_reference, trajectory, protocol_source, dt_s, run)
-        known = getattr(module, "PRESETS", {})
-        for name in top.get("presets", ()):
-            if name not in known:
-                checker.add(
-                    None,
-                    "presets",
-                    f"{name!r} is not a preset of plant {plant!r} (its presets: "
-                    f"{', '.join(known) or 'none'})",
-                )
-    faults = _check_faults(
-        checker, checker.table(data, "faults"), protocol_source, run.get("duration_s")
+    program = None
+    if read_program is not None:  # the control program checks its own sections
+        program, controller, trajectory = read_program(checker, data, run, top["presets"])
+    else:  # the bridge's reading: the control program's sections as plain tables
+        controller = dict(checker.table(data, "controller"))
+        trajectory = dict(checker.table(data, "trajectory"))
+    faults = check_faults(
+        checker, checker.table(data, "faults"), protocol_source, run.values.get("duration_s")
     )
     bridge = checker.keys(checker.table(data, "bridge"), "bridge", _BRIDGE_KEYS)
     security = check_security(
-        checker, checker.table(data, "security"), path.parent, run.get("plant")
+        checker, checker.table(data, "security"), path.parent, run.values.get("plant")
     )
 
     timeout_s = bridge.get("command_timeout_s")
@@ -885,10 +383,7 @@ def _parse(
             "would time out",
         )
 
-    if checker.problems:
-        n = len(checker.problems)
-        problems = [text for _, text in sorted(checker.problems, key=lambda p: p[0])]
-        raise ConfigError(f"{path}: {n} problem{'s' if n > 1 else ''}", problems)
+    raise_problems(checker)
     assert dt_s is not None
     assert trajectory is not None
     assert controller is not None
@@ -898,20 +393,14 @@ def _parse(
         presets=tuple(top["presets"]),
         path=path,
         source_text=text,
-        run=RunSpec(
-            plant=run["plant"],
-            duration_s=run["duration_s"],
-            rate_hz=run["rate_hz"],
-            mode=RunMode(run["mode"]),
-            app=run["app"],
-            machine=None if own is None else own.folder,
-        ),
+        run=run.spec(),
         plant_parameters=MappingProxyType(dict(plant_parameters)),
         controller=controller,
         trajectory=trajectory,
         faults=FaultSpec(**faults),
         bridge=BridgeSpec(**bridge),
         security=security,
+        program=program,
     )
 
 
@@ -919,6 +408,7 @@ def load_scenario(
     path_or_name: str | Path = DEFAULT_SCENARIO,
     app: str | None = None,
     machine: str | Path | None = None,
+    read_program: ReadProgram | None = None,
 ) -> Scenario:
     """Read and check a scenario; every problem of the file is reported at once.
 
@@ -931,6 +421,10 @@ def load_scenario(
         A control program (``module`` or ``module:attribute``) replacing ``[run] app``.
     machine : str or Path, optional
         A machine folder replacing ``[run] machine``.
+    read_program : callable, optional
+        What reads ``[controller]`` and ``[trajectory]`` (:data:`ReadProgram`); without
+        it they stay plain tables (the bridge's own reading). :func:`hilcan.scenario.load_scenario`
+        gives the plant's control program.
 
     Returns
     -------
@@ -949,7 +443,7 @@ def load_scenario(
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: cannot read the scenario: {exc}") from exc
-    return _parse(path, text, app, machine)
+    return _parse(path, text, app, machine, read_program)
 
 
 def scenario_from_text(
@@ -957,6 +451,7 @@ def scenario_from_text(
     path: Path,
     app: str | None = None,
     machine: str | Path | None = None,
+    read_program: ReadProgram | None = None,
 ) -> Scenario:
     """Check a scenario given as TOML text, exactly as :func:`load_scenario` checks a file.
 
@@ -968,7 +463,7 @@ def scenario_from_text(
         The file it stands for: names problems, gives the default name, and is the
         folder that relative names in it (``[run] app``, ``machine``, key files) resolve
         against. It need not exist.
-    app, machine : optional
+    app, machine, read_program : optional
         As for :func:`load_scenario`.
 
     Returns
@@ -981,126 +476,17 @@ def scenario_from_text(
     ConfigError
         Every problem of the text, as :func:`load_scenario` reports them.
     """
-    return _parse(Path(path), text, app, machine)
+    return _parse(Path(path), text, app, machine, read_program)
 
 
-def with_overrides(
-    scenario: Scenario,
+def scenario_from_args(
+    args: argparse.Namespace,
     mode: str | None = None,
-    duration_s: float | None = None,
-    rate_hz: float | None = None,
+    read_program: ReadProgram | None = None,
 ) -> Scenario:
-    """The scenario with its ``[run]`` mode, duration or rate replaced (command-line flags).
-
-    A new rate also becomes the period of the control laws.
-
-    Raises
-    ------
-    ConfigError
-        If the rate is not positive, or the duration is not positive or not a
-        whole number of ticks.
-    """
-    run = scenario.run
-    controller = scenario.controller
-    if rate_hz is not None:
-        if not (rate_hz > 0 and math.isfinite(rate_hz)):
-            raise ConfigError(f"--rate {rate_hz}: must be a positive number of Hz")
-        run = dataclasses.replace(run, rate_hz=float(rate_hz))
-        controller = scenario.program.with_period(controller, 1.0 / rate_hz)
-    if mode is not None:
-        run = dataclasses.replace(run, mode=RunMode(mode))
-    if duration_s is not None:
-        ticks = duration_s * run.rate_hz
-        if not (duration_s > 0 and math.isfinite(duration_s)) or abs(ticks - round(ticks)) > 1e-6:
-            raise ConfigError(
-                f"--duration {duration_s}: must be a positive whole number of ticks "
-                f"of 1/{run.rate_hz:g} s"
-            )
-        run = dataclasses.replace(run, duration_s=float(duration_s))
-    return dataclasses.replace(scenario, run=run, controller=controller)
-
-
-def with_faults(scenario: Scenario, lines: list[str] | tuple[str, ...]) -> Scenario:
-    """The scenario with ``[faults]`` keys added from the command line (``--fault``).
-
-    Each line is one key of a ``[faults]`` section in TOML, e.g.
-    ``'rogue = [{ kind = "flood", start_s = 1.0, stop_s = 1.2 }]'`` or
-    ``'bridge_rx = { drop_p = 0.1 }'``, checked like the scenario file's own keys.
-    Rules and rogue entries are appended to the scenario's; ``kill_controller_at_s``
-    replaces it.
-
-    Raises
-    ------
-    ConfigError
-        Every problem, as ``--fault N: [faults] key: what is wrong`` (N counts the
-        lines from 1).
-    """
-    merged = scenario.faults
-    problems: list[str] = []
-    for number, line in enumerate(lines, start=1):
-        checker = Checker(Path(f"--fault {number}"), f"[faults]\n{line}")
-        try:
-            raw = tomllib.loads(line)
-        except tomllib.TOMLDecodeError as exc:
-            message = TOML_ERROR_RE.sub("", str(exc)).strip()
-            problems.append(f"--fault {number}: {line!r} is not a TOML key = value: {message}")
-            continue
-        faults = _check_faults(checker, raw, scenario.protocol_source, scenario.run.duration_s)
-        # "--fault 1:2: [faults] ..." -> "--fault 1: [faults] ...": the line is the flag
-        problems += [re.sub(r"^(--fault \d+):\d+:", r"\1:", t) for _, t in checker.problems]
-        kill_s = merged.kill_controller_at_s
-        if "kill_controller_at_s" in raw:
-            kill_s = faults.get("kill_controller_at_s", kill_s)
-        merged = FaultSpec(
-            kill_controller_at_s=kill_s,
-            bridge_rx=merged.bridge_rx + faults["bridge_rx"],
-            controller_rx=merged.controller_rx + faults["controller_rx"],
-            rogue=merged.rogue + faults["rogue"],
-        )
-    if problems:
-        n = len(problems)
-        raise ConfigError(f"--fault: {n} problem{'s' if n > 1 else ''}", problems)
-    return dataclasses.replace(scenario, faults=merged, fault_args=(*scenario.fault_args, *lines))
-
-
-def add_scenario_arguments(
-    parser: argparse.ArgumentParser, scenario_help: str = "scenario name or TOML file"
-) -> None:
-    """The node CLIs' scenario flags: ``--scenario``, ``--trace``, ``--duration``,
-    ``--rate``, ``--app`` and the repeatable ``--fault``; :func:`scenario_from_args` reads
-    them."""
-    parser.add_argument("--scenario", default=DEFAULT_SCENARIO, help=scenario_help)
-    parser.add_argument("--trace", type=Path, help="write this node's MCAP trace here")
-    parser.add_argument("--duration", type=float, help="override the scenario's duration, s")
-    parser.add_argument("--rate", type=float, help="override the scenario's rate, Hz")
-    parser.add_argument(
-        "--app",
-        metavar="MODULE[:ATTR]",
-        help="your own control program instead of the plant's (a module, or an object or "
-        "class in it, with controller.app.ControlPlant's functions; a MODULE.py next to the "
-        "scenario is found there)",
-    )
-    parser.add_argument(
-        "--machine",
-        metavar="DIR",
-        type=Path,
-        help="your own machine instead of the plant's: a folder with its FMU (any FMI 2.0 "
-        "co-simulation FMU), its DBC and mapping.toml",
-    )
-    parser.add_argument(
-        "--fault",
-        action="append",
-        default=[],
-        metavar="TOML",
-        help="a [faults] key in TOML, added to the scenario's (repeatable), e.g. "
-        "'rogue = [{ kind = \"masquerade\", start_s = 1.0, stop_s = 1.5 }]'",
-    )
-
-
-def scenario_from_args(args: argparse.Namespace, mode: str | None = None) -> Scenario:
     """The scenario the flags of :func:`add_scenario_arguments` designate, overrides applied."""
     scenario = load_scenario(
-        args.scenario, getattr(args, "app", None), getattr(args, "machine", None)
+        args.scenario, getattr(args, "app", None), getattr(args, "machine", None), read_program
     )
     scenario = with_overrides(scenario, mode, args.duration, args.rate)
     return with_faults(scenario, args.fault)

@@ -9,17 +9,17 @@ the excavator on can0. Nothing else changes between the two.
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 
 from can_bridge.bus import add_bus_arguments, config_from_args, stop_on_sigterm
-from can_bridge.scenario import add_scenario_arguments, scenario_from_args
+from can_bridge.sections import add_scenario_arguments
+from can_bridge.skeleton import node_main
+from controller.config import config_from_args as controller_config
 from controller.runner import run_controller
-from hilcan.errors import HilcanError
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="hilcan-controller", description=__doc__)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The controller node's flags: its configuration, loop and bus."""
     add_scenario_arguments(parser, "scenario name or TOML file: law, parameters and trajectory")
     parser.add_argument(
         "--max-cycles",
@@ -50,34 +50,23 @@ def main(argv: list[str] | None = None) -> int:
         metavar="N",
         help="realtime: run under SCHED_FIFO priority N when permitted",
     )
-    parser.add_argument("--debug", action="store_true")
     parser.add_argument("--ready", action="store_true", help="print 'ready' once the bus is open")
     add_bus_arguments(parser)
-    args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=logging.DEBUG if args.debug else logging.WARNING,
-        format="%(levelname)s %(name)s: %(message)s",
-    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the controller node the flags ask for; returns the exit code."""
     on_ready = stop_on_sigterm(say_ready=args.ready)
-    try:
-        scenario = scenario_from_args(args, args.mode)
-        stats = run_controller(
-            scenario,
-            config_from_args(args),
-            args.trace,
-            max_cycles=args.max_cycles,
-            sensor_timeout_s=args.sensor_timeout,
-            idle_exit_s=args.idle_exit,
-            on_ready=on_ready,
-            rt_priority=args.rt_priority,
-        )
-    except KeyboardInterrupt:
-        return 130
-    except HilcanError as exc:
-        if args.debug:
-            raise
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    stats = run_controller(
+        controller_config(args, args.mode),
+        config_from_args(args),
+        args.trace,
+        max_cycles=args.max_cycles,
+        sensor_timeout_s=args.sensor_timeout,
+        idle_exit_s=args.idle_exit,
+        on_ready=on_ready,
+        rt_priority=args.rt_priority,
+    )
     s = stats.as_dict()
     print(
         f"controller: {s['cycles']} cycles, {s['fault_entries']} faults, "
@@ -85,6 +74,13 @@ def main(argv: list[str] | None = None) -> int:
         file=sys.stderr,
     )
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``hilcan-controller``: the controller node alone on a bus."""
+    parser = argparse.ArgumentParser(prog="hilcan-controller", description=__doc__)
+    add_arguments(parser)
+    return node_main(parser, run, argv)
 
 
 if __name__ == "__main__":

@@ -30,6 +30,7 @@ from hilcan.errors import ConfigError
 
 if TYPE_CHECKING:
     from can_bridge.scenario import Scenario
+    from can_bridge.sections import RunSection
     from can_bridge.tomlcheck import Checker
     from can_bridge.trace import TraceReader
     from controller.trajectory import Trajectory
@@ -264,6 +265,80 @@ def plant_module(plant: str, app: str | None = None, folder: Path | None = None)
             f"known: {', '.join(control_plants())}"
         )
     return importlib.import_module(f"{PLANTS_PACKAGE}.{plant}")
+
+
+def read_program(
+    checker: Checker, data: Mapping[str, Any], run: RunSection, presets: Any = ()
+) -> tuple[Any, Any, Any]:
+    """A scenario's ``[controller]`` and ``[trajectory]``, read by its control program.
+
+    The program (:func:`plant_module` of ``[run]``'s plant and app) parses and checks its
+    own sections, its reference against the machine's protocol when it can
+    (``check_reference``), and the scenario's ``presets`` against its own. An unknown
+    plant or app is already a problem; its sections are then checked as the default
+    plant's, so that a file's other mistakes are still all reported at once.
+
+    Parameters
+    ----------
+    checker : Checker
+        Where every problem goes, with its line.
+    data : mapping
+        The scenario's TOML.
+    run : RunSection
+        Its ``[run]`` as read (:func:`can_bridge.sections.read_run`).
+    presets : sequence of str
+        The scenario's ``presets``.
+
+    Returns
+    -------
+    tuple
+        ``(program, controller, trajectory)``; controller and trajectory are None
+        where they have a problem.
+    """
+    from can_bridge.sections import RunSpec
+
+    values = run.values
+    dt_s = run.dt_s
+    plant = values.get("plant", RunSpec.plant)
+    try:
+        module = plant_module(plant, values.get("app"), checker.path.parent)
+    except ConfigError as exc:
+        checker.add("run", "app" if values.get("app") else "plant", str(exc))
+        module = plant_module(RunSpec.plant)
+    controller = module.parse_controller(checker, checker.table(data, "controller"), dt_s)
+    trajectory = None
+    if "trajectory" in data:
+        trajectory = module.parse_trajectory(checker, checker.table(data, "trajectory"), dt_s)
+    else:
+        checker.add("trajectory", None, "missing: every scenario needs a nominal trajectory")
+    check_reference = getattr(module, "check_reference", None)
+    protocol_source = run.protocol_source
+    if (
+        trajectory is not None
+        and check_reference is not None
+        and dt_s is not None
+        and protocol_source is not None
+        and "duration_s" in values
+    ):
+        from can_bridge.protocol import load_protocol
+        from hilcan.errors import HilcanError
+
+        try:
+            protocol = load_protocol(protocol_source)
+        except HilcanError:
+            protocol = None  # a broken protocol is reported where the run opens it
+        if protocol is not None:
+            check_reference(checker, trajectory, protocol, dt_s, round(values["duration_s"] / dt_s))
+    known = getattr(module, "PRESETS", {})
+    for name in presets:
+        if name not in known:
+            checker.add(
+                None,
+                "presets",
+                f"{name!r} is not a preset of plant {plant!r} (its presets: "
+                f"{', '.join(known) or 'none'})",
+            )
+    return module, controller, trajectory
 
 
 def make_app(scenario: Scenario) -> ControlApp:

@@ -36,7 +36,12 @@ from dataclasses import dataclass, field
 import can
 
 from can_bridge.protocol import Protocol, RxStatus
-from can_bridge.protocol.frames import SENSORS_VALID, from_can_message, to_can_message
+from can_bridge.protocol.frames import (
+    SENSORS_VALID,
+    CycleUnwrap,
+    from_can_message,
+    to_can_message,
+)
 from can_bridge.rt import CycleCost, UnknownFrames, realtime_section, tick_ns
 from can_bridge.trace import INTERNALS_TOPIC, TraceWriter
 from controller.app import ControlApp
@@ -145,6 +150,7 @@ class ControllerNode:
         self.fault_reason = "NONE"
         self.tick = -1  # controller time: ticks of dt since the first complete set
         self._last_cycle: int | None = None
+        self._cycles = CycleUnwrap(first_tick=0, repeat_is_wrap=True)
         self._consumed = (*self._sensor_messages, app.actuator_status_message)
         self._receivers = protocol.receivers(list(self._consumed))
         self._command = protocol.sender(app.command_message)
@@ -336,10 +342,8 @@ class ControllerNode:
     # ---- update + write ---------------------------------------------------------
 
     def _advance_tick(self, cycle: int) -> None:
-        if self._last_cycle is None:
-            self.tick = 0
-        else:
-            self.tick += (cycle - self._last_cycle) % 256 or 256
+        self._cycles.update(cycle)  # one cycle acted on per set: the same value again is a wrap
+        self.tick = self._cycles.tick or 0
         self._last_cycle = cycle
 
     def _step(self, cycle: int, parts: dict[str, dict[str, float]]) -> None:

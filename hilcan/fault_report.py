@@ -38,7 +38,7 @@ from typing import Any
 
 from can_bridge.bus import BusConfig
 from can_bridge.protocol import load_protocol
-from can_bridge.scenario import Scenario, load_scenario, with_faults, with_overrides
+from hilcan.scenario import Scenario, load_scenario, with_faults, with_overrides
 from can_bridge.trace import EVENTS_TOPIC, TraceReader
 
 __all__ = [

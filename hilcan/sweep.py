@@ -74,8 +74,8 @@ from hilcan.errors import ConfigError, HilcanError
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-    from can_bridge.scenario import Scenario
     from can_bridge.trace import TraceReader
+    from hilcan.scenario import Scenario
 
 log = logging.getLogger(__name__)
 
@@ -251,7 +251,7 @@ def load_spec(path_or_name: str | Path) -> SweepSpec:
     ConfigError
         The problems, each as ``FILE:LINE: [section] key: what is wrong``.
     """
-    from can_bridge.scenario import SCENARIO_DIR, load_scenario, scenario_path
+    from hilcan.scenario import SCENARIO_DIR, load_scenario, scenario_path
 
     path = spec_path(path_or_name)
     try:
@@ -401,7 +401,7 @@ def _unit_samples(kind: str, n: int, dims: int, seed: int) -> np.ndarray:
 
 def _check_keys_against_base(checker: Checker, spec: SweepSpec) -> None:
     """A swept key the base scenario does not know is a problem of the spec."""
-    from can_bridge.scenario import scenario_from_text
+    from hilcan.scenario import scenario_from_text
 
     first = spec.parameters()[0]
     try:
@@ -556,7 +556,7 @@ def run_task_scenario(task: RunTask) -> Scenario:
     ConfigError
         The run's scenario has problems (e.g. a gain it refuses).
     """
-    from can_bridge.scenario import scenario_from_text
+    from hilcan.scenario import scenario_from_text
 
     values = dict(task.parameters)
     if task.duration_s is not None:

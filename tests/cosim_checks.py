@@ -53,8 +53,8 @@ def safe_state_after_kill(trace: TraceReader, kill_at_s: float, timeout_s: float
 def run_lockstep(name: str | Path, tmp_path: Path) -> Path:
     """One shipped (or given) scenario in lockstep on its own virtual bus; its trace."""
     from can_bridge.bus import BusConfig
-    from can_bridge.scenario import load_scenario
     from hilcan import launcher
+    from hilcan.scenario import load_scenario
 
     scenario = load_scenario(name)
     out = tmp_path / f"{scenario.name}.mcap"

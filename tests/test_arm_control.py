@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 from cosim_checks import run_lockstep
 
-from can_bridge.scenario import load_scenario
 from can_bridge.trace import TraceReader
 from can_bridge.trace.plots import save_png
 from controller.arm_trajectory import CircleSpec, LanzonS5Spec
@@ -19,6 +18,7 @@ from controller.sliding_mode import AdaptiveSlidingMode, SlidingModeParams
 from hilcan import launcher
 from hilcan.errors import ConfigError
 from hilcan.figures import draw
+from hilcan.scenario import load_scenario
 
 #: The arm's URDF: the plant's own, which the shipped scenarios name as the nominal model.
 URDF = Path(__file__).parent.parent / "plant_fmu" / "two_link_arm" / "two_link_arm.urdf"

@@ -219,12 +219,17 @@ def test_scenario_problems_name_file_and_line_in_every_command(tmp_path, capsys,
     path = tmp_path / "bad.toml"
     path.write_text(text)
     bus = ["-i", "virtual", "-c", "bad-scenario"]
-    for err in (
-        hilcan(capsys, "run", "--scenario", path, "--no-progress", "--out", tmp_path / "r.mcap"),
-        hilcan(capsys, "bridge", "--scenario", path, *bus),
-        controller(capsys, "--scenario", path, *bus),
+    out = tmp_path / "r.mcap"
+    for err, reads_plant in (
+        (hilcan(capsys, "run", "--scenario", path, "--no-progress", "--out", out), True),
+        (hilcan(capsys, "bridge", "--scenario", path, *bus), True),
+        # the controller reads its own sections only: [plant] is the simulated machine's
+        (controller(capsys, "--scenario", path, *bus), False),
     ):
         for part in expected:
+            if "[plant]" in part and not reads_plant:
+                assert "[plant]" not in err, err
+                continue
             assert (f"{path}{part}" if part.startswith(":") else part) in err, err
         assert all(f"{path}:" in ln for ln in err.splitlines()[1:]), err  # each problem
     assert not (tmp_path / "r.mcap").exists()

@@ -22,12 +22,12 @@ from can_bridge.bus import BusConfig
 from can_bridge.protocol import load_protocol
 from can_bridge.protocol.frames import to_can_message
 from can_bridge.runner import run_bridge
-from can_bridge.scenario import load_scenario, with_overrides
 from can_bridge.trace import EVENTS_TOPIC, INTERNALS_TOPIC, TRUTH_TOPIC, TraceReader
 from controller.design import steady_state_ratio
 from controller.plants.stick_cylinder import make_law
 from controller.runner import run_controller
 from hilcan import launcher
+from hilcan.scenario import load_scenario, with_overrides
 from hilcan.summary import summarise
 from plant_fmu import fmu_path
 from plant_fmu.runtime import PlantInstance

@@ -19,10 +19,10 @@ import pytest
 from can_bridge.bus import BusConfig
 from can_bridge.busfaults import FaultyBus, RxFaults
 from can_bridge.protocol import load_protocol
-from can_bridge.scenario import Scenario, load_scenario, with_overrides
 from can_bridge.trace import EVENTS_TOPIC, TRUTH_TOPIC, TraceReader
 from hilcan import launcher
 from hilcan.errors import ConfigError
+from hilcan.scenario import Scenario, load_scenario, with_overrides
 
 _channels = itertools.count()
 PROTO = load_protocol("stick_cylinder")

@@ -13,10 +13,10 @@ from types import MappingProxyType
 import pytest
 
 from can_bridge.bus import BusConfig
-from can_bridge.scenario import load_scenario
 from can_bridge.trace import TraceReader
 from hilcan import launcher
 from hilcan.commands.identify import identify_environment
+from hilcan.scenario import load_scenario
 from hilcan.summary import summarise
 
 PAPER_DL_M = 0.0074  # eq 42

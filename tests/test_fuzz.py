@@ -59,11 +59,11 @@ from can_bridge.protocol.codec import (
 )
 from can_bridge.protocol.frames import from_can_message, to_can_message
 from can_bridge.protocol.j1939 import MAX_EXTENDED_ID, PDU2_THRESHOLD, make_id, split_id
-from can_bridge.scenario import Scenario, list_scenarios, load_scenario
 from can_bridge.trace import TraceWriter
 from controller.app import control_plants, make_app
 from controller.node import ControllerNode, Status
 from hilcan.errors import HilcanError
+from hilcan.scenario import Scenario, list_scenarios, load_scenario
 from plant_fmu import fmu_path, load_plant
 from plant_fmu.runtime import PlantInstance
 

@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 
 from can_bridge.machines import machines, mapping_file, protocol_file
-from can_bridge.scenario import list_scenarios, load_scenario
 from controller.app import control_plants
+from hilcan.scenario import list_scenarios, load_scenario
 from plant_fmu import PLANTS
 
 ROOT = Path(__file__).parent.parent
@@ -22,14 +22,19 @@ COMPONENTS = ("can_bridge", "controller", "plant_fmu", "vcan_setup")
 
 #: Imports the layering forbids that are still there, each with why; the test fails when
 #: one goes away (strike it here) as when a new one appears.
-KNOWN_VIOLATIONS: dict[tuple[str, str], str] = {
-    # the scenario loader asks the plant's control program to check its own sections
-    ("can_bridge/scenario.py", "controller.app"): "scenario parsing is not yet split per side",
-    # the controller's runner still builds its receive-path faults and tick clock from the
-    # bridge side's modules (the one node skeleton is not written yet)
-    ("controller/runner.py", "can_bridge.scenario"): "the controller reads the whole scenario",
-    ("controller/__main__.py", "can_bridge.scenario"): "the controller reads the whole scenario",
-}
+KNOWN_VIOLATIONS: dict[tuple[str, str], str] = {}
+
+#: The bridge side's modules: the controller imports none of them, not even through a
+#: module both sides use (the fault wrappers are can_bridge.busfaults, the node skeleton
+#: can_bridge.skeleton, the sections both nodes read can_bridge.sections and .faultspec).
+BRIDGE_SIDE = (
+    "can_bridge.node",
+    "can_bridge.scenario",
+    "can_bridge.faults",
+    "can_bridge.rogue",
+    "can_bridge.runner",
+    "can_bridge.mapping",
+)
 
 
 #: What components may import from hilcan/: the error types and the version (``import
@@ -74,13 +79,7 @@ def _violations() -> dict[tuple[str, str], str]:
                     found[(rel, module)] = "can_bridge never imports controller"
                 if package == "controller" and top == "plant_fmu":
                     found[(rel, module)] = "controller never imports plant_fmu"
-                if package == "controller" and module in (
-                    "can_bridge.node",
-                    "can_bridge.scenario",
-                    "can_bridge.faults",
-                    "can_bridge.rogue",
-                    "can_bridge.runner",
-                ):
+                if package == "controller" and module in BRIDGE_SIDE:
                     found[(rel, module)] = "controller knows the bus and the protocol only"
                 if package == "plant_fmu" and top in ("can_bridge", "controller"):
                     found[(rel, module)] = "plant_fmu imports neither"
@@ -93,6 +92,37 @@ def test_the_layering_holds_but_for_the_listed_exceptions() -> None:
     gone = [k for k in KNOWN_VIOLATIONS if k not in found]
     assert not new, f"imports that break the layering: {new}"
     assert not gone, f"fixed, strike them from KNOWN_VIOLATIONS: {gone}"
+
+
+def _module_file(module: str) -> Path | None:
+    """The source file of one of our modules, or None (a third-party module)."""
+    base = ROOT.joinpath(*module.split("."))
+    for path in (base.with_suffix(".py"), base / "__init__.py"):
+        if path.is_file():
+            return path
+    return None
+
+
+def test_the_controller_reaches_no_bridge_module_through_a_shared_one() -> None:
+    """Every module the controller imports, and every one those import (lazily too), is
+    neither plant_fmu nor the bridge side's: what both sides use stays neutral."""
+    todo = [
+        (module, path.relative_to(ROOT).as_posix())
+        for path in _sources("controller")
+        for module in _imports(path)
+    ]
+    seen: set[str] = set()
+    while todo:
+        module, via = todo.pop()
+        top = module.split(".")[0]
+        if module in seen or top not in (*COMPONENTS, "hilcan"):
+            continue
+        seen.add(module)
+        assert top != "plant_fmu", f"the controller reaches {module} (through {via})"
+        assert module not in BRIDGE_SIDE, f"the controller reaches {module} (through {via})"
+        path = _module_file(module)
+        if path is not None and top != "hilcan":  # hilcan.errors: the error types only
+            todo += [(m, path.relative_to(ROOT).as_posix()) for m in _imports(path)]
 
 
 def test_the_layering_check_sees_a_violation(tmp_path: Path) -> None:

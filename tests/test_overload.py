@@ -26,11 +26,11 @@ from can_bridge.node import VALVE_TOPIC
 from can_bridge.protocol import load_protocol
 from can_bridge.protocol.frames import to_can_message
 from can_bridge.runner import run_bridge
-from can_bridge.scenario import load_scenario, with_overrides
 from can_bridge.trace import FRAMES_TOPIC, TraceReader
 from controller.app import make_app
 from controller.node import ControllerNode
 from hilcan import launcher
+from hilcan.scenario import load_scenario, with_overrides
 from hilcan.summary import latency_breakdown
 
 OVERLOAD_HZ = 5000.0

@@ -35,10 +35,10 @@ from test_cosim import netns_prefix
 from can_bridge.bus import BusConfig
 from can_bridge.protocol import load_protocol
 from can_bridge.runner import run_bridge
-from can_bridge.scenario import load_scenario
 from can_bridge.trace import EVENTS_TOPIC, FRAMES_TOPIC, INTERNALS_TOPIC, TRUTH_TOPIC, TraceReader
 from hilcan import launcher
 from hilcan.errors import ConfigError
+from hilcan.scenario import load_scenario
 
 ROOT = Path(__file__).parent.parent
 EXAMPLE = ROOT / "docs" / "own-machine"

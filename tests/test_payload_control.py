@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 from cosim_checks import run_lockstep
 
-from can_bridge.scenario import load_scenario
 from can_bridge.trace import INTERNALS_TOPIC, TRUTH_TOPIC, TraceReader
 from can_bridge.trace.plots import save_png
 from controller.plants.payload_arm import (
@@ -32,6 +31,7 @@ from controller.plants.payload_arm import (
 from hilcan import launcher
 from hilcan.errors import ConfigError
 from hilcan.figures import draw
+from hilcan.scenario import load_scenario
 
 URDF = Path(__file__).parent.parent / "plant_fmu" / "payload_arm" / "payload_arm.urdf"
 M_P = payload_inertia(16.0, np.diag([0.33, 0.62, 0.71]))

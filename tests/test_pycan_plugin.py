@@ -12,10 +12,10 @@ import can
 import pytest
 
 from can_bridge.bus import BusConfig
-from can_bridge.scenario import load_scenario, with_overrides
 from can_bridge.trace import FRAMES_TOPIC, TraceReader
 from can_bridge.trace.pycan import McapReader, McapWriter
 from hilcan import launcher
+from hilcan.scenario import load_scenario, with_overrides
 
 FRAMES = [
     can.Message(timestamp=1.0 + 0.001 * k, arbitration_id=0x18FF0100 + k, data=bytes([k, 1, 2]))

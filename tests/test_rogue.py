@@ -22,9 +22,9 @@ from can_bridge.busfaults import RogueSpec, SilentBus
 from can_bridge.protocol import RxStatus, load_protocol
 from can_bridge.protocol.frames import from_can_message, to_can_message
 from can_bridge.rogue import RogueNode
-from can_bridge.scenario import load_scenario, with_faults
 from can_bridge.trace import EVENTS_TOPIC, TraceReader, TraceWriter
 from hilcan.errors import ConfigError
+from hilcan.scenario import load_scenario, with_faults
 
 ROOT = Path(__file__).parent.parent
 PROTO = load_protocol("stick_cylinder")

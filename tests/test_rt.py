@@ -17,9 +17,9 @@ import pytest
 
 from can_bridge import rt
 from can_bridge.bus import BusConfig
-from can_bridge.scenario import load_scenario, with_faults, with_overrides
 from can_bridge.trace import EVENTS_TOPIC, TraceReader
 from hilcan import launcher
+from hilcan.scenario import load_scenario, with_faults, with_overrides
 
 ROOT = Path(__file__).parent.parent
 

@@ -10,14 +10,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from can_bridge.scenario import (
-    DEFAULT_SCENARIO,
-    SCENARIO_DIR,
-    RunMode,
-    Scenario,
-    list_scenarios,
-    load_scenario,
-)
 from controller.laws import ControlMode, ImpedanceParams, PositionLoopParams
 from controller.trajectory import (
     ConstantSpec,
@@ -28,6 +20,14 @@ from controller.trajectory import (
     make_trajectory,
 )
 from hilcan.errors import ConfigError
+from hilcan.scenario import (
+    DEFAULT_SCENARIO,
+    SCENARIO_DIR,
+    RunMode,
+    Scenario,
+    list_scenarios,
+    load_scenario,
+)
 from plant_fmu import load_plant
 
 DT_S = 1.0 / 300.0

@@ -26,12 +26,12 @@ from can_bridge.protocol.secoc import (
     secured_layout,
 )
 from can_bridge.runner import run_bridge
-from can_bridge.scenario import SCENARIO_DIR, load_scenario, with_overrides
 from can_bridge.trace import INTERNALS_TOPIC, TRUTH_TOPIC, TraceReader
 from controller.design import steady_state_ratio
 from controller.runner import run_controller
 from hilcan import launcher
 from hilcan.errors import ConfigError
+from hilcan.scenario import SCENARIO_DIR, load_scenario, with_overrides
 
 PLAIN = load_protocol("stick_cylinder")
 KEY = bytes.fromhex("000102030405060708090a0b0c0d0e0f")

@@ -190,9 +190,9 @@ def test_analyze_stability_at_another_rate(
 def test_analyze_stability_from_an_identification_trace(tmp_path: Path) -> None:
     # --pole-from: the pole identified from a position-mode run, not the eq 35 constant
     from can_bridge.bus import BusConfig
-    from can_bridge.scenario import load_scenario, with_overrides
     from hilcan import launcher
     from hilcan.commands.analyze import _pole_from_trace
+    from hilcan.scenario import load_scenario, with_overrides
 
     trace = tmp_path / "pn.mcap"
     scenario = with_overrides(load_scenario("position_noise"), duration_s=8.0)

@@ -19,11 +19,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from can_bridge.scenario import SCENARIO_DIR, load_scenario, scenario_from_text
 from can_bridge.trace import TraceReader
 from can_bridge.trace.export import compare, iter_frames
 from hilcan import cli
 from hilcan.errors import ConfigError
+from hilcan.scenario import SCENARIO_DIR, load_scenario, scenario_from_text
 from hilcan.sweep import (
     STABILITY_COLOURS,
     Engine,

@@ -14,7 +14,6 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType
 
 from can_bridge.bus import BusConfig
-from can_bridge.scenario import load_scenario, with_overrides
 from can_bridge.trace import (
     CLOCK_METADATA,
     EVENTS_TOPIC,
@@ -29,6 +28,7 @@ from can_bridge.trace._mcapwrite import McapStream
 from can_bridge.trace.export import compare
 from hilcan import launcher
 from hilcan.errors import TraceError
+from hilcan.scenario import load_scenario, with_overrides
 
 
 @pytest.fixture

@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 
 from can_bridge.bus import BusConfig
-from can_bridge.scenario import load_scenario, scenario_path, with_overrides
 from can_bridge.trace import FRAMES_TOPIC, INTERNALS_TOPIC, TRUTH_TOPIC, TraceReader, plots
 from can_bridge.trace.export import parquet_available
 from controller.runner import run_controller
@@ -22,6 +21,7 @@ from hilcan.commands.record import record
 from hilcan.commands.replay import replay
 from hilcan.errors import TraceError
 from hilcan.figures import draw
+from hilcan.scenario import load_scenario, scenario_path, with_overrides
 
 A_PAPER = 4.55  # eq 35 of Salcudean et al.: the position loop's pole, 1/s
 RUNS = {  # name -> (scenario, duration s)

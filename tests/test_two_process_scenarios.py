@@ -17,8 +17,8 @@ from pathlib import Path
 import pytest
 from test_cosim import netns_prefix
 
-from can_bridge.scenario import list_scenarios, load_scenario
 from can_bridge.trace import FRAMES_TOPIC, INTERNALS_TOPIC, TRUTH_TOPIC, TraceReader
+from hilcan.scenario import list_scenarios, load_scenario
 
 #: Plant time each scenario runs here, s: short, but past its faults' windows.
 SHORT_S = 2.0

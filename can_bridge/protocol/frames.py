@@ -15,6 +15,56 @@ from can_bridge.protocol.j1939 import MAX_EXTENDED_ID
 #: both use this one definition.
 SENSORS_VALID = 0b0011
 
+#: The sensor messages' ``Cycle`` (and the commands' ``CycleEcho``) count modulo this.
+CYCLE_MODULUS = 256
+
+
+class CycleUnwrap:
+    """The sensors' ``Cycle`` (mod :data:`CYCLE_MODULUS`) unwrapped into a tick count.
+
+    The one place a node turns the cycle counter it hears back into time: the
+    controller's tick, the plant time the rogue node and the fault windows read.
+
+    Parameters
+    ----------
+    first_tick : int or None
+        The tick of the first cycle seen: this value, or (None) the cycle's own value.
+    repeat_is_wrap : bool
+        Whether a cycle equal to the last one is a whole turn of the counter later
+        (a node that acts once per cycle), or the same cycle again (a listener that
+        hears every sensor message of it).
+
+    Attributes
+    ----------
+    tick : int or None
+        The tick of the newest cycle seen (None before the first).
+    last : int or None
+        The newest cycle value seen.
+    """
+
+    __slots__ = ("first_tick", "last", "repeat_is_wrap", "tick")
+
+    def __init__(self, first_tick: int | None = None, *, repeat_is_wrap: bool = False) -> None:
+        self.first_tick = first_tick
+        self.repeat_is_wrap = repeat_is_wrap
+        self.tick: int | None = None
+        self.last: int | None = None
+
+    def update(self, cycle: int) -> int:
+        """Take the cycle value ``cycle``; returns by how many ticks it moved time on
+        (0 for the same cycle again, or for the first one)."""
+        last = self.last
+        self.last = cycle
+        if last is None or self.tick is None:
+            self.tick = cycle if self.first_tick is None else self.first_tick
+            return 0
+        step = (cycle - last) % CYCLE_MODULUS
+        if step == 0 and self.repeat_is_wrap:
+            step = CYCLE_MODULUS
+        self.tick += step
+        return step
+
+
 #: Data bytes a classic CAN frame carries at most.
 CLASSIC_MAX_DLC = 8
 #: Data bytes a CAN FD frame carries at most.

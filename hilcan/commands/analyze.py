@@ -32,8 +32,8 @@ from hilcan.errors import ConfigError
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-    from can_bridge.scenario import Scenario
     from controller.stability import LoopParameters, StabilityResult
+    from hilcan.scenario import Scenario
 
 log = logging.getLogger(__name__)
 
@@ -258,9 +258,9 @@ def _fmt(x: float, unit: str = "", digits: int = 4) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from can_bridge.scenario import load_scenario, with_overrides
     from can_bridge.trace.plots import save_png
     from controller.stability import analyse
+    from hilcan.scenario import load_scenario, with_overrides
 
     scenario = load_scenario(args.scenario)
     if args.rate is not None:

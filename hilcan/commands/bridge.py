@@ -18,4 +18,6 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    return bridge_main.run(args)
+    from controller.app import read_program  # the whole scenario is checked, as by `hilcan run`
+
+    return bridge_main.run(args, read_program)

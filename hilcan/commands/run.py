@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from can_bridge.bus import add_bus_arguments, config_from_args
-from can_bridge.scenario import (
+from hilcan.scenario import (
     DEFAULT_SCENARIO,
     list_scenarios,
     load_scenario,

@@ -29,17 +29,18 @@ import dataclasses
 import json
 import math
 import shutil
+import string
 import tempfile
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from can_bridge.bus import BusConfig
 from can_bridge.protocol import load_protocol
+from can_bridge.trace import DECODED_PREFIX, EVENTS_TOPIC, TraceReader
 from hilcan.scenario import Scenario, load_scenario, with_faults, with_overrides
-from can_bridge.trace import EVENTS_TOPIC, TraceReader
 
 __all__ = [
     "CLASSES",
@@ -47,6 +48,7 @@ __all__ = [
     "Row",
     "base_scenario",
     "markdown_table",
+    "message_names",
     "run_class",
     "run_report",
 ]
@@ -61,8 +63,11 @@ LOCKSTEP_WAIT_S = 0.2
 BEGIN, END = "<!-- fault-table: begin -->", "<!-- fault-table: end -->"
 
 _W = f"start_s = {START_S}, stop_s = {STOP_S}"
-_CMD = 'ids = ["ValveCommand"]'
-_SENSORS = 'ids = ["StickSensors", "StickPressures"]'
+# The machine's message names come from its mapping (:func:`message_names`): a class's
+# ``faults`` and ``how`` name them as ``$command`` (the valve command), ``$command_ids``
+# and ``$sensor_ids`` (TOML arrays of the command's / the sensor messages' names).
+_CMD = "ids = $command_ids"
+_SENSORS = "ids = $sensor_ids"
 
 
 @dataclass(frozen=True)
@@ -78,7 +83,8 @@ class FaultClass:
     how : str
         What is injected, in words.
     faults : tuple of str
-        ``[faults]`` lines (the ``--fault`` syntax of ``hilcan run``).
+        ``[faults]`` lines (the ``--fault`` syntax of ``hilcan run``), naming the
+        machine's messages as ``$command_ids`` and ``$sensor_ids`` (see :meth:`fault_lines`).
     side : str
         ``valve``: the valve ECU must react; ``controller``: the controller must.
     stop_s : float
@@ -92,36 +98,44 @@ class FaultClass:
     side: str = "valve"
     stop_s: float = STOP_S
 
+    def fault_lines(self, names: Mapping[str, str]) -> tuple[str, ...]:
+        """:attr:`faults` for a machine whose messages :func:`message_names` gave."""
+        return tuple(string.Template(line).substitute(names) for line in self.faults)
+
+    def describe(self, names: Mapping[str, str]) -> str:
+        """:attr:`how`, naming the machine's messages."""
+        return string.Template(self.how).substitute(names)
+
 
 CLASSES: tuple[FaultClass, ...] = (
     FaultClass(
         "loss",
         "loss",
-        "every ValveCommand lost on the valve ECU's receive path",
+        "every $command lost on the valve ECU's receive path",
         (f"bridge_rx = {{ drop_p = 1.0, {_CMD}, {_W} }}",),
     ),
     FaultClass(
         "delay",
         "delay past the deadline",
-        "every ValveCommand delivered 100 ms late (the deadline is the cycle)",
+        "every $command delivered 100 ms late (the deadline is the cycle)",
         (f"bridge_rx = {{ delay_s = 0.1, {_CMD}, {_W} }}",),
     ),
     FaultClass(
         "repetition",
         "repetition (stuck sender)",
-        "every ValveCommand replaced by the last one before the window",
+        "every $command replaced by the last one before the window",
         (f"bridge_rx = {{ repeat_p = 1.0, {_CMD}, {_W} }}",),
     ),
     FaultClass(
         "duplicate",
         "repetition (duplicates)",
-        "every ValveCommand delivered twice",
+        "every $command delivered twice",
         (f"bridge_rx = {{ duplicate_p = 1.0, {_CMD}, {_W} }}",),
     ),
     FaultClass(
         "insertion",
         "insertion",
-        "rogue node: a full-stroke ValveCommand after each genuine one, right ID, "
+        "rogue node: a full-stroke $command after each genuine one, right ID, "
         "no valid E2E protection (CRC over another data ID)",
         (f'rogue = [{{ kind = "insert", {_W} }}]',),
     ),
@@ -134,13 +148,13 @@ CLASSES: tuple[FaultClass, ...] = (
     FaultClass(
         "corruption",
         "corruption",
-        "one random bit of every ValveCommand inverted",
+        "one random bit of every $command inverted",
         (f"bridge_rx = {{ bitflip_p = 1.0, {_CMD}, {_W} }}",),
     ),
     FaultClass(
         "masquerade",
         "masquerade",
-        "rogue node: each genuine ValveCommand copied with a full-stroke command, the "
+        "rogue node: each genuine $command copied with a full-stroke command, the "
         "controller's source address, a valid CRC, the counter of the frame copied",
         (f'rogue = [{{ kind = "masquerade", {_W} }}]',),
     ),
@@ -161,20 +175,20 @@ CLASSES: tuple[FaultClass, ...] = (
     FaultClass(
         "sequence",
         "wrong sequence",
-        "one ValveCommand in five held 2 cycles, so it arrives after newer ones",
+        "one $command in five held 2 cycles, so it arrives after newer ones",
         (f"bridge_rx = {{ delay_s = {2 / 300!r}, delay_p = 0.2, seed = 3, {_CMD}, {_W} }}",),
     ),
     FaultClass(
         "replay",
         "replay (counter in phase)",
-        "rogue node: the ValveCommand of 1.0 s earlier (300 cycles, a multiple of the "
+        "rogue node: the $command of 1.0 s earlier (300 cycles, a multiple of the "
         "15-value counter) after each genuine one",
         (f'rogue = [{{ kind = "replay", replay_from_s = 0.0, {_W} }}]',),
     ),
     FaultClass(
         "replay_phase",
         "replay (counter out of phase)",
-        "rogue node: the ValveCommand of 0.98 s earlier (294 cycles) after each genuine one",
+        "rogue node: the $command of 0.98 s earlier (294 cycles) after each genuine one",
         (f'rogue = [{{ kind = "replay", replay_from_s = 0.02, {_W} }}]',),
     ),
     FaultClass(
@@ -262,6 +276,21 @@ class Row:
         return dataclasses.asdict(self)
 
 
+def message_names(scenario: Scenario) -> dict[str, str]:
+    """The machine's message names, from its mapping: ``command`` (the valve command
+    message), ``command_ids`` and ``sensor_ids`` (TOML arrays of names), for
+    :meth:`FaultClass.fault_lines` and :meth:`FaultClass.describe`."""
+    from can_bridge.runner import prepare  # the machine's checked DBC and mapping
+
+    _, _, mapping = prepare(scenario)
+    sensors = list(dict.fromkeys(s.message for s in mapping.sensors))
+    return {
+        "command": mapping.command,
+        "command_ids": json.dumps([mapping.command]),
+        "sensor_ids": json.dumps(sensors),
+    }
+
+
 def base_scenario() -> Scenario:
     """The report's scenario: ``faults_command_loss`` without its faults, 2 s long."""
     scenario = load_scenario("faults_command_loss")
@@ -287,7 +316,9 @@ def run_class(key: str, workdir: Path | None = None) -> Row:
     from hilcan import launcher  # the composition root: bridge, controller, rogue
 
     cls = _BY_KEY[key]
-    scenario = with_faults(base_scenario(), cls.faults)
+    base = base_scenario()
+    names = message_names(base)
+    scenario = with_faults(base, cls.fault_lines(names))
     tmp = None if workdir is not None else Path(tempfile.mkdtemp(prefix="hilcan-faults-"))
     folder = workdir if workdir is not None else tmp
     assert folder is not None
@@ -302,7 +333,7 @@ def run_class(key: str, workdir: Path | None = None) -> Row:
             show_progress=False,
             say=lambda *_: None,
         )
-        row = measure(cls, scenario, TraceReader(out), result.bridge, result.controller)
+        row = measure(cls, scenario, TraceReader(out), result.bridge, result.controller, names)
     finally:
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -337,16 +368,20 @@ def measure(
     trace: TraceReader,
     bridge: dict[str, Any],
     controller: dict[str, Any],
+    names: Mapping[str, str] | None = None,
 ) -> Row:
-    """The row of one run, from its merged trace and the nodes' summaries."""
+    """The row of one run, from its merged trace and the nodes' summaries (``names``:
+    the machine's message names, :func:`message_names` of ``scenario`` by default)."""
+    names = message_names(scenario) if names is None else names
+    command = names["command"]
     dt = scenario.dt_s
-    protocol = load_protocol(scenario.run.plant)
-    command_id = protocol.message("ValveCommand").arbitration_id
+    protocol = load_protocol(scenario.protocol_source)
+    command_id = protocol.message(command).arbitration_id
     row = Row(
         cls.key,
         cls.title,
-        cls.how,
-        cls.faults,
+        cls.describe(names),
+        cls.fault_lines(names),
         timeout_ms=1e3 * scenario.bridge.command_timeout_s,
         period_ms=1e3 * dt,
     )
@@ -374,7 +409,7 @@ def measure(
         # are more frames, not more cycles)
         row.unit = "cycles"
         row.injected = len(
-            {_cycle(protocol, t, d, dt) for t, d in injected if d["id"] == command_id}
+            {_cycle(protocol, command, t, d, dt) for t, d in injected if d["id"] == command_id}
         )
         inside = [t for t in missing if t_first - 1e-9 <= t < window_end - 1e-9]
         row.detected, row.reasons = len(inside), {"command_missing": len(inside)}
@@ -388,7 +423,7 @@ def measure(
         row.unit = "cycles"
         row.injected = len({round(t / dt) for t, _ in injected})
     else:  # frames that arrive: corrupted, repeated, delayed, forged, replayed
-        _match_frames(row, protocol, trace, injected, events, dt, detections)
+        _match_frames(row, protocol, command, trace, injected, events, dt, detections)
 
     if cls.side == "valve":
         safe = [(t, d) for t, k, d in events if k == "safe_state_entered" and t >= t_first - dt]
@@ -404,7 +439,7 @@ def measure(
         # the controller's fault, at the plant time its first neutral command reached the
         # valve ECU (the controller's own stamps are its tick, which stops with its sensors)
         faults = [d for t, k, d in events if k == "controller_fault" and t >= t_first - dt]
-        neutral = _neutral_commands(trace, t_first)
+        neutral = _neutral_commands(trace, command, t_first)
         safe = [(neutral[0], faults[0])] if faults and neutral else []
         back = [t for t, k, _ in events if k == "controller_recovered"]
         if not row.detected and faults:
@@ -432,11 +467,11 @@ def measure(
     return row
 
 
-def _cycle(protocol: Any, t_s: float, detail: dict[str, Any], dt: float) -> int:
+def _cycle(protocol: Any, command: str, t_s: float, detail: dict[str, Any], dt: float) -> int:
     """The cycle a lost command answered (its CycleEcho), else the tick it was lost in."""
     try:
         data = bytes.fromhex(detail["data"])
-        spec = protocol.message("ValveCommand")
+        spec = protocol.message(command)
         return int(spec.db_message.decode(data, decode_choices=False)["CycleEcho"])
     except (KeyError, ValueError):
         return round(t_s / dt)
@@ -445,6 +480,7 @@ def _cycle(protocol: Any, t_s: float, detail: dict[str, Any], dt: float) -> int:
 def _match_frames(
     row: Row,
     protocol: Any,
+    command: str,
     trace: TraceReader,
     injected: list[tuple[float, dict[str, Any]]],
     events: list[tuple[float, str, dict[str, Any]]],
@@ -466,9 +502,9 @@ def _match_frames(
             left[key] -= 1
             reasons[d["reason"]] += 1
             detections.append(t)
-        elif d.get("message") == "ValveCommand":
+        elif d.get("message") == command:
             row.genuine_rejected += 1
-    applied, late = _valve_answers(trace, dt)
+    applied, late = _valve_answers(trace, command, dt)
     signals_of = {key: _signals(protocol, key) for key in left}
     by_signals: dict[tuple[tuple[str, float], ...], list[str]] = collections.defaultdict(list)
     for key, sig in signals_of.items():
@@ -491,11 +527,11 @@ def _match_frames(
     row.reasons = dict(reasons)
 
 
-def _neutral_commands(trace: TraceReader, t_first: float) -> list[float]:
+def _neutral_commands(trace: TraceReader, command: str, t_first: float) -> list[float]:
     """Plant times at which the valve ECU received a NEUTRAL command, from ``t_first``."""
     return [
         t_ns / 1e9
-        for _, t_ns, d in trace.messages(["/can/decoded/ValveCommand"])
+        for _, t_ns, d in trace.messages([f"{DECODED_PREFIX}{command}"])
         if int(d["Mode"]) == 0 and t_ns / 1e9 >= t_first - 1e-9
     ]
 
@@ -510,14 +546,14 @@ def _signals(protocol: Any, frame_key: str) -> tuple[tuple[str, float], ...] | N
 
 
 def _valve_answers(
-    trace: TraceReader, dt: float
+    trace: TraceReader, command: str, dt: float
 ) -> tuple[list[tuple[tuple[str, float], ...]], list[tuple[tuple[tuple[str, float], ...], float]]]:
     """Commands the valve ECU accepted (decoded signals): the command of a cycle (the
     first valid frame echoing it) and, apart, late answers to an earlier cycle."""
     applied: list[tuple[tuple[str, float], ...]] = []
     late: list[tuple[tuple[tuple[str, float], ...], float]] = []
     seen: set[int] = set()
-    for _, t_ns, d in trace.messages(["/can/decoded/ValveCommand"]):
+    for _, t_ns, d in trace.messages([f"{DECODED_PREFIX}{command}"]):
         sig = tuple(sorted((k, float(v)) for k, v in d.items() if k != "timestamp"))
         tick = round(t_ns / 1e9 / dt)
         if int(d["CycleEcho"]) == tick % 256 and tick not in seen:

@@ -56,8 +56,9 @@ def run(args: argparse.Namespace) -> int:
     from hilcan.errors import ConfigError
 
     if args.list:
+        names = fault_report.message_names(fault_report.base_scenario())
         for c in fault_report.CLASSES:
-            print(f"{c.key:18} {c.title}: {c.how}")
+            print(f"{c.key:18} {c.title}: {c.describe(names)}")
         return 0
     known = [c.key for c in fault_report.CLASSES]
     unknown = [k for k in args.only or [] if k not in known]

@@ -71,6 +71,35 @@ def pulsed(trace_path: str, candump_path: str) -> None:
     check(seen.get("ValveStatus", 0) > 0 and seen.get("ControllerStatus", 0) > 0, "status frames")
 
 
+def arm(trace_path: str) -> None:
+    """The two-link arm (arm_circle) as two processes over vcan0: every cycle answered in
+    lockstep, nothing lost or dropped, the law run on every sensor set, no safe state."""
+    import json
+
+    trace = TraceReader(trace_path)
+    nodes = {d["node"] for _, _, d in trace.messages(["/can/frames"])}
+    check(nodes == {"bridge", "controller"}, f"frames from both processes: {sorted(nodes)}")
+    meta = trace.metadata()
+    check(
+        meta["scenario"].get("run.plant") == "two_link_arm",
+        "the scenario ran the two-link arm",
+    )
+    bridge = json.loads(meta["bridge_summary"]["json"])
+    controller = json.loads(meta["controller_summary"]["json"])
+    cycles = bridge["cycles"]
+    check(cycles > 0, f"the bridge ran {cycles} cycles")
+    check(
+        bridge["commands_accepted"] == cycles and bridge["commands_late"] == 0,
+        f"every one of {cycles} cycles answered in lockstep: {bridge['commands_accepted']}",
+    )
+    check(bridge["safe_state_entries"] == 0, f"no safe state: {bridge['safe_state_entries']}")
+    check(controller["lost_cycles"] == 0, f"controller lost no cycle: {controller['lost_cycles']}")
+    check(not bridge["frames_dropped"], f"bridge dropped nothing: {bridge['frames_dropped']}")
+    check(not controller["frames_dropped"], f"controller dropped none: {controller}")
+    internals = sum(1 for _ in trace.messages([INTERNALS_TOPIC]))
+    check(internals == cycles, f"the law ran on every sensor set: {internals} of {cycles}")
+
+
 def kill(trace_path: str) -> None:
     """The controller SIGKILLed at 1 s: spools neutral within 50 ms of plant time."""
     trace = TraceReader(trace_path)
@@ -169,6 +198,7 @@ def controller_canplayer(original: str, replayed: str) -> None:
 VERBS = {
     "pulsed": pulsed,
     "kill": kill,
+    "arm": arm,
     "frames": frames,
     "alone": alone,
     "controller-alone": controller_alone,

@@ -106,6 +106,14 @@ controller_alone_canplayer() { # the machine side of the candump log, played by 
     "${checks[@]}" controller-canplayer /tmp/pulsed.mcap /tmp/ctl2.mcap
 }
 
+cosim_arm() { # the two-link arm (issue 13): bridge and controller as two processes on vcan0,
+    # each reading the scenario itself with the launcher's --duration and --rate
+    cd /tmp || return 1
+    hilcan run --interface socketcan --channel vcan0 --scenario arm_circle --duration 2 \
+        --no-progress --out /tmp/arm.mcap || return 1
+    "${checks[@]}" arm /tmp/arm.mcap
+}
+
 cosim_kill_controller() { # SIGKILL of the controller process at 1 s: the valve goes neutral
     cd /tmp || return 1
     sed 's/^duration_s = .*/duration_s = 3.0/' "$repo/hilcan/scenarios/pulsed.toml" >/tmp/kill.toml
@@ -160,6 +168,7 @@ step roundtrip "${probe[@]}" roundtrip vcan0 --count 200
 step candump-sees-python-can "${probe[@]}" candump vcan0
 step python-can-sees-cansend "${probe[@]}" cansend vcan0
 step cosim-pulsed-two-processes cosim_pulsed
+step cosim-arm-two-processes cosim_arm
 step cosim-kill-controller cosim_kill_controller
 step bridge-alone-cansend bridge_alone_cansend
 step controller-alone-replay controller_alone_replay

@@ -149,7 +149,8 @@ def _wrapper(command: str, token: str, cwd: Path, env: Mapping[str, str]) -> str
 
 
 def guest_env(extra: Mapping[str, str] | None = None) -> dict[str, str]:
-    """The guest's environment: this Python's venv first on PATH, unbuffered Python output."""
+    """The guest's environment: this Python's venv first on PATH, the host's PYTHONPATH,
+    unbuffered Python output."""
     env = {
         "PATH": f"{Path(sys.executable).parent}:{SYSTEM_PATH}",
         "HOME": "/tmp",
@@ -157,6 +158,8 @@ def guest_env(extra: Mapping[str, str] | None = None) -> dict[str, str]:
         "PYTHONUNBUFFERED": "1",
         "PYTHONDONTWRITEBYTECODE": "1",  # the guest's / is read-only
     }
+    if os.environ.get("PYTHONPATH"):  # a checkout run through PYTHONPATH is the one the guest runs
+        env["PYTHONPATH"] = os.environ["PYTHONPATH"]
     env.update(extra or {})
     return env
 

@@ -20,7 +20,8 @@ from can_bridge.bus import (
 )
 from can_bridge.progress import Progress
 from can_bridge.runner import prepare, run_bridge
-from can_bridge.scenario import add_scenario_arguments, scenario_from_args
+from can_bridge.scenario import add_scenario_arguments, scenario_from_args, with_bus_timing
+from can_bridge.timedbus import add_bus_timing_arguments
 from hilcan.errors import HilcanError
 
 
@@ -51,11 +52,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="auto",
         help="machine: 'progress DONE TOTAL' lines on stdout (for launchers)",
     )
+    add_bus_timing_arguments(parser)
     add_bus_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     scenario = scenario_from_args(args, args.mode)
+    scenario = with_bus_timing(scenario, args.bus_timing, args.bus_bitrate)
     prepare(scenario, args.fmu)  # every mapping/DBC/FMU problem before a bus is opened
     bus = config_from_args(args)
     if not bus.kwargs():

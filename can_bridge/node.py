@@ -36,6 +36,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import can
 
@@ -51,6 +52,10 @@ from can_bridge.rt import (
     tick_ns,
 )
 from can_bridge.trace import TraceWriter
+
+if TYPE_CHECKING:
+    from can_bridge.timedbus import TimedBus
+    from can_bridge.wire import WireFrame
 from plant_fmu.runtime import PlantInstance
 
 log = logging.getLogger(__name__)
@@ -106,7 +111,9 @@ class BridgeStats:
     time_in_safe_state_s: float = 0.0
     sched_fifo: bool = False  # realtime: ran under SCHED_FIFO
     lateness_s: list[float] = field(default_factory=list)  # realtime: send time - t_k
-    latency_s: list[float] = field(default_factory=list)  # realtime: command - sensors
+    # realtime: command - sensors (wall); lockstep with the bus's timing: command arrival -
+    # its sensor set's sample (plant time)
+    latency_s: list[float] = field(default_factory=list)
     cost: CycleCost = field(default_factory=CycleCost)  # realtime: each cycle's work
     rt: dict[str, object] = field(default_factory=dict)  # realtime: what the section obtained
 
@@ -230,6 +237,13 @@ class Bridge:
             (lambda t, d: trace.event(t, "unknown_frames", d)) if trace is not None else None
         )
         self._stop = threading.Event()
+        #: The wire model (:class:`~can_bridge.timedbus.TimedBus`), when lockstep runs with
+        #: the bus's timing; set by the runner. ``None``: frames arrive the instant they are sent.
+        self.timed: TimedBus | None = None
+        self._command_msg: can.Message | None = None  # the command taken this cycle
+        # timed: inputs to apply at a plant time (ns) or a command frame's arrival, and the
+        # cycle start (ns) they answer
+        self._inputs_due: list[tuple[int | WireFrame, list[float], int]] = []
 
     # ---- helpers ------------------------------------------------------------
 
@@ -436,6 +450,9 @@ class Bridge:
             )
         if tick % self.status_every == 0:
             self._send_status(tick)
+        if self.mode is Mode.LOCKSTEP and self.timed is not None:
+            self._step_timed(tick, self._wait_command(tick))
+            return
         if self.mode is Mode.LOCKSTEP:
             self._valve_update(tick, self._wait_command(tick))
             self.plant.set_inputs(self._applied)
@@ -489,8 +506,39 @@ class Bridge:
             if echo == cycle:
                 self.stats.commands_accepted += 1
                 self._missed_last = False
+                self._command_msg = msg
                 return values
             self.stats.stale_commands += 1
+
+    def _step_timed(self, tick: int, command: dict[str, float] | None) -> None:
+        """Lockstep with the bus's timing: the valve takes the command at its arrival on the
+        modelled bus, so the step from t_k to t_{k+1} is split there (doStep to the arrival,
+        the new inputs, doStep the rest). A command that has not arrived by t_{k+1} is
+        applied in the step it arrives in (the next sensor set is sampled before it and
+        competes with it for the bus); the valve's own decisions (timeout: neutral) apply
+        at t_k."""
+        assert self.timed is not None
+        t0, t1 = tick_ns(tick, self.dt_s), tick_ns(tick + 1, self.dt_s)
+        before = list(self._applied)
+        self._valve_update(tick, command)
+        frame = self.timed.arrival(self._command_msg) if self._command_msg else None
+        if command is not None and frame is not None:
+            self._inputs_due.append((frame, list(self._applied), t0))
+        elif self._applied != before:
+            self._inputs_due.append((t0, list(self._applied), t0))
+        self._command_msg = None
+        self.timed.wire.play_until(t1)  # every frame that starts before the next sample
+        changes: list[tuple[float, list[float]]] = []
+        while self._inputs_due:
+            due, values, sampled = self._inputs_due[0]
+            at = due if isinstance(due, int) else due.end_ns if due.done else None
+            if at is None or at >= t1:
+                break  # not arrived in this step (and what follows it waits behind it)
+            self._inputs_due.pop(0)
+            changes.append((max(at - t0, 0) / 1e9, values))
+            if not isinstance(due, int):  # a command: its sensor set's sample to its arrival
+                self.stats.latency_s.append((at - sampled) / 1e9)
+        self.plant.step_with_changes(changes)
 
     def _wait_command_realtime(self, tick: int) -> tuple[dict[str, float] | None, int, float]:
         """Realtime: the command answering ``tick`` if it is read before the next

@@ -18,6 +18,7 @@ from can_bridge.node import Bridge, BridgeStats
 from can_bridge.protocol import Protocol, load_protocol
 from can_bridge.protocol.secoc import secure_protocol
 from can_bridge.scenario import Scenario
+from can_bridge.timedbus import TimedBus, WireLog, bitrates, fit_problem, run_traffic, timed_bus
 from can_bridge.trace import TraceWriter
 from hilcan import __version__
 from hilcan.errors import FmuError
@@ -79,16 +80,20 @@ def run_bridge(
 
     def on_fault(kind: str, detail: dict[str, object]) -> None:
         log.debug("bridge rx fault %s %s", kind, detail)
+        if timed is not None:  # a lost or corrupt frame: an error frame on the wire
+            timed.fault(kind, int(detail["id"]))  # type: ignore[call-overload]
         if trace is not None and nodes:
             trace.event(nodes[0].now_ns(), "fault_injected", {"fault": kind, **detail})
 
+    timed, wire_log = _timed_bus(scenario, the_bus, protocol, mapping, nodes, trace)
+    inner = the_bus if timed is None else timed
     node_bus = wrap_rx(
-        the_bus,
+        inner,
         scenario.faults.bridge_rx,
         protocol,
         on_fault,
         clock=lambda: nodes[0].tick * scenario.dt_s if nodes else 0.0,
-        close_inner=owns_bus,
+        close_inner=owns_bus or inner is not the_bus,
     )
     node_bus = mute_tx(  # [faults] rogue silence entries: this node sends nothing
         node_bus,
@@ -137,6 +142,7 @@ def run_bridge(
                 rt_priority=rt_priority,
                 trace=trace,
             )
+            bridge.timed = timed
             nodes.append(bridge)
             if on_ready is not None:
                 on_ready(bridge)
@@ -149,7 +155,56 @@ def run_bridge(
                 raise
             if trace is not None:
                 summary = {**stats.as_dict(), "trace_dropped": trace.dropped}
+                if timed is not None and wire_log is not None:
+                    summary["bus"] = _finish_wire(timed, wire_log, bridge)
                 trace.metadata("bridge_summary", {"json": json.dumps(summary)})
             return stats
     finally:
         close_node_io(trace, node_bus, the_bus, owns_bus)
+
+
+# ---- the wire model (lockstep with the bus's timing) ---------------------------------
+
+
+def _timed_bus(
+    scenario: Scenario,
+    bus: can.BusABC,
+    protocol: Protocol,
+    mapping: Mapping,
+    nodes: list[Bridge],
+    trace: TraceWriter | None,
+) -> tuple[TimedBus | None, WireLog | None]:
+    """The bridge's bus on the wire model when the scenario asks for the bus's timing in
+    lockstep (see :mod:`can_bridge.timedbus`); ``(None, None)`` otherwise."""
+    if not scenario.bus.enabled or scenario.run.mode.value != "lockstep":
+        return None, None
+    traffic = run_traffic(
+        protocol,
+        scenario.dt_s,
+        [s.message for s in mapping.sensors],
+        mapping.command,
+        {  # the status messages (and any other) at their DBC cycle times
+            m.name: m.cycle_time_us / 1e6
+            for m in protocol.messages
+            if m.name != mapping.command and m.name not in {s.message for s in mapping.sensors}
+        },
+    )
+    nominal, data = bitrates(scenario.bus, protocol)
+    problem = fit_problem(traffic, nominal, data, scenario.run.rate_hz)
+    if problem is not None:
+        log.warning("%s", problem)
+    return timed_bus(
+        bus,
+        scenario.bus,
+        protocol,
+        [s.message for s in mapping.sensors],
+        mapping.command,
+        lambda: nodes[0].now_ns() if nodes else 0,
+        trace,
+    )
+
+
+def _finish_wire(timed: TimedBus, wire_log: WireLog, bridge: Bridge) -> dict[str, object]:
+    """Carry what is still queued; the run's bus figures (for its summary)."""
+    timed.finish()
+    return wire_log.summary(timed.wire, bridge.stats.cycles * round(bridge.dt_s * 1e9))

@@ -70,6 +70,7 @@ from typing import Any
 import hilcan
 from can_bridge.faults import COUNTER_POLICIES, ROGUE_KINDS, SILENT_NODES, RogueSpec, RxFaults
 from can_bridge.machines import NAME_RE, Machine, load_machine
+from can_bridge.timedbus import BusTiming, parse_bus_timing
 from can_bridge.tomlcheck import (
     REQUIRED,
     TOML_ERROR_RE,
@@ -100,6 +101,7 @@ __all__ = [
     "load_scenario",
     "scenario_from_text",
     "scenario_path",
+    "with_bus_timing",
     "with_faults",
 ]
 
@@ -278,6 +280,8 @@ class Scenario:
     security: SecuritySpec = field(default_factory=SecuritySpec)
     fault_args: tuple[str, ...] = ()
     presets: tuple[str, ...] = ()
+    #: ``[bus]``: the wire model in lockstep (off by default, see :mod:`can_bridge.timedbus`).
+    bus: BusTiming = field(default_factory=BusTiming)
 
     @property
     def dt_s(self) -> float:
@@ -351,6 +355,7 @@ class Scenario:
             "faults": dataclasses.asdict(self.faults),
             "bridge": dataclasses.asdict(self.bridge),
             "security": dataclasses.asdict(self.security),
+            "bus": dataclasses.asdict(self.bus),
         }
 
     def to_metadata(self) -> dict[str, str]:
@@ -530,7 +535,7 @@ _TOP_KEYS: dict[str, Key] = {
     "description": Key(str, ""),
     "presets": Key(list, ()),
 }
-_SECTIONS = ("run", "plant", "controller", "trajectory", "faults", "bridge", "security")
+_SECTIONS = ("run", "plant", "controller", "trajectory", "faults", "bridge", "security", "bus")
 
 
 def _check_reference(
@@ -960,6 +965,7 @@ def _parse(
         checker, checker.table(data, "security"), path.parent, run.get("plant")
     )
 
+    bus = _check_bus(checker, checker.table(data, "bus"))
     timeout_s = bridge.get("command_timeout_s")
     if timeout_s is not None and dt_s is not None and timeout_s <= dt_s:
         checker.add(
@@ -996,7 +1002,42 @@ def _parse(
         faults=FaultSpec(**faults),
         bridge=BridgeSpec(**bridge),
         security=security,
+        bus=bus,
     )
+
+
+def _check_bus(checker: Checker, table: dict[str, Any]) -> BusTiming:
+    """``[bus]``: the wire model's timing and bitrates (see :mod:`can_bridge.timedbus`)."""
+    spec, problems = parse_bus_timing(table)
+    for key, what in problems:
+        checker.add("bus", key, what)
+    return spec
+
+
+def with_bus_timing(
+    scenario: Scenario, timing: str | None = None, bitrate: int | None = None
+) -> Scenario:
+    """The scenario with its ``[bus]`` timing or bitrate replaced (``--bus-timing``,
+    ``--bus-bitrate``).
+
+    Raises
+    ------
+    ConfigError
+        A timing that is not one of ``off``, ``exact``, ``worst``, or a bitrate that is not
+        positive.
+    """
+    table: dict[str, object] = dataclasses.asdict(scenario.bus)
+    table = {k: v for k, v in table.items() if v is not None}
+    if timing is not None:
+        table["timing"] = timing
+    if bitrate is not None:
+        table["bitrate"] = bitrate
+    spec, problems = parse_bus_timing(table)
+    if problems:
+        raise ConfigError(
+            "--bus-timing/--bus-bitrate", [f"[bus] {key}: {what}" for key, what in problems]
+        )
+    return dataclasses.replace(scenario, bus=spec)
 
 
 def load_scenario(

@@ -271,6 +271,18 @@ def _bus_flags(config: BusConfig) -> list[str]:
     return flags
 
 
+def _bus_timing_flags(scenario: Scenario) -> list[str]:
+    """The bridge process's ``--bus-timing``/``--bus-bitrate`` for the scenario's ``[bus]``."""
+    spec = scenario.bus
+    if not spec.enabled:
+        return []
+    return [
+        "--bus-timing",
+        spec.timing,
+        *(["--bus-bitrate", str(spec.bitrate)] * bool(spec.bitrate)),
+    ]
+
+
 def _die_with_parent() -> None:
     """In the child: get SIGTERM if the launcher dies, so no node is orphaned."""
     with contextlib.suppress(OSError, AttributeError):
@@ -329,6 +341,7 @@ def _run_processes(
         repr(lockstep_wait_s),
         "--progress",
         "machine",
+        *_bus_timing_flags(scenario),
         *(["--rt-priority", str(rt_priority)] if rt_priority is not None else []),
         *flags,
     ]

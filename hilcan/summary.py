@@ -60,11 +60,31 @@ def summarise(path: Path) -> dict[str, object]:
                 f"{name} {v['p50_us']:.0f}" for name, v in breakdown.items()
             )
     out.update(_plant_metrics(reader, meta))
+    out.update(bus_lines(bridge.get("bus")))
     for key in ("lateness_p99_s", "latency_p50_s", "latency_p99_s", "latency_max_s"):
         value = bridge.get(key)
         if isinstance(value, float) and np.isfinite(value):
             out[key.replace("_s", " ms").replace("_", " ")] = round(value * 1e3, 3)
     return out
+
+
+def bus_lines(bus: object) -> dict[str, str]:
+    """The wire model's figures of a run (lockstep with ``--bus-timing``), else nothing:
+    its timing, bitrate, measured load and longest queue, and per message the latency
+    (queueing + wire time) p50 / max."""
+    if not isinstance(bus, dict) or not bus.get("latency_us"):
+        return {}
+    rate = f"{bus['bitrate'] / 1000:g} kbit/s"
+    if bus.get("data_bitrate"):
+        rate += f" / {bus['data_bitrate'] / 1000:g} kbit/s data"
+    return {
+        "bus (wire model)": f"{bus['timing']} timing at {rate}: measured load "
+        f"{bus['load']:.1%}, longest queue {bus['max_backlog']} frames",
+        "bus latency p50/max µs": " | ".join(
+            f"{name} {v['latency_p50_us']:.0f}/{v['latency_max_us']:.0f}"
+            for name, v in bus["latency_us"].items()
+        ),
+    }
 
 
 def overload_verdict(

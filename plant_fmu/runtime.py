@@ -335,6 +335,34 @@ class PlantInstance:
             raise self._fail("fmi2DoStep", status)
         self.tick += 1
 
+    def step_with_changes(self, changes: Sequence[tuple[float, Sequence[float]]]) -> None:
+        """Advance one communication step from ``t_k`` to ``t_{k+1}``, setting the inputs
+        at instants inside it (a command arriving mid-step).
+
+        Parameters
+        ----------
+        changes : sequence of (float, sequence of float)
+            ``(offset_s, inputs)`` in time order, ``0 <= offset_s < step_s``: the inputs
+            (in ``inputs`` order) take effect ``offset_s`` after ``t_k``. Steps of the FMU
+            end at each offset (``fmi2DoStep`` with a shorter step; hilcan FMUs declare
+            ``canHandleVariableCommunicationStepSize``); the step ends at ``t_{k+1}``
+            exactly, its tick counted once.
+        """
+        t = 0.0
+        for offset_s, values in changes:
+            if offset_s > t + 1e-12:
+                self._do_step_checked(self.time_s + t, offset_s - t)
+                t = offset_s
+            self.set_inputs(values)
+        if self.step_s - t > 1e-12:
+            self._do_step_checked(self.time_s + t, self.step_s - t)
+        self.tick += 1
+
+    def _do_step_checked(self, t_s: float, h_s: float) -> None:
+        status = self._do_step(self._comp, t_s, h_s, fmi2True)
+        if status > _WARNING:
+            raise self._fail("fmi2DoStep", status)
+
     def outputs(self) -> list[float]:
         """Every output (in ``outputs`` order) as floats; Booleans as 0.0/1.0."""
         status = self._get_real(self._comp, self._out_vr, len(self._out_val), self._out_val)

@@ -10,9 +10,11 @@ from can_bridge.scenario import (
     DEFAULT_SCENARIO,
     list_scenarios,
     load_scenario,
+    with_bus_timing,
     with_faults,
     with_overrides,
 )
+from can_bridge.timedbus import add_bus_timing_arguments
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -70,6 +72,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     )
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="do not show progress")
+    add_bus_timing_arguments(p)
     add_bus_arguments(p)
     return p
 
@@ -81,6 +84,7 @@ def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario, args.app, args.machine)
     scenario = with_overrides(scenario, args.mode, args.duration, args.rate)
     scenario = with_faults(scenario, args.fault)
+    scenario = with_bus_timing(scenario, args.bus_timing, args.bus_bitrate)
     if args.plant and args.plant != scenario.run.plant:
         raise ConfigError(
             f"scenario {scenario.name!r} runs plant {scenario.run.plant!r}, not {args.plant!r}"

@@ -142,6 +142,7 @@ def trace_info(path: Path) -> dict[str, Any]:
 
     from can_bridge.trace import EVENTS_TOPIC, FRAMES_TOPIC
     from can_bridge.trace.export import frame_nodes
+    from can_bridge.wire import WIRE_TOPIC
     from hilcan.summary import latency_breakdown
 
     reader = open_trace(path)
@@ -188,8 +189,24 @@ def trace_info(path: Path) -> dict[str, Any]:
         "deadline_misses": events.get("deadline_miss", 0),
         "faults": faults,
         "latency_us": latency_breakdown(reader),
+        "bus": wire_info(reader, duration_s) if WIRE_TOPIC in counts else {},
         "metadata": {name: _short(data) for name, data in metadata.items()},
         "attachments": sorted(reader.attachments()),
+    }
+
+
+def wire_info(reader: Any, duration_s: float) -> dict[str, Any]:
+    """The wire model's channel of a trace: per-message latency, measured load (the bus
+    time its frames took over the run's duration) and the longest queue."""
+    from can_bridge.wire import WIRE_TOPIC, latency_table
+
+    rows = [d for _, _, d in reader.messages([WIRE_TOPIC])]
+    busy_s = sum(float(d["wire_s"]) for d in rows)
+    return {
+        "frames": len(rows),
+        "load": busy_s / duration_s if duration_s > 0 else 0.0,
+        "max_backlog": max((int(d["backlog"]) for d in rows), default=0),
+        "latency_us": latency_table(rows),
     }
 
 
@@ -235,6 +252,20 @@ def _info(args: argparse.Namespace) -> int:
         out.append(f"command latency, {n} applied commands (p50 / p99 µs):")
         for name, v in info["latency_us"].items():
             out.append(f"  {name:<25} {v['p50_us']:>9.0f} {v['p99_us']:>9.0f}")
+    if info["bus"]:
+        bus = info["bus"]
+        out.append(
+            f"bus (wire model): {bus['frames']} frames, measured load {bus['load']:.1%}, "
+            f"longest queue {bus['max_backlog']} frames; latency per message (µs):"
+        )
+        out.append(
+            f"  {'message':<20} {'n':>7} {'queue p50':>10} {'wire p50':>9} {'p50':>9} {'max':>9}"
+        )
+        for name, v in bus["latency_us"].items():
+            out.append(
+                f"  {name:<20} {v['n']:>7} {v['queue_p50_us']:>10.0f} {v['wire_p50_us']:>9.0f} "
+                f"{v['latency_p50_us']:>9.0f} {v['latency_max_us']:>9.0f}"
+            )
     out.append("metadata:")
     for name, data in info["metadata"].items():
         text = json.dumps(data, default=str)

@@ -20,8 +20,10 @@ Not in the default run, each alone with ``--only``: ``fuzz`` (10^6 random frames
 running bridge and controller, every bad frame counted; ``bench/fuzz.py``), ``soak``
 (10^6 lockstep cycles with recording, memory and file descriptors; ``bench/soak.py``),
 ``trace`` and ``trace-soak`` (what the trace costs the loop, and a recorded hour's memory;
-``bench/trace.py``) and ``sweep`` (a 64-run sweep on 1 vs 2 workers, and each engine's
-per-run overhead; ``bench/sweep.py``).
+``bench/trace.py``), ``sweep`` (a 64-run sweep on 1 vs 2 workers, and each engine's
+per-run overhead; ``bench/sweep.py``) and ``bitrate`` (the stick cylinder's impedance loop at
+250, 125 and 50 kbit/s with the bus's own timing: delay, response, stability margin;
+``bench/bitrate.py``).
 """
 
 from __future__ import annotations
@@ -173,8 +175,9 @@ def add_only_arguments(parser: argparse.ArgumentParser) -> None:
         help="run one long benchmark not in the default set: fuzz (random frames into a "
         "running loop), soak (lockstep cycles with recording; memory and descriptors), trace "
         "(trace cost per call on the loop, before/after, and lockstep slowdown), trace-soak "
-        "(one recorded hour at 300 Hz; memory) or sweep (a sweep's speed-up on 1 vs 2 "
-        "workers, each engine's per-run overhead)",
+        "(one recorded hour at 300 Hz; memory), sweep (a sweep's speed-up on 1 vs 2 "
+        "workers, each engine's per-run overhead) or bitrate (the stick cylinder's impedance "
+        "loop at 250, 125 and 50 kbit/s on the wire model)",
     )
     parser.add_argument(
         "--frames", type=int, metavar="N", help="--only fuzz: random frames (default 10^6)"
@@ -189,7 +192,7 @@ def add_only_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 #: The benchmarks ``--only`` runs, none of them part of the default run.
-ONLY = ("fuzz", "soak", "trace", "trace-soak", "sweep")
+ONLY = ("fuzz", "soak", "trace", "trace-soak", "sweep", "bitrate")
 
 
 def run_only(args: argparse.Namespace) -> int:
@@ -213,6 +216,14 @@ def run_only(args: argparse.Namespace) -> int:
         r = fuzz.run_fuzz(args.frames or size, say=say)
         fuzz.print_report(r)
         ok = r["counting_holds"]
+    elif args.only == "bitrate":
+        from bench import bitrate
+
+        r, _, png = bitrate.run_bench(args.out, say=say)
+        bitrate.print_report(r)
+        print(f"wrote {png}")
+        r = {k: v for k, v in r.items() if not k.startswith("_")}
+        ok = True
     elif args.only == "sweep":
         from bench import sweep
 

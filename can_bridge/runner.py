@@ -207,4 +207,7 @@ def _timed_bus(
 def _finish_wire(timed: TimedBus, wire_log: WireLog, bridge: Bridge) -> dict[str, object]:
     """Carry what is still queued; the run's bus figures (for its summary)."""
     timed.finish()
-    return wire_log.summary(timed.wire, bridge.stats.cycles * round(bridge.dt_s * 1e9))
+    summary = wire_log.summary(timed.wire, bridge.stats.cycles * round(bridge.dt_s * 1e9))
+    # commands the valve took in the run (an overloaded bus delivers some only after it)
+    summary["commands_applied"] = len(bridge.stats.latency_s)
+    return summary

@@ -314,6 +314,8 @@ class WireFrame:
         An error frame follows it (:meth:`Wire.corrupt`).
     backlog : int
         Frames ready and waiting, besides this one, when it won arbitration.
+    waits : int
+        Frames it reacts to that the bus has not carried yet.
     """
 
     arb_id: int
@@ -327,6 +329,7 @@ class WireFrame:
     end_ns: int = -1
     corrupt: bool = False
     backlog: int = 0
+    waits: int = 0
 
     @property
     def done(self) -> bool:
@@ -371,8 +374,12 @@ class Wire:
     idle_ns: int = 0
     #: Time the bus was busy (frames and error frames), ns.
     busy_ns: int = 0
-    _pending: list[tuple[int, int, WireFrame]] = field(default_factory=list, repr=False)
-    _waiting: list[tuple[WireFrame, list[WireFrame]]] = field(default_factory=list, repr=False)
+    #: frames queued, by ready time; frames ready at the bus's idle time, by identifier;
+    #: frames waiting for others to arrive (by the waited-for frame's ``id``)
+    _future: list[tuple[int, int, WireFrame]] = field(default_factory=list, repr=False)
+    _ready: list[tuple[int, int, WireFrame]] = field(default_factory=list, repr=False)
+    _dependents: dict[int, list[WireFrame]] = field(default_factory=dict, repr=False)
+    _queued: int = field(default=0, repr=False)
     _seq: itertools.count = field(default_factory=itertools.count, repr=False)
 
     def __post_init__(self) -> None:
@@ -435,10 +442,12 @@ class Wire:
         frame.seq = next(self._seq)
         waiting = [f for f in after if not f.done]
         frame.ready_ns = max([frame.ready_ns, *(f.end_ns for f in after if f.done)])
-        if waiting:
-            self._waiting.append((frame, waiting))
-        else:
-            heapq.heappush(self._pending, (frame.ready_ns, frame.seq, frame))
+        frame.waits = len(waiting)
+        for dep in waiting:
+            self._dependents.setdefault(id(dep), []).append(frame)
+        if not waiting:
+            heapq.heappush(self._future, (frame.ready_ns, frame.seq, frame))
+        self._queued += 1
         return frame
 
     def corrupt(self, frame: WireFrame) -> None:
@@ -460,57 +469,54 @@ class Wire:
     def resolve(self, frame: WireFrame) -> WireFrame:
         """Play the bus forward until ``frame`` has been carried; returns it."""
         while not frame.done:
-            if not self._pending:
-                raise ValueError(
-                    "frame was never queued on this wire, or waits on one that was not"
-                )
+            if not (self._future or self._ready):
+                raise ValueError("frame was never queued here, or waits on one that was not")
             self._carry_next()
         return frame
 
+    def _next_start_ns(self) -> int:
+        if self._ready:
+            return self.idle_ns
+        return max(self.idle_ns, self._future[0][0])
+
     def play_until(self, t_ns: int) -> None:
         """Carry every frame that starts before ``t_ns``."""
-        while self._pending and max(self.idle_ns, self._pending[0][0]) < t_ns:
+        while (self._future or self._ready) and self._next_start_ns() < t_ns:
             self._carry_next()
 
     def drain(self) -> None:
         """Carry every queued frame."""
-        while self._pending:
+        while self._future or self._ready:
             self._carry_next()
 
     @property
     def pending(self) -> int:
         """Frames queued and not yet carried."""
-        return len(self._pending) + len(self._waiting)
+        return self._queued
 
     def _carry_next(self) -> None:
-        start = max(self.idle_ns, self._pending[0][0])
-        ready = []
-        while self._pending and self._pending[0][0] <= start:
-            ready.append(heapq.heappop(self._pending))
+        start = self._next_start_ns()
+        while self._future and self._future[0][0] <= start:
+            _, seq, frame = heapq.heappop(self._future)
+            heapq.heappush(self._ready, (frame.arb_id, seq, frame))
         # arbitration: the lowest identifier wins, equal identifiers in queueing order
-        ready.sort(key=lambda item: (item[2].arb_id, item[1]))
-        winner = ready[0][2]
-        for item in ready[1:]:
-            heapq.heappush(self._pending, item)
+        _, _, winner = heapq.heappop(self._ready)
         winner.start_ns = start
-        winner.backlog = len(ready) - 1
+        winner.backlog = len(self._ready)
         length = self.duration_ns(winner.bits)
         if winner.corrupt:
             length += self._error_ns()
         winner.end_ns = start + length
         self.idle_ns = winner.end_ns
         self.busy_ns += length
+        self._queued -= 1
         if self.on_done is not None:
             self.on_done(winner)
-        if self._waiting:  # frames reacting to this one may now be ready
-            still = []
-            for frame, deps in self._waiting:
-                if all(f.done for f in deps):
-                    frame.ready_ns = max(frame.ready_ns, *(f.end_ns for f in deps))
-                    heapq.heappush(self._pending, (frame.ready_ns, frame.seq, frame))
-                else:
-                    still.append((frame, deps))
-            self._waiting = still
+        for frame in self._dependents.pop(id(winner), ()):  # reactions to it
+            frame.ready_ns = max(frame.ready_ns, winner.end_ns)
+            frame.waits -= 1
+            if frame.waits == 0:
+                heapq.heappush(self._future, (frame.ready_ns, frame.seq, frame))
 
 
 # ---------------------------------------------------------------------------- fit check

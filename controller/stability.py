@@ -93,6 +93,12 @@ class LoopParameters:
         Spool time constant ``τ_v``, s (0: none).
     position_model : str
         One of :data:`POSITION_MODELS`.
+    bus_delay_s : float
+        Sampled loop, ``"pd"`` model: the time from the sample at ``t_k`` to the valve
+        taking the command computed from it (the sensor frames' and the command's queueing
+        and wire time on the CAN bus, :mod:`can_bridge.wire`), s; 0: the ideal bus. It
+        becomes whole periods of delay plus a fraction of one (modified z-transform of the
+        held command).
     """
 
     m_d_kg: float
@@ -107,6 +113,7 @@ class LoopParameters:
     kv_v_s_per_m: float = 15.0
     valve_lag_s: float = 0.0
     position_model: str = "pd"
+    bus_delay_s: float = 0.0
 
     def __post_init__(self) -> None:
         numbers = {k: v for k, v in vars(self).items() if k != "position_model"}
@@ -118,7 +125,14 @@ class LoopParameters:
         for name in ("m_d_kg", "k_d_n_per_m", "pole_per_s", "dt_s"):
             if not numbers[name] > 0.0:
                 problems.append(f"{name} must be > 0, got {numbers[name]!r}")
-        for name in ("b_d_n_s_per_m", "tau_s", "k_e_n_per_m", "b_e_n_s_per_m", "valve_lag_s"):
+        for name in (
+            "b_d_n_s_per_m",
+            "tau_s",
+            "k_e_n_per_m",
+            "b_e_n_s_per_m",
+            "valve_lag_s",
+            "bus_delay_s",
+        ):
             if not numbers[name] >= 0.0:
                 problems.append(f"{name} must be >= 0, got {numbers[name]!r}")
         if self.position_model not in POSITION_MODELS:
@@ -126,6 +140,8 @@ class LoopParameters:
                 f"position_model must be one of {', '.join(POSITION_MODELS)}, "
                 f"got {self.position_model!r}"
             )
+        elif self.position_model == "eq35" and self.bus_delay_s > 0.0:
+            problems.append("bus_delay_s needs the pd model (the delay is on the valve command)")
         elif self.position_model == "pd" and not (
             self.kp_v_per_m > 0.0 and self.kv_v_s_per_m >= 0.0
         ):
@@ -256,20 +272,82 @@ def _force_path_z(p: LoopParameters) -> tuple[NDArray[np.float64], ...]:
     if p.valve_lag_s > 0.0:
         a = np.array([[0.0, g], [0.0, -1.0 / p.valve_lag_s]])
         b = np.array([[0.0], [1.0 / p.valve_lag_s]])
-        ad, bd = _zoh(a, b, T)
-        c_l, c_v = np.array([[1.0, 0.0]]), np.array([[0.0, g]])
-    else:  # no lag: the spool follows u; the velocity G u_{k−1} is a held state
-        ad, bd = np.array([[1.0, 0.0], [0.0, 0.0]]), np.array([[g * T], [1.0]])
-        c_l, c_v = np.array([[1.0, 0.0]]), np.array([[0.0, g]])
+        ad, bd = _delayed_zoh(a, b, T, p.bus_delay_s)
+        c_l = np.zeros((1, ad.shape[0]))
+        c_v = np.zeros((1, ad.shape[0]))
+        c_l[0, 0], c_v[0, 1] = 1.0, g
+    else:  # no lag: the spool follows u; the velocity is a held state
+        ad, bd = _held_velocity(g, T, p.bus_delay_s)
+        c_l = np.zeros((1, ad.shape[0]))
+        c_v = np.zeros((1, ad.shape[0]))
+        c_l[0, 0], c_v[0, 1] = 1.0, g
     c_f = p.k_e_n_per_m * c_l + p.b_e_n_s_per_m * c_v  # eq 8
     # eq 33 at the sampling rate: u = K_p e + K_v (e − e⁻)/T, e = l_d − l; state [x; e⁻]
     kc = p.kp_v_per_m + p.kv_v_s_per_m / T
-    a_z = np.zeros((3, 3))
-    a_z[:2, :2] = ad - bd @ (kc * c_l)
-    a_z[:2, 2:] = -bd * (p.kv_v_s_per_m / T)
-    a_z[2:, :2] = -c_l
+    n = ad.shape[0]
+    a_z = np.zeros((n + 1, n + 1))
+    a_z[:n, :n] = ad - bd @ (kc * c_l)
+    a_z[:n, n:] = -bd * (p.kv_v_s_per_m / T)
+    a_z[n:, :n] = -c_l
     b_z = np.vstack([bd * kc, [[1.0]]])
     return a_z, b_z, np.hstack([c_f, [[0.0]]])
+
+
+def _held_velocity(g: float, dt_s: float, delay_s: float) -> tuple[NDArray, NDArray]:
+    """No spool lag: ``l̇ = G u`` with ``u`` held and taken ``delay_s`` after its sample.
+
+    State ``[l, u_{k−1}, …, u_{k−m−1}]`` for ``delay_s = m T + δ`` (``0 <= δ < T``); the
+    second entry is the command acting at the sample instant. Over one period the rod moves
+    ``G (δ u_{k−m−1} + (T − δ) u_{k−m})``; with no delay this is ``G T u_k``, the state
+    ``[l, u_{k−1}]``.
+    """
+    m, frac = divmod(delay_s, dt_s)
+    m = int(m)
+    if m == 0 and frac <= 0.0:
+        return np.array([[1.0, 0.0], [0.0, 0.0]]), np.array([[g * dt_s], [1.0]])
+    n = m + 2  # l and the m + 1 commands u_{k-1} .. u_{k-m-1}
+    a = np.zeros((n, n))
+    b = np.zeros((n, 1))
+    a[0, 0] = 1.0
+    a[0, n - 1] = g * frac  # u_{k-m-1} acts for δ
+    if m == 0:
+        b[0, 0] = g * (dt_s - frac)  # u_k acts for the rest of the period
+    else:
+        a[0, n - 2] = g * (dt_s - frac)  # u_{k-m}
+    b[1, 0] = 1.0  # u_{k-1}' = u_k
+    for j in range(2, n):
+        a[j, j - 1] = 1.0  # shift register
+    # the velocity at the sample instant, before the new command acts, is G u_{k-m-1}:
+    # move that entry second, where c_v reads it
+    order = [0, n - 1, *range(1, n - 1)]
+    return a[np.ix_(order, order)], b[order]
+
+
+def _delayed_zoh(a: NDArray, b: NDArray, dt_s: float, delay_s: float) -> tuple[NDArray, NDArray]:
+    """``ẋ = A x + B u`` with ``u`` held and taken ``delay_s = m T + δ`` after its sample:
+    state ``[x; u_{k−1}; …; u_{k−m−1}]``, ``x⁺ = e^{AT} x + Γ₁ u_{k−m−1} + Γ₀ u_{k−m}`` with
+    ``Γ₀ = ∫₀^{T−δ} e^{Aσ} dσ B`` and ``Γ₁ = e^{A(T−δ)} ∫₀^{δ} e^{Aσ} dσ B``."""
+    m, frac = divmod(delay_s, dt_s)
+    m = int(m)
+    if m == 0 and frac <= 0.0:
+        return _zoh(a, b, dt_s)
+    nx = a.shape[0]
+    ad, _ = _zoh(a, b, dt_s)
+    ad_rest, gamma0 = _zoh(a, b, dt_s - frac)
+    gamma1 = ad_rest @ _zoh(a, b, frac)[1] if frac > 0.0 else np.zeros_like(gamma0)
+    n = nx + m + 1
+    big_a = np.zeros((n, n))
+    big_b = np.zeros((n, 1))
+    big_a[:nx, :nx] = ad
+    big_a[:nx, n - 1 : n] = gamma1
+    if m == 0:
+        big_b[:nx] = gamma0
+    else:
+        big_a[:nx, n - 2 : n - 1] = gamma0
+    big_b[nx, 0] = 1.0
+    for j in range(nx + 1, n):
+        big_a[j, j - 1] = 1.0
+    return big_a, big_b
 
 
 def discrete_loop(p: LoopParameters) -> Loop:

@@ -79,7 +79,8 @@ def bus_lines(bus: object) -> dict[str, str]:
         rate += f" / {bus['data_bitrate'] / 1000:g} kbit/s data"
     return {
         "bus (wire model)": f"{bus['timing']} timing at {rate}: measured load "
-        f"{bus['load']:.1%}, longest queue {bus['max_backlog']} frames",
+        f"{bus['load']:.1%}, longest queue {bus['max_backlog']} frames, "
+        f"{bus.get('commands_applied', '?')} commands arrived within the run",
         "bus latency p50/max µs": " | ".join(
             f"{name} {v['latency_p50_us']:.0f}/{v['latency_max_us']:.0f}"
             for name, v in bus["latency_us"].items()

@@ -235,3 +235,88 @@ def test_an_overloaded_bus_is_warned_about_and_its_queue_grows(
     pressures = [d for _, _, d in trace.messages([WIRE_TOPIC]) if d["message"] == "StickPressures"]
     queue = [d["queue_s"] for d in pressures]
     assert queue[-1] > 10 * queue[0] > 0  # the backlog grows through the run
+
+
+# ---- the bus delay in the stability analysis -------------------------------------------
+
+
+@pytest.mark.parametrize("delay_periods", [0.0, 0.3, 1.0, 1.7])
+def test_delayed_hold_matches_a_fine_simulation(delay_periods: float) -> None:
+    import numpy as np
+    from scipy.linalg import expm
+
+    from controller.stability import _delayed_zoh
+
+    g, tau_v, dt = 0.0455, 0.01, 1 / 300
+    a = np.array([[0.0, g], [0.0, -1.0 / tau_v]])
+    b = np.array([[0.0], [1.0 / tau_v]])
+    delay = delay_periods * dt
+    ad, bd = _delayed_zoh(a, b, dt, delay)
+    rng = np.random.default_rng(1)
+    u = rng.normal(size=40)
+    # the discrete model: state [x; u_{k-1}; ...]
+    z = np.zeros((ad.shape[0], 1))
+    discrete = []
+    for k in range(len(u)):
+        discrete.append(z[:2, 0].copy())
+        z = ad @ z + bd * u[k]
+    # a fine simulation of x' = A x + B u(t), u(t) = u_k from k T + delay on (0 before)
+    n_sub = 600
+    h = dt / n_sub
+    step = expm(np.block([[a, b], [np.zeros((1, 3))]]) * h)
+    x = np.zeros(2)
+    fine = []
+    for k in range(len(u)):
+        fine.append(x.copy())
+        for j in range(n_sub):
+            t = k * dt + (j + 0.5) * h
+            n_cmd = int(np.floor((t - delay) / dt + 1e-9))
+            held = u[n_cmd] if n_cmd >= 0 else 0.0
+            xu = step @ np.array([*x, held])
+            x = xu[:2]
+    assert np.allclose(np.array(discrete), np.array(fine), atol=1e-9 * np.max(np.abs(fine)) + 1e-12)
+
+
+@pytest.mark.parametrize("delay_periods", [0.0, 0.4, 2.25])
+def test_held_velocity_is_the_limit_of_a_fast_spool(delay_periods: float) -> None:
+    import numpy as np
+
+    from controller.stability import _delayed_zoh, _held_velocity
+
+    g, dt = 0.0455, 1 / 300
+    delay = delay_periods * dt
+    fast = 1e-7  # a spool this fast follows its command at once
+    a = np.array([[0.0, g], [0.0, -1.0 / fast]])
+    b = np.array([[0.0], [1.0 / fast]])
+    models = [_held_velocity(g, dt, delay), _delayed_zoh(a, b, dt, delay)]
+    u = np.random.default_rng(2).normal(size=30)
+    rods = []
+    for ad, bd in models:
+        z = np.zeros((ad.shape[0], 1))
+        rod = []
+        for value in u:
+            rod.append(z[0, 0])
+            z = ad @ z + bd * value
+        rods.append(rod)
+    assert np.allclose(rods[0], rods[1], rtol=0, atol=1e-7)  # the lag g*tau*du: ~1e-8 m
+    assert max(abs(x) for x in rods[0]) > 1e-4  # the rod really moved
+
+
+def test_bus_delay_in_the_sampled_loop_is_continuous_and_destabilises() -> None:
+    import dataclasses
+
+    from controller.stability import analyse
+    from hilcan.commands.analyze import loop_parameters
+
+    base = loop_parameters(load_scenario("pulsed"))
+    ideal = analyse(base)
+    tiny = analyse(dataclasses.replace(base, bus_delay_s=1e-9))
+    assert tiny.margins.phase_deg == pytest.approx(ideal.margins.phase_deg, abs=1e-3)
+    assert tiny.margins.gain == pytest.approx(ideal.margins.gain, rel=1e-4)
+    assert ideal.stable
+    late = analyse(dataclasses.replace(base, bus_delay_s=0.03))
+    assert not late.stable
+    assert late.closed_loop_unstable > 0  # the poles say so too, not only the Nyquist count
+    # one period of bus delay costs phase margin
+    one = analyse(dataclasses.replace(base, bus_delay_s=base.dt_s))
+    assert one.margins.phase_deg < ideal.margins.phase_deg

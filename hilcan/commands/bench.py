@@ -24,11 +24,12 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--only",
-        choices=("fuzz", "soak", "trace", "trace-soak", "sweep"),
+        choices=("fuzz", "soak", "trace", "trace-soak", "sweep", "bitrate"),
         help="run one benchmark not in the default set: fuzz (random frames into a running "
         "loop), soak (lockstep cycles with recording; memory and descriptors), trace (trace "
         "cost on the loop, before/after; lockstep slowdown), trace-soak (a recorded hour), "
-        "sweep (a sweep's speed-up on 1 vs 2 workers, each engine's per-run overhead)",
+        "sweep (a sweep's speed-up on 1 vs 2 workers, each engine's per-run overhead), "
+        "bitrate (the impedance loop at 250/125/50 kbit/s on the wire model)",
     )
     p.add_argument("--frames", type=int, metavar="N", help="--only fuzz: random frames (10^6)")
     p.add_argument("--cycles", type=int, metavar="N", help="--only soak: lockstep cycles (10^6)")

@@ -176,7 +176,10 @@ def _timed_bus(
 ) -> tuple[TimedBus | None, WireLog | None]:
     """The bridge's bus on the wire model when the scenario asks for the bus's timing in
     lockstep (see :mod:`can_bridge.timedbus`); ``(None, None)`` otherwise."""
-    if not scenario.bus.enabled or scenario.run.mode.value != "lockstep":
+    if not scenario.bus.enabled:
+        return None, None
+    if scenario.run.mode.value != "lockstep":
+        log.warning("[bus] timing %r applies in lockstep only: ignored", scenario.bus.timing)
         return None, None
     traffic = run_traffic(
         protocol,

@@ -19,7 +19,9 @@ Frames are passed on to and from the wrapped bus at once; only their plant times
 modelled. Frames the bridge's receive faults drop or corrupt are followed on the wire by an
 error frame (:meth:`TimedBus.fault`), as a receiver's error frame would.
 
-This works the same across two processes: the controller is unchanged.
+This works the same across two processes: the controller is unchanged. Every frame the
+bridge receives is taken as a frame of the controller's (a rogue node's too, ready with the
+controller's reaction).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable, Collection
 
 import can
@@ -49,8 +51,10 @@ from can_bridge.wire import (
 
 log = logging.getLogger(__name__)
 
-#: Received frames kept for :meth:`TimedBus.arrival_ns` (a fault may hold one a while).
+#: Received frames kept for :meth:`TimedBus.arrival` (a fault may hold one a while).
 _KEEP_RECEIVED = 64
+#: Frames sent that are remembered to recognise their echo (a bus echoes within a cycle).
+_KEEP_OWN = 256
 
 
 @dataclasses.dataclass(frozen=True)
@@ -229,6 +233,9 @@ class TimedBus(can.BusABC):
         self._sets: dict[int, list[WireFrame]] = {}  # cycle start ns -> its sensor frames
         self._reaction_to: list[WireFrame] = []  # the sensor set the controller answers
         self._received: deque[tuple[int, bytes, WireFrame]] = deque(maxlen=_KEEP_RECEIVED)
+        # frames sent and not yet seen again: a bus that echoes them returns each once
+        self._own: Counter[tuple[int, bytes]] = Counter()
+        self._own_order: deque[tuple[int, bytes]] = deque()
         self.channel_info = f"timed({getattr(bus, 'channel_info', '?')})"
         super().__init__(channel=getattr(bus, "channel", None))
 
@@ -237,6 +244,15 @@ class TimedBus(can.BusABC):
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Send through the wrapped bus; queue the frame on the wire at the cycle's start."""
         self.inner.send(msg, timeout)
+        key = (msg.arbitration_id, bytes(msg.data))
+        self._own[key] += 1
+        self._own_order.append(key)
+        if len(self._own_order) > _KEEP_OWN:  # a bus that does not echo: forget the oldest
+            old = self._own_order.popleft()
+            if self._own[old] > 0:
+                self._own[old] -= 1
+            if self._own[old] <= 0:
+                del self._own[old]
         t_ns = self.clock_ns()
         frame = self.wire.queue(
             t_ns, msg.arbitration_id, bytes(msg.data), node="bridge", fd=msg.is_fd
@@ -248,6 +264,10 @@ class TimedBus(can.BusABC):
         """The next frame from the wrapped bus, queued on the wire when it was ready."""
         msg = self.inner.recv(timeout)
         if msg is None or from_can_message(msg) is None:
+            return msg
+        key = (msg.arbitration_id, bytes(msg.data))
+        if self._own.get(key, 0) > 0:  # our own frame, echoed (udp_multicast loops back)
+            self._own[key] -= 1
             return msg
         if msg.arbitration_id == self.command_id:
             self._reaction_to = self._sets.get(self.clock_ns(), [])

@@ -320,3 +320,46 @@ def test_bus_delay_in_the_sampled_loop_is_continuous_and_destabilises() -> None:
     # one period of bus delay costs phase margin
     one = analyse(dataclasses.replace(base, bus_delay_s=base.dt_s))
     assert one.margins.phase_deg < ideal.margins.phase_deg
+
+
+@pytest.mark.slow
+def test_bus_timing_across_two_processes_gives_the_embedded_trace(tmp_path: Path) -> None:
+    """The wire model lives in the bridge: two processes over udp_multicast (private
+    network namespace) give the same wire records and plant as one process."""
+    import subprocess
+    import sys
+
+    from test_cosim import netns_prefix
+
+    out = tmp_path / "two.mcap"
+    cmd = [
+        *netns_prefix(),
+        sys.executable,
+        "-m",
+        "hilcan",
+        "run",
+        "--scenario",
+        "pulsed",
+        "--duration",
+        "0.5",
+        "--bus-timing",
+        "--bus-bitrate",
+        "125000",
+        "--interface",
+        "udp_multicast",
+        "--no-progress",
+        "--out",
+        str(out),
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "bus latency p50/max µs" in proc.stdout
+    two = TraceReader(out)
+    nodes = {d["node"] for _, _, d in two.messages(["/can/frames"])}
+    assert nodes == {"bridge", "controller"}
+    one = TraceReader(_run(tmp_path, "one", 125_000))
+    for topic in (WIRE_TOPIC, TRUTH_TOPIC):
+        a = [(t, d) for _, t, d in one.messages([topic])]
+        b = [(t, d) for _, t, d in two.messages([topic])]
+        assert len(a) > 100, topic
+        assert a == b, topic

@@ -10,7 +10,7 @@ import pytest
 
 from can_bridge.bus import BusConfig
 from can_bridge.protocol import load_protocol
-from can_bridge.scenario import load_scenario, with_bus_timing, with_overrides
+from can_bridge.scenario import load_scenario, with_bus_timing, with_faults, with_overrides
 from can_bridge.timedbus import fit_problem, parse_bus_timing, run_traffic
 from can_bridge.trace import TRUTH_TOPIC, TraceReader
 from can_bridge.wire import (
@@ -23,6 +23,7 @@ from can_bridge.wire import (
     frame_bits_worst,
 )
 from hilcan import launcher
+from hilcan.commands.trace import trace_info
 from hilcan.summary import summarise
 
 # ---- frame lengths ---------------------------------------------------------------------
@@ -178,8 +179,15 @@ def test_a_bitrate_too_slow_for_the_rate_is_reported_before_the_run() -> None:
     assert "250 kbit/s" in problem
 
 
-def _run(tmp_path: Path, name: str, bitrate: int | None, timing: str = "exact", s: float = 0.5):
-    scenario = with_overrides(load_scenario("pulsed"), duration_s=s)
+def _run(
+    tmp_path: Path,
+    name: str,
+    bitrate: int | None,
+    timing: str = "exact",
+    s: float = 0.5,
+    faults: tuple[str, ...] = (),
+) -> Path:
+    scenario = with_faults(with_overrides(load_scenario("pulsed"), duration_s=s), faults)
     if bitrate is not None:
         scenario = with_bus_timing(scenario, timing, bitrate)
     config = BusConfig(interface="virtual", channel=f"hilcan-wire-{name}")
@@ -190,6 +198,12 @@ def _run(tmp_path: Path, name: str, bitrate: int | None, timing: str = "exact", 
 def test_lockstep_with_bus_timing_is_deterministic(tmp_path: Path) -> None:
     a = TraceReader(_run(tmp_path, "a", 125_000))
     b = TraceReader(_run(tmp_path, "b", 125_000))
+    # hilcan trace info: per-message latency and the measured load
+    info = trace_info(a.path)["bus"]
+    assert set(info["latency_us"]) >= {"StickSensors", "StickPressures", "ValveCommand"}
+    assert 0.5 < info["load"] < 1.0  # 125 kbit/s: measured (exact) below the worst case
+    cmd = info["latency_us"]["ValveCommand"]
+    assert cmd["wire_p50_us"] == pytest.approx(cmd["latency_p50_us"] - cmd["queue_p50_us"], abs=9)
     topics = [WIRE_TOPIC, TRUTH_TOPIC, "/can/decoded/ValveCommand", "/can/decoded/StickSensors"]
     for topic in topics:
         ma = [(t, d) for _, t, d in a.messages([topic])]
@@ -224,6 +238,18 @@ def test_commands_arrive_after_their_sensor_set_and_the_plant_feels_it(tmp_path:
     tt = [d for _, _, d in timed.messages([TRUTH_TOPIC])]
     assert len(ti) == len(tt)
     assert any(a != b for a, b in zip(ti, tt, strict=True))
+
+
+def test_frames_the_bridge_rejects_are_followed_by_an_error_frame(tmp_path: Path) -> None:
+    fault = 'bridge_rx = { bitflip_p = 1.0, ids = ["ValveCommand"], start_s = 0.1, stop_s = 0.12 }'
+    trace = TraceReader(_run(tmp_path, "flip", 250_000, faults=(fault,)))
+    rows = [d for _, _, d in trace.messages([WIRE_TOPIC])]
+    errored = [d for d in rows if d["error_frame"]]
+    assert [d["message"] for d in errored] == ["ValveCommand"] * 6  # 20 ms at 300 Hz
+    for d in errored:  # the frame to its ACK delimiter, then 17 bits of error frame
+        assert d["wire_s"] == pytest.approx((d["bits"] + 7) * 4e-6)
+        later = [r["start_ns"] for r in rows if r["start_ns"] > d["start_ns"]]
+        assert min(later) >= d["end_ns"]  # the bus is busy for it: nothing starts before
 
 
 def test_an_overloaded_bus_is_warned_about_and_its_queue_grows(

@@ -15,11 +15,13 @@ from can_bridge.bus import BusConfig, close_node_io, open_bus
 from can_bridge.faults import mute_tx, silences, wrap_rx
 from can_bridge.mapping import Mapping, load_mapping
 from can_bridge.node import Bridge, BridgeStats
+from can_bridge.pacedbus import PacedBus
 from can_bridge.protocol import Protocol, load_protocol
 from can_bridge.protocol.secoc import secure_protocol
 from can_bridge.scenario import Scenario
 from can_bridge.timedbus import TimedBus, WireLog, bitrates, fit_problem, run_traffic, timed_bus
 from can_bridge.trace import TraceWriter
+from can_bridge.wire import Wire
 from hilcan import __version__
 from hilcan.errors import FmuError
 from plant_fmu import fmu_path, load_plant
@@ -86,7 +88,8 @@ def run_bridge(
             trace.event(nodes[0].now_ns(), "fault_injected", {"fault": kind, **detail})
 
     timed, wire_log = _timed_bus(scenario, the_bus, protocol, mapping, nodes, trace)
-    inner = the_bus if timed is None else timed
+    paced, paced_log = _paced_bus(scenario, the_bus, protocol, owns_bus)
+    inner = timed or paced or the_bus
     node_bus = wrap_rx(
         inner,
         scenario.faults.bridge_rx,
@@ -157,6 +160,8 @@ def run_bridge(
                 summary = {**stats.as_dict(), "trace_dropped": trace.dropped}
                 if timed is not None and wire_log is not None:
                     summary["bus"] = _finish_wire(timed, wire_log, bridge)
+                if paced is not None and paced_log is not None:
+                    summary["bus"] = _paced_summary(paced, paced_log, bridge)
                 trace.metadata("bridge_summary", {"json": json.dumps(summary)})
             return stats
     finally:
@@ -179,8 +184,7 @@ def _timed_bus(
     if not scenario.bus.enabled:
         return None, None
     if scenario.run.mode.value != "lockstep":
-        log.warning("[bus] timing %r applies in lockstep only: ignored", scenario.bus.timing)
-        return None, None
+        return None, None  # realtime: _paced_bus
     traffic = run_traffic(
         protocol,
         scenario.dt_s,
@@ -205,6 +209,32 @@ def _timed_bus(
         lambda: nodes[0].now_ns() if nodes else 0,
         trace,
     )
+
+
+def _paced_bus(
+    scenario: Scenario, bus: can.BusABC, protocol: Protocol, owns_bus: bool
+) -> tuple[PacedBus | None, WireLog | None]:
+    """Realtime with the bus's timing: the bridge's frames, both ways, released at the
+    times the wire model gives on the wall clock (see :mod:`can_bridge.pacedbus`)."""
+    if not scenario.bus.enabled or scenario.run.mode.value != "realtime":
+        return None, None
+    nominal, data = bitrates(scenario.bus, protocol)
+    wire_log = WireLog(protocol, None)  # recorded off the loop: figures for the summary
+    paced = PacedBus(
+        bus, Wire(nominal, data, scenario.bus.timing), on_done=wire_log, close_inner=owns_bus
+    )
+    return paced, wire_log
+
+
+def _paced_summary(paced: PacedBus, wire_log: WireLog, bridge: Bridge) -> dict[str, object]:
+    """The realtime run's bus figures, and how late the host released the frames."""
+    summary = wire_log.summary(paced.wire, round(bridge.stats.wall_s * 1e9))
+    late = sorted(paced.release_late_ns)
+    if late:
+        summary["release_late_p50_us"] = late[len(late) // 2] / 1e3
+        summary["release_late_p99_us"] = late[min(len(late) - 1, round(0.99 * len(late)))] / 1e3
+    summary["commands_applied"] = bridge.stats.commands_accepted
+    return summary
 
 
 def _finish_wire(timed: TimedBus, wire_log: WireLog, bridge: Bridge) -> dict[str, object]:

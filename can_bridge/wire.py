@@ -474,6 +474,14 @@ class Wire:
             self._carry_next()
         return frame
 
+    def next_start_ns(self) -> int:
+        """When the next frame starts if nothing else is queued (there must be one), ns."""
+        return self._next_start_ns()
+
+    def carry_next(self) -> WireFrame:
+        """Carry the frame that wins the next arbitration (there must be one); returns it."""
+        return self._carry_next()
+
     def _next_start_ns(self) -> int:
         if self._ready:
             return self.idle_ns
@@ -494,7 +502,7 @@ class Wire:
         """Frames queued and not yet carried."""
         return self._queued
 
-    def _carry_next(self) -> None:
+    def _carry_next(self) -> WireFrame:
         start = self._next_start_ns()
         while self._future and self._future[0][0] <= start:
             _, seq, frame = heapq.heappop(self._future)
@@ -517,6 +525,7 @@ class Wire:
             frame.waits -= 1
             if frame.waits == 0:
                 heapq.heappush(self._future, (frame.ready_ns, frame.seq, frame))
+        return winner
 
 
 # ---------------------------------------------------------------------------- fit check

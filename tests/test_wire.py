@@ -389,3 +389,65 @@ def test_bus_timing_across_two_processes_gives_the_embedded_trace(tmp_path: Path
         b = [(t, d) for _, t, d in two.messages([topic])]
         assert len(a) > 100, topic
         assert a == b, topic
+
+
+# ---- realtime: frames paced at the model's times (can_bridge.pacedbus) ------------------
+
+
+def test_paced_bus_releases_frames_in_arbitration_order_at_their_modelled_end() -> None:
+    import time
+
+    import can
+
+    from can_bridge.pacedbus import PacedBus
+
+    inner = can.Bus(interface="virtual", channel="hilcan-wire-paced")
+    peer = can.Bus(interface="virtual", channel="hilcan-wire-paced")
+    carried = []
+    paced = PacedBus(inner, Wire(125_000), on_done=carried.append)
+    try:
+        ids = [0x18FF0300, 0x18FF0200, 0x18FF0100]
+        for arb_id in ids:
+            paced.send(can.Message(arbitration_id=arb_id, data=bytes(8), is_extended_id=True))
+        got = []
+        for _ in ids:
+            msg = peer.recv(2.0)
+            assert msg is not None
+            got.append((msg.arbitration_id, time.monotonic_ns() - paced.t0_ns))
+        # the first finds the bus idle; then the lowest identifier wins
+        assert [i for i, _ in got] == [0x18FF0300, 0x18FF0100, 0x18FF0200]
+        for (arb_id, seen_ns), frame in zip(got, carried, strict=True):
+            assert frame.arb_id == arb_id
+            assert seen_ns >= frame.end_ns  # never before the model says it has arrived
+            assert seen_ns <= frame.end_ns + 50_000_000  # late only by the host's scheduling
+        assert carried[1].start_ns == carried[0].end_ns  # back to back: the bus was busy
+        # and a frame the peer sends reaches the node after its own wire time
+        start = time.monotonic_ns()
+        peer.send(can.Message(arbitration_id=0x0CFF2027, data=bytes(5), is_extended_id=True))
+        msg = paced.recv(2.0)
+        assert msg is not None
+        assert msg.arbitration_id == 0x0CFF2027
+        assert time.monotonic_ns() - start >= Wire(125_000).duration_ns(carried[-1].bits)
+        assert carried[-1].arb_id == 0x0CFF2027
+        assert time.monotonic_ns() - paced.t0_ns >= carried[-1].end_ns
+    finally:
+        paced.shutdown()
+        inner.shutdown()
+        peer.shutdown()
+
+
+def test_realtime_with_bus_timing_delays_the_sensor_set_by_its_wire_time(tmp_path: Path) -> None:
+    from hilcan.summary import latency_breakdown
+
+    scenario = with_overrides(load_scenario("pulsed"), mode="realtime", duration_s=1.0)
+    scenario = with_bus_timing(scenario, "exact", 250_000)
+    config = BusConfig(interface="virtual", channel="hilcan-wire-rt")
+    out = tmp_path / "rt.mcap"
+    trace = launcher.run(scenario, config, out, show_progress=False, say=lambda _: None).trace
+    segments = latency_breakdown(TraceReader(trace))
+    # the set is complete when StickPressures has arrived: at least the two frames' wire
+    # time after the send (StickSensors 141..143 + StickPressures 128..131 bits at 4 µs)
+    assert segments["sensors to controller"]["p50_us"] >= (141 + 128) * 4.0
+    assert segments["command to bridge"]["p50_us"] >= 110 * 4.0  # ValveCommand, 5 bytes
+    summary = summarise(trace)
+    assert "ValveCommand" in summary["bus latency p50/max µs"]

@@ -45,6 +45,7 @@ from can_bridge.wire import (
     Wire,
     WireFrame,
     latency_table,
+    unstuffed_load,
     wire_record,
     worst_case_load,
 )
@@ -188,10 +189,19 @@ def fit_problem(
         None,
     )
     hint = f"; {need / 1000:g} kbit/s would carry it" if need else ""
+    best = unstuffed_load(traffic, bitrate, data_bitrate)
+    if best > 1.0:
+        verdict = "cannot carry this run"
+        outcome = "the queue of frames will grow for the whole run"
+    else:
+        verdict = "may not carry this run"
+        outcome = (
+            f"without stuff bits they need {best:.0%}: whether the queue grows depends on "
+            "the frames' own stuffing"
+        )
     return (
-        f"the bus cannot carry this run: its {len(traffic)} messages (the loop's at "
-        f"{rate_hz:g} Hz) need {load:.0%} of {bitrate / 1000:g} kbit/s (worst case){hint}; "
-        "the queue of frames will grow for the whole run"
+        f"the bus {verdict}: its {len(traffic)} messages (the loop's at {rate_hz:g} Hz) need "
+        f"{load:.0%} of {bitrate / 1000:g} kbit/s (worst case){hint}; {outcome}"
     )
 
 

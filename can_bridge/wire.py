@@ -42,7 +42,9 @@ from dataclasses import dataclass, field
 from can_bridge.protocol.busload import (
     FD_LENGTHS,
     fd_crc_bits,
+    fd_frame_bits_unstuffed,
     fd_frame_bits_worst_case,
+    frame_bits_unstuffed,
     frame_bits_worst_case,
 )
 
@@ -578,6 +580,23 @@ def worst_case_load(
         wire.duration_ns(wire.bits(t.arb_id, bytes(t.n_bytes), fd=t.fd)) / 1e9 / t.period_s
         for t in traffic
     )
+
+
+def unstuffed_load(
+    traffic: Iterable[Traffic], bitrate: int, data_bitrate: int | None = None
+) -> float:
+    """Fraction of the bus time ``traffic`` needs without any dynamic stuff bit (the least
+    it can need; above 1 it cannot fit whatever its payloads)."""
+    wire = Wire(bitrate, data_bitrate, Timing.WORST)
+    total = 0.0
+    for t in traffic:
+        if not t.fd:
+            least = FrameBits(frame_bits_unstuffed(t.n_bytes, extended=wire.extended))
+        else:
+            nominal, data = fd_frame_bits_unstuffed(t.n_bytes, extended=wire.extended)
+            least = FrameBits(nominal, data) if data_bitrate else FrameBits(nominal + data)
+        total += wire.duration_ns(least) / 1e9 / t.period_s
+    return total
 
 
 def latency_table(frames: Iterable[dict[str, object]]) -> dict[str, dict[str, float]]:

@@ -163,6 +163,21 @@ def test_bus_section_is_checked() -> None:
     assert [k for k, _ in problems] == ["timing", "bitrate", "baud"]
 
 
+def test_a_bus_section_with_mistakes_is_reported_with_its_line(tmp_path: Path) -> None:
+    from can_bridge.scenario import scenario_from_text
+    from hilcan.errors import ConfigError
+
+    text = load_scenario("pulsed").path.read_text() + '\n[bus]\ntiming = "fast"\n'
+    with pytest.raises(ConfigError) as err:
+        scenario_from_text(text, tmp_path / "bad.toml")
+    line = text.splitlines().index('timing = "fast"') + 1
+    assert any(
+        p.startswith(f"{tmp_path / 'bad.toml'}:{line}: [bus] timing") for p in err.value.problems
+    )
+    good = text.replace('"fast"', '"worst"') + "bitrate = 125000\n"
+    assert scenario_from_text(good, tmp_path / "good.toml").bus.bitrate == 125_000
+
+
 def test_a_bitrate_too_slow_for_the_rate_is_reported_before_the_run() -> None:
     protocol = load_protocol("stick_cylinder")
     traffic = run_traffic(
@@ -173,6 +188,10 @@ def test_a_bitrate_too_slow_for_the_rate_is_reported_before_the_run() -> None:
         {"ValveStatus": 0.1, "ControllerStatus": 0.1},
     )
     assert fit_problem(traffic, 250_000, None, 300) is None
+    # 125 kbit/s: 108 % with worst-case stuffing, below 100 % without stuff bits
+    maybe = fit_problem(traffic, 125_000, None, 300)
+    assert maybe is not None
+    assert "may not carry" in maybe
     problem = fit_problem(traffic, 50_000, None, 300)
     assert problem is not None
     assert "cannot carry" in problem

@@ -52,11 +52,11 @@ from can_bridge.rt import (
     tick_ns,
 )
 from can_bridge.trace import TraceWriter
+from plant_fmu.runtime import PlantInstance
 
 if TYPE_CHECKING:
     from can_bridge.timedbus import TimedBus
     from can_bridge.wire import WireFrame
-from plant_fmu.runtime import PlantInstance
 
 log = logging.getLogger(__name__)
 

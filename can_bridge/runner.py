@@ -87,6 +87,7 @@ def run_bridge(
         if trace is not None and nodes:
             trace.event(nodes[0].now_ns(), "fault_injected", {"fault": kind, **detail})
 
+    _report_fit(scenario, protocol, mapping)
     timed, wire_log = _timed_bus(scenario, the_bus, protocol, mapping, nodes, trace)
     paced, paced_log = _paced_bus(scenario, the_bus, protocol, owns_bus)
     inner = timed or paced or the_bus
@@ -181,10 +182,24 @@ def _timed_bus(
 ) -> tuple[TimedBus | None, WireLog | None]:
     """The bridge's bus on the wire model when the scenario asks for the bus's timing in
     lockstep (see :mod:`can_bridge.timedbus`); ``(None, None)`` otherwise."""
-    if not scenario.bus.enabled:
-        return None, None
-    if scenario.run.mode.value != "lockstep":
+    if not scenario.bus.enabled or scenario.run.mode.value != "lockstep":
         return None, None  # realtime: _paced_bus
+    return timed_bus(
+        bus,
+        scenario.bus,
+        protocol,
+        [s.message for s in mapping.sensors],
+        mapping.command,
+        lambda: nodes[0].now_ns() if nodes else 0,
+        trace,
+    )
+
+
+def _report_fit(scenario: Scenario, protocol: Protocol, mapping: Mapping) -> None:
+    """Before a run with the bus's timing: warn when its frames cannot fit the bitrate at
+    its rate (from the DBC and the rates, worst-case stuffing)."""
+    if not scenario.bus.enabled:
+        return
     traffic = run_traffic(
         protocol,
         scenario.dt_s,
@@ -200,15 +215,6 @@ def _timed_bus(
     problem = fit_problem(traffic, nominal, data, scenario.run.rate_hz)
     if problem is not None:
         log.warning("%s", problem)
-    return timed_bus(
-        bus,
-        scenario.bus,
-        protocol,
-        [s.message for s in mapping.sensors],
-        mapping.command,
-        lambda: nodes[0].now_ns() if nodes else 0,
-        trace,
-    )
 
 
 def _paced_bus(

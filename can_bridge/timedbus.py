@@ -125,8 +125,9 @@ def add_bus_timing_arguments(parser: argparse.ArgumentParser) -> None:
         nargs="?",
         const="exact",
         choices=TIMINGS,
-        help="lockstep: frames take their bit time at the bitrate, arbitration decides "
-        "their order (exact stuffing by default, or worst; off: the ideal bus)",
+        help="frames take their bit time at the bitrate and arbitration decides their order: "
+        "in plant time (lockstep) or paced on the wall clock (realtime); exact stuffing by "
+        "default, or worst; off: the ideal bus",
     )
     parser.add_argument(
         "--bus-bitrate", type=int, metavar="BIT_S", help="the wire model's bitrate (default DBC)"

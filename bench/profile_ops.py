@@ -155,8 +155,8 @@ def one_process(duration_s: float, traced: bool, timer: OpTimer | None) -> dict[
     import can
 
     from can_bridge.runner import run_bridge
-    from can_bridge.scenario import load_scenario, with_overrides
     from controller.runner import run_controller
+    from hilcan.scenario import load_scenario, with_overrides
 
     scenario = with_overrides(load_scenario("pulsed"), duration_s=duration_s)
     channel = f"profile-{os.getpid()}-{time.monotonic_ns()}"

@@ -19,8 +19,14 @@ from can_bridge.bus import (
 )
 from can_bridge.progress import Progress
 from can_bridge.runner import prepare, run_bridge
-from can_bridge.scenario import ReadProgram, add_scenario_arguments, scenario_from_args
+from can_bridge.scenario import (
+    ReadProgram,
+    add_scenario_arguments,
+    scenario_from_args,
+    with_bus_timing,
+)
 from can_bridge.skeleton import node_main
+from can_bridge.timedbus import add_bus_timing_arguments
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -50,6 +56,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="auto",
         help="machine: 'progress DONE TOTAL' lines on stdout (for launchers)",
     )
+    add_bus_timing_arguments(parser)
     add_bus_arguments(parser)
 
 
@@ -61,6 +68,7 @@ def run(args: argparse.Namespace, read_program: ReadProgram | None = None) -> in
     sections only.
     """
     scenario = scenario_from_args(args, args.mode, read_program)
+    scenario = with_bus_timing(scenario, args.bus_timing, args.bus_bitrate)
     prepare(scenario, args.fmu)  # every mapping/DBC/FMU problem before a bus is opened
     bus = config_from_args(args)
     if not bus.kwargs():

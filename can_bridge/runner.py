@@ -14,10 +14,14 @@ from can_bridge.bus import BusConfig
 from can_bridge.busfaults import silences
 from can_bridge.mapping import Mapping, load_mapping
 from can_bridge.node import Bridge, BridgeStats
+from can_bridge.pacedbus import PacedBus
 from can_bridge.protocol import Protocol, load_protocol
 from can_bridge.protocol.secoc import secure_protocol
 from can_bridge.scenario import Scenario
 from can_bridge.skeleton import LateClock, NodeIO
+from can_bridge.timedbus import TimedBus, WireLog, bitrates, fit_problem, run_traffic, timed_bus
+from can_bridge.trace import TraceWriter
+from can_bridge.wire import Wire
 from hilcan import __version__
 from hilcan.errors import FmuError
 from plant_fmu import fmu_path, load_plant
@@ -67,6 +71,8 @@ def run_bridge(
     fmu_file, protocol, mapping = prepare(scenario, fmu)
     outputs = _variables(scenario, fmu_file, "output")
     clock = LateClock(scenario.dt_s)  # the bridge, once built: the fault clock and time stamps
+    _report_fit(scenario, protocol, mapping)
+    wire = _BusTiming(scenario, protocol, mapping, clock)
     with NodeIO(  # noqa: SIM117 (the plant instance opens inside the node's I/O, apart)
         bus,
         protocol,
@@ -76,6 +82,8 @@ def run_bridge(
         rx_rules=scenario.faults.bridge_rx,
         silences=silences(scenario.faults.rogue, "bridge"),
         clock=clock,
+        timing=wire if scenario.bus.enabled else None,
+        fault_listener=wire.fault,
     ) as io:
         with PlantInstance(
             fmu_file,
@@ -117,6 +125,7 @@ def run_bridge(
                 trace=io.trace,
             )
             clock.attach(bridge)
+            bridge.timed = wire.timed
             if on_ready is not None:
                 on_ready(bridge)
             try:
@@ -126,5 +135,111 @@ def run_bridge(
                     detail = {"function": exc.function, "status": exc.status, "message": str(exc)}
                     io.trace.event(bridge.now_ns(), "fmu_error", detail)
                 raise
-            io.summary("bridge_summary", stats.as_dict())
+            summary: dict[str, object] = dict(stats.as_dict())
+            bus_figures = wire.summary(bridge)
+            if bus_figures is not None:
+                summary["bus"] = bus_figures
+            io.summary("bridge_summary", summary)
             return stats
+
+
+# ---- the wire model (lockstep with the bus's timing) ---------------------------------
+
+
+class _BusTiming:
+    """The bridge's bus on the wire model when the scenario asks for the bus's timing:
+    in lockstep in plant time (:mod:`can_bridge.timedbus`), in realtime paced on the wall
+    clock (:mod:`can_bridge.pacedbus`); its figures for the run summary."""
+
+    def __init__(
+        self, scenario: Scenario, protocol: Protocol, mapping: Mapping, clock: LateClock
+    ) -> None:
+        self.scenario, self.protocol, self.mapping, self.clock = scenario, protocol, mapping, clock
+        self.timed: TimedBus | None = None
+        self.paced: PacedBus | None = None
+        self.log: WireLog | None = None
+
+    def __call__(self, bus: can.BusABC, trace: TraceWriter | None, owns_bus: bool) -> can.BusABC:
+        """The bus the fault wrappers wrap (``bus`` shut down with it when owned)."""
+        if self.scenario.run.mode.value == "lockstep":
+            self.timed, self.log = timed_bus(
+                bus,
+                self.scenario.bus,
+                self.protocol,
+                [s.message for s in self.mapping.sensors],
+                self.mapping.command,
+                lambda: self.clock.now_ns() or 0,
+                trace,
+            )
+            self.timed.close_inner = owns_bus
+            return self.timed
+        self.paced, self.log = _paced_bus(self.scenario, bus, self.protocol, owns_bus)
+        return self.paced
+
+    def fault(self, kind: str, detail: dict[str, object]) -> None:
+        """A receive fault: a lost or corrupt frame is followed by an error frame."""
+        if self.timed is not None and "id" in detail:
+            self.timed.fault(kind, int(detail["id"]))  # type: ignore[call-overload]
+
+    def summary(self, bridge: Bridge) -> dict[str, object] | None:
+        """The run's bus figures, or None without the bus's timing."""
+        if self.timed is not None and self.log is not None:
+            return _finish_wire(self.timed, self.log, bridge)
+        if self.paced is not None and self.log is not None:
+            return _paced_summary(self.paced, self.log, bridge)
+        return None
+
+
+def _report_fit(scenario: Scenario, protocol: Protocol, mapping: Mapping) -> None:
+    """Before a run with the bus's timing: warn when its frames cannot fit the bitrate at
+    its rate (from the DBC and the rates, worst-case stuffing)."""
+    if not scenario.bus.enabled:
+        return
+    traffic = run_traffic(
+        protocol,
+        scenario.dt_s,
+        [s.message for s in mapping.sensors],
+        mapping.command,
+        {  # the status messages (and any other) at their DBC cycle times
+            m.name: m.cycle_time_us / 1e6
+            for m in protocol.messages
+            if m.name != mapping.command and m.name not in {s.message for s in mapping.sensors}
+        },
+    )
+    nominal, data = bitrates(scenario.bus, protocol)
+    problem = fit_problem(traffic, nominal, data, scenario.run.rate_hz)
+    if problem is not None:
+        log.warning("%s", problem)
+
+
+def _paced_bus(
+    scenario: Scenario, bus: can.BusABC, protocol: Protocol, owns_bus: bool
+) -> tuple[PacedBus, WireLog]:
+    """Realtime with the bus's timing: the bridge's frames, both ways, released at the
+    times the wire model gives on the wall clock (see :mod:`can_bridge.pacedbus`)."""
+    nominal, data = bitrates(scenario.bus, protocol)
+    wire_log = WireLog(protocol, None)  # recorded off the loop: figures for the summary
+    paced = PacedBus(
+        bus, Wire(nominal, data, scenario.bus.timing), on_done=wire_log, close_inner=owns_bus
+    )
+    return paced, wire_log
+
+
+def _paced_summary(paced: PacedBus, wire_log: WireLog, bridge: Bridge) -> dict[str, object]:
+    """The realtime run's bus figures, and how late the host released the frames."""
+    summary = wire_log.summary(paced.wire, round(bridge.stats.wall_s * 1e9))
+    late = sorted(paced.release_late_ns)
+    if late:
+        summary["release_late_p50_us"] = late[len(late) // 2] / 1e3
+        summary["release_late_p99_us"] = late[min(len(late) - 1, round(0.99 * len(late)))] / 1e3
+    summary["commands_applied"] = bridge.stats.commands_accepted
+    return summary
+
+
+def _finish_wire(timed: TimedBus, wire_log: WireLog, bridge: Bridge) -> dict[str, object]:
+    """Carry what is still queued; the run's bus figures (for its summary)."""
+    timed.finish()
+    summary = wire_log.summary(timed.wire, bridge.stats.cycles * round(bridge.dt_s * 1e9))
+    # commands the valve took in the run (an overloaded bus delivers some only after it)
+    summary["commands_applied"] = len(bridge.stats.latency_s)
+    return summary

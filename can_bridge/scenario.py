@@ -88,6 +88,7 @@ from can_bridge.sections import (
     with_faults,
     with_overrides,
 )
+from can_bridge.timedbus import BusTiming, parse_bus_timing
 from can_bridge.tomlcheck import Checker, Key, gt0, type_problem
 from hilcan.errors import BuildError, ConfigError, FmuError
 from plant_fmu import PLANTS, load_plant
@@ -109,6 +110,7 @@ __all__ = [
     "scenario_from_args",
     "scenario_from_text",
     "scenario_path",
+    "with_bus_timing",
     "with_faults",
     "with_overrides",
 ]
@@ -189,6 +191,8 @@ class Scenario:
     fault_args: tuple[str, ...] = ()
     presets: tuple[str, ...] = ()
     program: Any = field(default=None, repr=False)
+    #: ``[bus]``: the wire model in lockstep (off by default, see :mod:`can_bridge.timedbus`).
+    bus: BusTiming = field(default_factory=BusTiming)
 
     @property
     def dt_s(self) -> float:
@@ -267,6 +271,7 @@ class Scenario:
             "faults": dataclasses.asdict(self.faults),
             "bridge": dataclasses.asdict(self.bridge),
             "security": dataclasses.asdict(self.security),
+            "bus": dataclasses.asdict(self.bus),
         }
 
     def to_metadata(self) -> dict[str, str]:
@@ -374,6 +379,7 @@ def _parse(
         checker, checker.table(data, "security"), path.parent, run.values.get("plant")
     )
 
+    bus = _check_bus(checker, checker.table(data, "bus"))
     timeout_s = bridge.get("command_timeout_s")
     if timeout_s is not None and dt_s is not None and timeout_s <= dt_s:
         checker.add(
@@ -401,7 +407,42 @@ def _parse(
         bridge=BridgeSpec(**bridge),
         security=security,
         program=program,
+        bus=bus,
     )
+
+
+def _check_bus(checker: Checker, table: dict[str, Any]) -> BusTiming:
+    """``[bus]``: the wire model's timing and bitrates (see :mod:`can_bridge.timedbus`)."""
+    spec, problems = parse_bus_timing(table)
+    for key, what in problems:
+        checker.add("bus", key, what)
+    return spec
+
+
+def with_bus_timing(
+    scenario: Scenario, timing: str | None = None, bitrate: int | None = None
+) -> Scenario:
+    """The scenario with its ``[bus]`` timing or bitrate replaced (``--bus-timing``,
+    ``--bus-bitrate``).
+
+    Raises
+    ------
+    ConfigError
+        A timing that is not one of ``off``, ``exact``, ``worst``, or a bitrate that is not
+        positive.
+    """
+    table: dict[str, object] = dataclasses.asdict(scenario.bus)
+    table = {k: v for k, v in table.items() if v is not None}
+    if timing is not None:
+        table["timing"] = timing
+    if bitrate is not None:
+        table["bitrate"] = bitrate
+    spec, problems = parse_bus_timing(table)
+    if problems:
+        raise ConfigError(
+            "--bus-timing/--bus-bitrate", [f"[bus] {key}: {what}" for key, what in problems]
+        )
+    return dataclasses.replace(scenario, bus=spec)
 
 
 def load_scenario(

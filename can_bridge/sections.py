@@ -173,7 +173,7 @@ TOP_KEYS: dict[str, Key] = {
     "description": Key(str, ""),
     "presets": Key(list, ()),
 }
-SECTIONS = ("run", "plant", "controller", "trajectory", "faults", "bridge", "security")
+SECTIONS = ("run", "plant", "controller", "trajectory", "faults", "bridge", "security", "bus")
 
 
 def read_toml(path: Path, text: str) -> tuple[Checker, dict[str, Any]]:

@@ -164,6 +164,13 @@ class NodeIO:
     clock : FaultClock or None
         The plant time of the fault windows and events (needed with rules or silences);
         its ``observe``, if any, sees every frame off the wire before a fault.
+    timing : callable or None
+        ``timing(bus, trace, owns_bus)`` returns the bus on the wire model (the bus's own
+        timing, :mod:`can_bridge.timedbus`) that the fault wrappers then wrap, or ``bus``;
+        it shuts ``bus`` down with itself when ``owns_bus``.
+    fault_listener : callable or None
+        ``fault_listener(kind, detail)`` hears every injected fault too (the wire model:
+        a lost frame was signalled by an error frame).
     """
 
     def __init__(
@@ -177,6 +184,8 @@ class NodeIO:
         rx_rules: Collection[RxFaults] = (),
         silences: Collection[RogueSpec] = (),
         clock: FaultClock | None = None,
+        timing: Callable[[can.BusABC, TraceWriter | None, bool], can.BusABC] | None = None,
+        fault_listener: Callable[[str, dict[str, object]], None] | None = None,
     ) -> None:
         self.node = node
         self.owns_bus = isinstance(bus, BusConfig)
@@ -184,6 +193,8 @@ class NodeIO:
         self.raw_bus = open_bus(bus, fd=fd) if isinstance(bus, BusConfig) else bus
         self.trace: TraceWriter | None = None
         self.bus = self.raw_bus
+        self._base = self.raw_bus  # what the fault wrappers wrap: the bus, or its wire model
+        self._fault_listener = fault_listener
         try:
             if trace_path:
                 self.trace = (
@@ -191,6 +202,8 @@ class NodeIO:
                     if mode is None
                     else TraceWriter.for_mode(trace_path, mode, profile="hilcan")
                 )
+            if timing is not None:
+                self._base = self.bus = timing(self.raw_bus, self.trace, self.owns_bus)
             if rx_rules or silences:
                 if clock is None:
                     raise ValueError("fault rules need a clock")
@@ -207,13 +220,15 @@ class NodeIO:
         clock: FaultClock,
     ) -> can.BusABC:
         observe = getattr(clock, "observe", None)
+        base = self._base
+        owned = self.owns_bus or base is not self.raw_bus
         node_bus = wrap_rx(
-            self.raw_bus,
+            base,
             rx_rules,
             protocol,
             self._on_fault(clock),
             clock=clock,
-            close_inner=self.owns_bus,
+            close_inner=owned,
             observe=observe,
         )
         return mute_tx(  # [faults] rogue silence entries: this node sends nothing
@@ -221,13 +236,15 @@ class NodeIO:
             silences,
             self._on_fault(clock),
             clock=clock,
-            close_inner=self.owns_bus or node_bus is not self.raw_bus,
-            observe=observe if node_bus is self.raw_bus else None,  # else wrap_rx observes
+            close_inner=owned or node_bus is not base,
+            observe=observe if node_bus is base else None,  # else wrap_rx observes
         )
 
     def _on_fault(self, clock: FaultClock) -> Callable[[str, dict[str, object]], None]:
         def on_fault(kind: str, detail: dict[str, object]) -> None:
             log.debug("%s fault %s %s", self.node, kind, detail)
+            if self._fault_listener is not None:
+                self._fault_listener(kind, detail)
             t_ns = clock.now_ns()
             if self.trace is not None and t_ns is not None:
                 self.trace.event(t_ns, "fault_injected", {"fault": kind, **detail})

@@ -28,6 +28,7 @@ from can_bridge.scenario import (
     add_scenario_arguments,
     list_scenarios,
     scenario_path,
+    with_bus_timing,
     with_faults,
     with_overrides,
 )
@@ -48,6 +49,7 @@ __all__ = [
     "scenario_from_args",
     "scenario_from_text",
     "scenario_path",
+    "with_bus_timing",
     "with_faults",
     "with_overrides",
 ]

@@ -7,7 +7,9 @@ from __future__ import annotations
 import json
 import logging
 from collections.abc import Callable
+from contextlib import AbstractContextManager
 from pathlib import Path
+from typing import Literal
 
 import can
 
@@ -63,15 +65,26 @@ def run_bridge(
     progress: Callable[[int, int], None] | None = None,
     on_ready: Callable[[Bridge], None] | None = None,
     rt_priority: int | None = None,
+    open_plant: Callable[..., AbstractContextManager[PlantInstance]] | None = None,
+    trace_writer: Literal["thread", "process"] = "process",
 ) -> BridgeStats:
-    """Run the bridge for the scenario (``n_cycles`` defaults to its duration)."""
+    """Run the bridge for the scenario (``n_cycles`` defaults to its duration).
+
+    ``open_plant`` makes the run's plant from :class:`PlantInstance`'s arguments (default
+    :class:`PlantInstance` itself: a new instance, freed when the run ends); a sweep passes
+    one that resets an instance it keeps between runs. ``trace_writer`` is the trace's
+    writer (:class:`TraceWriter`'s ``writer``): ``"thread"`` saves a sweep's run the start
+    of a writer process.
+    """
     fmu_file, protocol, mapping = prepare(scenario, fmu)
     outputs = _variables(scenario, fmu_file, "output")
     owns_bus = isinstance(bus, BusConfig)
     fd = getattr(protocol, "data_bitrate", None) is not None
     the_bus = open_bus(bus, fd=fd) if isinstance(bus, BusConfig) else bus
     trace = (
-        TraceWriter.for_mode(trace_path, scenario.run.mode.value, profile="hilcan")
+        TraceWriter.for_mode(
+            trace_path, scenario.run.mode.value, profile="hilcan", writer=trace_writer
+        )
         if trace_path
         else None
     )
@@ -98,7 +111,7 @@ def run_bridge(
         close_inner=owns_bus or node_bus is not the_bus,
     )
     try:
-        with PlantInstance(
+        with (open_plant or PlantInstance)(
             fmu_file,
             scenario.dt_s,
             mapping.fmu_inputs,

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 from pathlib import Path
+from typing import Literal
 
 import can
 
@@ -70,18 +71,22 @@ def run_controller(
     idle_exit_s: float | None = None,
     on_ready: Callable[[ControllerNode], None] | None = None,
     rt_priority: int | None = None,
+    trace_writer: Literal["thread", "process"] = "process",
 ) -> ControllerStats:
     """Serve the loop until ``max_cycles`` cycles, a stop, or ``idle_exit_s`` of silence.
 
     A realtime scenario runs the node's overload policy and real-time hygiene
     (``rt_priority``: the SCHED_FIFO priority to ask for, ``None`` for none).
+    ``trace_writer`` is the trace's writer (:class:`TraceWriter`'s ``writer``).
     """
     protocol = secure_protocol(load_protocol(scenario.protocol_source), scenario.security)
     owns_bus = isinstance(bus, BusConfig)
     fd = getattr(protocol, "data_bitrate", None) is not None
     the_bus = open_bus(bus, fd=fd) if isinstance(bus, BusConfig) else bus
     trace = (
-        TraceWriter.for_mode(trace_path, scenario.run.mode.value, profile="hilcan")
+        TraceWriter.for_mode(
+            trace_path, scenario.run.mode.value, profile="hilcan", writer=trace_writer
+        )
         if trace_path
         else None
     )

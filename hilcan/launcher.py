@@ -21,9 +21,11 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import TYPE_CHECKING, Literal
 
 import can
 
@@ -36,6 +38,9 @@ from can_bridge.trace import MergeReport, merge
 from controller.runner import run_controller
 from hilcan import __version__
 from hilcan.errors import HilcanError
+
+if TYPE_CHECKING:
+    from plant_fmu.runtime import PlantInstance
 
 #: How long the controller may take to open its bus and say "ready".
 READY_TIMEOUT_S = 30.0
@@ -97,16 +102,23 @@ def run(
     say: Callable[[str], object] = notice,
     record: bool = True,
     rt_priority: int | None = None,
+    open_plant: Callable[..., AbstractContextManager[PlantInstance]] | None = None,
+    trace_writer: Literal["thread", "process"] = "process",
 ) -> RunResult:
     """Run one co-simulation; returns where the trace is and the node summaries.
 
     ``say`` reports the one-line notices (default :func:`notice`, on stderr);
     ``record=False`` runs without any trace (to measure what recording costs);
-    ``rt_priority`` asks for SCHED_FIFO in realtime mode.
+    ``rt_priority`` asks for SCHED_FIFO in realtime mode. Embedded runs only (the nodes
+    in this process): ``open_plant`` makes the bridge's plant (see
+    :func:`can_bridge.runner.run_bridge`; a sweep reuses one FMU instance) and
+    ``trace_writer`` is the nodes' trace writer, ``"thread"`` or ``"process"``.
     """
     prepare(scenario)  # every FMU / DBC / mapping problem before any bus is opened
     config = bus if bus is not None and bus.kwargs() else default_config()
     embedded = config.resolved().get("interface") == "virtual"
+    if not embedded and (open_plant is not None or trace_writer != "process"):
+        raise HilcanError("open_plant and trace_writer are for embedded runs (the virtual bus)")
     if not embedded:  # a bus that cannot be opened: one error, before any process starts
         open_bus(config).shutdown()
     out = out or default_trace_path(scenario)
@@ -131,6 +143,7 @@ def run(
             show_progress,
             rt_priority,
             rogue_trace=rogue_trace,
+            **({"open_plant": open_plant, "trace_writer": trace_writer} if embedded else {}),
         )
     except HilcanError:  # a node failed mid-run (e.g. the FMU): keep the trace up to there
         inputs = [p for p in (bridge_trace, controller_trace, rogue_trace) if p and p.exists()]
@@ -168,6 +181,8 @@ def _run_embedded(
     show_progress: bool,
     rt_priority: int | None = None,
     rogue_trace: Path | None = None,
+    open_plant: Callable[..., AbstractContextManager[PlantInstance]] | None = None,
+    trace_writer: Literal["thread", "process"] = "process",
 ) -> RunResult:
     channel = f"{config.channel or EMBEDDED['channel']}-{os.getpid()}-{time.monotonic_ns()}"
     bridge_bus = can.Bus(interface="virtual", channel=channel)
@@ -193,6 +208,7 @@ def _run_embedded(
                 sensor_timeout_s=_sensor_timeout(scenario, lockstep_wait_s),
                 on_ready=on_controller_ready,
                 rt_priority=rt_priority,
+                trace_writer=trace_writer,
             )
             result.controller = stats.as_dict()
         except BaseException as exc:  # reported by the main thread
@@ -225,6 +241,8 @@ def _run_embedded(
             progress=on_progress,
             rt_priority=rt_priority,
             on_ready=lambda b: nodes.__setitem__("bridge", b),
+            open_plant=open_plant,
+            trace_writer=trace_writer,
         )
         result.bridge = stats.as_dict()
     except KeyboardInterrupt:

@@ -38,6 +38,7 @@ values are already in it.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import csv
 import itertools
@@ -50,9 +51,10 @@ import re
 import signal
 import sys
 import tempfile
+import threading
 import time
 import tomllib
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
@@ -81,9 +83,12 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "ENGINES",
+    "RECYCLE_AFTER",
     "SWEEP_DIR",
+    "WORKER_PLANTS",
     "Axis",
     "ResultsTable",
+    "ReusedPlants",
     "RunTask",
     "SweepReport",
     "SweepSpec",
@@ -546,6 +551,93 @@ class RunTask:
     metrics: tuple[str, ...]
     trace: str | None = None
     """Where to keep the run's trace, or None: the trace is deleted after the summary."""
+    reuse_fmu: bool = True
+    """Run on this worker's FMU instance, reset (:data:`WORKER_PLANTS`), not a new one."""
+
+
+class ReusedPlants:
+    """The FMU instances of one worker process, each reset and reused from run to run.
+
+    :meth:`open` takes :class:`~plant_fmu.runtime.PlantInstance`'s arguments (it is the
+    bridge's ``open_plant``): the first run of an FMU with given inputs and outputs makes
+    an instance, later runs get it back reset (``fmi2Reset``, then set-up, the run's step
+    and parameters, initialization: :meth:`PlantInstance.reset`), so the FMU is extracted,
+    loaded and instantiated once per worker, not once per run. An instance is taken out
+    while a run uses it (two runs at once in one process get one each); one that failed
+    (an FMI error) or whose run raised is freed, and the next run makes a new one. Every
+    instance is freed, and its extracted folder removed, when the process exits.
+    """
+
+    def __init__(self) -> None:
+        self._idle: dict[tuple[Any, ...], Any] = {}
+        self._lock = threading.Lock()
+        self.made = 0
+        """Instances made (a new one per FMU and after a failure)."""
+        self.reused = 0
+        """Runs that got an instance back, reset."""
+        atexit.register(self.close)
+
+    @contextlib.contextmanager
+    def open(
+        self,
+        fmu: str | Path,
+        step_s: float,
+        inputs: Sequence[str],
+        outputs: Sequence[str],
+        parameters: Mapping[str, float | int | bool] | None = None,
+        instance_name: str = "plant",
+        start_time_s: float = 0.0,
+    ) -> Iterator[Any]:
+        """The run's plant: this worker's instance, reset, or a new one; see the class."""
+        from plant_fmu.runtime import PlantInstance
+
+        path = Path(fmu).resolve()
+        stat = path.stat()  # a rebuilt FMU is another FMU
+        key = (str(path), stat.st_mtime_ns, stat.st_size, tuple(inputs), tuple(outputs))
+        key += (instance_name,)
+        with self._lock:
+            plant = self._idle.pop(key, None)
+        if plant is not None:
+            try:
+                plant.reset(step_s, parameters, start_time_s)
+                self.reused += 1
+            except Exception:
+                plant.close()
+                raise
+        else:
+            plant = PlantInstance(
+                path, step_s, inputs, outputs, parameters, instance_name, start_time_s
+            )
+            self.made += 1
+        try:
+            yield plant
+        except BaseException:
+            plant.close()
+            raise
+        if not plant.alive or plant.failed:
+            plant.close()
+            return
+        with self._lock:
+            old = self._idle.pop(key, None)
+            self._idle[key] = plant
+        if old is not None:
+            old.close()
+
+    def idle(self) -> list[Any]:
+        """The instances kept for the next runs (none is in use)."""
+        with self._lock:
+            return list(self._idle.values())
+
+    def close(self) -> None:
+        """Free every idle instance (at the process's exit)."""
+        with self._lock:
+            plants, self._idle = list(self._idle.values()), {}
+        for plant in plants:
+            plant.close()
+
+
+#: This process's reused FMU instances (a worker's, or the sweep's own process).
+WORKER_PLANTS = ReusedPlants()
 
 
 def run_task_scenario(task: RunTask) -> Scenario:
@@ -602,6 +694,8 @@ def run_one(task: RunTask) -> dict[str, Any]:
                 out,
                 show_progress=False,
                 say=log.debug,
+                open_plant=WORKER_PLANTS.open if task.reuse_fmu else None,
+                trace_writer="thread",  # no writer process to start for each run
             )
             summary = summarise(result.trace)
             wanted = [m for m in task.metrics if m in TRACE_METRICS]
@@ -946,9 +1040,17 @@ class RayEngine(Engine):
 #: The engines ``--engine`` names.
 ENGINES = ("pool", "dask", "ray")
 
+#: Runs after which a pool worker (with its FMU instance) is replaced. A worker's start
+#: (spawn, imports) took 0.8 s here, so recycling costs 1.6 ms a run at 500, against
+#: some 160 ms for a short run; a worker's memory grew by 7 KiB a run (3.5 MiB by then).
+RECYCLE_AFTER = 500
+
 
 def make_engine(
-    name: str, workers: int | None = None, address: str | None = None, recycle_after: int = 100
+    name: str,
+    workers: int | None = None,
+    address: str | None = None,
+    recycle_after: int = RECYCLE_AFTER,
 ) -> Engine:
     """The engine ``name`` of :data:`ENGINES`.
 
@@ -962,7 +1064,7 @@ def make_engine(
         An existing Dask scheduler (``tcp://host:8786``) or Ray cluster (``ray://host:10001``,
         ``auto``).
     recycle_after : int
-        Pool only: runs per worker process before it is replaced.
+        Pool only: runs per worker process before it is replaced (:data:`RECYCLE_AFTER`).
 
     Raises
     ------
@@ -1263,8 +1365,9 @@ class SweepProgress:
         self.stream.flush()
 
 
-def tasks_of(spec: SweepSpec, folder: Path) -> list[RunTask]:
-    """The runs of a sweep, in run order (traces under ``folder/traces`` when kept)."""
+def tasks_of(spec: SweepSpec, folder: Path, reuse_fmu: bool = True) -> list[RunTask]:
+    """The runs of a sweep, in run order (traces under ``folder/traces`` when kept;
+    ``reuse_fmu``: each on its worker's FMU instance, reset, see :class:`ReusedPlants`)."""
     out = []
     for index, parameters in enumerate(spec.parameters()):
         trace = str((folder / "traces" / f"run-{index:04d}.mcap").resolve())
@@ -1277,6 +1380,7 @@ def tasks_of(spec: SweepSpec, folder: Path) -> list[RunTask]:
                 duration_s=spec.duration_s,
                 metrics=spec.metrics,
                 trace=trace if spec.keep_traces else None,
+                reuse_fmu=reuse_fmu,
             )
         )
     return out
@@ -1291,6 +1395,7 @@ def run_sweep(
     retry_failed: bool = False,
     progress: Callable[[int, int, int], object] | None = None,
     say: Callable[[str], object] = log.info,
+    reuse_fmu: bool = True,
 ) -> SweepReport:
     """Run every run of ``spec`` on ``engine``, each row appended to ``table`` as it finishes.
 
@@ -1316,13 +1421,16 @@ def run_sweep(
         (:class:`SweepProgress`).
     say : callable
         One-line notices.
+    reuse_fmu : bool
+        Run on each worker's FMU instance, reset between runs (:class:`ReusedPlants`);
+        False: a new instance for every run.
 
     Returns
     -------
     SweepReport
         Counts, times, and the table's rows.
     """
-    tasks = tasks_of(spec, table.folder)
+    tasks = tasks_of(spec, table.folder, reuse_fmu)
     old = table.rows() if resume else []
     done = table.done(r for r in old if not retry_failed or r.get("status") == "ok")
     todo = [t for t in tasks if table.key(dict(t.parameters)) not in done]

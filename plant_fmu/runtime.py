@@ -175,13 +175,7 @@ class PlantInstance:
         self.messages: list[str] = []
         self._failed = False  # a call failed: the FMU refuses fmi2Terminate (only free)
         self._vars = {v.name: v for v in self.model_description.modelVariables}
-        problems = [
-            f"{self.fmu}: no variable named {n!r}"
-            for n in [*inputs, *outputs, *(parameters or {})]
-            if n not in self._vars
-        ]
-        if problems:
-            raise ConfigError(f"{self.fmu}: unknown variables", problems)
+        self._check_names([*inputs, *outputs, *(parameters or {})])
         self.input_names = list(inputs)
         self.output_names = list(outputs)
         self._owns_unzip = unzip_dir is None
@@ -210,15 +204,70 @@ class PlantInstance:
         self._call(self._slave.instantiate, "fmi2Instantiate", callbacks=self._callbacks)
         self._alive = True
         try:
-            self._call(self._slave.setupExperiment, "fmi2SetupExperiment", startTime=start_time_s)
-            self._call(self._slave.enterInitializationMode, "fmi2EnterInitializationMode")
-            for name, value in (parameters or {}).items():
-                self.set(name, value)
-            self._call(self._slave.exitInitializationMode, "fmi2ExitInitializationMode")
+            self._initialize(parameters)
         except Exception:
             self.close()
             raise
         self._prepare_fast_path()
+
+    def _check_names(self, names: Sequence[str]) -> None:
+        problems = [f"{self.fmu}: no variable named {n!r}" for n in names if n not in self._vars]
+        if problems:
+            raise ConfigError(f"{self.fmu}: unknown variables", problems)
+
+    def _initialize(self, parameters: Mapping[str, float | int | bool] | None) -> None:
+        """Set-up, parameters and initialization, from the instantiated state."""
+        self._call(self._slave.setupExperiment, "fmi2SetupExperiment", startTime=self.start_time_s)
+        self._call(self._slave.enterInitializationMode, "fmi2EnterInitializationMode")
+        for name, value in (parameters or {}).items():
+            self.set(name, value)
+        self._call(self._slave.exitInitializationMode, "fmi2ExitInitializationMode")
+
+    def reset(
+        self,
+        step_s: float,
+        parameters: Mapping[str, float | int | bool] | None = None,
+        start_time_s: float = 0.0,
+    ) -> None:
+        """Run again from the start on the same instance, with new parameters.
+
+        ``fmi2Reset`` puts the FMU in the state ``fmi2Instantiate`` left it in (every
+        variable at its start value), then set-up, the parameters and initialization
+        run as in the constructor: the instance behaves as a new one made with the same
+        inputs and outputs, without extracting, loading and instantiating the FMU again.
+
+        Parameters
+        ----------
+        step_s : float
+            Communication step of the new run, s.
+        parameters : mapping, optional
+            Start values to set before initialization, by variable name.
+        start_time_s : float
+            Start time of the new run, s.
+
+        Raises
+        ------
+        FmuError
+            The instance is closed, or failed earlier (a failed instance is only freed:
+            make a new PlantInstance), or a call of the reset or initialization failed.
+        ConfigError
+            A non-positive step, or a parameter the FMU does not have.
+        """
+        if not self._alive or self._failed:
+            state = "closed" if not self._alive else "failed earlier"
+            raise FmuError(
+                f"{self.fmu.name}: cannot reset an instance that {state}: make a new one",
+                function="fmi2Reset",
+            )
+        if not step_s > 0.0:
+            raise ConfigError(f"step_s = {step_s} must be positive")
+        self._check_names(list(parameters or {}))
+        self._call(self._slave.reset, "fmi2Reset")
+        self.step_s = float(step_s)
+        self.start_time_s = float(start_time_s)
+        self.tick = 0
+        self.messages.clear()
+        self._initialize(parameters)
 
     # ---- logging and status checks -------------------------------------
 
@@ -372,6 +421,11 @@ class PlantInstance:
     @property
     def alive(self) -> bool:
         return self._alive
+
+    @property
+    def failed(self) -> bool:
+        """A call failed: the instance can only be closed (not reset)."""
+        return self._failed
 
     def __enter__(self) -> PlantInstance:
         return self

@@ -26,6 +26,7 @@ from hilcan import cli
 from hilcan.errors import ConfigError
 from hilcan.sweep import (
     STABILITY_COLOURS,
+    WORKER_PLANTS,
     Engine,
     ResultsTable,
     RunTask,
@@ -35,6 +36,7 @@ from hilcan.sweep import (
     load_spec,
     make_engine,
     read_table,
+    run_one,
     run_sweep,
     scenario_text,
 )
@@ -210,7 +212,13 @@ def test_sweep_row_is_the_same_run_as_hilcan_run(
     assert cli.main([*argv, "--out", str(out), "--no-progress", "--json"]) == 0
     single = json.loads(capsys.readouterr().out)
     assert single["peak contact force N"] == row["peak contact force N"]
-    swept, alone = TraceReader(Path(row["trace"])), TraceReader(out)
+    assert_same_run(Path(row["trace"]), out)
+
+
+def assert_same_run(swept_trace: Path, single_trace: Path) -> None:
+    """Two traces of one run: every frame byte for byte, every decoded signal, the plant's
+    truth and the controller's internals identical (`hilcan trace compare`)."""
+    swept, alone = TraceReader(swept_trace), TraceReader(single_trace)
     diffs, notes = compare(swept, alone)
     assert notes == ["/controller/internals:mode: not numeric, not compared"]
     assert np.array_equal(
@@ -222,6 +230,84 @@ def test_sweep_row_is_the_same_run_as_hilcan_run(
     assert decoded
     assert len(diffs) > len(decoded)  # decoded signals, truth and internals
     assert all(d.max_abs == 0.0 and d.aligned == "identical times" for d in diffs)
+
+
+def test_reused_fmu_instance_runs_as_a_new_one(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Two sweep runs in this process on one FMU instance, reset between them: the second,
+    after a run with other plant parameters (a load mass and a rope stiffness that the
+    second run does not set: back at the FMU's start values), gives the trace that
+    `hilcan run` makes on a new instance."""
+    base = PULSED.read_text()
+
+    def task(index: int, values: dict[str, float], trace: Path | None = None) -> RunTask:
+        return RunTask(
+            index=index,
+            parameters=tuple(values.items()),
+            base_path=str(PULSED),
+            base_text=base,
+            duration_s=0.5,
+            metrics=("peak contact force N", "cycles"),
+            trace=None if trace is None else str(trace),
+        )
+
+    WORKER_PLANTS.close()
+    made, reused = WORKER_PLANTS.made, WORKER_PLANTS.reused
+    try:
+        other = {"plant.load_mass_kg": 900.0, "plant.rope_stiffness_N_m": 1e6}
+        first = run_one(task(0, {**other, "controller.k_d_n_per_m": 5e4}))
+        (plant,) = WORKER_PLANTS.idle()  # the one instance, kept between runs
+        second = run_one(task(1, {"controller.k_d_n_per_m": 2e5}, tmp_path / "reused.mcap"))
+        assert WORKER_PLANTS.idle() == [plant]
+        assert (WORKER_PLANTS.made - made, WORKER_PLANTS.reused - reused) == (1, 1)
+    finally:
+        WORKER_PLANTS.close()
+    assert not plant.alive  # freed by close()
+    assert first["status"] == second["status"] == "ok", (first, second)
+    assert first["cycles"] == second["cycles"] == 150
+    assert first["peak contact force N"] != second["peak contact force N"]
+    own = tmp_path / "pulsed_kd2e5.toml"
+    own.write_text(base.replace("[controller]\n", "[controller]\nk_d_n_per_m = 2e5\n"))
+    out = tmp_path / "single.mcap"
+    argv = ["run", "--scenario", str(own), "--duration", "0.5", "--interface", "virtual"]
+    assert cli.main([*argv, "--out", str(out), "--no-progress", "--json"]) == 0
+    single = json.loads(capsys.readouterr().out)
+    assert single["peak contact force N"] == second["peak contact force N"]
+    assert_same_run(tmp_path / "reused.mcap", out)
+
+
+def test_plant_reset_is_a_new_instance() -> None:
+    """PlantInstance.reset: the same outputs, step by step, as a new instance with the
+    new parameters and step; a failed instance is not reset."""
+    from hilcan.errors import FmuError
+    from plant_fmu import fmu_path
+    from plant_fmu.runtime import PlantInstance
+
+    fmu = fmu_path("stick_cylinder")
+    inputs, outputs = ["u_V"], ["extension_m", "p_A_Pa", "p_B_Pa"]
+
+    def trajectory(plant: PlantInstance) -> list[list[float]]:
+        seen = []
+        for k in range(200):
+            plant.set_inputs([3.0 if k < 100 else -2.0])
+            plant.step()
+            seen.append(plant.outputs())
+        return seen
+
+    with PlantInstance(fmu, 1e-3, inputs, outputs, {"load_mass_kg": 900.0}) as reused:
+        first = trajectory(reused)
+        reused.reset(2e-3, {"rope_stiffness_N_m": 1e6})
+        assert (reused.tick, reused.step_s) == (0, 2e-3)
+        again = trajectory(reused)
+        with PlantInstance(fmu, 2e-3, inputs, outputs, {"rope_stiffness_N_m": 1e6}) as new:
+            assert again == trajectory(new)
+        assert again != first
+        with pytest.raises(FmuError, match="outside"):
+            reused.reset(1e-3, {"load_mass_kg": -1.0})
+        assert reused.failed
+        with pytest.raises(FmuError, match="cannot reset an instance that failed earlier"):
+            reused.reset(1e-3)
 
 
 def test_dask_local_cluster_gives_the_same_table(

@@ -7,7 +7,7 @@ from pathlib import Path
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    from hilcan.sweep import ENGINES, list_sweeps
+    from hilcan.sweep import ENGINES, RECYCLE_AFTER, list_sweeps
 
     p = sub.add_parser(
         "sweep",
@@ -33,11 +33,19 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "--workers", type=int, metavar="N", help="local workers (default: the CPU count)"
     )
     p.add_argument(
+        "--recycle",
         "--recycle-after",
+        dest="recycle_after",
         type=int,
-        default=100,
+        default=RECYCLE_AFTER,
         metavar="N",
-        help="pool: replace a worker process after N runs (default 100)",
+        help="pool: replace a worker process (and its FMU instance) after N runs "
+        f"(default {RECYCLE_AFTER})",
+    )
+    p.add_argument(
+        "--no-fmu-reuse",
+        action="store_true",
+        help="a new FMU instance for every run (default: one per worker, reset between runs)",
     )
     p.add_argument("--out", type=Path, help="the sweep's folder (default sweeps/<name>)")
     p.add_argument(
@@ -75,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
     if args.workers is not None and args.workers < 1:
         raise ConfigError(f"--workers {args.workers}: must be at least 1")
     if args.recycle_after < 1:
-        raise ConfigError(f"--recycle-after {args.recycle_after}: must be at least 1")
+        raise ConfigError(f"--recycle {args.recycle_after}: must be at least 1")
     runs = spec.parameters()
     if args.check:
         print(
@@ -99,6 +107,7 @@ def run(args: argparse.Namespace) -> int:
             retry_failed=args.retry_failed,
             progress=progress,
             say=launcher.notice,
+            reuse_fmu=not args.no_fmu_reuse,
         )
     print("\n".join(report.lines()))
     if spec.plot == "stability-map" and len(spec.parameter_names) >= 2 and report.rows:

@@ -216,7 +216,12 @@ def run_only(args: argparse.Namespace) -> int:
     elif args.only == "sweep":
         from bench import sweep
 
-        r = sweep.run_bench(16 if args.quick else 64, 8 if args.quick else 16, say=say)
+        r = sweep.run_bench(
+            16 if args.quick else 64,
+            8 if args.quick else 16,
+            say=say,
+            reuse_pairs=8 if args.quick else 16,
+        )
         sweep.print_report(r)
         ok = r["speedup"]["1_worker"]["failed"] == 0 and r["speedup"]["2_workers"]["failed"] == 0
     else:

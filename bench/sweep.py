@@ -11,13 +11,19 @@
    two when installed) against the run's own time: the same runs on 2 workers,
    ``overhead = wall * workers / runs - mean run time`` (the run time measured inside the
    worker), and the engine's start-up time apart.
+3. What reusing the FMU instance saves: the same short run in this process, alternately on
+   the reused instance (reset) and on a new one (extracted, loaded, instantiated, freed).
 
-These machines are shared and noisy: read the ratios, and run it again before believing one.
+Beside each figure, the machine's load average (1 minute) at its start and end: these
+machines are shared and noisy (a load above the 2 cores leaves the 2 workers less than two
+cores); read the ratios, and run it again before believing one. ``--quick`` (16 runs, 8 per
+engine) takes about a minute and a half here, the full run (64, 16) about two minutes.
 """
 
 from __future__ import annotations
 
 import importlib.util
+import os
 import statistics
 import tempfile
 import time
@@ -27,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from hilcan.sweep import ResultsTable, SweepSpec, load_spec, make_engine, run_sweep
+from hilcan.sweep import ResultsTable, SweepSpec, load_spec, make_engine, run_one, run_sweep
 
 #: Simulated time of each run, s: short, so that 64 runs on one worker take about 30 s here.
 RUN_DURATION_S = 0.1
@@ -45,20 +51,32 @@ def _spec(folder: Path, runs: int) -> SweepSpec:
     return load_spec(path)
 
 
-def _timed_sweep(engine: Any, spec: SweepSpec, folder: Path) -> dict[str, float]:
-    """One sweep on a warm engine: wall time, the runs' own times, failures."""
+def load_average() -> float:
+    """The machine's 1-minute load average (others' work shows here)."""
+    return os.getloadavg()[0]
+
+
+def _timed_sweep(engine: Any, spec: SweepSpec, folder: Path) -> dict[str, Any]:
+    """One sweep on a warm engine: wall time, the runs' own times, failures, load."""
     warm = _spec(folder / "warm", engine.capacity()) if engine.capacity() else spec
     run_sweep(warm, engine, ResultsTable(folder / "warm", warm.parameter_names, "csv"))
     table = ResultsTable(folder / "timed", spec.parameter_names, "csv")
+    load = [load_average()]
     t0 = time.monotonic()
     report = run_sweep(spec, engine, table)
     wall = time.monotonic() - t0
+    load.append(load_average())
     run_times = [r["wall_s"] for r in report.rows if isinstance(r.get("wall_s"), float)]
-    return _figures(len(report.rows), report.failed, wall, run_times, engine.capacity())
+    return _figures(len(report.rows), report.failed, wall, run_times, engine.capacity(), load)
 
 
 def _figures(
-    runs: int, failed: int, wall_s: float, run_times: list[float], workers: int
+    runs: int,
+    failed: int,
+    wall_s: float,
+    run_times: list[float],
+    workers: int,
+    load: list[float],
 ) -> dict[str, Any]:
     return {
         "runs": runs,
@@ -70,6 +88,40 @@ def _figures(
         "run_times_s": run_times,
         # how busy the engine kept its workers: the runs' own time over workers x wall
         "parallel_efficiency": sum(run_times) / (workers * wall_s),
+        "load_average": load,
+    }
+
+
+def fmu_reuse(pairs: int) -> dict[str, Any]:
+    """The run's own time on the reused FMU instance and on a new one, alternately, in
+    this process (:func:`hilcan.sweep.run_one`); medians, and the saving per run."""
+    from hilcan.sweep import WORKER_PLANTS, tasks_of
+
+    with tempfile.TemporaryDirectory(prefix="bench-sweep-reuse-") as tmp:
+        spec = _spec(Path(tmp), pairs)
+        times: dict[bool, list[float]] = {True: [], False: []}
+        load = [load_average()]
+        for i, (reused, new) in enumerate(
+            zip(tasks_of(spec, Path(tmp)), tasks_of(spec, Path(tmp), False), strict=True)
+        ):
+            if i == 0:  # warm: imports, and the instance to reuse
+                run_one(reused)
+                run_one(new)
+            for task in (reused, new) if i % 2 else (new, reused):
+                row = run_one(task)
+                if row["status"] != "ok":
+                    raise RuntimeError(f"bench run failed: {row['error']}")
+                times[task.reuse_fmu].append(row["wall_s"])
+        load.append(load_average())
+        WORKER_PLANTS.close()
+    on, off = statistics.median(times[True]), statistics.median(times[False])
+    return {
+        "pairs": pairs,
+        "run_time_reused_median_s": on,
+        "run_time_new_instance_median_s": off,
+        "saving_per_run_s": off - on,
+        "saving_to_run_time": (off - on) / off,
+        "load_average": load,
     }
 
 
@@ -80,9 +132,12 @@ def _folder(root: Path, name: str) -> Path:
 
 
 def run_bench(
-    runs: int = 64, overhead_runs: int = 16, say: Callable[[str], object] = print
+    runs: int = 64,
+    overhead_runs: int = 16,
+    say: Callable[[str], object] = print,
+    reuse_pairs: int = 16,
 ) -> dict[str, Any]:
-    """The two measurements; see the module's docstring.
+    """The three measurements; see the module's docstring.
 
     Parameters
     ----------
@@ -92,12 +147,16 @@ def run_bench(
         Runs per engine for the overhead.
     say : callable
         Progress notices.
+    reuse_pairs : int
+        Runs on the reused FMU instance, and as many on a new one.
 
     Returns
     -------
     dict
-        ``speedup`` (1 and 2 workers, their ratio) and ``engines`` (per engine: start-up,
-        wall, mean run time, overhead per run and its ratio to the run time), ``wall_s``.
+        ``speedup`` (1 and 2 workers, their ratio), ``engines`` (per engine: start-up,
+        wall, mean run time, overhead per run and its ratio to the run time),
+        ``fmu_reuse`` (run times with and without), each with ``load_average`` (at the
+        start and end of each part), and ``wall_s``.
     """
     t_start = time.monotonic()
     out: dict[str, Any] = {"run_duration_s": RUN_DURATION_S, "runs": runs}
@@ -119,6 +178,7 @@ def run_bench(
                 sum(m["wall_s"] for m in ms),
                 [t for m in ms for t in m["run_times_s"]],
                 w,
+                [x for m in ms for x in m["load_average"]],
             )
             for w, ms in parts.items()
         }
@@ -140,6 +200,7 @@ def run_bench(
                 continue
             say(f"sweep: engine {name}, {overhead_runs} runs on 2 workers ...")
             t0 = time.monotonic()
+            load = load_average()
             with make_engine(name, 2) as engine:
                 started = time.monotonic() - t0
                 m = _timed_sweep(engine, small, _folder(root, f"e-{name}"))
@@ -149,28 +210,38 @@ def run_bench(
                 **m,
                 "workers": workers,
                 "start_s": started,
+                "load_average": [load, *m["load_average"]],
                 "overhead_per_run_s": overhead,
                 "overhead_to_run_time": overhead / m["run_time_mean_s"],
             }
         out["engines"] = engines
+    say(f"sweep: FMU instance reused or new, {reuse_pairs} runs each ...")
+    out["fmu_reuse"] = fmu_reuse(reuse_pairs)
     out["wall_s"] = time.monotonic() - t_start
     return out
+
+
+def _load(m: dict[str, Any]) -> str:
+    values = m.get("load_average") or []
+    return f"load {min(values):.1f}-{max(values):.1f}" if values else "load ?"
 
 
 def print_report(r: dict[str, Any]) -> None:
     s = r["speedup"]
     one, two = s["1_worker"], s["2_workers"]
     print(f"\n== sweep: {r['runs']} lockstep runs of {r['run_duration_s']} s (pulsed, K_D)")
+    print("   (a shared machine: the 1-minute load average beside each figure)")
     for label, m in (("1 worker ", one), ("2 workers", two)):
         print(
             f"  pool, {label}: {m['wall_s']:6.1f} s, {m['runs_per_s']:5.2f} runs/s, "
             f"run time median {m['run_time_median_s'] * 1e3:6.0f} ms, workers busy "
-            f"{m['parallel_efficiency']:.0%}, {m['failed']} failed"
+            f"{m['parallel_efficiency']:.0%}, {m['failed']} failed; {_load(m)}"
         )
     verdict = "meets" if s["meets_target"] else "misses"
+    both = {"load_average": [*one["load_average"], *two["load_average"]]}
     print(
         f"  speed-up 2 over 1 worker: {s['speedup_2_over_1']:.2f} "
-        f"({verdict} the target {s['target']:.1f})"
+        f"({verdict} the target {s['target']:.1f}); {_load(both)}"
     )
     print("\n== per-run overhead of each engine (2 workers; against the run's own time)")
     for name, e in r["engines"].items():
@@ -180,6 +251,13 @@ def print_report(r: dict[str, Any]) -> None:
         print(
             f"  {name:5} start {e['start_s']:5.1f} s; {e['runs_per_s']:5.2f} runs/s; run time "
             f"{e['run_time_mean_s'] * 1e3:6.0f} ms; overhead {e['overhead_per_run_s'] * 1e3:6.1f}"
-            f" ms per run ({e['overhead_to_run_time']:.1%} of it)"
+            f" ms per run ({e['overhead_to_run_time']:.1%} of it); {_load(e)}"
         )
+    f = r["fmu_reuse"]
+    print("\n== the FMU instance reused (reset) or new, run by run in one process")
+    print(
+        f"  run time median: reused {f['run_time_reused_median_s'] * 1e3:.0f} ms, new "
+        f"{f['run_time_new_instance_median_s'] * 1e3:.0f} ms: {f['saving_per_run_s'] * 1e3:.1f}"
+        f" ms saved per run ({f['saving_to_run_time']:.1%}); {_load(f)}"
+    )
     print(f"\nwall time {r['wall_s']:.0f} s")

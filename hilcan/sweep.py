@@ -48,6 +48,7 @@ import math
 import multiprocessing
 import os
 import re
+import shutil
 import signal
 import sys
 import tempfile
@@ -100,7 +101,9 @@ __all__ = [
     "read_table",
     "run_one",
     "run_sweep",
+    "save_stability_map",
     "scenario_text",
+    "stability_boundary",
     "toml_literal",
 ]
 
@@ -565,11 +568,16 @@ class ReusedPlants:
     loaded and instantiated once per worker, not once per run. An instance is taken out
     while a run uses it (two runs at once in one process get one each); one that failed
     (an FMI error) or whose run raised is freed, and the next run makes a new one. Every
-    instance is freed, and its extracted folder removed, when the process exits.
+    instance is freed, and its extracted folder removed, when the process exits. The FMUs
+    are extracted under :data:`FMU_ROOT` in a folder named after the process: a worker
+    that is killed (Ray ends its workers so) cannot remove its own, so the folders of
+    processes that are gone are removed when an instance is next made.
     """
 
     def __init__(self) -> None:
         self._idle: dict[tuple[Any, ...], Any] = {}
+        self._folders: dict[int, Path] = {}  # id(plant) -> its extracted FMU
+        self._root: Path | None = None
         self._lock = threading.Lock()
         self.made = 0
         """Instances made (a new one per FMU and after a failure)."""
@@ -589,8 +597,6 @@ class ReusedPlants:
         start_time_s: float = 0.0,
     ) -> Iterator[Any]:
         """The run's plant: this worker's instance, reset, or a new one; see the class."""
-        from plant_fmu.runtime import PlantInstance
-
         path = Path(fmu).resolve()
         stat = path.stat()  # a rebuilt FMU is another FMU
         key = (str(path), stat.st_mtime_ns, stat.st_size, tuple(inputs), tuple(outputs))
@@ -602,26 +608,63 @@ class ReusedPlants:
                 plant.reset(step_s, parameters, start_time_s)
                 self.reused += 1
             except Exception:
-                plant.close()
+                self._free(plant)
                 raise
         else:
-            plant = PlantInstance(
+            plant = self._new(
                 path, step_s, inputs, outputs, parameters, instance_name, start_time_s
             )
-            self.made += 1
         try:
             yield plant
         except BaseException:
-            plant.close()
+            self._free(plant)
             raise
         if not plant.alive or plant.failed:
-            plant.close()
+            self._free(plant)
             return
         with self._lock:
             old = self._idle.pop(key, None)
             self._idle[key] = plant
         if old is not None:
-            old.close()
+            self._free(old)
+
+    def _new(
+        self,
+        path: Path,
+        step_s: float,
+        inputs: Sequence[str],
+        outputs: Sequence[str],
+        parameters: Mapping[str, float | int | bool] | None,
+        instance_name: str,
+        start_time_s: float,
+    ) -> Any:
+        from fmpy import extract
+
+        from plant_fmu.runtime import PlantInstance
+
+        with self._lock:
+            if self._root is None:
+                FMU_ROOT.mkdir(parents=True, exist_ok=True)
+                _remove_folders_of_gone_processes(FMU_ROOT)
+                self._root = Path(tempfile.mkdtemp(prefix=f"pid-{os.getpid()}-", dir=FMU_ROOT))
+            folder = Path(tempfile.mkdtemp(prefix="fmu-", dir=self._root))
+        try:
+            extract(path, unzipdir=folder)
+            plant = PlantInstance(
+                path, step_s, inputs, outputs, parameters, instance_name, start_time_s, folder
+            )
+        except BaseException:
+            shutil.rmtree(folder, ignore_errors=True)
+            raise
+        self._folders[id(plant)] = folder
+        self.made += 1
+        return plant
+
+    def _free(self, plant: Any) -> None:
+        plant.close()
+        folder = self._folders.pop(id(plant), None)
+        if folder is not None:
+            shutil.rmtree(folder, ignore_errors=True)
 
     def idle(self) -> list[Any]:
         """The instances kept for the next runs (none is in use)."""
@@ -633,7 +676,30 @@ class ReusedPlants:
         with self._lock:
             plants, self._idle = list(self._idle.values()), {}
         for plant in plants:
-            plant.close()
+            self._free(plant)
+        if self._root is not None and not self._folders:
+            shutil.rmtree(self._root, ignore_errors=True)
+            self._root = None
+
+
+#: Where sweep workers extract the FMUs they reuse: one folder per process,
+#: ``pid-<pid>-*``.
+FMU_ROOT: Path = Path(tempfile.gettempdir()) / "hilcan-sweep-fmus"
+
+
+def _remove_folders_of_gone_processes(root: Path) -> None:
+    """Remove the ``pid-<pid>-*`` folders under ``root`` of processes that are gone."""
+    for folder in root.glob("pid-*"):
+        try:
+            pid = int(folder.name.split("-")[1])
+        except (IndexError, ValueError):
+            continue
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            shutil.rmtree(folder, ignore_errors=True)
+        except PermissionError:  # another user's live process
+            continue
 
 
 #: This process's reused FMU instances (a worker's, or the sweep's own process).
@@ -1506,6 +1572,7 @@ def draw_stability_map(
     y: str,
     boundary: np.ndarray | None = None,
     title: str = "",
+    boundary_label: str = "stability boundary",
 ) -> Figure:
     """The stability map of a sweep over two keys: one cell per run, coloured by class
     and labelled with its oscillation growth.
@@ -1519,10 +1586,12 @@ def draw_stability_map(
         The keys on the horizontal and vertical axes (log scales when the values span
         more than a decade).
     boundary : ndarray, optional
-        Points ``(x, y)`` of a stability boundary in the same units, drawn over the map:
-        the hook for the Nyquist boundary of ``hilcan analyze stability``.
+        Points ``(x, y)`` of a stability boundary in the same units, drawn over the map
+        (the Nyquist boundary of ``hilcan analyze stability``: :func:`stability_boundary`).
     title : str
         The figure's title.
+    boundary_label : str
+        The boundary's entry in the legend.
 
     Returns
     -------
@@ -1554,7 +1623,7 @@ def draw_stability_map(
             axis("log")
     if boundary is not None and len(boundary):
         b = np.asarray(boundary, dtype=float)
-        ax.plot(b[:, 0], b[:, 1], "k-", lw=2, label="stability boundary")
+        ax.plot(b[:, 0], b[:, 1], "k-", lw=2)
     for r in rows:  # each cell's growth (see classify_oscillation)
         g = r.get("oscillation growth")
         if r.get("status") == "ok" and _is_number(g) and math.isfinite(g):
@@ -1565,13 +1634,166 @@ def draw_stability_map(
     ax.set_ylabel(y)
     ax.grid(False)
     present = {k for k in kinds if (grid == kinds.index(k)).any()}
-    ax.legend(
-        handles=[Patch(color=c, label=k) for k, c in STABILITY_COLOURS.items() if k in present],
-        loc="upper left",
-        fontsize=8,
-    )
+    handles: list[Any] = [
+        Patch(color=c, label=k) for k, c in STABILITY_COLOURS.items() if k in present
+    ]
+    if boundary is not None and len(boundary):
+        from matplotlib.lines import Line2D
+
+        handles.append(Line2D([], [], color="k", lw=2, label=boundary_label))
+    ax.legend(handles=handles, loc="upper left", fontsize=8)
     fig.suptitle(title or "stability map")
     return fig
+
+
+#: The sweep keys the loop of eq 10 (``hilcan analyze stability``) is drawn over: the
+#: environment's stiffness, on the horizontal axis of the boundary.
+BOUNDARY_X = "plant.rope_stiffness_N_m"
+
+
+def stability_boundary(
+    spec: SweepSpec,
+    y: str,
+    x_range: tuple[float, float],
+    y_range: tuple[float, float],
+    n: int = 25,
+) -> np.ndarray:
+    """The Nyquist stability boundary of ``hilcan analyze stability`` over K_e and ``y``.
+
+    For each of ``n`` values of ``y`` (log-spaced over a positive ``y_range``), the scenario of the
+    sweep's base with that value (and the spec's other settings) gives the loop of eq 10
+    (:func:`hilcan.commands.analyze.loop_parameters`, the sampled loop with the paper's
+    pole); K_e (``plant.rope_stiffness_N_m``, which the loop takes as it is) is scanned over
+    ``x_range`` on a log grid, and the first change from stable to unstable is found by
+    bisection on the closed-loop poles to 0.5 %; the Nyquist verdict
+    (:func:`controller.stability.analyse`: encirclements of -1, checked against the poles)
+    must be stable just below the point and unstable just above it, else the point is
+    left out (with a warning).
+
+    Parameters
+    ----------
+    spec : SweepSpec
+        The sweep (its base scenario must be one ``hilcan analyze stability`` takes).
+    y : str
+        The key on the vertical axis, e.g. ``"controller.k_d_n_per_m"`` or
+        ``"controller.m_d_kg"``.
+    x_range, y_range : tuple of float
+        The K_e range (N/m) to search, and the range of ``y``.
+    n : int
+        Values of ``y``.
+
+    Returns
+    -------
+    ndarray
+        ``(K_e, y)`` points, shape ``(m, 2)``: one per value of ``y`` where the loop turns
+        unstable inside ``x_range`` (``m <= n``).
+
+    Raises
+    ------
+    ConfigError
+        The base scenario is not one the analysis takes (another plant, position mode).
+    """
+    import dataclasses
+
+    from can_bridge.scenario import scenario_from_text
+    from controller.stability import analyse, discrete_loop
+    from hilcan.commands.analyze import loop_parameters
+
+    def stable_by_poles(q: Any) -> bool:
+        loop = discrete_loop(q)
+        return loop.unstable(loop.closed_loop_poles) == 0
+
+    first = spec.parameters()[0]
+    x_grid = np.geomspace(x_range[0], x_range[1], 33)
+    spaced = np.geomspace if y_range[0] > 0 else np.linspace
+    points = []
+    for value in spaced(y_range[0], y_range[1], n):
+        values = {**spec.overrides(first), y: float(value)}
+        scenario = scenario_from_text(scenario_text(spec.base_text, values), spec.base)
+        p = loop_parameters(scenario)
+        at = [stable_by_poles(dataclasses.replace(p, k_e_n_per_m=float(k))) for k in x_grid]
+        turn = next((i for i in range(1, len(at)) if at[i - 1] and not at[i]), None)
+        if turn is None:
+            continue
+        lo, hi = float(x_grid[turn - 1]), float(x_grid[turn])
+        while hi / lo > 1.005:
+            mid = math.sqrt(lo * hi)
+            if stable_by_poles(dataclasses.replace(p, k_e_n_per_m=mid)):
+                lo = mid
+            else:
+                hi = mid
+        below = analyse(dataclasses.replace(p, k_e_n_per_m=lo))
+        above = analyse(dataclasses.replace(p, k_e_n_per_m=hi))
+        if not (below.stable and below.consistent and above.consistent) or above.stable:
+            log.warning("the Nyquist verdict and the poles disagree at %s = %g", y, value)
+            continue
+        points.append((math.sqrt(lo * hi), float(value)))
+    return np.array(points, dtype=float).reshape(-1, 2)
+
+
+def save_stability_map(
+    spec: SweepSpec,
+    rows: Sequence[Mapping[str, Any]],
+    folder: Path,
+    say: Callable[[str], object] = log.info,
+    boundary_points: int = 25,
+) -> Path:
+    """The stability map of a finished sweep as ``folder/<name>.png``, over its first two
+    keys, with the Nyquist boundary of ``hilcan analyze stability`` overlaid when the
+    horizontal key is :data:`BOUNDARY_X` and the base scenario is one the analysis takes
+    (its points also in ``folder/nyquist-boundary.csv``).
+
+    Parameters
+    ----------
+    spec : SweepSpec
+        The sweep (two keys or more).
+    rows : sequence of mapping
+        Its rows.
+    folder : Path
+        Where the figure goes.
+    say : callable
+        One-line notices (why there is no boundary).
+    boundary_points : int
+        Points of the boundary (:func:`stability_boundary`).
+
+    Returns
+    -------
+    Path
+        The PNG.
+    """
+    from can_bridge.trace.plots import save_png
+
+    x, y = spec.parameter_names[:2]
+    boundary = None
+    if x == BOUNDARY_X:
+        xs = sorted({float(r[x]) for r in rows})
+        ys = sorted({float(r[y]) for r in rows})
+        x_edges, y_edges = _edges(xs), _edges(ys)
+        try:
+            boundary = stability_boundary(
+                spec,
+                y,
+                (float(x_edges[0]), float(x_edges[-1])),
+                (float(y_edges[0]), float(y_edges[-1])),
+                boundary_points,
+            )
+        except ConfigError as exc:
+            say(f"no Nyquist boundary on the map: {'; '.join(exc.problems) or exc}")
+        else:
+            with (folder / "nyquist-boundary.csv").open("w", encoding="utf-8") as f:
+                f.write(f"{x},{y}\n")
+                f.writelines(f"{float(bx)!r},{float(by)!r}\n" for bx, by in boundary)
+            if not len(boundary):
+                say("the Nyquist boundary does not cross the map: every point is on one side")
+    figure = draw_stability_map(
+        rows,
+        x,
+        y,
+        boundary=boundary,
+        title=spec.description,
+        boundary_label="Nyquist boundary (hilcan analyze stability)",
+    )
+    return save_png(figure, folder / f"{spec.name}.png")
 
 
 def _centre(edges: np.ndarray, i: int) -> float:

@@ -38,7 +38,9 @@ from hilcan.sweep import (
     read_table,
     run_one,
     run_sweep,
+    save_stability_map,
     scenario_text,
+    stability_boundary,
 )
 
 ROOT = Path(__file__).parent.parent
@@ -491,6 +493,49 @@ def test_stability_map_figure_and_the_shipped_study() -> None:
     assert study.plot == "stability-map"
     assert study.parameter_names[:2] == ("plant.rope_stiffness_N_m", "controller.k_d_n_per_m")
     assert "stability" in study.metrics
+
+
+def test_nyquist_boundary_on_the_stability_map(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The boundary over K_e x M_D is where `hilcan analyze stability` turns from stable
+    to unstable (its verdict just below and above a point, through the command line);
+    the map's PNG has it overlaid and its points in a CSV."""
+    spec = load_spec("stability-map-md")
+    boundary = stability_boundary(spec, "controller.m_d_kg", (2.5e5, 3.2e7), (50.0, 3000.0), n=4)
+    assert boundary.shape == (4, 2)
+    assert list(boundary[:, 1]) == pytest.approx(
+        [50.0, 50.0 * 60 ** (1 / 3), 50.0 * 60 ** (2 / 3), 3000.0]
+    )
+    # a heavier target mass (eq 39) moves the boundary to a stiffer environment
+    assert np.all(np.diff(boundary[:, 0]) > 0)
+    k_e, m_d = boundary[1]
+    for factor, stable in ((0.99, True), (1.01, False)):
+        own = tmp_path / f"md-{factor}.toml"
+        own.write_text(
+            scenario_text(
+                PULSED.read_text(),
+                {"plant.rope_stiffness_N_m": float(k_e * factor), "controller.m_d_kg": float(m_d)},
+            )
+        )
+        assert cli.main(["analyze", "stability", str(own), "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["sampled"]["stable"] is stable
+
+    rows = [
+        {"run": i, "status": "ok", "plant.rope_stiffness_N_m": ke, "controller.m_d_kg": md}
+        | {"stability": "settling" if ke < 2e6 else "growing"}
+        for i, (ke, md) in enumerate((ke, md) for md in (100.0, 1000.0) for ke in (1e6, 4e6))
+    ]
+    said: list[str] = []
+    png = save_stability_map(spec, rows, tmp_path, say=said.append, boundary_points=3)
+    assert png == tmp_path / "stability-map-md.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    csv_rows = (tmp_path / "nyquist-boundary.csv").read_text().splitlines()
+    assert csv_rows[0] == "plant.rope_stiffness_N_m,controller.m_d_kg"
+    # y over the map's edges, 31.6 to 3162 kg: the loop is stable up to 3.2e7 N/m at the top
+    points = [tuple(map(float, line.split(","))) for line in csv_rows[1:]]
+    assert [m for _, m in points] == pytest.approx([10**1.5, 10**2.5])
+    assert said == []
 
 
 def test_bench_only_sweep_is_a_choice() -> None:

@@ -69,10 +69,10 @@ def run(args: argparse.Namespace) -> int:
     from hilcan.sweep import (
         ResultsTable,
         SweepProgress,
-        draw_stability_map,
         load_spec,
         make_engine,
         run_sweep,
+        save_stability_map,
     )
 
     if args.retry_failed and not args.resume:
@@ -111,13 +111,7 @@ def run(args: argparse.Namespace) -> int:
         )
     print("\n".join(report.lines()))
     if spec.plot == "stability-map" and len(spec.parameter_names) >= 2 and report.rows:
-        from can_bridge.trace.plots import save_png
-
-        x, y = spec.parameter_names[:2]
-        png = save_png(
-            draw_stability_map(report.rows, x, y, title=spec.description),
-            folder / f"{spec.name}.png",
-        )
+        png = save_stability_map(spec, report.rows, folder, say=launcher.notice)
         print(f"figure: {png}")
     if report.interrupted:
         return 130

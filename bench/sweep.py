@@ -136,6 +136,7 @@ def run_bench(
     overhead_runs: int = 16,
     say: Callable[[str], object] = print,
     reuse_pairs: int = 16,
+    engines: tuple[str, ...] = ("pool", "dask", "ray"),
 ) -> dict[str, Any]:
     """The three measurements; see the module's docstring.
 
@@ -149,6 +150,8 @@ def run_bench(
         Progress notices.
     reuse_pairs : int
         Runs on the reused FMU instance, and as many on a new one.
+    engines : tuple of str
+        The engines whose overhead is measured (those not installed are skipped).
 
     Returns
     -------
@@ -191,10 +194,12 @@ def run_bench(
             "meets_target": speedup >= TARGET_SPEEDUP,
         }
         small = _spec(_folder(root, "small"), overhead_runs)
-        engines: dict[str, Any] = {}
+        measured: dict[str, Any] = {}
         for name, module in (("pool", None), ("dask", "distributed"), ("ray", "ray")):
+            if name not in engines:
+                continue
             if module is not None and importlib.util.find_spec(module) is None:
-                engines[name] = {
+                measured[name] = {
                     "skipped": f"{module} is not installed (pip install hilcan[{name}])"
                 }
                 continue
@@ -206,7 +211,7 @@ def run_bench(
                 m = _timed_sweep(engine, small, _folder(root, f"e-{name}"))
                 workers = engine.capacity()
             overhead = m["wall_s"] * workers / m["runs"] - m["run_time_mean_s"]
-            engines[name] = {
+            measured[name] = {
                 **m,
                 "workers": workers,
                 "start_s": started,
@@ -214,7 +219,7 @@ def run_bench(
                 "overhead_per_run_s": overhead,
                 "overhead_to_run_time": overhead / m["run_time_mean_s"],
             }
-        out["engines"] = engines
+        out["engines"] = measured
     say(f"sweep: FMU instance reused or new, {reuse_pairs} runs each ...")
     out["fmu_reuse"] = fmu_reuse(reuse_pairs)
     out["wall_s"] = time.monotonic() - t_start

@@ -538,6 +538,33 @@ def test_nyquist_boundary_on_the_stability_map(
     assert said == []
 
 
+def test_bench_sweep_figures() -> None:
+    """The bench's parts on a few runs: each figure finite, with its load average."""
+    from bench import sweep as bench_sweep
+
+    said: list[str] = []
+    r = bench_sweep.run_bench(4, 2, say=said.append, reuse_pairs=2, engines=("pool",))
+    s = r["speedup"]
+    assert s["1_worker"]["runs"] == s["2_workers"]["runs"] == 4
+    assert s["1_worker"]["failed"] == s["2_workers"]["failed"] == 0
+    assert s["speedup_2_over_1"] == s["1_worker"]["wall_s"] / s["2_workers"]["wall_s"] > 0
+    assert len(s["1_worker"]["load_average"]) == 4  # start and end of both halves
+    pool = r["engines"]["pool"]
+    assert pool["runs"] == 2
+    assert pool["workers"] == 2
+    assert pool["overhead_per_run_s"] == pytest.approx(
+        pool["wall_s"] * 2 / 2 - pool["run_time_mean_s"]
+    )
+    f = r["fmu_reuse"]
+    assert f["pairs"] == 2
+    assert 0 < f["run_time_reused_median_s"] < 30
+    assert 0 < f["run_time_new_instance_median_s"] < 30
+    assert all(x >= 0 for x in f["load_average"])
+    assert not WORKER_PLANTS.idle()
+    json.dumps(r)  # what the bench writes
+    bench_sweep.print_report(r)
+
+
 def test_bench_only_sweep_is_a_choice() -> None:
     import bench.__main__ as bench_main
 

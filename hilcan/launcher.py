@@ -37,7 +37,7 @@ from can_bridge.scenario import Scenario
 from can_bridge.trace import MergeReport, merge
 from controller.runner import run_controller
 from hilcan import __version__
-from hilcan.errors import HilcanError
+from hilcan.errors import ConfigError, HilcanError
 
 if TYPE_CHECKING:
     from plant_fmu.runtime import PlantInstance
@@ -118,7 +118,7 @@ def run(
     config = bus if bus is not None and bus.kwargs() else default_config()
     embedded = config.resolved().get("interface") == "virtual"
     if not embedded and (open_plant is not None or trace_writer != "process"):
-        raise HilcanError("open_plant and trace_writer are for embedded runs (the virtual bus)")
+        raise ConfigError("open_plant and trace_writer are for embedded runs (the virtual bus)")
     if not embedded:  # a bus that cannot be opened: one error, before any process starts
         open_bus(config).shutdown()
     out = out or default_trace_path(scenario)

@@ -30,7 +30,8 @@ run`` does on python-can's ``virtual`` bus: bridge and controller in one process
 codec, E2E checks, bridge and controller code, then the summary of its trace.
 
 Engines (:data:`ENGINES`, imported only when chosen): a local process pool (spawn start
-method, workers recycled after a number of runs), dask.distributed, Ray. Rows go to a
+method, workers recycled after a number of runs), dask.distributed, Ray. Each worker process
+keeps one FMU instance and resets it between runs (:class:`ReusedPlants`). Rows go to a
 journal (``rows.jsonl``) as they finish; the table (Parquet with pyarrow, else CSV) is
 written from it at the end, also after Ctrl-C; ``--resume`` skips runs whose parameter
 values are already in it.
@@ -726,7 +727,9 @@ def run_one(task: RunTask) -> dict[str, Any]:
     """One lockstep run as ``hilcan run`` makes it, as one row of the results table.
 
     The run's scenario (:func:`run_task_scenario`) runs in this process on python-can's
-    ``virtual`` bus (:func:`hilcan.launcher.run`), its trace is summarised
+    ``virtual`` bus (:func:`hilcan.launcher.run`), on this process's FMU instance reset
+    (:data:`WORKER_PLANTS`, unless the task says otherwise) and with the nodes' traces
+    written from a thread (no writer process to start per run), its trace is summarised
     (:func:`hilcan.summary.summarise`, plus :data:`TRACE_METRICS` when asked for), and the
     trace is deleted unless the task keeps it. Any error of the run is the row's.
 

@@ -6,7 +6,8 @@
    (a load that drifts weighs on both); the target is 0.9 x 2 on a 2-core machine. Beside
    it, how busy the pool kept its workers: the runs' own times over workers x wall time
    (below 1 when the engine leaves a worker idle; a machine loaded by others slows the runs
-   themselves and shows in the run times instead).
+   themselves and shows in the run times instead), and how many cores the workers got (their
+   CPU time over the wall time: 2 workers on a machine others load get less than 2).
 2. The per-run overhead of each engine (local pool, Dask LocalCluster, local Ray; the last
    two when installed) against the run's own time: the same runs on 2 workers,
    ``overhead = wall * workers / runs - mean run time`` (the run time measured inside the
@@ -23,6 +24,7 @@ engine) takes about a minute and a half here, the full run (64, 16) about two mi
 from __future__ import annotations
 
 import importlib.util
+import multiprocessing
 import os
 import statistics
 import tempfile
@@ -56,18 +58,36 @@ def load_average() -> float:
     return os.getloadavg()[0]
 
 
+def children_cpu_s() -> float:
+    """CPU time (user + system) used so far by this process's live child processes (the
+    pool's workers), s, from ``/proc``; 0 where there is no ``/proc``."""
+    ticks = os.sysconf("SC_CLK_TCK")
+    total = 0.0
+    for child in multiprocessing.active_children():
+        try:
+            fields = Path(f"/proc/{child.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += (int(fields[11]) + int(fields[12])) / ticks  # utime, stime
+    return total
+
+
 def _timed_sweep(engine: Any, spec: SweepSpec, folder: Path) -> dict[str, Any]:
-    """One sweep on a warm engine: wall time, the runs' own times, failures, load."""
+    """One sweep on a warm engine: wall time, the runs' own times, failures, load, and the
+    cores the pool's workers got (their CPU time over the wall time)."""
     warm = _spec(folder / "warm", engine.capacity()) if engine.capacity() else spec
     run_sweep(warm, engine, ResultsTable(folder / "warm", warm.parameter_names, "csv"))
     table = ResultsTable(folder / "timed", spec.parameter_names, "csv")
     load = [load_average()]
+    cpu0 = children_cpu_s()
     t0 = time.monotonic()
     report = run_sweep(spec, engine, table)
     wall = time.monotonic() - t0
+    cpu = children_cpu_s() - cpu0
     load.append(load_average())
     run_times = [r["wall_s"] for r in report.rows if isinstance(r.get("wall_s"), float)]
-    return _figures(len(report.rows), report.failed, wall, run_times, engine.capacity(), load)
+    figures = _figures(len(report.rows), report.failed, wall, run_times, engine.capacity(), load)
+    return {**figures, "workers_cpu_s": cpu, "cores_used": cpu / wall}
 
 
 def _figures(
@@ -183,6 +203,10 @@ def run_bench(
                 w,
                 [x for m in ms for x in m["load_average"]],
             )
+            | {
+                "workers_cpu_s": sum(m["workers_cpu_s"] for m in ms),
+                "cores_used": sum(m["workers_cpu_s"] for m in ms) / sum(m["wall_s"] for m in ms),
+            }
             for w, ms in parts.items()
         }
         speedup = per_workers[1]["wall_s"] / per_workers[2]["wall_s"]
@@ -240,7 +264,8 @@ def print_report(r: dict[str, Any]) -> None:
         print(
             f"  pool, {label}: {m['wall_s']:6.1f} s, {m['runs_per_s']:5.2f} runs/s, "
             f"run time median {m['run_time_median_s'] * 1e3:6.0f} ms, workers busy "
-            f"{m['parallel_efficiency']:.0%}, {m['failed']} failed; {_load(m)}"
+            f"{m['parallel_efficiency']:.0%}, {m['failed']} failed; workers got "
+            f"{m['cores_used']:.2f} cores; {_load(m)}"
         )
     verdict = "meets" if s["meets_target"] else "misses"
     both = {"load_average": [*one["load_average"], *two["load_average"]]}

@@ -549,6 +549,8 @@ def test_bench_sweep_figures() -> None:
     assert s["1_worker"]["failed"] == s["2_workers"]["failed"] == 0
     assert s["speedup_2_over_1"] == s["1_worker"]["wall_s"] / s["2_workers"]["wall_s"] > 0
     assert len(s["1_worker"]["load_average"]) == 4  # start and end of both halves
+    assert 0 < s["1_worker"]["cores_used"] <= 1.5  # one worker: GIL-bound, ctypes calls aside
+    assert 0 < s["2_workers"]["cores_used"] <= 2.0 * 1.05  # a 2-core machine
     pool = r["engines"]["pool"]
     assert pool["runs"] == 2
     assert pool["workers"] == 2

@@ -683,9 +683,9 @@ class ReusedPlants:
             self._root = None
 
 
-#: Where sweep workers extract the FMUs they reuse: one folder per process,
-#: ``pid-<pid>-*``.
-FMU_ROOT: Path = Path(tempfile.gettempdir()) / "hilcan-sweep-fmus"
+#: Where sweep workers extract the FMUs they reuse (one folder per user, in it one per
+#: process, ``pid-<pid>-*``).
+FMU_ROOT: Path = Path(tempfile.gettempdir()) / f"hilcan-sweep-fmus-{getattr(os, 'getuid', str)()}"
 
 
 def _remove_folders_of_gone_processes(root: Path) -> None:

@@ -240,7 +240,8 @@ def test_reused_fmu_instance_runs_as_a_new_one(
     """Two sweep runs in this process on one FMU instance, reset between them: the second,
     after a run with other plant parameters (a load mass and a rope stiffness that the
     second run does not set: back at the FMU's start values), gives the trace that
-    `hilcan run` makes on a new instance."""
+    `hilcan run` makes on a new instance. A run the FMU refuses is an error row that frees
+    the instance; the next run makes a new one."""
     base = PULSED.read_text()
 
     def task(index: int, values: dict[str, float], trace: Path | None = None) -> RunTask:
@@ -263,9 +264,19 @@ def test_reused_fmu_instance_runs_as_a_new_one(
         second = run_one(task(1, {"controller.k_d_n_per_m": 2e5}, tmp_path / "reused.mcap"))
         assert WORKER_PLANTS.idle() == [plant]
         assert (WORKER_PLANTS.made - made, WORKER_PLANTS.reused - reused) == (1, 1)
+        # a run the FMU refuses at initialization: its error row; the instance is freed
+        bad = {"plant.rod_diameter_m": 0.2, "plant.bore_diameter_m": 0.1}
+        third = run_one(task(2, bad))
+        assert third["status"] == "error"
+        assert "rod_diameter_m = 0.2 must be smaller than bore_diameter_m = 0.1" in third["error"]
+        assert not plant.alive
+        assert WORKER_PLANTS.idle() == []
+        fourth = run_one(task(3, {"controller.k_d_n_per_m": 2e5}))  # on a new instance
+        assert WORKER_PLANTS.made - made == 2
     finally:
         WORKER_PLANTS.close()
-    assert not plant.alive  # freed by close()
+    assert not WORKER_PLANTS.idle()
+    assert fourth["peak contact force N"] == second["peak contact force N"]
     assert first["status"] == second["status"] == "ok", (first, second)
     assert first["cycles"] == second["cycles"] == 150
     assert first["peak contact force N"] != second["peak contact force N"]

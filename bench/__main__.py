@@ -217,10 +217,10 @@ def run_only(args: argparse.Namespace) -> int:
         from bench import sweep
 
         r = sweep.run_bench(
-            16 if args.quick else 64,
-            8 if args.quick else 16,
+            12 if args.quick else 64,
+            6 if args.quick else 16,
             say=say,
-            reuse_pairs=8 if args.quick else 16,
+            reuse_pairs=6 if args.quick else 16,
         )
         sweep.print_report(r)
         ok = r["speedup"]["1_worker"]["failed"] == 0 and r["speedup"]["2_workers"]["failed"] == 0

@@ -254,7 +254,7 @@ class PlantInstance:
             A non-positive step, or a parameter the FMU does not have.
         """
         if not self._alive or self._failed:
-            state = "closed" if not self._alive else "failed earlier"
+            state = "is closed" if not self._alive else "failed earlier"
             raise FmuError(
                 f"{self.fmu.name}: cannot reset an instance that {state}: make a new one",
                 function="fmi2Reset",

@@ -21,7 +21,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument(
         "--study",
         choices=list_sweeps(),
-        help="a built-in study (a shipped spec), e.g. stability-map: K_e x K_D, drawn as a PNG",
+        help="a built-in study (a shipped spec), e.g. stability-map: K_e x K_D, drawn as a PNG "
+        "with the Nyquist boundary of `hilcan analyze stability`",
     )
     p.add_argument("--engine", choices=ENGINES, default="pool", help="where runs execute")
     p.add_argument(

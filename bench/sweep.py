@@ -18,8 +18,9 @@
 Beside each figure, the machine's load average (1 minute) at its start and end: these
 machines are shared and noisy (a load above the 2 cores leaves the 2 workers less than two
 cores); read the ratios, and run it again before believing one. ``--quick`` (12 runs, 6 per
-engine, 6 pairs) is for CI; measured here with the 16-run quick variant it took 74 s at a
-load of 3-6 and 126 s at a load of 10-12, the full run (64, 16, 16) 137 s at a load of 7-9.
+engine, 6 pairs) is for CI: it took 31 s here at a load of 2-4, 66 s at 5-9 and 100 s at 11;
+the full run (64, 16, 16) 82 s at a load of 4-7 and 137 s at 7-9. The quick figures are
+too short to rest on: read the full run's.
 """
 
 from __future__ import annotations

@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
+from contextlib import AbstractContextManager
 from pathlib import Path
+from typing import Literal
 
 import can
 
@@ -66,8 +68,17 @@ def run_bridge(
     progress: Callable[[int, int], None] | None = None,
     on_ready: Callable[[Bridge], None] | None = None,
     rt_priority: int | None = None,
+    open_plant: Callable[..., AbstractContextManager[PlantInstance]] | None = None,
+    trace_writer: Literal["thread", "process"] = "process",
 ) -> BridgeStats:
-    """Run the bridge for the scenario (``n_cycles`` defaults to its duration)."""
+    """Run the bridge for the scenario (``n_cycles`` defaults to its duration).
+
+    ``open_plant`` makes the run's plant from :class:`PlantInstance`'s arguments (default
+    :class:`PlantInstance` itself: a new instance, freed when the run ends); a sweep passes
+    one that resets an instance it keeps between runs. ``trace_writer`` is the trace's
+    writer (:class:`TraceWriter`'s ``writer``): ``"thread"`` saves a sweep's run the start
+    of a writer process.
+    """
     fmu_file, protocol, mapping = prepare(scenario, fmu)
     outputs = _variables(scenario, fmu_file, "output")
     clock = LateClock(scenario.dt_s)  # the bridge, once built: the fault clock and time stamps
@@ -84,8 +95,9 @@ def run_bridge(
         clock=clock,
         timing=wire if scenario.bus.enabled else None,
         fault_listener=wire.fault,
+        trace_writer=trace_writer,
     ) as io:
-        with PlantInstance(
+        with (open_plant or PlantInstance)(
             fmu_file,
             scenario.dt_s,
             mapping.fmu_inputs,

@@ -29,7 +29,7 @@ import sys
 from collections.abc import Callable, Collection, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 import can
 
@@ -171,6 +171,8 @@ class NodeIO:
     fault_listener : callable or None
         ``fault_listener(kind, detail)`` hears every injected fault too (the wire model:
         a lost frame was signalled by an error frame).
+    trace_writer : {"process", "thread"}
+        The writer of a ``mode`` trace (:meth:`~can_bridge.trace.TraceWriter.for_mode`).
     """
 
     def __init__(
@@ -186,6 +188,7 @@ class NodeIO:
         clock: FaultClock | None = None,
         timing: Callable[[can.BusABC, TraceWriter | None, bool], can.BusABC] | None = None,
         fault_listener: Callable[[str, dict[str, object]], None] | None = None,
+        trace_writer: Literal["thread", "process"] = "process",
     ) -> None:
         self.node = node
         self.owns_bus = isinstance(bus, BusConfig)
@@ -200,7 +203,9 @@ class NodeIO:
                 self.trace = (
                     TraceWriter(trace_path, profile="hilcan")
                     if mode is None
-                    else TraceWriter.for_mode(trace_path, mode, profile="hilcan")
+                    else TraceWriter.for_mode(
+                        trace_path, mode, profile="hilcan", writer=trace_writer
+                    )
                 )
             if timing is not None:
                 self._base = self.bus = timing(self.raw_bus, self.trace, self.owns_bus)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import can
 
@@ -36,12 +36,14 @@ def run_controller(
     idle_exit_s: float | None = None,
     on_ready: Callable[[ControllerNode], None] | None = None,
     rt_priority: int | None = None,
+    trace_writer: Literal["thread", "process"] = "process",
 ) -> ControllerStats:
     """Serve the loop until ``max_cycles`` cycles, a stop, or ``idle_exit_s`` of silence.
 
     ``scenario`` is a :class:`~controller.config.ControllerConfig` or a whole
     scenario. A realtime scenario runs the node's overload policy and real-time
     hygiene (``rt_priority``: the SCHED_FIFO priority to ask for, ``None`` for none).
+    ``trace_writer`` is the trace's writer (:class:`TraceWriter`'s ``writer``).
     """
     protocol = secure_protocol(load_protocol(scenario.protocol_source), scenario.security)
     app = make_app(scenario)
@@ -55,6 +57,7 @@ def run_controller(
         rx_rules=scenario.faults.controller_rx,
         silences=silences(scenario.faults.rogue, "controller"),
         clock=clock,
+        trace_writer=trace_writer,
     ) as io:
         io.metadata("controller", {"hilcan": __version__, "scenario": scenario.name})
         node = ControllerNode(

@@ -30,7 +30,8 @@ run`` does on python-can's ``virtual`` bus: bridge and controller in one process
 codec, E2E checks, bridge and controller code, then the summary of its trace.
 
 Engines (:data:`ENGINES`, imported only when chosen): a local process pool (spawn start
-method, workers recycled after a number of runs), dask.distributed, Ray. Rows go to a
+method, workers recycled after a number of runs), dask.distributed, Ray. Each worker process
+keeps one FMU instance and resets it between runs (:class:`ReusedPlants`). Rows go to a
 journal (``rows.jsonl``) as they finish; the table (Parquet with pyarrow, else CSV) is
 written from it at the end, also after Ctrl-C; ``--resume`` skips runs whose parameter
 values are already in it.
@@ -38,6 +39,7 @@ values are already in it.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import csv
 import itertools
@@ -47,12 +49,14 @@ import math
 import multiprocessing
 import os
 import re
+import shutil
 import signal
 import sys
 import tempfile
+import threading
 import time
 import tomllib
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
@@ -81,9 +85,12 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "ENGINES",
+    "RECYCLE_AFTER",
     "SWEEP_DIR",
+    "WORKER_PLANTS",
     "Axis",
     "ResultsTable",
+    "ReusedPlants",
     "RunTask",
     "SweepReport",
     "SweepSpec",
@@ -95,7 +102,9 @@ __all__ = [
     "read_table",
     "run_one",
     "run_sweep",
+    "save_stability_map",
     "scenario_text",
+    "stability_boundary",
     "toml_literal",
 ]
 
@@ -546,6 +555,156 @@ class RunTask:
     metrics: tuple[str, ...]
     trace: str | None = None
     """Where to keep the run's trace, or None: the trace is deleted after the summary."""
+    reuse_fmu: bool = True
+    """Run on this worker's FMU instance, reset (:data:`WORKER_PLANTS`), not a new one."""
+
+
+class ReusedPlants:
+    """The FMU instances of one worker process, each reset and reused from run to run.
+
+    :meth:`open` takes :class:`~plant_fmu.runtime.PlantInstance`'s arguments (it is the
+    bridge's ``open_plant``): the first run of an FMU with given inputs and outputs makes
+    an instance, later runs get it back reset (``fmi2Reset``, then set-up, the run's step
+    and parameters, initialization: :meth:`PlantInstance.reset`), so the FMU is extracted,
+    loaded and instantiated once per worker, not once per run. An instance is taken out
+    while a run uses it (two runs at once in one process get one each); one that failed
+    (an FMI error) or whose run raised is freed, and the next run makes a new one. Every
+    instance is freed, and its extracted folder removed, when the process exits. The FMUs
+    are extracted under :data:`FMU_ROOT` in a folder named after the process: a worker
+    that is killed (Ray ends its workers so) cannot remove its own, so the folders of
+    processes that are gone are removed when an instance is next made.
+    """
+
+    def __init__(self) -> None:
+        self._idle: dict[tuple[Any, ...], Any] = {}
+        self._folders: dict[int, Path] = {}  # id(plant) -> its extracted FMU
+        self._root: Path | None = None
+        self._lock = threading.Lock()
+        self.made = 0
+        """Instances made (a new one per FMU and after a failure)."""
+        self.reused = 0
+        """Runs that got an instance back, reset."""
+        atexit.register(self.close)
+
+    @contextlib.contextmanager
+    def open(
+        self,
+        fmu: str | Path,
+        step_s: float,
+        inputs: Sequence[str],
+        outputs: Sequence[str],
+        parameters: Mapping[str, float | int | bool] | None = None,
+        instance_name: str = "plant",
+        start_time_s: float = 0.0,
+    ) -> Iterator[Any]:
+        """The run's plant: this worker's instance, reset, or a new one; see the class."""
+        path = Path(fmu).resolve()
+        stat = path.stat()  # a rebuilt FMU is another FMU
+        key = (str(path), stat.st_mtime_ns, stat.st_size, tuple(inputs), tuple(outputs))
+        key += (instance_name,)
+        with self._lock:
+            plant = self._idle.pop(key, None)
+        if plant is not None:
+            try:
+                plant.reset(step_s, parameters, start_time_s)
+                self.reused += 1
+            except Exception:
+                self._free(plant)
+                raise
+        else:
+            plant = self._new(
+                path, step_s, inputs, outputs, parameters, instance_name, start_time_s
+            )
+        try:
+            yield plant
+        except BaseException:
+            self._free(plant)
+            raise
+        if not plant.alive or plant.failed:
+            self._free(plant)
+            return
+        with self._lock:
+            old = self._idle.pop(key, None)
+            self._idle[key] = plant
+        if old is not None:
+            self._free(old)
+
+    def _new(
+        self,
+        path: Path,
+        step_s: float,
+        inputs: Sequence[str],
+        outputs: Sequence[str],
+        parameters: Mapping[str, float | int | bool] | None,
+        instance_name: str,
+        start_time_s: float,
+    ) -> Any:
+        from fmpy import extract
+
+        from plant_fmu.runtime import PlantInstance
+
+        with self._lock:
+            if self._root is None:
+                FMU_ROOT.mkdir(parents=True, exist_ok=True)
+                _remove_folders_of_gone_processes(FMU_ROOT)
+                self._root = Path(tempfile.mkdtemp(prefix=f"pid-{os.getpid()}-", dir=FMU_ROOT))
+            folder = Path(tempfile.mkdtemp(prefix="fmu-", dir=self._root))
+        try:
+            extract(path, unzipdir=folder)
+            plant = PlantInstance(
+                path, step_s, inputs, outputs, parameters, instance_name, start_time_s, folder
+            )
+        except BaseException:
+            shutil.rmtree(folder, ignore_errors=True)
+            raise
+        self._folders[id(plant)] = folder
+        self.made += 1
+        return plant
+
+    def _free(self, plant: Any) -> None:
+        plant.close()
+        folder = self._folders.pop(id(plant), None)
+        if folder is not None:
+            shutil.rmtree(folder, ignore_errors=True)
+
+    def idle(self) -> list[Any]:
+        """The instances kept for the next runs (none is in use)."""
+        with self._lock:
+            return list(self._idle.values())
+
+    def close(self) -> None:
+        """Free every idle instance (at the process's exit)."""
+        with self._lock:
+            plants, self._idle = list(self._idle.values()), {}
+        for plant in plants:
+            self._free(plant)
+        if self._root is not None and not self._folders:
+            shutil.rmtree(self._root, ignore_errors=True)
+            self._root = None
+
+
+#: Where sweep workers extract the FMUs they reuse (one folder per user, in it one per
+#: process, ``pid-<pid>-*``).
+FMU_ROOT: Path = Path(tempfile.gettempdir()) / f"hilcan-sweep-fmus-{getattr(os, 'getuid', str)()}"
+
+
+def _remove_folders_of_gone_processes(root: Path) -> None:
+    """Remove the ``pid-<pid>-*`` folders under ``root`` of processes that are gone."""
+    for folder in root.glob("pid-*"):
+        try:
+            pid = int(folder.name.split("-")[1])
+        except (IndexError, ValueError):
+            continue
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            shutil.rmtree(folder, ignore_errors=True)
+        except PermissionError:  # another user's live process
+            continue
+
+
+#: This process's reused FMU instances (a worker's, or the sweep's own process).
+WORKER_PLANTS = ReusedPlants()
 
 
 def run_task_scenario(task: RunTask) -> Scenario:
@@ -568,7 +727,9 @@ def run_one(task: RunTask) -> dict[str, Any]:
     """One lockstep run as ``hilcan run`` makes it, as one row of the results table.
 
     The run's scenario (:func:`run_task_scenario`) runs in this process on python-can's
-    ``virtual`` bus (:func:`hilcan.launcher.run`), its trace is summarised
+    ``virtual`` bus (:func:`hilcan.launcher.run`), on this process's FMU instance reset
+    (:data:`WORKER_PLANTS`, unless the task says otherwise) and with the nodes' traces
+    written from a thread (no writer process to start per run), its trace is summarised
     (:func:`hilcan.summary.summarise`, plus :data:`TRACE_METRICS` when asked for), and the
     trace is deleted unless the task keeps it. Any error of the run is the row's.
 
@@ -602,6 +763,8 @@ def run_one(task: RunTask) -> dict[str, Any]:
                 out,
                 show_progress=False,
                 say=log.debug,
+                open_plant=WORKER_PLANTS.open if task.reuse_fmu else None,
+                trace_writer="thread",  # no writer process to start for each run
             )
             summary = summarise(result.trace)
             wanted = [m for m in task.metrics if m in TRACE_METRICS]
@@ -946,9 +1109,17 @@ class RayEngine(Engine):
 #: The engines ``--engine`` names.
 ENGINES = ("pool", "dask", "ray")
 
+#: Runs after which a pool worker (with its FMU instance) is replaced. A worker's start
+#: (spawn, imports) took 0.8 s here, so recycling costs 1.6 ms a run at 500, against
+#: some 160 ms for a short run; a worker's memory grew by 7 KiB a run (3.5 MiB by then).
+RECYCLE_AFTER = 500
+
 
 def make_engine(
-    name: str, workers: int | None = None, address: str | None = None, recycle_after: int = 100
+    name: str,
+    workers: int | None = None,
+    address: str | None = None,
+    recycle_after: int = RECYCLE_AFTER,
 ) -> Engine:
     """The engine ``name`` of :data:`ENGINES`.
 
@@ -962,7 +1133,7 @@ def make_engine(
         An existing Dask scheduler (``tcp://host:8786``) or Ray cluster (``ray://host:10001``,
         ``auto``).
     recycle_after : int
-        Pool only: runs per worker process before it is replaced.
+        Pool only: runs per worker process before it is replaced (:data:`RECYCLE_AFTER`).
 
     Raises
     ------
@@ -1263,8 +1434,9 @@ class SweepProgress:
         self.stream.flush()
 
 
-def tasks_of(spec: SweepSpec, folder: Path) -> list[RunTask]:
-    """The runs of a sweep, in run order (traces under ``folder/traces`` when kept)."""
+def tasks_of(spec: SweepSpec, folder: Path, reuse_fmu: bool = True) -> list[RunTask]:
+    """The runs of a sweep, in run order (traces under ``folder/traces`` when kept;
+    ``reuse_fmu``: each on its worker's FMU instance, reset, see :class:`ReusedPlants`)."""
     out = []
     for index, parameters in enumerate(spec.parameters()):
         trace = str((folder / "traces" / f"run-{index:04d}.mcap").resolve())
@@ -1277,6 +1449,7 @@ def tasks_of(spec: SweepSpec, folder: Path) -> list[RunTask]:
                 duration_s=spec.duration_s,
                 metrics=spec.metrics,
                 trace=trace if spec.keep_traces else None,
+                reuse_fmu=reuse_fmu,
             )
         )
     return out
@@ -1291,6 +1464,7 @@ def run_sweep(
     retry_failed: bool = False,
     progress: Callable[[int, int, int], object] | None = None,
     say: Callable[[str], object] = log.info,
+    reuse_fmu: bool = True,
 ) -> SweepReport:
     """Run every run of ``spec`` on ``engine``, each row appended to ``table`` as it finishes.
 
@@ -1316,13 +1490,16 @@ def run_sweep(
         (:class:`SweepProgress`).
     say : callable
         One-line notices.
+    reuse_fmu : bool
+        Run on each worker's FMU instance, reset between runs (:class:`ReusedPlants`);
+        False: a new instance for every run.
 
     Returns
     -------
     SweepReport
         Counts, times, and the table's rows.
     """
-    tasks = tasks_of(spec, table.folder)
+    tasks = tasks_of(spec, table.folder, reuse_fmu)
     old = table.rows() if resume else []
     done = table.done(r for r in old if not retry_failed or r.get("status") == "ok")
     todo = [t for t in tasks if table.key(dict(t.parameters)) not in done]
@@ -1398,6 +1575,7 @@ def draw_stability_map(
     y: str,
     boundary: np.ndarray | None = None,
     title: str = "",
+    boundary_label: str = "stability boundary",
 ) -> Figure:
     """The stability map of a sweep over two keys: one cell per run, coloured by class
     and labelled with its oscillation growth.
@@ -1411,10 +1589,12 @@ def draw_stability_map(
         The keys on the horizontal and vertical axes (log scales when the values span
         more than a decade).
     boundary : ndarray, optional
-        Points ``(x, y)`` of a stability boundary in the same units, drawn over the map:
-        the hook for the Nyquist boundary of ``hilcan analyze stability``.
+        Points ``(x, y)`` of a stability boundary in the same units, drawn over the map
+        (the Nyquist boundary of ``hilcan analyze stability``: :func:`stability_boundary`).
     title : str
         The figure's title.
+    boundary_label : str
+        The boundary's entry in the legend.
 
     Returns
     -------
@@ -1446,7 +1626,7 @@ def draw_stability_map(
             axis("log")
     if boundary is not None and len(boundary):
         b = np.asarray(boundary, dtype=float)
-        ax.plot(b[:, 0], b[:, 1], "k-", lw=2, label="stability boundary")
+        ax.plot(b[:, 0], b[:, 1], "k-", lw=2)
     for r in rows:  # each cell's growth (see classify_oscillation)
         g = r.get("oscillation growth")
         if r.get("status") == "ok" and _is_number(g) and math.isfinite(g):
@@ -1457,13 +1637,166 @@ def draw_stability_map(
     ax.set_ylabel(y)
     ax.grid(False)
     present = {k for k in kinds if (grid == kinds.index(k)).any()}
-    ax.legend(
-        handles=[Patch(color=c, label=k) for k, c in STABILITY_COLOURS.items() if k in present],
-        loc="upper left",
-        fontsize=8,
-    )
+    handles: list[Any] = [
+        Patch(color=c, label=k) for k, c in STABILITY_COLOURS.items() if k in present
+    ]
+    if boundary is not None and len(boundary):
+        from matplotlib.lines import Line2D
+
+        handles.append(Line2D([], [], color="k", lw=2, label=boundary_label))
+    ax.legend(handles=handles, loc="upper left", fontsize=8)
     fig.suptitle(title or "stability map")
     return fig
+
+
+#: The sweep keys the loop of eq 10 (``hilcan analyze stability``) is drawn over: the
+#: environment's stiffness, on the horizontal axis of the boundary.
+BOUNDARY_X = "plant.rope_stiffness_N_m"
+
+
+def stability_boundary(
+    spec: SweepSpec,
+    y: str,
+    x_range: tuple[float, float],
+    y_range: tuple[float, float],
+    n: int = 25,
+) -> np.ndarray:
+    """The Nyquist stability boundary of ``hilcan analyze stability`` over K_e and ``y``.
+
+    For each of ``n`` values of ``y`` (log-spaced over a positive ``y_range``), the scenario of the
+    sweep's base with that value (and the spec's other settings) gives the loop of eq 10
+    (:func:`hilcan.commands.analyze.loop_parameters`, the sampled loop with the paper's
+    pole); K_e (``plant.rope_stiffness_N_m``, which the loop takes as it is) is scanned over
+    ``x_range`` on a log grid, and the first change from stable to unstable is found by
+    bisection on the closed-loop poles to 0.5 %; the Nyquist verdict
+    (:func:`controller.stability.analyse`: encirclements of -1, checked against the poles)
+    must be stable just below the point and unstable just above it, else the point is
+    left out (with a warning).
+
+    Parameters
+    ----------
+    spec : SweepSpec
+        The sweep (its base scenario must be one ``hilcan analyze stability`` takes).
+    y : str
+        The key on the vertical axis, e.g. ``"controller.k_d_n_per_m"`` or
+        ``"controller.m_d_kg"``.
+    x_range, y_range : tuple of float
+        The K_e range (N/m) to search, and the range of ``y``.
+    n : int
+        Values of ``y``.
+
+    Returns
+    -------
+    ndarray
+        ``(K_e, y)`` points, shape ``(m, 2)``: one per value of ``y`` where the loop turns
+        unstable inside ``x_range`` (``m <= n``).
+
+    Raises
+    ------
+    ConfigError
+        The base scenario is not one the analysis takes (another plant, position mode).
+    """
+    import dataclasses
+
+    from can_bridge.scenario import scenario_from_text
+    from controller.stability import analyse, discrete_loop
+    from hilcan.commands.analyze import loop_parameters
+
+    def stable_by_poles(q: Any) -> bool:
+        loop = discrete_loop(q)
+        return loop.unstable(loop.closed_loop_poles) == 0
+
+    first = spec.parameters()[0]
+    x_grid = np.geomspace(x_range[0], x_range[1], 33)
+    spaced = np.geomspace if y_range[0] > 0 else np.linspace
+    points = []
+    for value in spaced(y_range[0], y_range[1], n):
+        values = {**spec.overrides(first), y: float(value)}
+        scenario = scenario_from_text(scenario_text(spec.base_text, values), spec.base)
+        p = loop_parameters(scenario)
+        at = [stable_by_poles(dataclasses.replace(p, k_e_n_per_m=float(k))) for k in x_grid]
+        turn = next((i for i in range(1, len(at)) if at[i - 1] and not at[i]), None)
+        if turn is None:
+            continue
+        lo, hi = float(x_grid[turn - 1]), float(x_grid[turn])
+        while hi / lo > 1.005:
+            mid = math.sqrt(lo * hi)
+            if stable_by_poles(dataclasses.replace(p, k_e_n_per_m=mid)):
+                lo = mid
+            else:
+                hi = mid
+        below = analyse(dataclasses.replace(p, k_e_n_per_m=lo))
+        above = analyse(dataclasses.replace(p, k_e_n_per_m=hi))
+        if not (below.stable and below.consistent and above.consistent) or above.stable:
+            log.warning("the Nyquist verdict and the poles disagree at %s = %g", y, value)
+            continue
+        points.append((math.sqrt(lo * hi), float(value)))
+    return np.array(points, dtype=float).reshape(-1, 2)
+
+
+def save_stability_map(
+    spec: SweepSpec,
+    rows: Sequence[Mapping[str, Any]],
+    folder: Path,
+    say: Callable[[str], object] = log.info,
+    boundary_points: int = 25,
+) -> Path:
+    """The stability map of a finished sweep as ``folder/<name>.png``, over its first two
+    keys, with the Nyquist boundary of ``hilcan analyze stability`` overlaid when the
+    horizontal key is :data:`BOUNDARY_X` and the base scenario is one the analysis takes
+    (its points also in ``folder/nyquist-boundary.csv``).
+
+    Parameters
+    ----------
+    spec : SweepSpec
+        The sweep (two keys or more).
+    rows : sequence of mapping
+        Its rows.
+    folder : Path
+        Where the figure goes.
+    say : callable
+        One-line notices (why there is no boundary).
+    boundary_points : int
+        Points of the boundary (:func:`stability_boundary`).
+
+    Returns
+    -------
+    Path
+        The PNG.
+    """
+    from can_bridge.trace.plots import save_png
+
+    x, y = spec.parameter_names[:2]
+    boundary = None
+    if x == BOUNDARY_X:
+        xs = sorted({float(r[x]) for r in rows})
+        ys = sorted({float(r[y]) for r in rows})
+        x_edges, y_edges = _edges(xs), _edges(ys)
+        try:
+            boundary = stability_boundary(
+                spec,
+                y,
+                (float(x_edges[0]), float(x_edges[-1])),
+                (float(y_edges[0]), float(y_edges[-1])),
+                boundary_points,
+            )
+        except ConfigError as exc:
+            say(f"no Nyquist boundary on the map: {'; '.join(exc.problems) or exc}")
+        else:
+            with (folder / "nyquist-boundary.csv").open("w", encoding="utf-8") as f:
+                f.write(f"{x},{y}\n")
+                f.writelines(f"{float(bx)!r},{float(by)!r}\n" for bx, by in boundary)
+            if not len(boundary):
+                say("the Nyquist boundary does not cross the map: every point is on one side")
+    figure = draw_stability_map(
+        rows,
+        x,
+        y,
+        boundary=boundary,
+        title=spec.description,
+        boundary_label="Nyquist boundary (hilcan analyze stability)",
+    )
+    return save_png(figure, folder / f"{spec.name}.png")
 
 
 def _centre(edges: np.ndarray, i: int) -> float:

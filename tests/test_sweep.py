@@ -26,6 +26,7 @@ from hilcan.errors import ConfigError
 from hilcan.scenario import SCENARIO_DIR, load_scenario, scenario_from_text
 from hilcan.sweep import (
     STABILITY_COLOURS,
+    WORKER_PLANTS,
     Engine,
     ResultsTable,
     RunTask,
@@ -35,8 +36,11 @@ from hilcan.sweep import (
     load_spec,
     make_engine,
     read_table,
+    run_one,
     run_sweep,
+    save_stability_map,
     scenario_text,
+    stability_boundary,
 )
 
 ROOT = Path(__file__).parent.parent
@@ -210,7 +214,13 @@ def test_sweep_row_is_the_same_run_as_hilcan_run(
     assert cli.main([*argv, "--out", str(out), "--no-progress", "--json"]) == 0
     single = json.loads(capsys.readouterr().out)
     assert single["peak contact force N"] == row["peak contact force N"]
-    swept, alone = TraceReader(Path(row["trace"])), TraceReader(out)
+    assert_same_run(Path(row["trace"]), out)
+
+
+def assert_same_run(swept_trace: Path, single_trace: Path) -> None:
+    """Two traces of one run: every frame byte for byte, every decoded signal, the plant's
+    truth and the controller's internals identical (`hilcan trace compare`)."""
+    swept, alone = TraceReader(swept_trace), TraceReader(single_trace)
     diffs, notes = compare(swept, alone)
     assert notes == ["/controller/internals:mode: not numeric, not compared"]
     assert np.array_equal(
@@ -222,6 +232,95 @@ def test_sweep_row_is_the_same_run_as_hilcan_run(
     assert decoded
     assert len(diffs) > len(decoded)  # decoded signals, truth and internals
     assert all(d.max_abs == 0.0 and d.aligned == "identical times" for d in diffs)
+
+
+def test_reused_fmu_instance_runs_as_a_new_one(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Two sweep runs in this process on one FMU instance, reset between them: the second,
+    after a run with other plant parameters (a load mass and a rope stiffness that the
+    second run does not set: back at the FMU's start values), gives the trace that
+    `hilcan run` makes on a new instance. A run the FMU refuses is an error row that frees
+    the instance; the next run makes a new one."""
+    base = PULSED.read_text()
+
+    def task(index: int, values: dict[str, float], trace: Path | None = None) -> RunTask:
+        return RunTask(
+            index=index,
+            parameters=tuple(values.items()),
+            base_path=str(PULSED),
+            base_text=base,
+            duration_s=0.5,
+            metrics=("peak contact force N", "cycles"),
+            trace=None if trace is None else str(trace),
+        )
+
+    WORKER_PLANTS.close()
+    made, reused = WORKER_PLANTS.made, WORKER_PLANTS.reused
+    try:
+        other = {"plant.load_mass_kg": 900.0, "plant.rope_stiffness_N_m": 1e6}
+        first = run_one(task(0, {**other, "controller.k_d_n_per_m": 5e4}))
+        (plant,) = WORKER_PLANTS.idle()  # the one instance, kept between runs
+        second = run_one(task(1, {"controller.k_d_n_per_m": 2e5}, tmp_path / "reused.mcap"))
+        assert WORKER_PLANTS.idle() == [plant]
+        assert (WORKER_PLANTS.made - made, WORKER_PLANTS.reused - reused) == (1, 1)
+        # a run the FMU refuses at initialization: its error row; the instance is freed
+        bad = {"plant.rod_diameter_m": 0.2, "plant.bore_diameter_m": 0.1}
+        third = run_one(task(2, bad))
+        assert third["status"] == "error"
+        assert "rod_diameter_m = 0.2 must be smaller than bore_diameter_m = 0.1" in third["error"]
+        assert not plant.alive
+        assert WORKER_PLANTS.idle() == []
+        fourth = run_one(task(3, {"controller.k_d_n_per_m": 2e5}))  # on a new instance
+        assert WORKER_PLANTS.made - made == 2
+    finally:
+        WORKER_PLANTS.close()
+    assert not WORKER_PLANTS.idle()
+    assert fourth["peak contact force N"] == second["peak contact force N"]
+    assert first["status"] == second["status"] == "ok", (first, second)
+    assert first["cycles"] == second["cycles"] == 150
+    assert first["peak contact force N"] != second["peak contact force N"]
+    own = tmp_path / "pulsed_kd2e5.toml"
+    own.write_text(base.replace("[controller]\n", "[controller]\nk_d_n_per_m = 2e5\n"))
+    out = tmp_path / "single.mcap"
+    argv = ["run", "--scenario", str(own), "--duration", "0.5", "--interface", "virtual"]
+    assert cli.main([*argv, "--out", str(out), "--no-progress", "--json"]) == 0
+    single = json.loads(capsys.readouterr().out)
+    assert single["peak contact force N"] == second["peak contact force N"]
+    assert_same_run(tmp_path / "reused.mcap", out)
+
+
+def test_plant_reset_is_a_new_instance() -> None:
+    """PlantInstance.reset: the same outputs, step by step, as a new instance with the
+    new parameters and step; a failed instance is not reset."""
+    from hilcan.errors import FmuError
+    from plant_fmu import fmu_path
+    from plant_fmu.runtime import PlantInstance
+
+    fmu = fmu_path("stick_cylinder")
+    inputs, outputs = ["u_V"], ["extension_m", "p_A_Pa", "p_B_Pa"]
+
+    def trajectory(plant: PlantInstance) -> list[list[float]]:
+        seen = []
+        for k in range(200):
+            plant.set_inputs([3.0 if k < 100 else -2.0])
+            plant.step()
+            seen.append(plant.outputs())
+        return seen
+
+    with PlantInstance(fmu, 1e-3, inputs, outputs, {"load_mass_kg": 900.0}) as reused:
+        first = trajectory(reused)
+        reused.reset(2e-3, {"rope_stiffness_N_m": 1e6})
+        assert (reused.tick, reused.step_s) == (0, 2e-3)
+        again = trajectory(reused)
+        with PlantInstance(fmu, 2e-3, inputs, outputs, {"rope_stiffness_N_m": 1e6}) as new:
+            assert again == trajectory(new)
+        assert again != first
+        with pytest.raises(FmuError, match="outside"):
+            reused.reset(1e-3, {"load_mass_kg": -1.0})
+        assert reused.failed
+        with pytest.raises(FmuError, match="cannot reset an instance that failed earlier"):
+            reused.reset(1e-3)
 
 
 def test_dask_local_cluster_gives_the_same_table(
@@ -405,6 +504,78 @@ def test_stability_map_figure_and_the_shipped_study() -> None:
     assert study.plot == "stability-map"
     assert study.parameter_names[:2] == ("plant.rope_stiffness_N_m", "controller.k_d_n_per_m")
     assert "stability" in study.metrics
+
+
+def test_nyquist_boundary_on_the_stability_map(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The boundary over K_e x M_D is where `hilcan analyze stability` turns from stable
+    to unstable (its verdict just below and above a point, through the command line);
+    the map's PNG has it overlaid and its points in a CSV."""
+    spec = load_spec("stability-map-md")
+    boundary = stability_boundary(spec, "controller.m_d_kg", (2.5e5, 3.2e7), (50.0, 3000.0), n=4)
+    assert boundary.shape == (4, 2)
+    assert list(boundary[:, 1]) == pytest.approx(
+        [50.0, 50.0 * 60 ** (1 / 3), 50.0 * 60 ** (2 / 3), 3000.0]
+    )
+    # a heavier target mass (eq 39) moves the boundary to a stiffer environment
+    assert np.all(np.diff(boundary[:, 0]) > 0)
+    k_e, m_d = boundary[1]
+    for factor, stable in ((0.99, True), (1.01, False)):
+        own = tmp_path / f"md-{factor}.toml"
+        own.write_text(
+            scenario_text(
+                PULSED.read_text(),
+                {"plant.rope_stiffness_N_m": float(k_e * factor), "controller.m_d_kg": float(m_d)},
+            )
+        )
+        assert cli.main(["analyze", "stability", str(own), "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["sampled"]["stable"] is stable
+
+    rows = [
+        {"run": i, "status": "ok", "plant.rope_stiffness_N_m": ke, "controller.m_d_kg": md}
+        | {"stability": "settling" if ke < 2e6 else "growing"}
+        for i, (ke, md) in enumerate((ke, md) for md in (100.0, 1000.0) for ke in (1e6, 4e6))
+    ]
+    said: list[str] = []
+    png = save_stability_map(spec, rows, tmp_path, say=said.append, boundary_points=3)
+    assert png == tmp_path / "stability-map-md.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    csv_rows = (tmp_path / "nyquist-boundary.csv").read_text().splitlines()
+    assert csv_rows[0] == "plant.rope_stiffness_N_m,controller.m_d_kg"
+    # y over the map's edges, 31.6 to 3162 kg: the loop is stable up to 3.2e7 N/m at the top
+    points = [tuple(map(float, line.split(","))) for line in csv_rows[1:]]
+    assert [m for _, m in points] == pytest.approx([10**1.5, 10**2.5])
+    assert said == []
+
+
+def test_bench_sweep_figures() -> None:
+    """The bench's parts on a few runs: each figure finite, with its load average."""
+    from bench import sweep as bench_sweep
+
+    said: list[str] = []
+    r = bench_sweep.run_bench(4, 2, say=said.append, reuse_pairs=2, engines=("pool",))
+    s = r["speedup"]
+    assert s["1_worker"]["runs"] == s["2_workers"]["runs"] == 4
+    assert s["1_worker"]["failed"] == s["2_workers"]["failed"] == 0
+    assert s["speedup_2_over_1"] == s["1_worker"]["wall_s"] / s["2_workers"]["wall_s"] > 0
+    assert len(s["1_worker"]["load_average"]) == 4  # start and end of both halves
+    assert 0 < s["1_worker"]["cores_used"] <= 1.5  # one worker: GIL-bound, ctypes calls aside
+    assert 0 < s["2_workers"]["cores_used"] <= 2.0 * 1.05  # a 2-core machine
+    pool = r["engines"]["pool"]
+    assert pool["runs"] == 2
+    assert pool["workers"] == 2
+    assert pool["overhead_per_run_s"] == pytest.approx(
+        pool["wall_s"] * 2 / 2 - pool["run_time_mean_s"]
+    )
+    f = r["fmu_reuse"]
+    assert f["pairs"] == 2
+    assert 0 < f["run_time_reused_median_s"] < 30
+    assert 0 < f["run_time_new_instance_median_s"] < 30
+    assert all(x >= 0 for x in f["load_average"])
+    assert not WORKER_PLANTS.idle()
+    json.dumps(r)  # what the bench writes
+    bench_sweep.print_report(r)
 
 
 def test_bench_only_sweep_is_a_choice() -> None:

@@ -46,7 +46,6 @@ from pathlib import Path
 from typing import Any
 
 import can
-import e2e.p01
 
 from can_bridge.bus import (
     BusConfig,
@@ -60,7 +59,7 @@ from can_bridge.faults import RogueSpec
 from can_bridge.node import tick_ns
 from can_bridge.protocol import Protocol, RxResult
 from can_bridge.protocol.busload import frame_bits_worst_case
-from can_bridge.protocol.codec import P01_COUNTER_MODULUS, P01_DATA_ID_MODE, MessageSpec, Sender
+from can_bridge.protocol.codec import MessageSpec, Sender
 from can_bridge.protocol.frames import from_can_message, to_can_message
 from can_bridge.scenario import Scenario, add_scenario_arguments, scenario_from_args
 from can_bridge.trace import TraceWriter
@@ -340,7 +339,7 @@ class RogueNode:
         values.update(attack.overrides)
         counter = genuine.counter or 0
         if spec.kind == "masquerade" and spec.counter == "next":
-            counter = (counter + 1) % P01_COUNTER_MODULUS
+            counter = (counter + 1) % target.e2e.counter_modulus
             for sig in CYCLE_SIGNALS:
                 if sig in values and sig not in attack.overrides:
                     values[sig] = (int(values[sig]) + 1) % 256
@@ -351,13 +350,7 @@ class RogueNode:
                 arb_id = (arb_id & ~0xFF) | spec.source_address
             wrong = spec.data_id if spec.data_id is not None else target.data_id ^ 0xFFFF
             protected = bytearray(payload)
-            e2e.p01.e2e_p01_protect(
-                protected,
-                wrong,
-                data_id_mode=P01_DATA_ID_MODE,
-                length=target.dlc,
-                increment_counter=False,
-            )
+            target.e2e.protect(protected, wrong, target.dlc)  # the message's own profile
             payload = bytes(protected)
         return arb_id, payload
 

@@ -26,9 +26,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from can_bridge.machines import machine_dir
 from can_bridge.protocol import available_protocols, load_protocol, secoc
 from can_bridge.protocol import compiled as compiled_mod
-from can_bridge.protocol.cgen import load_dbc, message_key
+from can_bridge.protocol.cgen import load_dbc, message_key, unsupported
 from can_bridge.protocol.codec import MessageSpec, Receiver, Sender
 from hilcan.errors import BuildError, ProtocolError
 from plant_fmu import build
@@ -40,13 +41,31 @@ def protocol_sources() -> list[tuple[str, str | Path]]:
     """``(label, name or path)`` of every plant protocol and every authenticated overlay."""
     out: list[tuple[str, str | Path]] = [(p, p) for p in available_protocols()]
     out += [(f"{p}/secoc", secoc.overlay_path(p)) for p in secoc.secured_plants()]
+    # a machine's variant protocols beside its own DBC (the FD plant's classic fallback)
+    out += [
+        (f"{p}/{d.stem}", d)
+        for p in available_protocols()
+        for d in sorted(machine_dir(p).glob("*.dbc"))
+        if d.name not in (f"{p}.dbc", "secoc.dbc")
+    ]
     return out
 
 
 PROTOCOLS = {label: (load_protocol(src), load_protocol(src, compiled=False))
              for label, src in protocol_sources()}  # fmt: skip
+#: The compiled code implements E2E Profile 1: every Profile 1 message has it.
 SPECS = [
-    (f"{label}:{m.name}", m) for label, (proto, _) in PROTOCOLS.items() for m in proto.messages
+    (f"{label}:{m.name}", m)
+    for label, (proto, _) in PROTOCOLS.items()
+    for m in proto.messages
+    if m.e2e.number == 1
+]
+#: Messages of another profile (the CAN FD plant's Profile 4) stay on the reference path.
+OTHER_PROFILE_SPECS = [
+    (f"{label}:{m.name}", m)
+    for label, (proto, _) in PROTOCOLS.items()
+    for m in proto.messages
+    if m.e2e.number != 1
 ]
 IDS = [label for label, _ in SPECS]
 
@@ -170,6 +189,15 @@ def test_every_shipped_message_is_compiled() -> None:
     assert missing == []
     assert all(spec.codec is not None for _, spec in SPECS)
     assert len(SPECS) >= 12  # two plants and the stick cylinder's secured command
+
+
+def test_other_profiles_are_not_compiled_and_say_why() -> None:
+    assert OTHER_PROFILE_SPECS, "the CAN FD plant's Profile 4 messages"
+    for label, spec in OTHER_PROFILE_SPECS:
+        assert spec.codec is None, label
+        reason = unsupported(spec.db_message)
+        assert reason is not None, label
+        assert f"Profile {spec.e2e.number}" in reason, (label, reason)
 
 
 def test_compiled_false_is_the_reference() -> None:

@@ -27,6 +27,7 @@ The counting contract of both nodes' frame handlers (``Bridge._on_frame``,
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import functools
 import itertools
@@ -35,6 +36,7 @@ from collections.abc import Callable, Iterator
 
 import can
 import e2e.p01
+import e2e.p04
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -45,6 +47,7 @@ from can_bridge.node import Bridge
 from can_bridge.protocol import (
     MessageSpec,
     Protocol,
+    RxResult,
     RxStatus,
     Sender,
     available_protocols,
@@ -52,8 +55,6 @@ from can_bridge.protocol import (
 )
 from can_bridge.protocol.busload import FD_LENGTHS
 from can_bridge.protocol.codec import (
-    COUNTER_SIGNAL,
-    CRC_SIGNAL,
     P01_COUNTER_MODULUS,
     P01_DATA_ID_MODE,
 )
@@ -109,7 +110,7 @@ def signal_values(spec: MessageSpec) -> st.SearchStrategy[dict[str, int | float 
     """In-range physical values for every payload signal of ``spec``."""
     parts: dict[str, st.SearchStrategy[int | float | str]] = {}
     for sig in spec.db_message.signals:
-        if sig.name in (CRC_SIGNAL, COUNTER_SIGNAL):
+        if sig.name in spec.e2e.reserved:
             continue
         lo, hi = float(sig.minimum), float(sig.maximum)
         if sig.scale == 1 and sig.offset == 0:
@@ -222,6 +223,35 @@ def p01_crc(data: bytes, data_id: int) -> int:
     return crc8_j1850(bytes([data_id & 0xFF, data_id >> 8]) + data[1:])
 
 
+def crc32_p4(data: bytes) -> int:
+    """CRC-32P4 (AUTOSAR ``Crc_CalculateCRC32P4``): polynomial 0xF4ACFB13, reflected in and
+    out (0xC8DF352F bit-reversed), register starting at 0xFFFFFFFF, final XOR 0xFFFFFFFF,
+    written here from the definition (check value of ``b"123456789"``: 0x1697D06A)."""
+    register = 0xFFFFFFFF
+    for byte in data:
+        register ^= byte
+        for _ in range(8):
+            register = (register >> 1) ^ 0xC8DF352F if register & 1 else register >> 1
+    return register ^ 0xFFFFFFFF
+
+
+def p04_crc(data: bytes) -> int:
+    """The Profile 4 CRC of a frame: bytes 0..7 (Length, Counter, DataID), then every byte
+    after the CRC field 8..11; so the Length field is covered."""
+    return crc32_p4(data[:8] + data[12:])
+
+
+def e2e_oracle_ok(spec: MessageSpec, data: bytes) -> bool:
+    """An encoded frame's E2E header, checked against the oracles above."""
+    if spec.e2e.number == 1:
+        return data[0] == p01_crc(data, spec.data_id)
+    return (
+        int.from_bytes(data[0:2], "big") == spec.dlc
+        and int.from_bytes(data[4:8], "big") == spec.data_id
+        and int.from_bytes(data[8:12], "big") == p04_crc(data)
+    )
+
+
 def data_frame_29bit(msg: can.Message) -> bool:
     """A 29-bit data frame hilcan's protocols can send: classic of 0..8 bytes, or CAN FD of
     a DLC code's length beyond 8."""
@@ -305,15 +335,15 @@ def test_valid_frames_are_accepted_in_sequence_and_decode_to_what_was_sent(
 ) -> None:
     proto = protocol(plant)
     spec = proto.message(name)
-    start = data.draw(st.integers(0, P01_COUNTER_MODULUS - 1))
-    sender = Sender(spec, counter=start)  # any starting point of the 0..14 cycle
+    start = data.draw(st.integers(0, spec.e2e.counter_modulus - 1))
+    sender = Sender(spec, counter=start)  # any starting point of the counter's cycle
     receiver = proto.receiver(name, max_delta_counter_init=0)
     values = data.draw(st.lists(signal_values(spec), min_size=1, max_size=2 * P01_COUNTER_MODULUS))
     for sent in values:
         arb_id, payload = sender.encode(sent)
         assert arb_id == spec.arbitration_id
         assert len(payload) == spec.dlc
-        assert payload[0] == p01_crc(payload, spec.data_id)  # the independent CRC oracle
+        assert e2e_oracle_ok(spec, payload)  # the independent CRC oracle
         result = receiver.check(arb_id, payload)
         assert result.ok, result.detail
         assert proto.decode(arb_id, payload).ok
@@ -335,7 +365,9 @@ def test_every_one_and_two_bit_payload_error_is_rejected(
     """CRC-8 with the primitive polynomial 0x1D (period 255) detects every 1-bit error, and
     every 2-bit error but those whose distance in the codeword (16 data-ID bits, then the
     frame from byte 1, then the CRC byte 0) is a multiple of 255: none in a codeword shorter
-    than 256 bits (classic frames, CAN FD frames up to 24 bytes). A rejected frame leaves the
+    than 256 bits (classic frames, CAN FD frames up to 24 bytes). Profile 4's CRC-32P4 detects
+    every error of up to 5 bits in frames of these lengths (Hamming distance 6), so there
+    every 2-bit error, and sampled 3..5-bit ones, are rejected. A rejected frame leaves the
     counter state alone: the intact frame is accepted right after."""
     proto = protocol(plant)
     spec = proto.message(name)
@@ -349,9 +381,19 @@ def test_every_one_and_two_bit_payload_error_is_rejected(
         st.lists(st.tuples(st.integers(0, nbits - 1), st.integers(0, nbits - 1)), max_size=40)
     )
     for a, b in pairs:
-        distance = abs(codeword_position(a, spec.dlc) - codeword_position(b, spec.dlc))
-        if a != b and distance % 255:
-            assert receiver.check(arb_id, flip(good, a, b)).status is RxStatus.WRONG_CRC
+        if spec.e2e.number == 1:
+            distance = abs(codeword_position(a, spec.dlc) - codeword_position(b, spec.dlc))
+            if a == b or not distance % 255:
+                continue
+        elif a == b:
+            continue
+        assert receiver.check(arb_id, flip(good, a, b)).status is RxStatus.WRONG_CRC
+    if spec.e2e.number == 4:
+        many = data.draw(
+            st.lists(st.sets(st.integers(0, nbits - 1), min_size=3, max_size=5), max_size=40)
+        )
+        for bits in many:
+            assert receiver.check(arb_id, flip(good, *bits)).status is RxStatus.WRONG_CRC, bits
     assert receiver.check(arb_id, good).ok
     assert receiver.drops[RxStatus.WRONG_CRC] == sum(receiver.drops.values())
 
@@ -364,27 +406,82 @@ def codeword_position(bit: int, dlc: int) -> int:
     return 16 + 8 * ((byte - 1) if byte else (dlc - 1)) + (7 - b)
 
 
-LONG_MESSAGES = [(p, n) for p, n in MESSAGES if 16 + 8 * protocol(p).message(n).dlc > 256]
+#: Profile 4 messages whose Profile 1 codeword (16 data-ID bits + the frame) exceeds 255 bits.
+FD_PROFILE4_MESSAGES = [
+    (p, n)
+    for p, n in MESSAGES
+    if protocol(p).message(n).e2e.number == 4 and 16 + 8 * protocol(p).message(n).dlc > 256
+]
 
 
-@pytest.mark.parametrize(("plant", "name"), LONG_MESSAGES)
-def test_profile1_misses_two_bit_errors_255_apart_in_long_fd_frames(plant: str, name: str) -> None:
-    """The limit of keeping Profile 1 on CAN FD (its README says so): in a frame whose
-    codeword exceeds 255 bits, two flipped bits 255 codeword positions apart pass the CRC-8."""
+@pytest.mark.parametrize(("plant", "name"), FD_PROFILE4_MESSAGES)
+def test_profile1_misses_two_bit_errors_255_apart_in_long_fd_frames_profile4_does_not(
+    plant: str, name: str
+) -> None:
+    """Why the CAN FD plant has Profile 4 (its README): protected by Profile 1, a frame of its
+    length whose codeword exceeds 255 bits lets two flipped bits 255 codeword positions apart
+    through the CRC-8; the same two bits flipped in the plant's Profile 4 frame are caught."""
     proto = protocol(plant)
     spec = proto.message(name)
     values = {s: 0.0 for s in spec.payload_signals}
     values |= {s: 0 for s in spec.payload_signals if spec.choices(s)}
     arb_id, good = proto.sender(name).encode(values)
-    a = 8 * 10  # byte 10, bit 0: a data byte well past the E2E header
-    b = next(
-        x
-        for x in range(8 * spec.dlc)
-        if codeword_position(x, spec.dlc) - codeword_position(a, spec.dlc) == 255
+    as_p01 = bytearray(good)
+    as_p01[1] &= 0xF0  # a valid Profile 1 counter
+    e2e.p01.e2e_p01_protect(
+        as_p01, spec.data_id, data_id_mode=P01_DATA_ID_MODE, length=spec.dlc,
+        increment_counter=False,
+    )  # fmt: skip
+    nbits = 8 * spec.dlc
+    a, b = max(  # the blind pair reaching furthest into the data
+        ((x, y) for x in range(nbits) for y in range(nbits)
+         if codeword_position(y, spec.dlc) - codeword_position(x, spec.dlc) == 255),
+        key=lambda pair: min(pair),
+    )  # fmt: skip
+    corrupted = flip(bytes(as_p01), a, b)
+    assert e2e.p01.e2e_p01_check(
+        bytearray(corrupted), spec.data_id, data_id_mode=P01_DATA_ID_MODE, length=spec.dlc
     )
-    result = proto.decode(arb_id, flip(good, a, b))
-    assert result.status is not RxStatus.WRONG_CRC, result
-    assert proto.decode(arb_id, flip(good, a)).status is RxStatus.WRONG_CRC
+    assert not e2e.p01.e2e_p01_check(
+        bytearray(flip(bytes(as_p01), a)), spec.data_id, data_id_mode=P01_DATA_ID_MODE,
+        length=spec.dlc,
+    )  # fmt: skip
+    assert proto.decode(arb_id, flip(good, a, b)).status is RxStatus.WRONG_CRC
+    assert proto.decode(arb_id, good).ok
+
+
+@FUZZ
+@given(
+    payload=st.binary(min_size=13, max_size=64),
+    counter=st.integers(0, 0xFFFF),
+    data_id=st.integers(0, 0xFFFF),
+    bit=st.integers(0, 8 * 64 - 1),
+)
+def test_e2e_profile4_check_matches_an_independent_crc32p4(
+    payload: bytes, counter: int, data_id: int, bit: int
+) -> None:
+    """autosar-e2e's Profile 4, as the codec calls it, against the CRC-32P4 written above: it
+    writes Length, DataID and CRC big-endian, a flipped bit anywhere fails the check, a frame
+    one byte short or long fails it (the Length is in the CRC), and a random frame passes
+    exactly when its header is the oracle's."""
+    length = len(payload)
+    frame = bytearray(payload)
+    frame[2:4] = counter.to_bytes(2, "big")
+    e2e.p04.e2e_p04_protect(frame, data_id, length=length, increment_counter=False)
+    assert int.from_bytes(frame[0:2], "big") == length
+    assert int.from_bytes(frame[2:4], "big") == counter
+    assert int.from_bytes(frame[4:8], "big") == data_id
+    assert int.from_bytes(frame[8:12], "big") == p04_crc(bytes(frame))
+    assert e2e.p04.e2e_p04_check(bytes(frame), data_id, length=length)
+    assert not e2e.p04.e2e_p04_check(flip(bytes(frame), bit % (8 * length)), data_id, length=length)
+    assert not e2e.p04.e2e_p04_check(bytes(frame[:-1]), data_id)
+    assert not e2e.p04.e2e_p04_check(bytes(frame) + b"\0", data_id)
+    random_ok = (
+        int.from_bytes(payload[0:2], "big") == length
+        and int.from_bytes(payload[4:8], "big") == data_id
+        and int.from_bytes(payload[8:12], "big") == p04_crc(payload)
+    )
+    assert e2e.p04.e2e_p04_check(payload, data_id, length=length) == random_ok
 
 
 @pytest.mark.parametrize(("plant", "name"), MESSAGES)
@@ -580,21 +677,38 @@ def consumed_by(node: ControllerNode) -> tuple[str, ...]:
 
 def run_script(
     script: list[tuple[str, object]], proto: Protocol
-) -> Iterator[tuple[can.Message, str | None]]:
+) -> Iterator[tuple[can.Message, str | None, str | None]]:
     """Turn a drawn script into frames; valid ones from one sender per message, in order.
-    Yields each frame and, for a valid one, its message name."""
+    Yields each frame, for a valid one its message name, and for one from a sender (valid
+    or flipped) its message name."""
     senders: dict[str, Sender] = {}
     for kind, arg in script:
         if kind == "raw":
             assert isinstance(arg, can.Message)
-            yield arg, None
+            yield arg, None, None
             continue
         name, values, *bit = arg  # type: ignore[misc]
         sender = senders.setdefault(name, proto.sender(name))
         arb_id, payload = sender.encode(values)
         if bit:
             payload = flip(payload, bit[0])
-        yield to_can_message(arb_id, payload), None if bit else name
+        yield to_can_message(arb_id, payload), None if bit else name, name
+
+
+def in_order_accepted(spec: MessageSpec, missed: int) -> bool:
+    """Whether a valid frame, after ``missed`` frames of its sender the receiver did not
+    take, must be accepted. Profile 1 widens the allowed counter gap at every check, so
+    always; Profile 4's allowance is fixed (``MaxDeltaCounter`` 2 with the default
+    ``max_delta_counter_init`` 1): after two or more lost in a row it re-syncs instead
+    (``WRONG_SEQUENCE``) and takes the next one."""
+    return spec.e2e.widens or missed <= 1
+
+
+def track_missed(missed: collections.Counter[str], sent: str | None, result: RxResult) -> None:
+    """Frames of each sender since the receiver last took one (accepted or re-synced on)."""
+    if sent is not None:
+        took = result.ok or result.status is RxStatus.WRONG_SEQUENCE
+        missed[sent] = 0 if took else missed[sent] + 1
 
 
 @pytest.mark.parametrize("plant", BRIDGE_PLANTS)
@@ -611,7 +725,8 @@ def test_bridge_frame_handler_counts_every_rejected_frame_once(
     command = bridge.mapping.command
     shadow = proto.receiver(command)  # the same checks with the same history: accepted?
     script = data.draw(frame_scripts(proto, (command,)))
-    for tick, (msg, valid_name) in enumerate(run_script(script, proto)):
+    missed: collections.Counter[str] = collections.Counter()
+    for tick, (msg, valid_name, sent) in enumerate(run_script(script, proto)):
         before = sum(bridge.stats.drops.values())
         got = bridge._on_frame(msg, tick)
         delta = sum(bridge.stats.drops.values()) - before
@@ -624,10 +739,12 @@ def test_bridge_frame_handler_counts_every_rejected_frame_once(
         elif spec.name != command:
             assert (got, delta) == (None, 0)  # not ours
         else:
-            ok = shadow.check(msg.arbitration_id, bytes(msg.data)).ok
+            result = shadow.check(msg.arbitration_id, bytes(msg.data))
+            ok = result.ok
             assert (got is not None, delta) == (ok, 0 if ok else 1)
-            if valid_name is not None:
+            if valid_name is not None and in_order_accepted(spec, missed[valid_name]):
                 assert ok  # a valid frame sent in order is accepted
+            track_missed(missed, sent, result)
             if got is not None:
                 values, echo = got
                 assert set(values) == {sig for sig, _ in bridge.mapping.command_signals}
@@ -648,7 +765,8 @@ def test_controller_frame_handler_counts_every_rejected_frame_once(
     consumed = consumed_by(node)
     shadow = proto.receivers(list(consumed))
     script = data.draw(frame_scripts(proto, consumed))
-    for msg, valid_name in run_script(script, proto):
+    missed: collections.Counter[str] = collections.Counter()
+    for msg, valid_name, sent in run_script(script, proto):
         before = sum(node.stats.drops.values())
         node._on_frame(msg)  # accepted sensor sets run the control program and answer
         delta = sum(node.stats.drops.values()) - before
@@ -661,10 +779,12 @@ def test_controller_frame_handler_counts_every_rejected_frame_once(
         elif spec.name not in consumed:
             assert delta == 0  # not ours, or our own frame echoed back
         else:
-            ok = shadow.check(msg.arbitration_id, bytes(msg.data)).ok
+            result = shadow.check(msg.arbitration_id, bytes(msg.data))
+            ok = result.ok
             assert delta == (0 if ok else 1)
-            if valid_name is not None:
+            if valid_name is not None and in_order_accepted(spec, missed[valid_name]):
                 assert ok
+            track_missed(missed, sent, result)
 
 
 def mid_range(spec: MessageSpec) -> dict[str, float]:

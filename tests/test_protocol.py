@@ -8,6 +8,7 @@ from pathlib import Path
 import can
 import e2e.crc
 import e2e.p01
+import e2e.p04
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -15,6 +16,7 @@ from hypothesis import strategies as st
 from can_bridge.machines import protocol_file
 from can_bridge.protocol import (
     RxStatus,
+    Sender,
     available_protocols,
     load_protocol,
     validate_dbc,
@@ -543,3 +545,81 @@ def test_python_can_message_helpers() -> None:
     assert from_can_message(msg) == (arb_id, data)
     standard = can.Message(arbitration_id=0x123, data=data, is_extended_id=False)
     assert from_can_message(standard) is None
+
+
+# --------------------------------------------------------------------------- E2E Profile 4
+
+FD = load_protocol("payload_arm")
+
+
+def p04_frame(counter: int, name: str = "TorqueCommand") -> tuple[int, bytes]:
+    spec = FD.message(name)
+    values: dict[str, float | str] = {s: 0.0 for s in spec.payload_signals}
+    if "Mode" in values:
+        values["Mode"] = "ACTIVE"
+    return Sender(spec, counter).encode(values)
+
+
+def test_profile4_header_is_length_counter_data_id_and_crc() -> None:
+    spec = FD.message("WristWrench")
+    assert spec.e2e.number == 4
+    assert set(spec.payload_signals).isdisjoint({"Length", "Counter", "DataID", "CRC"})
+    arb_id, data = p04_frame(0x1234, "WristWrench")
+    assert len(data) == spec.dlc == 32
+    assert int.from_bytes(data[0:2], "big") == 32
+    assert int.from_bytes(data[2:4], "big") == 0x1234
+    assert int.from_bytes(data[4:8], "big") == spec.data_id
+    assert e2e.p04.e2e_p04_check(data, spec.data_id, length=32)
+    assert FD.decode(arb_id, data).ok
+    with pytest.raises(ProtocolError, match=r"Profile 4 counter 65536 outside 0\.\.65535"):
+        Sender(spec, 65536)
+    with pytest.raises(ProtocolError, match="set by the E2E layer"):
+        FD.sender("WristWrench").encode({"Length": 32} | dict.fromkeys(spec.payload_signals, 0))
+
+
+def test_profile4_length_is_checked_by_the_crc() -> None:
+    """A frame whose Length field says another length fails E2E even with a CRC written for
+    that length: the check takes the DBC's length, which the CRC covers."""
+    spec = FD.message("TorqueCommand")
+    arb_id, data = p04_frame(5)
+    lying = bytearray(data)
+    e2e.p04.e2e_p04_protect(lying, spec.data_id, length=24, increment_counter=False)
+    result = FD.receiver("TorqueCommand").check(arb_id, bytes(lying))
+    assert result.status is RxStatus.WRONG_CRC
+    assert "Length 24, the DBC says 32" in result.detail
+    assert FD.receiver("TorqueCommand").check(arb_id, data[:31]).status is RxStatus.SHORT_DLC
+
+
+def test_profile4_counter_rule_is_e2e_p04check() -> None:
+    """16-bit counter, wrapping 65535 -> 0; gap 0 REPEATED; gap up to MaxDeltaCounter = 2 (one
+    lost frame) accepted; a larger gap WRONG_SEQUENCE and re-sync. Rejected frames do not
+    widen the allowance (Profile 1's would)."""
+    rx = FD.receiver("TorqueCommand")
+    arb_id = FD.message("TorqueCommand").arbitration_id
+    assert rx.check(*p04_frame(65534)).ok
+    assert rx.check(*p04_frame(65535)).ok
+    assert rx.check(*p04_frame(0)).ok  # wrapped
+    assert rx.check(*p04_frame(0)).status is RxStatus.REPEATED
+    result = rx.check(*p04_frame(2))
+    assert result.ok
+    assert result.lost == 1
+    corrupt = bytearray(p04_frame(3)[1])
+    corrupt[20] ^= 1
+    assert rx.check(arb_id, bytes(corrupt)).status is RxStatus.WRONG_CRC
+    assert rx.check(arb_id, bytes(corrupt)).status is RxStatus.WRONG_CRC
+    assert rx.check(*p04_frame(5)).status is RxStatus.WRONG_SEQUENCE  # gap 3 > 2: re-sync
+    assert rx.check(*p04_frame(6)).ok
+    strict = FD.receiver("TorqueCommand", max_delta_counter_init=0)
+    assert strict.check(*p04_frame(10)).ok
+    assert strict.check(*p04_frame(12)).status is RxStatus.WRONG_SEQUENCE
+
+
+def test_profile4_layout_and_unknown_profiles_are_refused(tmp_path: Path) -> None:
+    text = protocol_file("payload_arm").read_text(encoding="cp1252")
+    text = text.replace(" SG_ DataID : 39|32@0+", " SG_ DataID : 32|32@1+", 1)
+    text = text.replace('BA_ "E2EProfile" BO_ 2566885447 4;', 'BA_ "E2EProfile" BO_ 2566885447 5;')
+    path = tmp_path / "edited.dbc"
+    path.write_text(text, encoding="cp1252")
+    problems = "\n".join(validate_dbc(path))
+    assert "ArmJoints: E2E signal DataID must be 39|32@0+ (1,0) where Profile 4 puts it" in problems
+    assert "ControllerStatus: E2EProfile 5: not an E2E profile hilcan has (1, 4)" in problems

@@ -32,6 +32,8 @@ GENERATOR_VERSION = 1
 E2E_LAYOUT = {"CRC": (0, 8), "Counter": (8, 4)}
 #: Message attribute with the 16-bit E2E data ID.
 DATA_ID_ATTRIBUTE = "E2EDataID"
+#: Message attribute naming the E2E profile (1 when absent); only Profile 1 is compiled.
+PROFILE_ATTRIBUTE = "E2EProfile"
 #: Largest raw signal the compiled code handles: its values are exact doubles.
 MAX_SIGNAL_BITS = 52
 #: The hand-written C next to this module.
@@ -103,6 +105,9 @@ def unsupported(message: Message) -> str | None:
         return f"DLC {message.length} (a CAN or CAN FD frame carries 1..64 bytes)"
     if data_id(message) is None:
         return f"no {DATA_ID_ATTRIBUTE}"
+    profile = message.dbc.attributes.get(PROFILE_ATTRIBUTE) if message.dbc else None
+    if profile is not None and profile.value != 1:
+        return f"E2E Profile {profile.value} (the compiled code implements Profile 1)"
     names = {s.name: s for s in message.signals}
     for name, (start, length) in E2E_LAYOUT.items():
         sig = names.get(name)

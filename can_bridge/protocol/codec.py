@@ -1,11 +1,11 @@
-"""Machine protocol codec: a DBC file, cantools, and AUTOSAR E2E Profile 1.
+"""Machine protocol codec: a DBC file, cantools, and AUTOSAR E2E Profiles 1 and 4.
 
 The DBC is the single source of truth for identifiers, signals, scaling, ranges,
 cycle times and E2E data IDs. This module loads and validates it, and turns
 physical signal values into ``(arbitration_id, data)`` pairs and back. It knows
 nothing of buses (see :mod:`can_bridge.protocol.frames` for python-can).
 
-E2E protection is AUTOSAR E2E Profile 1 as implemented by the ``autosar-e2e``
+E2E protection is, by default, AUTOSAR E2E Profile 1 as implemented by the ``autosar-e2e``
 package (:mod:`e2e.p01`): CRC-8 SAE J1850 (polynomial 0x1D) in byte 0, a 4-bit
 alive counter 0..14 in the low nibble of byte 1, and the message's 16-bit data ID
 folded into the CRC (``E2E_P01_DATAID_BOTH``: low byte, then high byte). The
@@ -15,7 +15,7 @@ counter sequence is checked the way Profile 1's ``E2E_P01Check`` does it (see
 Every message must carry, in the DBC:
 
 - ``CRC`` (start bit 0, 8 bits) and ``Counter`` (start bit 8, 4 bits), Intel
-  byte order, unsigned: where Profile 1 puts them;
+  byte order, unsigned: where Profile 1 puts them (Profile 4: its header, below);
 - ``E2EDataID`` (message attribute, 0..65535, distinct per message);
 - ``GenMsgCycleTime`` (ms, the standard attribute tools read) and
   ``HilcanCycleTimeUs`` (exact period in µs, the one hilcan schedules and
@@ -29,9 +29,15 @@ The bus bitrate is the database attribute ``Baudrate`` (cantools exposes it as
 data bytes (a DLC code's length: 12, 16, 20, 24, 32, 48 or 64; a message of 8 bytes or
 fewer travels as a classic frame, which an FD bus carries too), and the data-phase
 bitrate as the database attribute ``BaudRateCANFD`` (``Baudrate`` is then the nominal,
-arbitration-phase one). Profile 1 protects FD frames too, over all their bytes: its
-CRC-8 does not cover the length, and over a codeword longer than 255 bits it no longer
-detects every 2-bit error (see the README of the FD plant).
+arbitration-phase one). Profile 1 would protect FD frames too, over all their bytes, but
+its CRC-8 does not cover the length, and over a codeword longer than 255 bits it no longer
+detects every 2-bit error: the shipped FD plant has Profile 4 (below; its README says why).
+
+A message may name another profile in the message attribute ``E2EProfile``: 4 is
+AUTOSAR E2E Profile 4 (:mod:`e2e.p04`), a 12-byte big-endian header at byte 0 —
+``Length`` (16 bits, ``7|16@0+``), ``Counter`` (16, ``23|16@0+``), ``DataID`` (32,
+``39|32@0+``, the 16-bit data ID zero-extended) and ``CRC`` (CRC-32P4, ``71|32@0+``) —
+whose CRC covers the frame's length. The CAN FD plant uses it (its README says why).
 
 cantools is the reference codec. On the hot path, a message whose layout was
 compiled at install time (:mod:`can_bridge.protocol.compiled`) is encoded and
@@ -47,7 +53,7 @@ import enum
 import math
 import os
 import re
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import MappingProxyType
@@ -55,6 +61,7 @@ from typing import Any
 
 import cantools
 import e2e.p01
+import e2e.p04
 from cantools.database.can import Database, Message
 from cantools.database.errors import DecodeError, EncodeError
 
@@ -85,7 +92,99 @@ P01_MAX_DELTA_COUNTER = 14
 #: Data ID inclusion mode: both bytes of the 16-bit data ID enter the CRC.
 P01_DATA_ID_MODE = e2e.p01.E2E_P01_DATAID_BOTH
 
-_EXPECTED_E2E_LAYOUT = {CRC_SIGNAL: (0, 8), COUNTER_SIGNAL: (8, 4)}
+#: Message attribute naming the message's E2E profile (1 when absent).
+E2E_PROFILE_ATTRIBUTE = "E2EProfile"
+#: Profile 4's header fields besides CRC and Counter (written by the E2E layer).
+LENGTH_SIGNAL = "Length"
+DATA_ID_SIGNAL = "DataID"
+
+
+def _p01_protect(frame: bytearray, data_id: int, length: int) -> None:
+    e2e.p01.e2e_p01_protect(
+        frame, data_id, data_id_mode=P01_DATA_ID_MODE, length=length, increment_counter=False
+    )
+
+
+def _p01_check(frame: bytes, data_id: int, length: int) -> bool:
+    return e2e.p01.e2e_p01_check(
+        bytearray(frame), data_id, data_id_mode=P01_DATA_ID_MODE, length=length
+    )
+
+
+def _p04_protect(frame: bytearray, data_id: int, length: int) -> None:
+    e2e.p04.e2e_p04_protect(frame, data_id, length=length, increment_counter=False)
+
+
+def _p04_check(frame: bytes, data_id: int, length: int) -> bool:
+    return e2e.p04.e2e_p04_check(frame, data_id, length=length)
+
+
+@dataclass(frozen=True, slots=True)
+class E2EProfile:
+    """One AUTOSAR E2E profile as the codec uses it.
+
+    Attributes
+    ----------
+    number : int
+        AUTOSAR profile number (1 or 4).
+    layout : Mapping[str, tuple[int, int, str]]
+        Header signal -> (DBC start bit, length in bits, byte order): where the
+        profile puts its fields, which the DBC must declare exactly so.
+    counter_modulus : int
+        The alive counter counts ``0 .. counter_modulus - 1`` and wraps.
+    widens : bool
+        Profile 1's rule: every check widens the allowed counter gap by one.
+        Profile 4's ``MaxDeltaCounter`` is fixed instead.
+    protect : Callable[[bytearray, int, int], None]
+        Writes the header fields the profile computes (CRC; Profile 4 also Length
+        and DataID) into a frame, in place: ``protect(frame, data_id, length)``.
+    check : Callable[[bytes, int, int], bool]
+        ``True`` when the frame's CRC (and Profile 4's Length and DataID) verify.
+    """
+
+    number: int
+    layout: Mapping[str, tuple[int, int, str]]
+    counter_modulus: int
+    widens: bool
+    protect: Callable[[bytearray, int, int], None] = field(repr=False)
+    check: Callable[[bytes, int, int], bool] = field(repr=False)
+
+    @property
+    def reserved(self) -> frozenset[str]:
+        """The signals the E2E layer writes (a caller never supplies them)."""
+        return frozenset(self.layout)
+
+
+#: Profile 1: CRC-8 SAE J1850 in byte 0, 4-bit counter 0..14 in byte 1's low nibble.
+PROFILE_1 = E2EProfile(
+    1,
+    MappingProxyType(
+        {CRC_SIGNAL: (0, 8, "little_endian"), COUNTER_SIGNAL: (8, 4, "little_endian")}
+    ),
+    P01_COUNTER_MODULUS,
+    True,
+    _p01_protect,
+    _p01_check,
+)
+#: Profile 4: a 12-byte big-endian header, Length (16 bits), Counter (16), DataID (32),
+#: CRC-32P4 (32); the CRC covers the Length field, so a frame of another length fails.
+PROFILE_4 = E2EProfile(
+    4,
+    MappingProxyType(
+        {
+            LENGTH_SIGNAL: (7, 16, "big_endian"),
+            COUNTER_SIGNAL: (23, 16, "big_endian"),
+            DATA_ID_SIGNAL: (39, 32, "big_endian"),
+            CRC_SIGNAL: (71, 32, "big_endian"),
+        }
+    ),
+    1 << 16,
+    False,
+    _p04_protect,
+    _p04_check,
+)
+#: The profiles a DBC can name in ``E2EProfile``.
+E2E_PROFILES: Mapping[int, E2EProfile] = MappingProxyType({1: PROFILE_1, 4: PROFILE_4})
 #: Database attribute with the CAN FD data-phase bitrate (bit/s).
 FD_BITRATE_ATTRIBUTE = "BaudRateCANFD"
 #: Data lengths a CAN FD frame can have beyond the classic 8 (DLC codes 9..15).
@@ -181,19 +280,21 @@ class MessageSpec:
     cycle_time_ms : int
         ``GenMsgCycleTime`` in ms (rounded; for other tools).
     data_id : int
-        16-bit E2E Profile 1 data ID.
+        16-bit E2E data ID (Profile 4 carries it zero-extended to 32 bits).
     sender : str
         Sending node.
     receivers : tuple[str, ...]
         Nodes receiving any of its signals.
     payload_signals : tuple[str, ...]
-        Signals a caller supplies to :meth:`Sender.encode` (all but CRC and Counter).
+        Signals a caller supplies to :meth:`Sender.encode` (all but the E2E header's).
     db_message : cantools.database.can.Message
         The cantools message, the reference codec.
     codec : CompiledCodec | None
         The compiled codec of this layout, ``None`` when the message has none (or
         the protocol was loaded with ``compiled=False``): then every frame goes
         through ``db_message``.
+    e2e : E2EProfile
+        The message's E2E profile (``E2EProfile`` attribute; Profile 1 by default).
     """
 
     name: str
@@ -210,6 +311,7 @@ class MessageSpec:
     payload_signals: tuple[str, ...]
     db_message: Message = field(repr=False, compare=False)
     codec: CompiledCodec | None = field(default=None, repr=False, compare=False)
+    e2e: E2EProfile = PROFILE_1
 
     def choices(self, signal: str) -> dict[int, str]:
         """Value table of ``signal`` (``{}`` if it has none)."""
@@ -344,19 +446,22 @@ class Protocol:
 
 
 class Sender:
-    """Encodes one message, keeping its Profile 1 alive counter.
+    """Encodes one message, keeping its E2E alive counter.
 
     Parameters
     ----------
     spec : MessageSpec
         The message to send.
     counter : int
-        Alive counter of the first frame, 0..14.
+        Alive counter of the first frame: 0..14 (Profile 1), 0..65535 (Profile 4).
     """
 
     def __init__(self, spec: MessageSpec, counter: int = 0) -> None:
-        if not 0 <= counter < P01_COUNTER_MODULUS:
-            raise ProtocolError(f"Profile 1 counter {counter} outside 0..14")
+        modulus = spec.e2e.counter_modulus
+        if not 0 <= counter < modulus:
+            raise ProtocolError(
+                f"Profile {spec.e2e.number} counter {counter} outside 0..{modulus - 1}"
+            )
         self.spec = spec
         self._counter = counter
 
@@ -366,13 +471,13 @@ class Sender:
         return self._counter
 
     def encode(self, signals: Mapping[str, SignalValue]) -> tuple[int, bytes]:
-        """Encode one frame and advance the alive counter (0..14, wrapping).
+        """Encode one frame and advance the alive counter (wrapping at the profile's modulus).
 
         Parameters
         ----------
         signals : Mapping[str, int | float | str]
-            Physical value (in the DBC unit) of every signal except CRC and
-            Counter; value-table names are accepted for enumerated signals.
+            Physical value (in the DBC unit) of every signal except the E2E
+            header's; value-table names are accepted for enumerated signals.
 
         Returns
         -------
@@ -397,7 +502,8 @@ class Sender:
         """:meth:`encode` through cantools and autosar-e2e (what the compiled code matches)."""
         spec = self.spec
         given = set(signals)
-        reserved = given & {CRC_SIGNAL, COUNTER_SIGNAL}
+        profile = spec.e2e
+        reserved = given & profile.reserved
         missing = set(spec.payload_signals) - given
         unknown = given - set(spec.payload_signals) - reserved
         problems: list[str] = []
@@ -415,25 +521,19 @@ class Sender:
         if problems:
             raise ProtocolError(f"cannot encode {spec.name}: {'; '.join(problems)}")
         values: dict[str, SignalValue] = dict(signals)
-        values[CRC_SIGNAL] = 0
+        values.update(dict.fromkeys(profile.reserved, 0))
         values[COUNTER_SIGNAL] = self._counter
         try:
             payload = bytearray(spec.db_message.encode(values, strict=True))
         except (EncodeError, ValueError, KeyError) as exc:
             raise ProtocolError(f"cannot encode {spec.name}: {exc}") from exc
-        e2e.p01.e2e_p01_protect(
-            payload,
-            spec.data_id,
-            data_id_mode=P01_DATA_ID_MODE,
-            length=spec.dlc,
-            increment_counter=False,
-        )
-        self._counter = (self._counter + 1) % P01_COUNTER_MODULUS
+        profile.protect(payload, spec.data_id, spec.dlc)
+        self._counter = (self._counter + 1) % profile.counter_modulus
         return spec.arbitration_id, bytes(payload)
 
 
 class Receiver:
-    """Checks frames of one message: source, length, Profile 1 CRC and counter.
+    """Checks frames of one message: source, length, E2E CRC and counter.
 
     The counter rule is Profile 1's ``E2E_P01Check``: every check of a frame of
     this message first widens the allowed counter gap ``MaxDeltaCounter`` by one
@@ -448,6 +548,11 @@ class Receiver:
     does not also fail the frame after it. ``max_delta_counter_init = 0`` accepts
     only consecutive counters.
 
+    A Profile 4 message follows ``E2E_P04Check`` instead: its allowance is fixed
+    at ``MaxDeltaCounter = max_delta_counter_init + 1`` (so the default tolerates
+    one lost frame, as Profile 1's does), counted modulo 65536, and rejected
+    frames do not widen it.
+
     The first frame (Profile 1's ``INITIAL``) is accepted and sets the reference.
     Frames with a foreign source address or PGN do not touch the state. This
     class never raises on a frame.
@@ -457,7 +562,8 @@ class Receiver:
     spec : MessageSpec
         The message to receive.
     max_delta_counter_init : int
-        Profile 1's ``MaxDeltaCounterInit``, 0..14.
+        Profile 1's ``MaxDeltaCounterInit``, 0..14 (Profile 4: one less than its
+        ``MaxDeltaCounter``).
 
     Attributes
     ----------
@@ -480,7 +586,9 @@ class Receiver:
         self.lost = 0
         self.drops: collections.Counter[RxStatus] = collections.Counter()
         self._last_counter: int | None = None
-        self._max_delta = max_delta_counter_init
+        #: The allowance after an accepted frame or a re-sync.
+        self._delta_init = max_delta_counter_init + (0 if spec.e2e.widens else 1)
+        self._max_delta = self._delta_init
 
     def reset(self) -> None:
         """Forget the counter reference and the statistics."""
@@ -488,7 +596,7 @@ class Receiver:
         self.lost = 0
         self.drops.clear()
         self._last_counter = None
-        self._max_delta = self.max_delta_counter_init
+        self._max_delta = self._delta_init
 
     def check(self, arbitration_id: int, data: bytes | bytearray | memoryview) -> RxResult:
         """Check one received frame; never raises.
@@ -550,7 +658,8 @@ class Receiver:
         if ident.source_address != spec.source_address:
             return _wrong_source(FrameMatch(spec, ident.priority, ident.pgn, ident.source_address))
         # E2E_P01Check: MaxDeltaCounter grows by one at every check of new data.
-        self._max_delta = min(self._max_delta + 1, P01_MAX_DELTA_COUNTER)
+        if spec.e2e.widens:
+            self._max_delta = min(self._max_delta + 1, P01_MAX_DELTA_COUNTER)
         status, signals, detail = _inspect(spec, data)
         counter = _counter_of(signals)
         if status is not RxStatus.OK:
@@ -573,7 +682,7 @@ class Receiver:
             return rejected
         lost = 0
         if self._last_counter is not None:
-            delta = (counter - self._last_counter) % P01_COUNTER_MODULUS
+            delta = (counter - self._last_counter) % spec.e2e.counter_modulus
             if delta == 0:
                 return RxResult(
                     RxStatus.REPEATED, spec.name, counter=counter, detail=f"counter {counter} again"
@@ -584,11 +693,11 @@ class Receiver:
                     f"{self._max_delta} allowed; re-synced"
                 )
                 self._last_counter = counter
-                self._max_delta = self.max_delta_counter_init
+                self._max_delta = self._delta_init
                 return RxResult(RxStatus.WRONG_SEQUENCE, spec.name, counter=counter, detail=detail)
             lost = delta - 1
         self._last_counter = counter
-        self._max_delta = self.max_delta_counter_init
+        self._max_delta = self._delta_init
         if not in_range:
             status, detail = _check_ranges(spec, signals)
             if status is not _OK:
@@ -664,7 +773,7 @@ def _counter_of(signals: Mapping[str, SignalValue]) -> int | None:
 def _inspect(
     spec: MessageSpec, data: bytes | bytearray | memoryview
 ) -> tuple[RxStatus, dict[str, SignalValue], str]:
-    """Length, strict cantools decode and the Profile 1 check of one frame."""
+    """Length, strict cantools decode and the E2E profile's check of one frame."""
     if not isinstance(data, bytes | bytearray | memoryview):
         return RxStatus.DECODE_ERROR, {}, f"data is {type(data).__name__}, not bytes"
     try:
@@ -680,13 +789,17 @@ def _inspect(
     except (DecodeError, ValueError) as exc:
         return RxStatus.DECODE_ERROR, {}, f"{len(raw)} bytes: {exc}"
     assert isinstance(signals, dict)
-    if not e2e.p01.e2e_p01_check(
-        bytearray(raw), spec.data_id, data_id_mode=P01_DATA_ID_MODE, length=spec.dlc
-    ):
+    if not spec.e2e.check(raw, spec.data_id, spec.dlc):
         counter = _counter_of(signals)
-        if counter is not None and counter >= P01_COUNTER_MODULUS:
+        if spec.e2e.widens and counter is not None and counter >= P01_COUNTER_MODULUS:
             # Profile 1 counts 0..14; autosar-e2e's check refuses 15 whatever the CRC.
             return RxStatus.WRONG_CRC, signals, f"counter {counter} is invalid in Profile 1"
+        if spec.e2e.number == 4 and signals.get(LENGTH_SIGNAL) != spec.dlc:
+            length = signals.get(LENGTH_SIGNAL)
+            return RxStatus.WRONG_CRC, signals, f"E2E Length {length}, the DBC says {spec.dlc}"
+        if spec.e2e.number == 4 and signals.get(DATA_ID_SIGNAL) != spec.data_id:
+            data_id = signals.get(DATA_ID_SIGNAL)
+            return RxStatus.WRONG_CRC, signals, f"E2E DataID {data_id}, not {spec.data_id}"
         return RxStatus.WRONG_CRC, signals, f"CRC {signals.get(CRC_SIGNAL)} does not match"
     return RxStatus.OK, signals, ""
 
@@ -916,23 +1029,34 @@ def _message_problems(message: Message, node_address: Mapping[str, int]) -> list
     data_id = _attribute(message, E2E_DATA_ID_ATTRIBUTE)
     if not isinstance(data_id, int) or not 0 <= data_id <= 0xFFFF:
         problems.append(f"no {E2E_DATA_ID_ATTRIBUTE} attribute (16-bit E2E data ID, 0..65535)")
+    number = _attribute(message, E2E_PROFILE_ATTRIBUTE)
+    profile = E2E_PROFILES.get(1 if number is None else number)
+    if profile is None:
+        known = ", ".join(map(str, E2E_PROFILES))
+        problems.append(
+            f"{E2E_PROFILE_ATTRIBUTE} {number!r}: not an E2E profile hilcan has ({known})"
+        )
     names = {s.name for s in message.signals}
-    for name, (start, length) in _EXPECTED_E2E_LAYOUT.items():
+    for name, (start, length, order) in (profile.layout if profile else {}).items():
+        where = f"Profile {profile.number}: start bit {start}, {length} bits"
         if name not in names:
-            problems.append(f"no E2E signal {name} (Profile 1: start bit {start}, {length} bits)")
+            problems.append(f"no E2E signal {name} ({where})")
             continue
         sig = message.get_signal_by_name(name)
         if (
             sig.start != start
             or sig.length != length
-            or sig.byte_order != "little_endian"
+            or sig.byte_order != order
             or sig.is_signed
             or sig.scale != 1
             or sig.offset != 0
         ):
+            at = f"{start}|{length}@{1 if order == 'little_endian' else 0}+ (1,0)"
             problems.append(
-                f"E2E signal {name} must be {start}|{length}@1+ (1,0) where Profile 1 puts it"
+                f"E2E signal {name} must be {at} where Profile {profile.number} puts it"
             )
+    if profile is not None and profile.number == 4 and message.length < 12:
+        problems.append(f"DLC {message.length}: Profile 4's header alone is 12 bytes")
     for sig in message.signals:
         if sig.minimum is None or sig.maximum is None:
             problems.append(f"signal {sig.name} has no range [min|max] (strict encoding needs one)")
@@ -953,8 +1077,15 @@ def _message_problems(message: Message, node_address: Mapping[str, int]) -> list
     return problems
 
 
+def e2e_profile_of(message: Message) -> E2EProfile:
+    """The E2E profile a (validated) cantools message declares (Profile 1 by default)."""
+    number = _attribute(message, E2E_PROFILE_ATTRIBUTE)
+    return E2E_PROFILES[1 if number is None else int(number)]
+
+
 def _spec_of(message: Message) -> MessageSpec:
     ident = split_id(message.frame_id)
+    profile = e2e_profile_of(message)
     receivers = sorted({r for s in message.signals for r in s.receivers})
     return MessageSpec(
         name=message.name,
@@ -966,10 +1097,9 @@ def _spec_of(message: Message) -> MessageSpec:
         cycle_time_us=int(_attribute(message, CYCLE_TIME_US_ATTRIBUTE)),
         cycle_time_ms=int(message.cycle_time or 0),
         data_id=int(_attribute(message, E2E_DATA_ID_ATTRIBUTE)),
+        e2e=profile,
         sender=message.senders[0],
         receivers=tuple(receivers),
-        payload_signals=tuple(
-            s.name for s in message.signals if s.name not in (CRC_SIGNAL, COUNTER_SIGNAL)
-        ),
+        payload_signals=tuple(s.name for s in message.signals if s.name not in profile.reserved),
         db_message=message,
     )

@@ -211,7 +211,7 @@ def conventional_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, di
 
 def test_static_hold_reads_the_payload_weight(hold_run: tuple[Path, dict[str, object]]) -> None:
     """The tool axis horizontal, the sensor reads 156.96 N and 23.5 N.m (within its noise),
-    from frames that travelled as CAN FD frames (48 and 24 bytes)."""
+    from frames that travelled as CAN FD frames (48, 32 and 16 bytes, E2E Profile 4)."""
     trace, metrics = hold_run
     reader = TraceReader(trace)
     _, axis_z = reader.series(TRUTH_TOPIC, "tool_axis_z")
@@ -229,7 +229,7 @@ def test_static_hold_reads_the_payload_weight(hold_run: tuple[Path, dict[str, ob
     _, speed = reader.series(TRUTH_TOPIC, "v_x_m_s")
     assert np.max(np.abs(speed)) < 0.01  # it held still
     dlcs = {d["dlc"] for _, _, d in reader.messages(["/can/frames"])}
-    assert {48, 24, 20} <= dlcs
+    assert dlcs == {48, 32, 16}
 
 
 def _peaks(trace: Path) -> list[dict[str, object]]:

@@ -791,7 +791,7 @@ def _inspect(
     assert isinstance(signals, dict)
     if not spec.e2e.check(raw, spec.data_id, spec.dlc):
         counter = _counter_of(signals)
-        if spec.e2e.widens and counter is not None and counter >= P01_COUNTER_MODULUS:
+        if spec.e2e.number == 1 and counter is not None and counter >= P01_COUNTER_MODULUS:
             # Profile 1 counts 0..14; autosar-e2e's check refuses 15 whatever the CRC.
             return RxStatus.WRONG_CRC, signals, f"counter {counter} is invalid in Profile 1"
         if spec.e2e.number == 4 and signals.get(LENGTH_SIGNAL) != spec.dlc:

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+import vcan_setup.check as vcan_check
 from vcan_setup.check import (
     NO_SOCKETCAN_ADVICE,
     InterfaceState,
@@ -138,3 +139,26 @@ def test_check_changes_nothing_and_reports_every_finding() -> None:
     assert not report.usable
     assert report.advice == NO_SOCKETCAN_ADVICE
     assert sorted(os.listdir("/sys/class/net")) == before
+
+
+def test_check_fd_needs_mtu_72(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``hilcan vcan check --fd``: an up CAN interface at MTU 16 carries classic frames only
+    and is refused with the command that makes it CAN FD; at MTU 72 it is usable. (The
+    sockets are the VM test's part: this host has no AF_CAN, so here they are taken as
+    working and only the sysfs reading and the verdict are tested.)"""
+    fake_interface(tmp_path, "vcan0", link_type=280, flags=0x41, mtu=16)
+    fake_interface(tmp_path, "vcan1", link_type=280, flags=0x41, mtu=72)
+    opened: list[tuple[str | None, bool]] = []
+
+    def works(bind_to: str | None = None, *, fd: bool = False) -> None:
+        opened.append((bind_to, fd))
+
+    monkeypatch.setattr(vcan_check, "try_can_socket", works)
+    classic = vcan_check.check("vcan0", tmp_path, fd=True)
+    assert not classic.usable
+    assert f"sudo {vcan_check.SETUP_SCRIPT} --fd vcan0" in classic.text()
+    assert vcan_check.check("vcan0", tmp_path).usable  # classic frames: fine
+    fd = vcan_check.check("vcan1", tmp_path, fd=True)
+    assert fd.usable, fd.text()
+    assert "CAN FD frames on vcan1: work (mtu 72)" in fd.text()
+    assert ("vcan1", True) in opened

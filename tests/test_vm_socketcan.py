@@ -91,3 +91,20 @@ def test_exit_status_and_output_come_back() -> None:
 def test_setup_makes_classic_can_interfaces(guest: VmResult) -> None:
     assert "vcan0: up, mtu 16, txqueuelen 1000" in step_output(guest.output, "setup-vcan")
     assert "vcan0: up, mtu 16 (classic CAN)" in step_output(guest.output, "vcan-check")
+
+
+# ---- CAN FD: the payload arm on an FD vcan0 (the guest's cosim-payload-fd block) -----------
+
+
+@needs_vm
+def test_payload_arm_runs_on_an_fd_vcan0_and_candump_shows_fd_frames(guest: VmResult) -> None:
+    """setup_vcan.sh --fd gives MTU 72, `hilcan vcan check --fd` accepts it, and the payload
+    static hold runs as two processes with every frame candump saw a CAN FD one (``##``)."""
+    out = step_output(guest.output, "cosim-payload-fd")
+    assert "vcan0: up, mtu 72," in out
+    assert "CAN FD frames on vcan0: work (mtu 72)" in out
+    found = metrics(out)
+    cycles = found.get("payload_fd_cycles", 0)
+    assert cycles >= 150, found
+    assert found.get("payload_fd_frames", 0) >= 3 * cycles, found  # sensors + command each cycle
+    assert "vcan0: up, mtu 16," in out  # and back to classic for the steps after

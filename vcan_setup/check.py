@@ -111,13 +111,16 @@ def interface_state(name: str, sys_class_net: Path = SYS_CLASS_NET) -> Interface
     )
 
 
-def try_can_socket(bind_to: str | None = None) -> OSError | None:
-    """Open (and optionally bind) an AF_CAN raw socket; the error, or ``None`` when it works."""
+def try_can_socket(bind_to: str | None = None, *, fd: bool = False) -> OSError | None:
+    """Open (and optionally bind) an AF_CAN raw socket, with CAN FD frames enabled
+    (``CAN_RAW_FD_FRAMES``) when ``fd``; the error, or ``None`` when it works."""
     family = getattr(socket, "AF_CAN", None)
     if family is None:
         return OSError(errno.EAFNOSUPPORT, "this Python has no socket.AF_CAN (not Linux?)")
     try:
         with socket.socket(family, socket.SOCK_RAW, socket.CAN_RAW) as sock:
+            if fd:
+                sock.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FD_FRAMES, 1)
             if bind_to is not None:
                 sock.bind((bind_to,))
     except OSError as exc:
@@ -142,8 +145,13 @@ class Report:
         return "\n".join(parts)
 
 
-def check(name: str = "vcan0", sys_class_net: Path = SYS_CLASS_NET) -> Report:
-    """Whether SocketCAN works here and ``name`` is an up CAN interface; changes nothing."""
+def check(name: str = "vcan0", sys_class_net: Path = SYS_CLASS_NET, *, fd: bool = False) -> Report:
+    """Whether SocketCAN works here and ``name`` is an up CAN interface; changes nothing.
+
+    With ``fd`` the interface must also carry CAN FD frames (up to 64 data bytes): MTU 72
+    (``CANFD_MTU``), and a raw socket bound to it with ``CAN_RAW_FD_FRAMES`` enabled; an
+    interface at MTU 16 carries classic frames only (a CAN FD protocol cannot run on it).
+    """
     report = Report(name=name)
     config = read_kernel_config()
     socket_error = try_can_socket()
@@ -179,5 +187,17 @@ def check(name: str = "vcan0", sys_class_net: Path = SYS_CLASS_NET) -> Report:
         report.lines.append(f"bind to {name}: fails ({bind_error.strerror or bind_error})")
         return report
     report.lines.append(f"bind to {name}: works")
+    if fd:
+        if state.mtu != CANFD_MTU:
+            report.lines.append(
+                f"CAN FD: no, mtu {state.mtu} carries classic frames only; make it CAN FD: "
+                f"sudo {SETUP_SCRIPT} --fd {name}"
+            )
+            return report
+        fd_error = try_can_socket(bind_to=name, fd=True)
+        if fd_error is not None:
+            report.lines.append(f"CAN FD frames on {name}: fail ({fd_error.strerror or fd_error})")
+            return report
+        report.lines.append(f"CAN FD frames on {name}: work (mtu {CANFD_MTU})")
     report.usable = True
     return report

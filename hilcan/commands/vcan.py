@@ -29,11 +29,16 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     check_parser.add_argument(
         "name", nargs="?", default="vcan0", help="interface name (default vcan0)"
     )
+    check_parser.add_argument(
+        "--fd",
+        action="store_true",
+        help="also require CAN FD frames (mtu 72; setup_vcan.sh --fd makes one)",
+    )
     return parser
 
 
 def run(args: argparse.Namespace) -> int:
     """Print the report; exit 0 only when the interface is usable, else 1."""
-    report = check(args.name)
+    report = check(args.name, fd=args.fd)
     print(report.text())
     return 0 if report.usable else 1

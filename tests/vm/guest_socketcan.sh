@@ -165,6 +165,90 @@ step bridge-alone-cansend bridge_alone_cansend
 step controller-alone-replay controller_alone_replay
 step controller-alone-canplayer controller_alone_canplayer
 
+# ---- CAN FD: the payload arm on vcan0 at MTU 72 (one self-contained block) -------------------
+cosim_payload_fd() { # payload_static_hold (short) as two processes on vcan0 made CAN FD (MTU
+    # 72); candump beside them must show FD frames (`##`, bit-rate switch flag) of the DBC's
+    # lengths, each passing its E2E Profile 4 check, one per cycle; vcan0 goes back to classic
+    cd /tmp || return 1
+    local dump status
+    local -x PYTHONPATH=$repo # this checkout's code, not an installed copy's
+    "$repo/vcan_setup/setup_vcan.sh" --fd vcan0 || return 1
+    hilcan vcan check --fd vcan0 || { "$repo/vcan_setup/setup_vcan.sh" vcan0; return 1; }
+    candump -L vcan0 >/tmp/fd_candump.log &
+    dump=$!
+    hilcan run --interface socketcan --channel vcan0 --scenario payload_static_hold \
+        --duration 0.4 --no-progress --out /tmp/payload_fd.mcap
+    status=$?
+    sleep 0.5
+    kill "$dump"
+    "$repo/vcan_setup/setup_vcan.sh" vcan0 || return 1 # classic again (MTU 16)
+    [ $status -eq 0 ] || return $status
+    python - /tmp/payload_fd.mcap /tmp/fd_candump.log <<'EOF'
+import json, re, sys
+from pathlib import Path
+
+import numpy as np
+
+from can_bridge.protocol import load_protocol
+from can_bridge.protocol.busload import FD_LENGTHS
+from can_bridge.trace import TraceReader
+
+# candump -L: "(time) vcan0 ID#DATA" (classic) or "(time) vcan0 ID##FDATA" (CAN FD, F = flags)
+line_re = re.compile(r"^\(\S+\)\s+\S+\s+([0-9A-Fa-f]+)(##?)([0-9A-Fa-f]*)\s*$")
+proto = load_protocol("payload_arm")
+bridge = json.loads(TraceReader(sys.argv[1]).metadata()["bridge_summary"]["json"])
+cycles = bridge["cycles"]
+seen, fd, brs, bad, lengths, force = {}, 0, 0, 0, set(), []
+for line in Path(sys.argv[2]).read_text().splitlines():
+    m = line_re.match(line)
+    if not m:
+        continue
+    hexdata = m.group(3)
+    if m.group(2) == "##":
+        fd += 1
+        brs += int(hexdata[0], 16) & 1
+        hexdata = hexdata[1:]
+    data = bytes.fromhex(hexdata)
+    lengths.add(len(data))
+    result = proto.decode(int(m.group(1), 16), data)
+    if not result.ok:
+        bad += 1
+        print(f"  {line}: {result.status} {result.detail}")
+        continue
+    seen[result.message] = seen.get(result.message, 0) + 1
+    if result.message == "WristWrench":
+        force.append([result.signals[f"Force{a}"] for a in "XYZ"])
+total = sum(seen.values()) + bad
+print(f"candump: {total} frames, {fd} CAN FD (##), {brs} with BRS, lengths {sorted(lengths)}; {seen}")
+print(f"metric payload_fd_cycles={cycles}")
+print(f"metric payload_fd_frames={fd}")
+problems = []
+if not (total and fd == total and brs == total):
+    problems.append("every frame CAN FD with bit-rate switch")
+if not lengths <= set(FD_LENGTHS):
+    problems.append(f"lengths {sorted(lengths)} are FD DLC lengths")
+if bad:
+    problems.append(f"{bad} frames failed their check")
+if not all(m.e2e.number == 4 for m in proto.messages):
+    problems.append("every payload_arm message has E2E Profile 4")
+for name in ("ArmJoints", "WristWrench", "TorqueCommand"):
+    if seen.get(name, 0) != cycles:
+        problems.append(f"{name} once per cycle ({seen.get(name, 0)} of {cycles})")
+if bridge["commands_accepted"] != cycles or cycles < 150:
+    problems.append(f"lockstep: {bridge['commands_accepted']} commands for {cycles} cycles")
+weight = 16.0 * 9.81  # the scenario's payload mass times g: what the wrist sensor must read
+mean = float(np.mean(np.linalg.norm(force, axis=1))) if force else 0.0
+print(f"metric payload_fd_force_n={mean:.3f}")
+if abs(mean - weight) > 1.0:
+    problems.append(f"|f| mean {mean:.2f} N is not the payload's weight {weight:.2f} N")
+for p in problems:
+    print(f"FAILED: {p}")
+raise SystemExit(1 if problems else 0)
+EOF
+}
+step cosim-payload-fd cosim_payload_fd
+# ---- end of the CAN FD block -------------------------------------------------------------------
+
 if [ ${#failed[@]} -gt 0 ]; then
     echo "failed steps: ${failed[*]}"
     exit 1

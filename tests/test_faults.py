@@ -7,6 +7,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import itertools
+import random
 import sys
 import textwrap
 from pathlib import Path
@@ -166,6 +167,34 @@ def test_bit_flips_invert_the_reported_bits(rigs) -> None:
         diff = value ^ sent  # the payload is 4 big-endian bytes; bit b of byte i is i*8 + b
         flipped = {8 * (3 - i) + b for i in range(4) for b in range(8) if diff >> (8 * i + b) & 1}
         assert flipped == set(detail["bits"])
+
+
+def test_bit_flips_reach_every_bit_of_64_byte_fd_frames(rigs) -> None:
+    """CAN FD frames of 64 bytes (the most an FD frame carries): the flips land anywhere in
+    the 512 data bits, the last byte's included; the frame stays a CAN FD frame with its
+    bit-rate switch and its length; the bits flipped are the ones reported."""
+    rig = rigs(RxFaults(bitflip_p=1.0, bitflip_bits=4), seed=11)
+    sent = [random.Random(k).randbytes(64) for k in range(400)]
+    for data in sent:
+        rig.tx.send(
+            can.Message(arbitration_id=0x18FF8041, is_fd=True, bitrate_switch=True, data=data)
+        )
+    got = []
+    while (msg := rig.rx.recv(0.02)) is not None:
+        got.append(msg)
+    assert len(got) == len(sent)
+    hit: set[int] = set()
+    for msg, (kind, detail), data in zip(got, rig.faults, sent, strict=True):
+        assert kind == "bitflip"
+        assert msg.is_fd
+        assert msg.bitrate_switch
+        assert len(msg.data) == 64
+        diff = {8 * i + b for i in range(64) for b in range(8) if (msg.data[i] ^ data[i]) >> b & 1}
+        assert diff == set(detail["bits"])
+        assert len(diff) == 4
+        hit |= diff
+    assert max(hit) >= 8 * 63  # the last byte is reached
+    assert len(hit) > 450  # of 512: 1,600 draws cover about 490
 
 
 # ---- the scenario's [faults] rules ---------------------------------------------------------

@@ -376,6 +376,34 @@ def test_payload_arm_fd_protocol_at_500_hz_stays_under_60_percent() -> None:
     assert 12 * frame_bits_worst_case(8) * 500 / 500_000 == pytest.approx(1.92)
 
 
+def test_payload_arm_classic_fallback_at_250_hz_stays_under_60_percent() -> None:
+    """The classic fallback in the same machine folder: the same signals in twelve 8-byte
+    frames per cycle (three each for q, q-dot, the wrench and the torque command) at 250 Hz
+    on 1 Mbit/s, Profile 1 on every frame; the load is the worst-case classic frame formula
+    at each message's cycle time, under 60 %. The FD protocol at twice the rate needs less
+    than half of it."""
+    classic = load_protocol(
+        Path(__file__).parent.parent / "can_bridge/machines/payload_arm/payload_arm_classic.dbc"
+    )
+    assert classic.data_bitrate is None
+    assert classic.bitrate == 1_000_000
+    assert all(m.dlc == 8 and m.e2e.number == 1 for m in classic.messages)
+    cyclic = [m for m in classic.messages if m.cycle_time_us == 4000]
+    assert len(cyclic) == 12
+    load = bus_load(classic)
+    assert not any(m.is_fd for m in load.messages)
+    expected = (
+        sum(frame_bits_worst_case(m.dlc) * 1e6 / m.cycle_time_us for m in classic.messages)
+        / 1_000_000
+    )
+    assert load.load == pytest.approx(expected)
+    assert 0.45 < load.load <= 0.60
+    fd = bus_load(load_protocol("payload_arm"))
+    assert fd.load < load.load / 2
+    # the FD frames all carry E2E Profile 4: its 12-byte header is in the load above
+    assert all(m.e2e.number == 4 for m in load_protocol("payload_arm").messages)
+
+
 def test_bus_load_command_names_the_fd_data_phase(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bus-load", "--plant", "payload_arm"]) == 0
     out = capsys.readouterr().out

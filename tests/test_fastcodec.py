@@ -3,7 +3,7 @@
 For every message of every shipped DBC (found through the protocol module's own
 listing functions, so a DBC added or moved later is covered without touching this
 file): physical values in, bytes out (scaling, rounding of ties, signed signals,
-value-table names, the Profile 1 counter and CRC); bytes in, values out (ints
+value-table names, the E2E Profile 1 or 4 header); bytes in, values out (ints
 and floats of the same type and bits); and frame sequences through a receiver,
 result by result, rejected frames and counter state included. Then E2E
 Profile 1 alone against autosar-e2e, a generated codec for a DBC with offsets,
@@ -22,6 +22,7 @@ from typing import Any
 
 import e2e.crc
 import e2e.p01
+import e2e.p04
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -53,19 +54,8 @@ def protocol_sources() -> list[tuple[str, str | Path]]:
 
 PROTOCOLS = {label: (load_protocol(src), load_protocol(src, compiled=False))
              for label, src in protocol_sources()}  # fmt: skip
-#: The compiled code implements E2E Profile 1: every Profile 1 message has it.
 SPECS = [
-    (f"{label}:{m.name}", m)
-    for label, (proto, _) in PROTOCOLS.items()
-    for m in proto.messages
-    if m.e2e.number == 1
-]
-#: Messages of another profile (the CAN FD plant's Profile 4) stay on the reference path.
-OTHER_PROFILE_SPECS = [
-    (f"{label}:{m.name}", m)
-    for label, (proto, _) in PROTOCOLS.items()
-    for m in proto.messages
-    if m.e2e.number != 1
+    (f"{label}:{m.name}", m) for label, (proto, _) in PROTOCOLS.items() for m in proto.messages
 ]
 IDS = [label for label, _ in SPECS]
 
@@ -149,16 +139,23 @@ def any_values(draw: st.DrawFn, spec: MessageSpec) -> dict[str, object]:
     return values
 
 
+def counters(spec: MessageSpec) -> st.SearchStrategy[int]:
+    """Alive counters of the message's profile: 0..14 (Profile 1), 0..65535 (Profile 4)."""
+    top = spec.e2e.counter_modulus - 1
+    return st.one_of(st.integers(0, top), st.sampled_from([0, top]))
+
+
 @st.composite
 def frames(draw: st.DrawFn, spec: MessageSpec) -> tuple[int, object]:
     """A frame of ``spec`` as a receiver may see it: mostly E2E-valid (values anywhere in
     the signals' bits), else corrupted, of another length, another source or PGN, or a
     bytearray or memoryview."""
     if draw(st.booleans()):  # what a sender of in-range values sends
-        _, sent = Sender(reference(spec), draw(st.integers(0, 14))).encode(
-            draw(in_range_values(spec))
-        )
+        _, sent = Sender(reference(spec), draw(counters(spec))).encode(draw(in_range_values(spec)))
         data = bytearray(sent)
+    elif spec.e2e.number == 4:  # E2E-valid, the signals' and the counter's bits anything
+        data = bytearray(draw(st.binary(min_size=spec.dlc, max_size=spec.dlc)))
+        e2e.p04.e2e_p04_protect(data, spec.data_id, length=spec.dlc, increment_counter=False)
     else:  # E2E-valid, the signals' bits anything, the counter 15 too
         data = bytearray(draw(st.binary(min_size=spec.dlc, max_size=spec.dlc)))
         data[1] = (data[1] & 0xF0) | draw(st.integers(0, 15))
@@ -189,15 +186,8 @@ def test_every_shipped_message_is_compiled() -> None:
     assert missing == []
     assert all(spec.codec is not None for _, spec in SPECS)
     assert len(SPECS) >= 12  # two plants and the stick cylinder's secured command
-
-
-def test_other_profiles_are_not_compiled_and_say_why() -> None:
-    assert OTHER_PROFILE_SPECS, "the CAN FD plant's Profile 4 messages"
-    for label, spec in OTHER_PROFILE_SPECS:
-        assert spec.codec is None, label
-        reason = unsupported(spec.db_message)
-        assert reason is not None, label
-        assert f"Profile {spec.e2e.number}" in reason, (label, reason)
+    assert {spec.e2e.number for _, spec in SPECS} == {1, 4}  # the FD plant's Profile 4 too
+    assert all(unsupported(spec.db_message) is None for _, spec in SPECS)
 
 
 def test_compiled_false_is_the_reference() -> None:
@@ -213,7 +203,7 @@ def test_compiled_false_is_the_reference() -> None:
 @pytest.mark.parametrize(("label", "spec"), SPECS, ids=IDS)
 def test_encode_is_bit_identical(label: str, spec: MessageSpec) -> None:
     @SETTINGS
-    @given(values=in_range_values(spec), counter=st.integers(0, 14))
+    @given(values=in_range_values(spec), counter=counters(spec))
     def check(values: dict[str, object], counter: int) -> None:
         want = Sender(reference(spec), counter).encode(values)
         assert spec.codec is not None
@@ -228,7 +218,7 @@ def test_encode_is_bit_identical(label: str, spec: MessageSpec) -> None:
 @pytest.mark.parametrize(("label", "spec"), SPECS, ids=IDS)
 def test_encode_rejects_what_the_reference_rejects(label: str, spec: MessageSpec) -> None:
     @SETTINGS
-    @given(values=any_values(spec), counter=st.integers(0, 14))
+    @given(values=any_values(spec), counter=counters(spec))
     def check(values: dict[str, object], counter: int) -> None:
         want = outcome(Sender(reference(spec), counter).encode, values)
         assert outcome(Sender(spec, counter).encode, values) == want
@@ -237,12 +227,16 @@ def test_encode_rejects_what_the_reference_rejects(label: str, spec: MessageSpec
 
 
 def test_encode_advances_the_counter_like_the_reference() -> None:
-    spec = SPECS[0][1]
-    values = {n: 0 for n in spec.payload_signals}
-    fast, ref = Sender(spec, 13), Sender(reference(spec), 13)
-    for _ in range(20):
-        assert fast.encode(values) == ref.encode(values)
-        assert fast.counter == ref.counter
+    """Profile 1 wraps 14 -> 0, Profile 4 65535 -> 0, on both paths alike."""
+    for number in (1, 4):
+        spec = next(s for _, s in SPECS if s.e2e.number == number)
+        values = {n: 0 for n in spec.payload_signals}
+        start = spec.e2e.counter_modulus - 2
+        fast, ref = Sender(spec, start), Sender(reference(spec), start)
+        for _ in range(20):
+            assert fast.encode(values) == ref.encode(values)
+            assert fast.counter == ref.counter
+        assert fast.counter == (start + 20) % spec.e2e.counter_modulus  # wrapped
 
 
 # ---- decode -------------------------------------------------------------------------------

@@ -4,7 +4,7 @@ For every DBC, ``cantools``' own C generator (the code behind ``cantools
 generate_c_source``) writes the pack/unpack functions of its messages; this
 module adds a table per message (signal names, scaling, ranges, value tables,
 the E2E data ID) and a pack/unpack wrapper over cantools' structs. The
-hand-written part, E2E Profile 1 and the CPython module, lives in ``csrc/``.
+hand-written part, E2E Profiles 1 and 4 and the CPython module, lives in ``csrc/``.
 
 A compiled message is found at run time by its *layout key*
 (:func:`message_key`), a digest of everything that decides its bytes: an edited
@@ -27,12 +27,21 @@ from cantools.database.can import Database, Message
 from cantools.database.can.c_source import CodeGenMessage, generate
 
 #: Bump when the generated code's behaviour changes: old builds then match nothing.
-GENERATOR_VERSION = 1
-#: Where Profile 1 puts its two signals (codec.py's contract): name -> (start, length).
-E2E_LAYOUT = {"CRC": (0, 8), "Counter": (8, 4)}
+GENERATOR_VERSION = 2
+#: Where each E2E profile puts its header signals (codec.py's contract):
+#: profile -> name -> (start, length, byte order).
+E2E_LAYOUTS = {
+    1: {"CRC": (0, 8, "little_endian"), "Counter": (8, 4, "little_endian")},
+    4: {
+        "Length": (7, 16, "big_endian"),
+        "Counter": (23, 16, "big_endian"),
+        "DataID": (39, 32, "big_endian"),
+        "CRC": (71, 32, "big_endian"),
+    },
+}
 #: Message attribute with the 16-bit E2E data ID.
 DATA_ID_ATTRIBUTE = "E2EDataID"
-#: Message attribute naming the E2E profile (1 when absent); only Profile 1 is compiled.
+#: Message attribute naming the E2E profile (1 when absent).
 PROFILE_ATTRIBUTE = "E2EProfile"
 #: Largest raw signal the compiled code handles: its values are exact doubles.
 MAX_SIGNAL_BITS = 52
@@ -62,6 +71,12 @@ def data_id(message: Message) -> int | None:
     return value if isinstance(value, int) and 0 <= value <= 0xFFFF else None
 
 
+def profile_of(message: Message) -> object:
+    """The message's ``E2EProfile`` attribute (1 when absent)."""
+    attr = message.dbc.attributes.get(PROFILE_ATTRIBUTE) if message.dbc else None
+    return 1 if attr is None else attr.value
+
+
 def message_key(message: Message) -> str:
     """A digest of everything that decides a message's bytes and decoded values.
 
@@ -75,6 +90,7 @@ def message_key(message: Message) -> str:
         message.is_extended_frame,
         message.length,
         data_id(message),
+        profile_of(message),
     ]
     for sig in message.signals:
         conv = sig.conversion
@@ -105,20 +121,23 @@ def unsupported(message: Message) -> str | None:
         return f"DLC {message.length} (a CAN or CAN FD frame carries 1..64 bytes)"
     if data_id(message) is None:
         return f"no {DATA_ID_ATTRIBUTE}"
-    profile = message.dbc.attributes.get(PROFILE_ATTRIBUTE) if message.dbc else None
-    if profile is not None and profile.value != 1:
-        return f"E2E Profile {profile.value} (the compiled code implements Profile 1)"
+    number = profile_of(message)
+    if number not in E2E_LAYOUTS:
+        return f"E2E Profile {number} (the compiled code implements Profiles 1 and 4)"
+    if number == 4 and message.length < 12:
+        return f"DLC {message.length}: shorter than Profile 4's header"
     names = {s.name: s for s in message.signals}
-    for name, (start, length) in E2E_LAYOUT.items():
+    for name, (start, length, order) in E2E_LAYOUTS[number].items():
         sig = names.get(name)
         if (
             sig is None
-            or (sig.start, sig.length, sig.byte_order) != (start, length, "little_endian")
+            or (sig.start, sig.length, sig.byte_order) != (start, length, order)
             or sig.is_signed
             or sig.scale != 1
             or sig.offset != 0
         ):
-            return f"no Profile 1 {name} signal at {start}|{length}@1+"
+            at = f"{start}|{length}@{1 if order == 'little_endian' else 0}+"
+            return f"no Profile {number} {name} signal at {at}"
     try:
         message.refresh(strict=True)  # overlapping signals, signals beyond the frame
     except cantools.database.Error as exc:
@@ -174,7 +193,7 @@ def _signal_entry(message: Message, index: int, prefix: str) -> tuple[str, str |
     raw_hi = (1 << (sig.length - 1)) - 1 if sig.is_signed else (1 << sig.length) - 1
     fields = [
         f".name = {_c_string(sig.name)}",
-        f".payload = {0 if sig.name in E2E_LAYOUT else 1}",
+        f".payload = {0 if sig.name in E2E_LAYOUTS[profile_of(message)] else 1}",
         f".int_valued = {int(int_valued)}",
         f".identity = {int(identity)}",
         f".iscale = {int(sig.scale) if int_valued else 0}LL",
@@ -231,10 +250,13 @@ def _message_code(message: Message, database_name: str, key: str) -> tuple[str, 
     names = [s.name for s in message.signals]
     did = data_id(message)
     assert did is not None
+    profile = profile_of(message)
+    extra = (names.index("Length"), names.index("DataID")) if profile == 4 else (0, 0)
     init = (
         f"    {{{_c_string(key)}, {_c_string(message.name)}, {message.frame_id:#x}u, "
         f"{message.length}u, {did}u, {len(names)}u, {names.index('CRC')}u, "
-        f"{names.index('Counter')}u, {prefix}_signals, {prefix}_pack, {prefix}_unpack}}"
+        f"{names.index('Counter')}u, {prefix}_signals, {prefix}_pack, {prefix}_unpack, "
+        f"{profile}, {extra[0]}u, {extra[1]}u}}"
     )
     return "\n".join(lines), init
 

@@ -494,7 +494,7 @@ class Sender:
         if codec is not None:
             data = codec.encode(signals, self._counter)
             if data is not None:
-                self._counter = (self._counter + 1) % P01_COUNTER_MODULUS
+                self._counter = (self._counter + 1) % self.spec.e2e.counter_modulus
                 return self.spec.arbitration_id, data
         return self._encode_reference(signals)
 
@@ -635,7 +635,7 @@ class Receiver:
         if codec is not None:
             decoded = codec.check(arbitration_id, data)
             if decoded is not None:
-                if self._max_delta < P01_MAX_DELTA_COUNTER:
+                if self._max_delta < P01_MAX_DELTA_COUNTER and self.spec.e2e.widens:
                     self._max_delta += 1
                 signals, counter, in_range = decoded
                 return self._sequence(data, signals, counter, in_range)

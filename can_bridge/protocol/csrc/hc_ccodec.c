@@ -1,7 +1,7 @@
 /* can_bridge.protocol._ccodec: the compiled codec, one call per frame.
  *
  * Physical values (a dict, as Sender.encode takes them) in, frame bytes out, and
- * frame bytes in, decoded signals out, with E2E Profile 1 on both sides. The bits
+ * frame bytes in, decoded signals out, with E2E Profile 1 or 4 on both sides. The bits
  * are packed by cantools' generated code (hc_tables.c wraps it), the scaling
  * follows cantools' own arithmetic so that the result is bit-identical to it.
  *
@@ -145,13 +145,18 @@ static int raws_of(CodecObject *self, PyObject *signals, long counter, int64_t *
     }
     raw[m->crc_index] = 0;
     raw[m->counter_index] = counter;
+    if (m->profile == 4) { /* written by hc_p04_protect after packing; packed as zero */
+        raw[m->length_index] = 0;
+        raw[m->data_id_index] = 0;
+    }
     return 1;
 }
 
 PyDoc_STRVAR(Codec_encode_doc,
 "encode(signals, counter, /)\n--\n\n"
 "The frame bytes of ``signals`` (physical values of every payload signal, by\n"
-"name) with alive counter ``counter``, E2E Profile 1 CRC in byte 0; ``None``\n"
+"name) with alive counter ``counter`` and the message's E2E profile (1: CRC in\n"
+"byte 0; 4: the 12-byte header); ``None``\n"
 "whenever the reference path must answer (a value out of range or of a type\n"
 "not handled here, a missing or unknown signal).");
 
@@ -165,8 +170,11 @@ static PyObject *Codec_encode(CodecObject *self, PyObject *const *args, Py_ssize
     if (counter == -1 && PyErr_Occurred()) {
         return NULL;
     }
-    if (counter < 0 || counter >= (long)HC_P01_COUNTER_INVALID) {
-        PyErr_Format(PyExc_ValueError, "Profile 1 counter %ld outside 0..14", counter);
+    const long modulus = self->msg->profile == 4 ? HC_P04_COUNTER_MODULUS
+                                                 : (long)HC_P01_COUNTER_INVALID;
+    if (counter < 0 || counter >= modulus) {
+        PyErr_Format(PyExc_ValueError, "Profile %d counter %ld outside 0..%ld",
+                     self->msg->profile, counter, modulus - 1);
         return NULL;
     }
     int64_t raw[HC_MAX_SIGNALS];
@@ -178,7 +186,11 @@ static PyObject *Codec_encode(CodecObject *self, PyObject *const *args, Py_ssize
     if (m->pack(frame, raw) < 0) {
         Py_RETURN_NONE;
     }
-    hc_p01_protect(frame, m->dlc, m->data_id);
+    if (m->profile == 4) {
+        hc_p04_protect(frame, m->dlc, m->data_id);
+    } else {
+        hc_p01_protect(frame, m->dlc, m->data_id);
+    }
     return PyBytes_FromStringAndSize((const char *)frame, m->dlc);
 }
 
@@ -237,8 +249,9 @@ static int frame_bytes(PyObject *data, const uint8_t **ptr, Py_ssize_t *length)
 PyDoc_STRVAR(Codec_check_doc,
 "check(arbitration_id, data, /)\n--\n\n"
 "``(signals, counter, in_range)`` of a frame of this message that passes the\n"
-"stateless checks (PGN, source address, length, E2E Profile 1 counter and\n"
-"CRC): the decoded physical values as cantools gives them, the alive counter,\n"
+"stateless checks (PGN, source address, length, the E2E profile's check:\n"
+"Profile 1 counter and CRC, Profile 4 Length, DataID and CRC): the decoded\n"
+"physical values as cantools gives them, the alive counter,\n"
 "and whether every value lies within its DBC range (± half an LSB). ``None``\n"
 "for any other frame: the reference path says why.");
 
@@ -263,8 +276,11 @@ static PyObject *Codec_check(CodecObject *self, PyObject *const *args, Py_ssize_
     const uint8_t *data;
     Py_ssize_t length;
     const hc_message *m = self->msg;
-    if (!frame_bytes(args[1], &data, &length) || length != (Py_ssize_t)m->dlc ||
-        !hc_p01_check(data, m->dlc, m->data_id)) {
+    if (!frame_bytes(args[1], &data, &length) || length != (Py_ssize_t)m->dlc) {
+        Py_RETURN_NONE;
+    }
+    const int p04 = m->profile == 4;
+    if (p04 ? !hc_p04_check(data, m->dlc, m->data_id) : !hc_p01_check(data, m->dlc, m->data_id)) {
         Py_RETURN_NONE;
     }
     int in_range = 0;
@@ -272,7 +288,11 @@ static PyObject *Codec_check(CodecObject *self, PyObject *const *args, Py_ssize_
     if (signals == NULL) {
         return NULL;
     }
-    PyObject *counter = PyLong_FromLong(data[1] & 0x0Fu); /* a small int: never fails */
+    PyObject *counter = PyLong_FromLong(p04 ? (long)hc_p04_counter(data) : (long)(data[1] & 0x0Fu));
+    if (counter == NULL) {
+        Py_DECREF(signals);
+        return NULL;
+    }
     PyObject *out = PyTuple_Pack(3, signals, counter, in_range ? Py_True : Py_False);
     Py_DECREF(signals);
     Py_DECREF(counter);

@@ -18,7 +18,7 @@ typedef struct {
 
 typedef struct {
     const char *name;
-    int payload;        /* 0 for the E2E signals CRC and Counter */
+    int payload;        /* 0 for the E2E header's signals */
     int int_valued;     /* cantools decodes it to an int (identity or integer scaling) */
     int identity;       /* scale 1, offset 0 */
     int64_t iscale;     /* integer scale and offset when int_valued */
@@ -40,13 +40,16 @@ typedef struct {
     const char *name;
     uint32_t frame_id;
     uint8_t dlc;
-    uint16_t data_id;   /* E2E Profile 1 data ID */
+    uint16_t data_id;   /* E2E data ID */
     size_t nsignals;
     size_t crc_index;
     size_t counter_index;
     const hc_signal *signals;
     int (*pack)(uint8_t *dst, const int64_t *raw);
     int (*unpack)(int64_t *raw, const uint8_t *src);
+    int profile;          /* E2E profile: 1 or 4 */
+    size_t length_index;  /* Profile 4: its Length and DataID signals (else unused) */
+    size_t data_id_index;
 } hc_message;
 
 extern const hc_message hc_messages[];

@@ -1,4 +1,4 @@
-/* AUTOSAR E2E Profile 1 protect/check (hc_e2e.h). Written from the AUTOSAR E2E
+/* AUTOSAR E2E Profiles 1 and 4, protect/check (hc_e2e.h). Written from the AUTOSAR E2E
  * Library specification; tests/test_fastcodec.py checks it against autosar-e2e. */
 #include "hc_e2e.h"
 
@@ -69,4 +69,81 @@ int hc_p01_check(const uint8_t *frame, size_t length, uint16_t data_id)
         return 0;
     }
     return frame[0] == hc_p01_crc(frame, length, data_id);
+}
+
+/* ------------------------------------------------------------------ Profile 4 */
+
+/* CRC-32P4 (polynomial 0xF4ACFB13, reflected: 0xC8DF352F), the register after
+ * shifting a byte value through it, computed once on first use. */
+static uint32_t crc32p4_table[256];
+static int crc32p4_ready = 0;
+
+static void crc32p4_init(void)
+{
+    for (uint32_t n = 0; n < 256u; ++n) {
+        uint32_t reg = n;
+        for (int bit = 0; bit < 8; ++bit) {
+            reg = (reg & 1u) ? (reg >> 1) ^ 0xC8DF352Fu : reg >> 1;
+        }
+        crc32p4_table[n] = reg;
+    }
+    crc32p4_ready = 1;
+}
+
+static uint32_t crc32p4_update(uint32_t reg, const uint8_t *data, size_t length)
+{
+    for (size_t i = 0; i < length; ++i) {
+        reg = crc32p4_table[(reg ^ data[i]) & 0xFFu] ^ (reg >> 8);
+    }
+    return reg;
+}
+
+uint32_t hc_p04_crc(const uint8_t *frame, size_t length)
+{
+    /* E2E_P04 CRC: Crc_CalculateCRC32P4 over the header's first 8 bytes (Length,
+     * Counter, DataID; start 0xFFFFFFFF, first call), then chained over the data
+     * after the CRC field; AUTOSAR's chaining reduces to one pass over both. */
+    if (!crc32p4_ready) {
+        crc32p4_init();
+    }
+    uint32_t reg = crc32p4_update(0xFFFFFFFFu, frame, HC_P04_CRC_OFFSET);
+    reg = crc32p4_update(reg, frame + HC_P04_HEADER, length - HC_P04_HEADER);
+    return reg ^ 0xFFFFFFFFu;
+}
+
+static void put_be(uint8_t *dst, uint32_t value, int bytes)
+{
+    for (int i = bytes - 1; i >= 0; --i) {
+        dst[i] = (uint8_t)(value & 0xFFu);
+        value >>= 8;
+    }
+}
+
+static uint32_t get_be(const uint8_t *src, int bytes)
+{
+    uint32_t value = 0;
+    for (int i = 0; i < bytes; ++i) {
+        value = (value << 8) | src[i];
+    }
+    return value;
+}
+
+void hc_p04_protect(uint8_t *frame, size_t length, uint16_t data_id)
+{
+    put_be(frame, (uint32_t)length, 2);
+    put_be(frame + 4, data_id, 4);
+    put_be(frame + HC_P04_CRC_OFFSET, hc_p04_crc(frame, length), 4);
+}
+
+int hc_p04_check(const uint8_t *frame, size_t length, uint16_t data_id)
+{
+    if (length < HC_P04_HEADER || get_be(frame, 2) != length || get_be(frame + 4, 4) != data_id) {
+        return 0;
+    }
+    return get_be(frame + HC_P04_CRC_OFFSET, 4) == hc_p04_crc(frame, length);
+}
+
+uint32_t hc_p04_counter(const uint8_t *frame)
+{
+    return get_be(frame + 2, 2);
 }

@@ -1,5 +1,6 @@
 /* AUTOSAR E2E Profile 1 for hilcan's layout: CRC in byte 0, alive counter in the
- * low nibble of byte 1, the 16-bit data ID folded in (E2E_P01_DATAID_BOTH). */
+ * low nibble of byte 1, the 16-bit data ID folded in (E2E_P01_DATAID_BOTH); and
+ * Profile 4 (below). */
 #ifndef HC_E2E_H
 #define HC_E2E_H
 
@@ -21,5 +22,23 @@ void hc_p01_protect(uint8_t *frame, size_t length, uint16_t data_id);
 
 /* 1 when the counter is valid (0..14) and the CRC matches, else 0. */
 int hc_p01_check(const uint8_t *frame, size_t length, uint16_t data_id);
+
+/* AUTOSAR E2E Profile 4 at offset 0: Length (16 bits), Counter (16), DataID (32),
+ * CRC-32P4 (32), big-endian; the CRC covers everything but itself. */
+#define HC_P04_HEADER 12u
+#define HC_P04_CRC_OFFSET 8u
+#define HC_P04_COUNTER_MODULUS 65536L
+
+/* The Profile 4 CRC of a frame of `length` >= 12 bytes. */
+uint32_t hc_p04_crc(const uint8_t *frame, size_t length);
+
+/* Write Length, DataID and the CRC (the counter is already in place). */
+void hc_p04_protect(uint8_t *frame, size_t length, uint16_t data_id);
+
+/* 1 when Length, DataID and CRC match, else 0. */
+int hc_p04_check(const uint8_t *frame, size_t length, uint16_t data_id);
+
+/* The frame's alive counter. */
+uint32_t hc_p04_counter(const uint8_t *frame);
 
 #endif

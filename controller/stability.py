@@ -56,15 +56,24 @@ __all__ = [
     "LoopParameters",
     "Margins",
     "StabilityResult",
+    "TaskLoop",
+    "TaskLoopParameters",
+    "TaskStabilityResult",
     "analyse",
+    "analyse_task",
+    "characteristic_loci",
     "closed_loop_poles",
     "continuous_loop",
     "discrete_loop",
     "frequency_grid",
     "frequency_response",
+    "loci_margins",
     "margins",
     "nyquist_encirclements",
     "oscillation_ratio",
+    "task_continuous_response",
+    "task_discrete_loop",
+    "task_inertia_condition",
 ]
 
 #: The models of the position loop ``P`` (see the module's docstring).
@@ -445,27 +454,7 @@ def margins(loop: Loop, n: int = 40001) -> Margins:
         The smallest margin of each kind (in dB for gain, in degrees for phase).
     """
     w = frequency_grid(loop, n)
-    L = frequency_response(loop, w)
-    gm, gm_w = math.inf, math.nan
-    im = L.imag
-    for k in np.flatnonzero(np.sign(im[:-1]) != np.sign(im[1:])):
-        t = im[k] / (im[k] - im[k + 1]) if im[k] != im[k + 1] else 0.0
-        re = L[k].real + t * (L[k + 1].real - L[k].real)
-        if re < 0.0 and abs(math.log(-1.0 / re)) < abs(math.log(gm)):
-            gm, gm_w = -1.0 / re, w[k] + t * (w[k + 1] - w[k])
-    end = L[-1].real  # the sampled loop is real at the Nyquist frequency (z = −1)
-    if loop.discrete and end < 0.0 and abs(math.log(-1.0 / end)) < abs(math.log(gm)):
-        gm, gm_w = -1.0 / end, w[-1]
-    pm, pm_w = math.inf, math.nan
-    mag = np.abs(L) - 1.0
-    for k in np.flatnonzero(np.sign(mag[:-1]) != np.sign(mag[1:])):
-        t = mag[k] / (mag[k] - mag[k + 1])
-        x = L[k] + t * (L[k + 1] - L[k])
-        phase = math.degrees(math.atan2(x.imag, x.real))  # (−180, 180]
-        margin = (phase + 180.0) if phase <= 0 else (phase - 180.0)
-        if abs(margin) < abs(pm):
-            pm, pm_w = margin, w[k] + t * (w[k + 1] - w[k])
-    return Margins(gain=gm, gain_rad_s=gm_w, phase_deg=pm, phase_rad_s=pm_w)
+    return _margins_of(loop, w, frequency_response(loop, w))
 
 
 @dataclass(frozen=True)
@@ -587,3 +576,475 @@ def oscillation_ratio(
 
     first = ptp(early)
     return ptp(late) / first if first > 0 else math.inf
+
+
+# --------------------------------------------------------------------------- task space, eq 30
+#
+# The backhoe (§4.2): n cylinders in cylinder space, linearised at a pose. The law is
+# eq 25, l_d = P̂⁻¹ A₁⁻¹ [A₂ l₀ + J_cᵀ g − f − f_e0], the environment eq 26 in task space,
+# and the load-pin forces f = A₃ l + … (eq 19 with eq 26, eq 31). The closed loop is
+# [I + Q A₁⁻¹ A₃] l = … (eq 30): stable when Q and A₁⁻¹ are (for A₁⁻¹ the condition
+# M_D > J_R⁻ᵀ D J_R⁻¹, checked first) and det[I + Q A₁⁻¹ A₃] does not encircle the origin
+# (the multivariable Nyquist criterion). As for one cylinder the sampled loop decides: each
+# cylinder's position loop is its PD (eq 33) at the sampling rate around the valve as a
+# velocity source through the spool lag, with the velocity gain G_i = a_i/K_p,i from its
+# identified pole; the law's A₁⁻¹ by backward Euler and P̂⁻¹ by backward differences (as
+# controller.plants.backhoe runs them); the command held over the period (ZOH).
+
+
+@dataclass(frozen=True)
+class TaskLoopParameters:
+    """The numbers eq 30 needs at one pose, SI (``n`` cylinders, ``n`` task coordinates).
+
+    Attributes
+    ----------
+    j_r : (n, n) array
+        Arm Jacobian J_R (task velocity per joint rate; m/rad and rad/rad), eq 16.
+    j_c : (n, n) array
+        Cylinder Jacobian J_c (joint rate per cylinder speed, rad/m; diagonal), eq 16.
+    d : (n, n) array
+        Joint-space inertia D(q), kg·m², eq 17.
+    m_d, b_d, k_d : (n, n) arrays
+        Target impedance of eq 15 (kg, N·s/m, N/m; kg·m², N·m·s/rad, N·m/rad for angles).
+    m_e, b_e, k_e : (n, n) arrays
+        Environment of eq 26, same units.
+    tau_s : (n,) array
+        Time constants of P̂⁻¹ = diag(1 + τ_i s), s.
+    pole_per_s : (n,) array
+        Identified poles a_i of each position loop P_i = a_i/(s + a_i), 1/s.
+    kp_v_per_m, kv_v_s_per_m : (n,) arrays
+        PD gains of each position loop (eq 33), V/m and V·s/m.
+    valve_lag_s : float
+        Spool time constant τ_v, s (> 0: the inertia terms of A₃ need an acceleration).
+    dt_s : float
+        Control period, s.
+    """
+
+    j_r: NDArray[np.float64]
+    j_c: NDArray[np.float64]
+    d: NDArray[np.float64]
+    m_d: NDArray[np.float64]
+    b_d: NDArray[np.float64]
+    k_d: NDArray[np.float64]
+    m_e: NDArray[np.float64]
+    b_e: NDArray[np.float64]
+    k_e: NDArray[np.float64]
+    tau_s: NDArray[np.float64]
+    pole_per_s: NDArray[np.float64]
+    kp_v_per_m: NDArray[np.float64]
+    kv_v_s_per_m: NDArray[np.float64]
+    valve_lag_s: float
+    dt_s: float
+
+    def __post_init__(self) -> None:
+        n = np.asarray(self.j_r).shape[0]
+        problems = []
+        for name in ("j_r", "j_c", "d", "m_d", "b_d", "k_d", "m_e", "b_e", "k_e"):
+            v = np.asarray(getattr(self, name), dtype=float)
+            if v.shape != (n, n) or not np.all(np.isfinite(v)):
+                problems.append(f"{name} must be a finite {n}x{n} matrix, got shape {v.shape}")
+        for name in ("tau_s", "pole_per_s", "kp_v_per_m", "kv_v_s_per_m"):
+            v = np.asarray(getattr(self, name), dtype=float)
+            if v.shape != (n,) or not np.all(np.isfinite(v)) or np.any(v < 0.0):
+                problems.append(f"{name} must be {n} finite numbers >= 0")
+        if not problems and (np.any(self.pole_per_s <= 0.0) or np.any(self.kp_v_per_m <= 0.0)):
+            problems.append("pole_per_s and kp_v_per_m must be > 0")
+        if not (math.isfinite(self.valve_lag_s) and self.valve_lag_s > 0.0):
+            problems.append(f"valve_lag_s must be > 0, got {self.valve_lag_s!r}")
+        if not (math.isfinite(self.dt_s) and self.dt_s > 0.0):
+            problems.append(f"dt_s must be > 0, got {self.dt_s!r}")
+        if not problems and abs(np.linalg.det(self.j_r)) < 1e-12:
+            problems.append("J_R is singular at this pose")
+        if problems:
+            raise ConfigError("invalid task-space stability analysis input", problems)
+
+    @property
+    def n(self) -> int:
+        """Number of cylinders."""
+        return int(np.asarray(self.j_r).shape[0])
+
+    @property
+    def j(self) -> NDArray[np.float64]:
+        """J = J_R J_c (task velocity per cylinder speed), eq 19."""
+        return self.j_r @ self.j_c
+
+    @property
+    def m_r(self) -> NDArray[np.float64]:
+        """M_R = J_cᵀ D J_c, the arm's inertia in cylinder space, kg (eq 19)."""
+        return self.j_c.T @ self.d @ self.j_c
+
+    @property
+    def a1(self) -> tuple[NDArray[np.float64], ...]:
+        """A₁ = (JᵀM_D J − M_R) s² + JᵀB_D J s + JᵀK_D J as (s², s, 1) coefficients (eq 23)."""
+        j = self.j
+        return (j.T @ self.m_d @ j - self.m_r, j.T @ self.b_d @ j, j.T @ self.k_d @ j)
+
+    @property
+    def a3(self) -> tuple[NDArray[np.float64], ...]:
+        """A₃ = (JᵀM_e J + M_R) s² + JᵀB_e J s + JᵀK_e J as (s², s, 1) coefficients (eq 31)."""
+        j = self.j
+        return (j.T @ self.m_e @ j + self.m_r, j.T @ self.b_e @ j, j.T @ self.k_e @ j)
+
+    @property
+    def velocity_gain_m_per_s_per_v(self) -> NDArray[np.float64]:
+        """G_i = a_i/K_p,i: each valve's velocity per pilot volt implied by its pole, m/(s·V)."""
+        return self.pole_per_s / self.kp_v_per_m
+
+
+def task_inertia_condition(p: TaskLoopParameters) -> NDArray[np.float64]:
+    """The eigenvalues of M_D − J_R⁻ᵀ D J_R⁻¹ (§4.2), ascending; all > 0 is the condition.
+
+    When it holds, A₁'s leading coefficient JᵀM_D J − M_R = Jᵀ(M_D − J_R⁻ᵀ D J_R⁻¹)J is
+    positive definite, and with B_D, K_D positive definite A₁⁻¹ is stable.
+
+    Parameters
+    ----------
+    p : TaskLoopParameters
+        The loop at a pose.
+
+    Returns
+    -------
+    numpy.ndarray
+        The eigenvalues (kg for the linear coordinates; mixed units for the angle).
+    """
+    jinv = np.linalg.inv(p.j_r)
+    lam = jinv.T @ p.d @ jinv  # the arm's task-space inertia
+    diff = p.m_d - lam
+    return np.sort(np.linalg.eigvals(0.5 * (diff + diff.T)).real)
+
+
+@dataclass(frozen=True)
+class TaskLoop:
+    """The sampled loop of eq 30 in state space, broken at the load-pin forces.
+
+    ``x⁺ = A x + B ψ``, ``f = C x``: ``ψ`` is the force the law is fed (the loop is closed
+    by ``ψ = f``), ``f`` the load-pin forces at the sample instants. So ``L(z) = −C(zI −
+    A)⁻¹B`` and the characteristic matrix is ``I + L`` (eq 30).
+
+    Attributes
+    ----------
+    a, b, c : numpy.ndarray
+        State-space matrices.
+    dt_s : float
+        Sample period, s.
+    """
+
+    a: NDArray[np.float64]
+    b: NDArray[np.float64]
+    c: NDArray[np.float64]
+    dt_s: float
+
+    @property
+    def open_loop_poles(self) -> NDArray[np.complex128]:
+        """Eigenvalues of ``A`` (dimensionless, ``z``)."""
+        return np.linalg.eigvals(self.a).astype(np.complex128)
+
+    def closed_loop_poles(self, gain: float = 1.0) -> NDArray[np.complex128]:
+        """Eigenvalues of ``A + gain · B C``: the loop closed with ``gain`` times the force."""
+        return np.linalg.eigvals(self.a + gain * self.b @ self.c).astype(np.complex128)
+
+    def response(self, omega_rad_s: NDArray[np.float64], chunk: int = 2048) -> NDArray:
+        """``L(e^{jωT})`` at each frequency, shape ``(len(ω), n, n)``, dimensionless."""
+        w = np.asarray(omega_rad_s, dtype=float)
+        m = self.a.shape[0]
+        out = []
+        for start in range(0, len(w), chunk):
+            z = np.exp(1j * w[start : start + chunk] * self.dt_s)
+            lhs = z[:, None, None] * np.eye(m) - self.a[None]
+            x = np.linalg.solve(lhs, np.broadcast_to(self.b, (len(z), *self.b.shape)))
+            out.append(-self.c[None] @ x)
+        return np.concatenate(out)
+
+
+def task_discrete_loop(p: TaskLoopParameters) -> TaskLoop:
+    """Eq 30 as it runs at ``1/T`` (see the section's comment), in state space.
+
+    State: per cylinder its extension, spool and held command ``[l, x_s, u⁻]``; per
+    cylinder the PD's previous error; the law's ``A₁⁻¹`` state ``[y, ẏ]``. At instant k
+    the forces are sampled (``f = M₃ l̈ + B₃ l̇ + K₃ l``, deviations, ``l̈`` from the spool
+    with the held command), the law computes ``y_k`` (backward Euler), ``l_d = P̂⁻¹ y``
+    (backward difference), the PD its command, which is held over the next period.
+
+    Parameters
+    ----------
+    p : TaskLoopParameters
+        The loop at a pose.
+
+    Returns
+    -------
+    TaskLoop
+        ``A``, ``B``, ``C`` of the open loop broken at the forces.
+    """
+    n, T = p.n, p.dt_s
+    g = p.velocity_gain_m_per_s_per_v
+    tv = p.valve_lag_s
+    m1, b1, k1 = p.a1
+    m3, b3, k3 = p.a3
+    s_inv = np.linalg.inv(m1 / T**2 + b1 / T + k1)
+    # per cylinder, exact ZOH of l̇ = G x_s, τ_v ẋ_s = u − x_s
+    ad = np.zeros((n, 2, 2))
+    bd = np.zeros((n, 2))
+    for i in range(n):
+        a = np.array([[0.0, g[i]], [0.0, -1.0 / tv]])
+        b = np.array([[0.0], [1.0 / tv]])
+        ad[i], bdi = _zoh(a, b, T)
+        bd[i] = bdi[:, 0]
+    tau, kp, kv = p.tau_s, p.kp_v_per_m, p.kv_v_s_per_m
+    # index blocks of the state
+    L, XS, U, E, Y, V = (slice(k * n, (k + 1) * n) for k in range(6))
+    size = 6 * n
+
+    def force(x: NDArray) -> NDArray:
+        vel = g * x[XS]
+        acc = g * (x[U] - x[XS]) / tv
+        return m3 @ acc + b3 @ vel + k3 @ x[L]  # eq 31 (eq 19 with eq 26)
+
+    def step(x: NDArray, psi: NDArray) -> NDArray:
+        y_prev, v_prev = x[Y], x[V]
+        rhs = -psi + m1 @ (y_prev / T**2 + v_prev / T) + b1 @ (y_prev / T)
+        y = s_inv @ rhs  # A₁ y = −ψ, backward Euler (eq 25 without l₀, g, f_e0)
+        v = (y - y_prev) / T
+        l_d = y + tau * v  # P̂⁻¹ = 1 + τ s, backward difference
+        e = l_d - x[L]
+        u = kp * e + kv * (e - x[E]) / T  # eq 33 at the sampling rate
+        out = np.zeros(size)
+        for i in range(n):
+            nxt = ad[i] @ np.array([x[L][i], x[XS][i]]) + bd[i] * u[i]
+            out[L.start + i], out[XS.start + i] = nxt
+        out[U], out[E], out[Y], out[V] = u, e, y, v
+        return out
+
+    eye = np.eye(size)
+    a_o = np.column_stack([step(eye[k], np.zeros(n)) for k in range(size)])
+    b_o = np.column_stack([step(np.zeros(size), np.eye(n)[k]) for k in range(n)])
+    c_o = np.column_stack([force(eye[k]) for k in range(size)])
+    return TaskLoop(a=a_o, b=b_o, c=c_o, dt_s=T)
+
+
+def task_continuous_response(
+    p: TaskLoopParameters, omega_rad_s: NDArray[np.float64]
+) -> NDArray[np.complex128]:
+    """``L(jω) = Q A₁⁻¹ A₃`` of eq 30 in ``s`` (no sampling), shape ``(len(ω), n, n)``.
+
+    ``Q = diag(P_i (1 + τ_i s))`` with ``P_i`` the continuous PD loop around the valve,
+    ``G_i (K_v s + K_p)/(s(τ_v s + 1) + G_i (K_v s + K_p))``.
+    """
+    s = 1j * np.asarray(omega_rad_s, dtype=float)
+    g = p.velocity_gain_m_per_s_per_v
+    pd = g[None, :] * (p.kv_v_s_per_m[None, :] * s[:, None] + p.kp_v_per_m[None, :])
+    pos = pd / (s[:, None] * (p.valve_lag_s * s[:, None] + 1.0) + pd)
+    q = pos * (1.0 + p.tau_s[None, :] * s[:, None])
+    m1, b1, k1 = p.a1
+    m3, b3, k3 = p.a3
+    ss = s[:, None, None]
+    a1 = m1[None] * ss**2 + b1[None] * ss + k1[None]
+    a3 = m3[None] * ss**2 + b3[None] * ss + k3[None]
+    return q[:, :, None] * np.linalg.solve(a1, a3)
+
+
+def _track(eigs: NDArray[np.complex128]) -> NDArray[np.complex128]:
+    """Eigenvalues per frequency reordered into continuous branches (characteristic loci)."""
+    import itertools
+
+    out = eigs.copy()
+    perms = [list(x) for x in itertools.permutations(range(eigs.shape[1]))]
+    for k in range(1, len(out)):
+        prev = out[k - 1]
+        best = min(perms, key=lambda pm: float(np.sum(np.abs(out[k][pm] - prev))))
+        out[k] = out[k][best]
+    return out
+
+
+def characteristic_loci(response: NDArray[np.complex128]) -> NDArray[np.complex128]:
+    """The eigenvalues of ``L`` at each frequency, tracked into branches, ``(len(ω), n)``."""
+    return _track(np.linalg.eigvals(response))
+
+
+def loci_margins(
+    omega_rad_s: NDArray[np.float64], loci: NDArray[np.complex128], discrete: bool
+) -> Margins:
+    """Gain and phase margins of the characteristic loci (the worst branch of each kind).
+
+    The gain margin is the factor ``k`` on the whole loop that makes ``det(I + k L)`` vanish
+    at a crossing of the negative real axis by a locus; the phase margin the rotation
+    ``e^{−jφ}`` of the whole loop that does so where a locus crosses ``|λ| = 1``.
+    """
+    best = Margins(math.inf, math.nan, math.inf, math.nan)
+    for branch in loci.T:
+        loop = Loop(
+            num=np.array([1.0]),
+            den=np.array([1.0]),
+            dt_s=1.0 if discrete else None,
+            open_loop_poles=np.zeros(0, dtype=complex),
+            closed_loop_poles=np.zeros(0, dtype=complex),
+        )
+        m = _margins_of(loop, omega_rad_s, branch)
+        gain = m.gain if abs(math.log(m.gain)) < abs(math.log(best.gain)) else best.gain
+        gain_w = m.gain_rad_s if gain is m.gain else best.gain_rad_s
+        phase = m.phase_deg if abs(m.phase_deg) < abs(best.phase_deg) else best.phase_deg
+        phase_w = m.phase_rad_s if phase is m.phase_deg else best.phase_rad_s
+        best = Margins(gain, gain_w, phase, phase_w)
+    return best
+
+
+def _margins_of(loop: Loop, w: NDArray[np.float64], L: NDArray[np.complex128]) -> Margins:
+    """:func:`margins` on a given frequency response (``loop`` says whether it is sampled)."""
+    gm, gm_w = math.inf, math.nan
+    im = L.imag
+    for k in np.flatnonzero(np.sign(im[:-1]) != np.sign(im[1:])):
+        t = im[k] / (im[k] - im[k + 1]) if im[k] != im[k + 1] else 0.0
+        re = L[k].real + t * (L[k + 1].real - L[k].real)
+        if re < 0.0 and abs(math.log(-1.0 / re)) < abs(math.log(gm)):
+            gm, gm_w = -1.0 / re, w[k] + t * (w[k + 1] - w[k])
+    end = L[-1]
+    real_end = abs(end.imag) < 1e-9 * max(1.0, abs(end)) and end.real < 0.0
+    if loop.discrete and real_end and abs(math.log(-1.0 / end.real)) < abs(math.log(gm)):
+        gm, gm_w = -1.0 / end.real, w[-1]  # the sampled loop is real at z = −1
+    pm, pm_w = math.inf, math.nan
+    mag = np.abs(L) - 1.0
+    for k in np.flatnonzero(np.sign(mag[:-1]) != np.sign(mag[1:])):
+        t = mag[k] / (mag[k] - mag[k + 1])
+        x = L[k] + t * (L[k + 1] - L[k])
+        phase = math.degrees(math.atan2(x.imag, x.real))
+        margin = (phase + 180.0) if phase <= 0 else (phase - 180.0)
+        if abs(margin) < abs(pm):
+            pm, pm_w = margin, w[k] + t * (w[k + 1] - w[k])
+    return Margins(gain=gm, gain_rad_s=gm_w, phase_deg=pm, phase_rad_s=pm_w)
+
+
+@dataclass(frozen=True)
+class TaskStabilityResult:
+    """The multivariable Nyquist verdict on eq 30 at one pose.
+
+    Attributes
+    ----------
+    condition : numpy.ndarray
+        Eigenvalues of M_D − J_R⁻ᵀ D J_R⁻¹ (all > 0: the condition holds).
+    omega_rad_s : numpy.ndarray
+        The frequencies of the plot, rad/s.
+    determinant : numpy.ndarray
+        det[I + L] at those frequencies (eq 30).
+    loci : numpy.ndarray
+        Characteristic loci (eigenvalues of L), ``(len(ω), n)``.
+    encirclements : int
+        Clockwise encirclements ``N`` of the origin by det[I + L] over the whole contour.
+    open_loop_unstable : int
+        Unstable poles ``P`` of the open loop (Q, A₁⁻¹).
+    closed_loop_unstable : int or None
+        Unstable closed-loop poles counted directly (None for the continuous form).
+    margins : Margins
+        Of the characteristic loci (:func:`loci_margins`).
+    dominant_pole : complex or None
+        The closed-loop pole of largest modulus (sampled form).
+    dt_s : float or None
+        Sample period, s; None for eq 30 in ``s``.
+    """
+
+    condition: NDArray[np.float64]
+    omega_rad_s: NDArray[np.float64]
+    determinant: NDArray[np.complex128]
+    loci: NDArray[np.complex128]
+    encirclements: int
+    open_loop_unstable: int
+    closed_loop_unstable: int | None
+    margins: Margins
+    dominant_pole: complex | None
+    dt_s: float | None
+
+    @property
+    def condition_holds(self) -> bool:
+        """M_D > J_R⁻ᵀ D J_R⁻¹ (positive definite difference)."""
+        return bool(np.all(self.condition > 0.0))
+
+    @property
+    def stable(self) -> bool:
+        """Nyquist: stable iff ``Z = N + P = 0``."""
+        return self.encirclements + self.open_loop_unstable == 0
+
+    @property
+    def consistent(self) -> bool:
+        """``N + P`` equals the unstable closed-loop poles (always, for the continuous form)."""
+        if self.closed_loop_unstable is None:
+            return True
+        return self.encirclements + self.open_loop_unstable == self.closed_loop_unstable
+
+    @property
+    def dominant_hz(self) -> float:
+        """Frequency of :attr:`dominant_pole`, Hz (NaN for the continuous form)."""
+        z = self.dominant_pole
+        if z is None or self.dt_s is None:
+            return math.nan
+        return abs(math.atan2(z.imag, z.real)) / (2.0 * math.pi * self.dt_s)
+
+
+def _det_encirclements(det: NDArray[np.complex128]) -> int:
+    turn = float(np.unwrap(np.angle(det))[-1] - np.angle(det[0]))
+    return -round(turn / math.pi)
+
+
+def analyse_task(
+    p: TaskLoopParameters, discrete: bool = True, n: int = 20001
+) -> TaskStabilityResult:
+    """The multivariable Nyquist criterion on eq 30 at a pose (sampled by default).
+
+    First the condition M_D > J_R⁻ᵀ D J_R⁻¹; then the encirclements of the origin by
+    det[I + Q A₁⁻¹ A₃] over the unit circle (or the imaginary axis), the open-loop unstable
+    poles (nonzero when the condition fails), and for the sampled loop the closed-loop poles
+    (the independent count of ``Z = N + P``); margins of the characteristic loci.
+
+    Parameters
+    ----------
+    p : TaskLoopParameters
+        The loop at a pose.
+    discrete : bool, optional
+        The loop as it runs at ``1/dt_s`` (default), else eq 30 in ``s``.
+    n : int, optional
+        Number of frequencies.
+
+    Returns
+    -------
+    TaskStabilityResult
+    """
+    condition = task_inertia_condition(p)
+    if discrete:
+        loop = task_discrete_loop(p)
+        w = np.concatenate([[0.0], np.geomspace(1e-3, math.pi / p.dt_s, n - 1)])
+        resp = loop.response(w)
+        open_unstable = int(np.sum(np.abs(loop.open_loop_poles) > 1.0 + 1e-9))
+        closed = loop.closed_loop_poles()
+        closed_unstable: int | None = int(np.sum(np.abs(closed) > 1.0 + 1e-9))
+        dominant: complex | None = complex(closed[int(np.argmax(np.abs(closed)))])
+    else:
+        m1, b1, k1 = p.a1
+        roots = np.abs(np.concatenate([p.pole_per_s, [1.0 / p.valve_lag_s, 1.0]]))
+        top = 1e3 * float(np.max(roots)) * (1.0 + float(np.max(np.abs(np.diag(b1)))))
+        w = np.concatenate([[0.0], np.geomspace(1e-3, top, n - 1)])
+        resp = task_continuous_response(p, w)
+        # A₁⁻¹: poles of det A₁(s) (Q is stable: the PD loops around the valves are)
+        open_unstable = int(np.sum(_a1_poles(m1, b1, k1).real > 1e-9))
+        closed_unstable, dominant = None, None
+    det = np.linalg.det(np.eye(p.n)[None] + resp)
+    loci = characteristic_loci(resp)
+    return TaskStabilityResult(
+        condition=condition,
+        omega_rad_s=w,
+        determinant=det,
+        loci=loci,
+        encirclements=_det_encirclements(det),
+        open_loop_unstable=open_unstable,
+        closed_loop_unstable=closed_unstable,
+        margins=loci_margins(w, loci, discrete),
+        dominant_pole=dominant,
+        dt_s=p.dt_s if discrete else None,
+    )
+
+
+def _a1_poles(m1: NDArray, b1: NDArray, k1: NDArray) -> NDArray[np.complex128]:
+    """Roots of det(M₁ s² + B₁ s + K₁): eigenvalues of the companion pencil."""
+    n = m1.shape[0]
+    a = np.block([[np.zeros((n, n)), np.eye(n)], [-k1, -b1]])
+    e = np.block([[np.eye(n), np.zeros((n, n))], [np.zeros((n, n)), m1]])
+    from scipy.linalg import eigvals
+
+    lam = eigvals(a, e)
+    return lam[np.isfinite(lam)].astype(np.complex128)

@@ -52,6 +52,7 @@ from hilcan.errors import ConfigError
 
 __all__ = [
     "POSITION_MODELS",
+    "TASK_PLANTS",
     "Loop",
     "LoopParameters",
     "Margins",
@@ -74,6 +75,7 @@ __all__ = [
     "task_continuous_response",
     "task_discrete_loop",
     "task_inertia_condition",
+    "task_plant",
 ]
 
 #: The models of the position loop ``P`` (see the module's docstring).
@@ -592,6 +594,10 @@ def oscillation_ratio(
 # controller.plants.backhoe runs them); the command held over the period (ZOH).
 
 
+#: The cylinders' models of the task-space analysis (see :func:`task_plant`).
+TASK_PLANTS = ("hydraulic", "pd")
+
+
 @dataclass(frozen=True)
 class TaskLoopParameters:
     """The numbers eq 30 needs at one pose, SI (``n`` cylinders, ``n`` task coordinates).
@@ -618,6 +624,12 @@ class TaskLoopParameters:
         Spool time constant τ_v, s (> 0: the inertia terms of A₃ need an acceleration).
     dt_s : float
         Control period, s.
+    plant : str
+        The cylinders' model, one of :data:`TASK_PLANTS` (see :func:`task_plant`).
+    hydraulic_stiffness_n_per_m : (n,) array
+        Each cylinder's oil spring k_h at the pose, N/m (``"hydraulic"``).
+    cylinder_damping_n_s_per_m : (n,) array
+        Each cylinder's viscous friction, N·s/m (``"hydraulic"``).
     """
 
     j_r: NDArray[np.float64]
@@ -635,10 +647,22 @@ class TaskLoopParameters:
     kv_v_s_per_m: NDArray[np.float64]
     valve_lag_s: float
     dt_s: float
+    plant: str = "hydraulic"
+    hydraulic_stiffness_n_per_m: NDArray[np.float64] | None = None
+    cylinder_damping_n_s_per_m: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         n = np.asarray(self.j_r).shape[0]
         problems = []
+        if self.plant not in TASK_PLANTS:
+            problems.append(f"plant must be one of {', '.join(TASK_PLANTS)}, got {self.plant!r}")
+        elif self.plant == "hydraulic":
+            for name in ("hydraulic_stiffness_n_per_m", "cylinder_damping_n_s_per_m"):
+                v = getattr(self, name)
+                if v is None or np.shape(v) != (n,) or not np.all(np.isfinite(v)):
+                    problems.append(f"the hydraulic model needs {name}: {n} finite numbers")
+                elif np.any(np.asarray(v) < 0.0) or (name[0] == "h" and np.any(np.asarray(v) <= 0)):
+                    problems.append(f"{name} must be > 0 (damping >= 0)")
         for name in ("j_r", "j_c", "d", "m_d", "b_d", "k_d", "m_e", "b_e", "k_e"):
             v = np.asarray(getattr(self, name), dtype=float)
             if v.shape != (n, n) or not np.all(np.isfinite(v)):
@@ -756,14 +780,60 @@ class TaskLoop:
         return np.concatenate(out)
 
 
+def task_plant(p: TaskLoopParameters) -> tuple[NDArray[np.float64], ...]:
+    """The sampled cylinders and arm from the commands ``u`` to extensions and load-pin forces.
+
+    ``x⁺ = A x + B u`` (``u`` held over the period), ``l = C_l x``, ``f = C_f x`` at the
+    sample instants (deviations from the pose). Two models (:attr:`TaskLoopParameters.plant`):
+
+    - ``"pd"``: each cylinder a velocity source through the spool lag, ``l̇ = G x_s``,
+      ``τ_v ẋ_s = u − x_s`` (the stick cylinder's model), and the force ``f = A₃ l`` with
+      ``l̈ = G (u − x_s)/τ_v`` (eq 31; the held command is a state). It feeds the arm's
+      inertia M_R l̈ straight from the command to the load pins.
+    - ``"hydraulic"`` (default): each valve a flow source, ``ẋ_v = G x_s`` (``x_v``: the
+      displacement its flow would give, m), into the cylinder's oil spring ``k_h``: the load
+      pin reads ``f = k_h (x_v − l) − c l̇``, and the arm with the ground moves by eq 19 and
+      eq 26, ``(M_R + JᵀM_e J) l̈ = f − JᵀB_e J l̇ − JᵀK_e J l``. At low frequency it is the
+      ``pd`` model; above the hydraulic resonances (a few Hz on a backhoe) the oil spring, not
+      the command, sets the inertial force.
+    """
+    n, T = p.n, p.dt_s
+    g = np.diag(p.velocity_gain_m_per_s_per_v)
+    tv = p.valve_lag_s
+    z, eye = np.zeros((n, n)), np.eye(n)
+    m3, b3, k3 = p.a3
+    if p.plant == "pd":
+        # state [l, x_s, u⁻]
+        a = np.block([[z, g, z], [z, -eye / tv, z], [z, z, z]])
+        b = np.vstack([z, eye / tv, z])
+        ad, bd = _zoh(a, b, T)
+        ad[2 * n :, :], bd[2 * n :, :] = 0.0, eye  # u⁻ is the command held now
+        c_l = np.hstack([eye, z, z])
+        c_f = np.hstack([k3, b3 @ g - m3 @ g / tv, m3 @ g / tv])  # eq 31
+        return ad, bd, c_l, c_f
+    # hydraulic: state [x_v, x_s, l, l̇]
+    k_h, c = np.diag(p.hydraulic_stiffness_n_per_m), np.diag(p.cylinder_damping_n_s_per_m)
+    m_inv = np.linalg.inv(m3)
+    a = np.block(
+        [
+            [z, g, z, z],
+            [z, -eye / tv, z, z],
+            [z, z, z, eye],
+            [m_inv @ k_h, z, -m_inv @ (k_h + k3), -m_inv @ (c + b3)],
+        ]
+    )
+    b = np.vstack([z, eye / tv, z, z])
+    ad, bd = _zoh(a, b, T)
+    return ad, bd, np.hstack([z, z, eye, z]), np.hstack([k_h, z, -k_h, -c])
+
+
 def task_discrete_loop(p: TaskLoopParameters) -> TaskLoop:
     """Eq 30 as it runs at ``1/T`` (see the section's comment), in state space.
 
-    State: per cylinder its extension, spool and held command ``[l, x_s, u⁻]``; per
-    cylinder the PD's previous error; the law's ``A₁⁻¹`` state ``[y, ẏ]``. At instant k
-    the forces are sampled (``f = M₃ l̈ + B₃ l̇ + K₃ l``, deviations, ``l̈`` from the spool
-    with the held command), the law computes ``y_k`` (backward Euler), ``l_d = P̂⁻¹ y``
-    (backward difference), the PD its command, which is held over the next period.
+    State: the sampled plant's (:func:`task_plant`); per cylinder the PD's previous error;
+    the law's ``A₁⁻¹`` state ``[y, ẏ]``. At instant k the extensions and forces are sampled,
+    the law computes ``y_k`` (backward Euler), ``l_d = P̂⁻¹ y`` (backward difference), the PD
+    its command, which is held over the next period.
 
     Parameters
     ----------
@@ -776,28 +846,13 @@ def task_discrete_loop(p: TaskLoopParameters) -> TaskLoop:
         ``A``, ``B``, ``C`` of the open loop broken at the forces.
     """
     n, T = p.n, p.dt_s
-    g = p.velocity_gain_m_per_s_per_v
-    tv = p.valve_lag_s
     m1, b1, k1 = p.a1
-    m3, b3, k3 = p.a3
     s_inv = np.linalg.inv(m1 / T**2 + b1 / T + k1)
-    # per cylinder, exact ZOH of l̇ = G x_s, τ_v ẋ_s = u − x_s
-    ad = np.zeros((n, 2, 2))
-    bd = np.zeros((n, 2))
-    for i in range(n):
-        a = np.array([[0.0, g[i]], [0.0, -1.0 / tv]])
-        b = np.array([[0.0], [1.0 / tv]])
-        ad[i], bdi = _zoh(a, b, T)
-        bd[i] = bdi[:, 0]
+    ad, bd, c_l, c_f = task_plant(p)
     tau, kp, kv = p.tau_s, p.kp_v_per_m, p.kv_v_s_per_m
-    # index blocks of the state
-    L, XS, U, E, Y, V = (slice(k * n, (k + 1) * n) for k in range(6))
-    size = 6 * n
-
-    def force(x: NDArray) -> NDArray:
-        vel = g * x[XS]
-        acc = g * (x[U] - x[XS]) / tv
-        return m3 @ acc + b3 @ vel + k3 @ x[L]  # eq 31 (eq 19 with eq 26)
+    m = ad.shape[0]
+    PL, E, Y, V = slice(0, m), slice(m, m + n), slice(m + n, m + 2 * n), slice(m + 2 * n, m + 3 * n)
+    size = m + 3 * n
 
     def step(x: NDArray, psi: NDArray) -> NDArray:
         y_prev, v_prev = x[Y], x[V]
@@ -805,19 +860,17 @@ def task_discrete_loop(p: TaskLoopParameters) -> TaskLoop:
         y = s_inv @ rhs  # A₁ y = −ψ, backward Euler (eq 25 without l₀, g, f_e0)
         v = (y - y_prev) / T
         l_d = y + tau * v  # P̂⁻¹ = 1 + τ s, backward difference
-        e = l_d - x[L]
+        e = l_d - c_l @ x[PL]
         u = kp * e + kv * (e - x[E]) / T  # eq 33 at the sampling rate
         out = np.zeros(size)
-        for i in range(n):
-            nxt = ad[i] @ np.array([x[L][i], x[XS][i]]) + bd[i] * u[i]
-            out[L.start + i], out[XS.start + i] = nxt
-        out[U], out[E], out[Y], out[V] = u, e, y, v
+        out[PL] = ad @ x[PL] + bd @ u
+        out[E], out[Y], out[V] = e, y, v
         return out
 
     eye = np.eye(size)
     a_o = np.column_stack([step(eye[k], np.zeros(n)) for k in range(size)])
     b_o = np.column_stack([step(np.zeros(size), np.eye(n)[k]) for k in range(n)])
-    c_o = np.column_stack([force(eye[k]) for k in range(size)])
+    c_o = np.hstack([c_f, np.zeros((n, 3 * n))])
     return TaskLoop(a=a_o, b=b_o, c=c_o, dt_s=T)
 
 
@@ -843,15 +896,15 @@ def task_continuous_response(
 
 
 def _track(eigs: NDArray[np.complex128]) -> NDArray[np.complex128]:
-    """Eigenvalues per frequency reordered into continuous branches (characteristic loci)."""
+    """Eigenvalues per frequency reordered into continuous branches (characteristic loci):
+    at each frequency the permutation nearest to the previous frequency's values."""
     import itertools
 
     out = eigs.copy()
-    perms = [list(x) for x in itertools.permutations(range(eigs.shape[1]))]
+    perms = np.array(list(itertools.permutations(range(eigs.shape[1]))))
     for k in range(1, len(out)):
-        prev = out[k - 1]
-        best = min(perms, key=lambda pm: float(np.sum(np.abs(out[k][pm] - prev))))
-        out[k] = out[k][best]
+        cost = np.abs(out[k][perms] - out[k - 1][None, :]).sum(axis=1)
+        out[k] = out[k][perms[int(np.argmin(cost))]]
     return out
 
 
@@ -924,8 +977,10 @@ class TaskStabilityResult:
         The frequencies of the plot, rad/s.
     determinant : numpy.ndarray
         det[I + L] at those frequencies (eq 30).
+    loci_omega_rad_s : numpy.ndarray
+        The (coarser) frequencies of the loci, rad/s.
     loci : numpy.ndarray
-        Characteristic loci (eigenvalues of L), ``(len(ω), n)``.
+        Characteristic loci (eigenvalues of L), ``(len(loci_omega_rad_s), n)``.
     encirclements : int
         Clockwise encirclements ``N`` of the origin by det[I + L] over the whole contour.
     open_loop_unstable : int
@@ -943,6 +998,7 @@ class TaskStabilityResult:
     condition: NDArray[np.float64]
     omega_rad_s: NDArray[np.float64]
     determinant: NDArray[np.complex128]
+    loci_omega_rad_s: NDArray[np.float64]
     loci: NDArray[np.complex128]
     encirclements: int
     open_loop_unstable: int
@@ -1024,16 +1080,19 @@ def analyse_task(
         open_unstable = int(np.sum(_a1_poles(m1, b1, k1).real > 1e-9))
         closed_unstable, dominant = None, None
     det = np.linalg.det(np.eye(p.n)[None] + resp)
-    loci = characteristic_loci(resp)
+    every = max(1, (len(w) - 1) // 5000)  # the loci on a coarser grid (they need tracking)
+    w_loci = w[::every]
+    loci = characteristic_loci(resp[::every])
     return TaskStabilityResult(
         condition=condition,
         omega_rad_s=w,
         determinant=det,
+        loci_omega_rad_s=w_loci,
         loci=loci,
         encirclements=_det_encirclements(det),
         open_loop_unstable=open_unstable,
         closed_loop_unstable=closed_unstable,
-        margins=loci_margins(w, loci, discrete),
+        margins=loci_margins(w_loci, loci, discrete),
         dominant_pole=dominant,
         dt_s=p.dt_s if discrete else None,
     )

@@ -1271,14 +1271,19 @@ def analysis_pose(
 
 
 def loop_parameters(
-    scenario: Scenario, plant: Mapping[str, float], pose: tuple[float, float, float] | None = None
+    scenario: Scenario,
+    plant: Mapping[str, float],
+    pose: tuple[float, float, float] | None = None,
+    model_name: str = "hydraulic",
 ) -> tuple[TaskLoopParameters, Pose]:
     """Eq 30's numbers at a pose from a backhoe scenario and the plant's parameters.
 
     The controller's M_D, B_D, K_D, poles and PD gains (``[controller]``); the ground's
     M_e, B_e, K_e and the spool lag (the plant's parameters, ``plant``); J_R, J_c and D at
     the pose (the nominal URDF and pin triangles), the inverse kinematics started from the
-    plant's initial joint angles.
+    plant's initial joint angles; for the ``hydraulic`` model of the cylinders
+    (:func:`controller.stability.task_plant`) each one's oil spring at the pose
+    (:func:`oil_stiffness`) and viscous friction.
     """
     from controller.stability import TaskLoopParameters
 
@@ -1310,8 +1315,29 @@ def loop_parameters(
         kv_v_s_per_m=np.full(3, pos.kv_v_s_per_m),
         valve_lag_s=float(plant["spool_time_constant_s"]),
         dt_s=imp.dt_s,
+        plant=model_name,
+        hydraulic_stiffness_n_per_m=oil_stiffness(plant, at.l),
+        cylinder_damping_n_s_per_m=np.array(
+            [float(plant[f"{c}_friction_viscous_Ns_m"]) for c in CYLINDERS]
+        ),
     )
     return params, at
+
+
+def oil_stiffness(plant: Mapping[str, float], l_m: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Each cylinder's oil spring at extensions ``l_m``, N/m: k_h = β (A_A²/V_A + A_B²/V_B),
+    V_A = V_A0 + A_A l, V_B = V_B0 + A_B (stroke − l) (the plant's chambers and hoses)."""
+    beta = float(plant["bulk_modulus_Pa"])
+    out = []
+    for c, l in zip(CYLINDERS, l_m, strict=True):
+        a_a = math.pi / 4 * float(plant[f"{c}_bore_diameter_m"]) ** 2
+        a_b = a_a - math.pi / 4 * float(plant[f"{c}_rod_diameter_m"]) ** 2
+        v_a = float(plant[f"{c}_dead_volume_A_m3"]) + a_a * float(l)
+        v_b = float(plant[f"{c}_dead_volume_B_m3"]) + a_b * (
+            float(plant[f"{c}_stroke_m"]) - float(l)
+        )
+        out.append(beta * (a_a**2 / v_a + a_b**2 / v_b))
+    return np.array(out)
 
 
 def _fmt(x: float, unit: str = "", digits: int = 4) -> str:

@@ -13,6 +13,10 @@ and the continuous-time eq 10 for comparison; draws the polar plot as a PNG.
 
 With the stiffening rope (rope_model = 1) K_e is the largest stiffness it reaches,
 rope_stiffness_N_m (the worst case for stability).
+
+A plant whose control program provides ``stability(scenario, plant_parameters, pose)``
+(the backhoe: the multivariable criterion of eq 30 at a pose, --pose X,Z,PHI) is analysed
+by it; the command prints its report and draws its figure.
 """
 
 from __future__ import annotations
@@ -84,6 +88,12 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     )
     st.add_argument(
         "--rate", type=float, metavar="HZ", help="control rate (default the scenario's)"
+    )
+    st.add_argument(
+        "--pose",
+        metavar="X,Z,PHI",
+        help="task pose to linearise at (a plant whose program analyses at a pose: m, m, rad; "
+        "default the steady state at the trajectory's target)",
     )
     st.add_argument("--png", type=Path, metavar="PATH", help="write the Nyquist plot here")
     st.add_argument("--json", action="store_true", help="print the result as JSON")
@@ -265,6 +275,9 @@ def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     if args.rate is not None:
         scenario = with_overrides(scenario, rate_hz=args.rate)
+    own = getattr(scenario.program, "stability", None)
+    if own is not None:  # the plant's control program analyses its own loop
+        return _run_program(own, scenario, args)
     pole = (
         _pole_from_trace(args.pole_from)
         if args.pole_from is not None
@@ -338,4 +351,31 @@ def run(args: argparse.Namespace) -> int:
     print(f"sampled with the {other} model of the position loop: {a}, N = {n_alt}")
     if args.png is not None:
         print(f"plot: {args.png}")
+    return 0
+
+
+def _run_program(own: Any, scenario: Scenario, args: argparse.Namespace) -> int:
+    """The control program's own analysis: its report printed, its figure drawn."""
+    from can_bridge.trace.plots import save_png
+
+    pose = None
+    if args.pose is not None:
+        try:
+            pose = tuple(float(v) for v in args.pose.split(","))
+        except ValueError:
+            pose = ()
+        if len(pose) != 3:
+            raise ConfigError(f"--pose {args.pose!r}: must be three numbers X,Z,PHI")
+    plant = _plant_defaults(scenario.run.plant) | {
+        k: float(v) for k, v in scenario.plant_parameters.items()
+    }
+    report = own(scenario, plant, pose)
+    if args.png is not None:
+        save_png(report.figure(), args.png)
+    if args.json:
+        print(json.dumps({**report.data, "png": str(args.png) if args.png else None}, indent=2))
+    else:
+        print(report.text)
+        if args.png is not None:
+            print(f"plot: {args.png}")
     return 0

@@ -1283,7 +1283,7 @@ def loop_parameters(
     the pose (the nominal URDF and pin triangles), the inverse kinematics started from the
     plant's initial joint angles; for the ``hydraulic`` model of the cylinders
     (:func:`controller.stability.task_plant`) each one's oil spring at the pose
-    (:func:`oil_stiffness`) and viscous friction.
+    (:func:`oil_stiffness`) and seal friction linearised at rest (:func:`seal_damping`).
     """
     from controller.stability import TaskLoopParameters
 
@@ -1317,11 +1317,23 @@ def loop_parameters(
         dt_s=imp.dt_s,
         plant=model_name,
         hydraulic_stiffness_n_per_m=oil_stiffness(plant, at.l),
-        cylinder_damping_n_s_per_m=np.array(
-            [float(plant[f"{c}_friction_viscous_Ns_m"]) for c in CYLINDERS]
-        ),
+        cylinder_damping_n_s_per_m=seal_damping(plant),
     )
     return params, at
+
+
+def seal_damping(plant: Mapping[str, float]) -> NDArray[np.float64]:
+    """Each cylinder's seal friction linearised at rest, N·s/m: the viscous part plus the
+    slope of the smoothed Coulomb part, F_c/v_ε (the plant's friction is
+    F_c tanh(v/v_ε) + c_v v): what small oscillations about a settled pose see."""
+    eps = float(plant["friction_v_eps_m_s"])
+    return np.array(
+        [
+            float(plant[f"{c}_friction_viscous_Ns_m"])
+            + float(plant[f"{c}_friction_coulomb_N"]) / eps
+            for c in CYLINDERS
+        ]
+    )
 
 
 def oil_stiffness(plant: Mapping[str, float], l_m: NDArray[np.float64]) -> NDArray[np.float64]:

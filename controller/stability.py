@@ -69,6 +69,7 @@ __all__ = [
     "frequency_grid",
     "frequency_response",
     "loci_margins",
+    "loop_gain_margin",
     "margins",
     "nyquist_encirclements",
     "oscillation_ratio",
@@ -988,7 +989,9 @@ class TaskStabilityResult:
     closed_loop_unstable : int or None
         Unstable closed-loop poles counted directly (None for the continuous form).
     margins : Margins
-        Of the characteristic loci (:func:`loci_margins`).
+        The phase margin of the characteristic loci (:func:`loci_margins`); the gain margin
+        of the sampled loop from its closed-loop poles (:func:`loop_gain_margin`), of the
+        loci for the continuous form.
     dominant_pole : complex or None
         The closed-loop pole of largest modulus (sampled form).
     dt_s : float or None
@@ -1033,6 +1036,35 @@ class TaskStabilityResult:
         return abs(math.atan2(z.imag, z.real)) / (2.0 * math.pi * self.dt_s)
 
 
+def loop_gain_margin(loop: TaskLoop, iterations: int = 40) -> tuple[float, float]:
+    """The factor ``k`` on the whole loop (the forces fed to the law) nearest to 1 (in log)
+    at which the sampled closed loop ``A + k B C`` gains or loses unstable poles, and the
+    frequency of the pole that crosses the unit circle there, rad/s.
+
+    From eigenvalues, not from a plot: ``k > 1`` on a stable loop is how much more loop
+    gain it takes to go unstable (the gain margin); ``k < 1`` on an unstable one how much
+    less it takes to settle. ``(inf, nan)`` when no ``k`` in 1e-3..1e3 changes the count.
+    """
+    unstable = lambda k: int(np.sum(np.abs(loop.closed_loop_poles(k)) > 1.0 + 1e-9))  # noqa: E731
+    at_one = unstable(1.0)
+    best = (math.inf, math.nan)
+    for direction in (1.0, -1.0):
+        grid = np.geomspace(1.0, 1e3 if direction > 0 else 1e-3, 61)
+        counts = [unstable(k) for k in grid]
+        change = next((i for i, c in enumerate(counts) if c != at_one), None)
+        if change is None:
+            continue
+        lo, hi = grid[change - 1], grid[change]
+        for _ in range(iterations):
+            mid = math.sqrt(lo * hi)
+            lo, hi = (mid, hi) if unstable(mid) == at_one else (lo, mid)
+        if abs(math.log(hi)) < abs(math.log(best[0])):
+            poles = loop.closed_loop_poles(hi)
+            z = poles[int(np.argmin(np.abs(np.abs(poles) - 1.0)))]
+            best = (float(hi), abs(math.atan2(z.imag, z.real)) / loop.dt_s)
+    return best
+
+
 def _det_encirclements(det: NDArray[np.complex128]) -> int:
     turn = float(np.unwrap(np.angle(det))[-1] - np.angle(det[0]))
     return -round(turn / math.pi)
@@ -1070,6 +1102,7 @@ def analyse_task(
         closed = loop.closed_loop_poles()
         closed_unstable: int | None = int(np.sum(np.abs(closed) > 1.0 + 1e-9))
         dominant: complex | None = complex(closed[int(np.argmax(np.abs(closed)))])
+        gain = loop_gain_margin(loop)
     else:
         m1, b1, k1 = p.a1
         roots = np.abs(np.concatenate([p.pole_per_s, [1.0 / p.valve_lag_s, 1.0]]))
@@ -1078,11 +1111,14 @@ def analyse_task(
         resp = task_continuous_response(p, w)
         # A₁⁻¹: poles of det A₁(s) (Q is stable: the PD loops around the valves are)
         open_unstable = int(np.sum(_a1_poles(m1, b1, k1).real > 1e-9))
-        closed_unstable, dominant = None, None
+        closed_unstable, dominant, gain = None, None, None
     det = np.linalg.det(np.eye(p.n)[None] + resp)
     every = max(1, (len(w) - 1) // 5000)  # the loci on a coarser grid (they need tracking)
     w_loci = w[::every]
     loci = characteristic_loci(resp[::every])
+    margins_ = loci_margins(w_loci, loci, discrete)
+    if gain is not None:
+        margins_ = Margins(gain[0], gain[1], margins_.phase_deg, margins_.phase_rad_s)
     return TaskStabilityResult(
         condition=condition,
         omega_rad_s=w,
@@ -1092,7 +1128,7 @@ def analyse_task(
         encirclements=_det_encirclements(det),
         open_loop_unstable=open_unstable,
         closed_loop_unstable=closed_unstable,
-        margins=loci_margins(w_loci, loci, discrete),
+        margins=margins_,
         dominant_pole=dominant,
         dt_s=p.dt_s if discrete else None,
     )

@@ -11,8 +11,17 @@ load-pin force: *settles* if its peak-to-peak in the last second is below
 (growing, or a sustained oscillation where an unstable loop met the valve's saturation
 or lost contact).
 
-Run: ``python -m bench.stability`` (17 sets, about a minute and a half; ``--json PATH`` writes the
-table). docs/stability.md carries the table.
+The backhoe (``--plant backhoe``): the multivariable criterion of eq 30
+(:func:`controller.stability.analyse_task`, the hydraulic model of the cylinders, the ``pd``
+model beside it) at two poses, against the lockstep co-simulation: the tip approaches a base
+2 cm below the ground line, rests there, and a 5 mm step of z₀ at :data:`BACKHOE_STEP_S`
+excites the loop; the run is classified from the ground's normal force as for the stick
+cylinder, and as *diverges* when the tip ends more than :data:`DRIFT_M` from where the
+analysis linearised.
+
+Run: ``python -m bench.stability`` (17 stick-cylinder sets, about a minute and a half;
+``--plant backhoe`` the 12 backhoe sets, about as long; ``--plant all`` both; ``--json PATH``
+writes the table). docs/stability.md carries the tables.
 """
 
 from __future__ import annotations
@@ -22,6 +31,8 @@ import json
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 from can_bridge.bus import BusConfig
 from can_bridge.scenario import load_scenario
@@ -164,6 +175,156 @@ def table(sets: tuple[ParameterSet, ...] = SETS, duration_s: float = 4.0) -> lis
         return [check(ps, Path(tmp), duration_s) for ps in sets]
 
 
+# --------------------------------------------------------------------------- the backhoe
+
+BACKHOE_STEP_S = 1.8
+#: A tip that ends farther than this from the analysed pose has run away (m).
+DRIFT_M = 0.02
+
+BACKHOE_TEMPLATE = """\
+name = "{name}"
+description = "backhoe stability check: pose {pose}, K_n = {k_n:g} N/m"
+
+[run]
+plant = "backhoe"
+duration_s = {duration:g}
+rate_hz = {rate:g}
+mode = "lockstep"
+
+[plant]
+ground_K_n_N_m = {k_n:g}
+
+[controller]
+nominal_urdf = "plant_fmu:backhoe/backhoe.urdf"
+{controller}
+[trajectory]
+kind = "pulse"
+base_x_m = {x:g}
+base_z_m = {z:g}
+base_phi_rad = {phi:g}
+amplitude_z_m = -0.005
+approach_s = 1.0
+start_s = {step:g}
+period_s = 1000.0
+duty = 0.5
+rise_s = 0.01
+"""
+
+#: The two poses (tip x, z, bucket angle): reaching out, and close in.
+POSES: dict[str, tuple[float, float, float]] = {
+    "far": (3.0, -0.02, -2.1),
+    "near": (2.5, -0.02, -2.1),
+}
+
+
+@dataclass(frozen=True)
+class BackhoeSet:
+    """One row: a pose, the ground's normal stiffness and [controller] overrides (SI)."""
+
+    name: str
+    pose: str
+    k_n_n_per_m: float = 2.5e5
+    controller: tuple[tuple[str, float], ...] = ()
+
+    def scenario_text(self, duration_s: float, rate_hz: float = 300.0) -> str:
+        """The scenario file of this set."""
+        x, z, phi = POSES[self.pose]
+        return BACKHOE_TEMPLATE.format(
+            name=self.name,
+            pose=self.pose,
+            k_n=self.k_n_n_per_m,
+            controller="".join(f"{k} = {v!r}\n" for k, v in self.controller),
+            duration=duration_s,
+            rate=rate_hz,
+            x=x,
+            z=z,
+            phi=phi,
+            step=BACKHOE_STEP_S,
+        )
+
+
+_LIGHT = (("m_d_x_kg", 194.0), ("m_d_z_kg", 194.0), ("m_d_phi_kg_m2", 75.0))
+
+#: Per pose: the default design on soft and stiff ground either side of the boundary the
+#: analysis finds (K_n* ≈ 7e6 N/m far, 7.5e6 N/m near), and a target lighter than the arm
+#: (M_D halved: M_D > J_R⁻ᵀ D J_R⁻¹ fails, A₁⁻¹ is unstable).
+BACKHOE_SETS: tuple[BackhoeSet, ...] = tuple(
+    BackhoeSet(f"{pose}-{label}", pose, k_n, controller)
+    for pose in POSES
+    for label, k_n, controller in (
+        ("default", 2.5e5, ()),
+        ("kn-4e6", 4.0e6, ()),
+        ("kn-6e6", 6.0e6, ()),
+        ("kn-8e6", 8.0e6, ()),
+        ("kn-1.2e7", 1.2e7, ()),
+        ("light", 2.5e5, _LIGHT),
+    )
+)
+
+
+def check_backhoe(ps: BackhoeSet, work: Path, duration_s: float = 4.0) -> dict[str, object]:
+    """Analysis (eq 30) and co-simulation of one backhoe set (see the module's docstring)."""
+    from controller.plants.backhoe import analysis_pose
+    from controller.stability import analyse_task
+    from hilcan.commands.analyze import _plant_defaults
+
+    path = work / f"{ps.name}.toml"
+    path.write_text(ps.scenario_text(duration_s))
+    scenario = load_scenario(path)
+    program = scenario.program
+    plant = _plant_defaults("backhoe") | dict(scenario.plant_parameters)
+    p, _ = program.loop_parameters(scenario, plant)
+    result = analyse_task(p)
+    pd = analyse_task(program.loop_parameters(scenario, plant, model_name="pd")[0])
+    trace = work / f"{ps.name}.mcap"
+    launcher.run(
+        scenario, BusConfig(interface="virtual"), trace, show_progress=False, say=lambda *a: None
+    )
+    reader = TraceReader(trace)
+    t, f = reader.series(TRUTH_TOPIC, "ground_force_z_N")
+    ratio = oscillation_ratio(
+        t, f, (BACKHOE_STEP_S + 0.1, BACKHOE_STEP_S + 1.1), (duration_s - 1.0, duration_s)
+    )
+    late = t > duration_s - 0.3
+    tip = np.array(
+        [float(np.mean(reader.series(TRUTH_TOPIC, n)[1][late])) for n in ("tip_x_m", "tip_z_m")]
+    )
+    expected = analysis_pose(scenario, plant)[:2] + np.array(
+        [0.0, -0.005 * 1e5 / (1e5 + ps.k_n_n_per_m)]
+    )
+    drift = float(np.max(np.abs(tip - expected)))
+    verdict = (
+        "diverges" if drift > DRIFT_M else ("settles" if ratio < SETTLED_RATIO else "oscillates")
+    )
+    m = result.margins
+    return {
+        "set": ps.name,
+        "pose (x, z, phi)": "(" + ", ".join(f"{v:g}" for v in POSES[ps.pose]) + ")",
+        "K_n N/m": ps.k_n_n_per_m,
+        "M_D (x, z, phi)": "/".join(f"{v:g}" for v in np.diag(p.m_d)),
+        "condition": "holds" if result.condition_holds else "violated",
+        "analysis": "stable" if result.stable else "unstable",
+        "max |z|": round(abs(result.dominant_pole or 0.0), 4),
+        "pole Hz": round(result.dominant_hz, 1),
+        "gain margin dB": round(m.gain_db, 1),
+        "phase margin deg": round(m.phase_deg, 1),
+        "force ptp ratio late/early": round(ratio, 3),
+        "tip drift mm": round(1e3 * drift, 1),
+        "co-simulation": verdict,
+        "agree": (verdict == "settles") == result.stable,
+        "pd model": "stable" if pd.stable else "unstable",
+        "pd agrees": (verdict == "settles") == pd.stable,
+    }
+
+
+def backhoe_table(
+    sets: tuple[BackhoeSet, ...] = BACKHOE_SETS, duration_s: float = 4.0
+) -> list[dict]:
+    """Every set of ``sets`` (see :func:`check_backhoe`)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        return [check_backhoe(ps, Path(tmp), duration_s) for ps in sets]
+
+
 def markdown(rows: list[dict]) -> str:
     """The table as Markdown."""
     keys = list(rows[0])
@@ -178,16 +339,36 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=4.0, help="run length, s")
     parser.add_argument("--json", type=Path, metavar="PATH", help="write the rows as JSON")
+    parser.add_argument(
+        "--plant",
+        choices=["stick_cylinder", "backhoe", "all"],
+        default="stick_cylinder",
+        help="whose sets to run (default stick_cylinder)",
+    )
     args = parser.parse_args(argv)
-    rows = table(duration_s=args.duration)
-    print(markdown(rows))
-    agree = sum(bool(r["agree"]) for r in rows)
-    agree35 = sum(bool(r["eq 35 agrees"]) for r in rows)
-    print(f"\nanalysis (pd model) and co-simulation agree on {agree} of {len(rows)} sets")
-    print(f"with P = a/(s+a) and the spool lag (eq35 model): {agree35} of {len(rows)}")
+    out: dict[str, list[dict]] = {}
+    ok = True
+    if args.plant in ("stick_cylinder", "all"):
+        rows = out["stick_cylinder"] = table(duration_s=args.duration)
+        print(markdown(rows))
+        agree = sum(bool(r["agree"]) for r in rows)
+        agree35 = sum(bool(r["eq 35 agrees"]) for r in rows)
+        print(f"\nanalysis (pd model) and co-simulation agree on {agree} of {len(rows)} sets")
+        print(f"with P = a/(s+a) and the spool lag (eq35 model): {agree35} of {len(rows)}")
+        ok &= agree == len(rows)
+    if args.plant in ("backhoe", "all"):
+        rows = out["backhoe"] = backhoe_table(duration_s=args.duration)
+        print(markdown(rows))
+        agree = sum(bool(r["agree"]) for r in rows)
+        agree_pd = sum(bool(r["pd agrees"]) for r in rows)
+        print(
+            f"\nbackhoe: eq 30 (hydraulic model) and co-simulation agree on {agree} of {len(rows)}"
+        )
+        print(f"with the cylinders as velocity sources (pd model): {agree_pd} of {len(rows)}")
+        ok &= agree == len(rows)
     if args.json:
-        args.json.write_text(json.dumps(rows, indent=2))
-    return 0 if agree == len(rows) else 1
+        args.json.write_text(json.dumps(out if args.plant == "all" else rows, indent=2))
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":

@@ -36,7 +36,7 @@ import numpy as np
 
 from can_bridge.bus import BusConfig
 from can_bridge.scenario import load_scenario
-from can_bridge.trace import TRUTH_TOPIC, TraceReader
+from can_bridge.trace import INTERNALS_TOPIC, TRUTH_TOPIC, TraceReader
 from controller.stability import analyse, oscillation_ratio
 from hilcan import launcher
 from hilcan.commands.analyze import loop_parameters
@@ -317,6 +317,58 @@ def check_backhoe(ps: BackhoeSet, work: Path, duration_s: float = 4.0) -> dict[s
     }
 
 
+IDENTIFY_TEXT = """\
+name = "backhoe_identify"
+description = "position mode, tip pulses in the air: each cylinder's P = a/(s + a) (§5.1)"
+
+[run]
+plant = "backhoe"
+duration_s = 7.5
+rate_hz = 300.0
+mode = "lockstep"
+
+[controller]
+mode = "position"
+nominal_urdf = "plant_fmu:backhoe/backhoe.urdf"
+
+[trajectory]
+kind = "pulse"
+base_x_m = 2.9
+base_z_m = 0.25
+base_phi_rad = -2.0
+amplitude_x_m = -0.15
+amplitude_z_m = -0.15
+amplitude_phi_rad = -0.2
+approach_s = 1.0
+start_s = 1.5
+period_s = 2.0
+rise_s = 0.2
+"""
+
+
+def identify_poles(work: Path) -> dict[str, float]:
+    """Each backhoe cylinder's position-loop pole a (1/s), by least squares as §5.1 does
+    (:func:`controller.identify.first_order_pole`) on the law's l_d and the measured l of a
+    position-mode lockstep run (the tip pulsed in the air: every cylinder moves)."""
+    from controller.identify import first_order_pole
+
+    path = work / "backhoe_identify.toml"
+    path.write_text(IDENTIFY_TEXT)
+    scenario = load_scenario(path)
+    trace = work / "backhoe_identify.mcap"
+    launcher.run(
+        scenario, BusConfig(interface="virtual"), trace, show_progress=False, say=lambda *a: None
+    )
+    reader = TraceReader(trace)
+    out = {}
+    for c in ("boom", "stick", "bucket"):
+        t, l_d = reader.series(INTERNALS_TOPIC, f"l_d_{c}_m")
+        _, l = reader.series(INTERNALS_TOPIC, f"l_{c}_m")
+        keep = t > 1.0
+        out[c] = first_order_pole(l_d[keep], l[keep], scenario.dt_s)
+    return out
+
+
 def backhoe_table(
     sets: tuple[BackhoeSet, ...] = BACKHOE_SETS, duration_s: float = 4.0
 ) -> list[dict]:
@@ -345,7 +397,18 @@ def main(argv: list[str] | None = None) -> int:
         default="stick_cylinder",
         help="whose sets to run (default stick_cylinder)",
     )
+    parser.add_argument(
+        "--identify",
+        action="store_true",
+        help="identify each backhoe cylinder's position-loop pole (position mode) and stop",
+    )
     args = parser.parse_args(argv)
+    if args.identify:
+        with tempfile.TemporaryDirectory() as tmp:
+            poles = identify_poles(Path(tmp))
+        for c, a in poles.items():
+            print(f"pole_{c}_per_s = {a:.3f}   # P = a/(s + a), least squares (§5.1)")
+        return 0
     out: dict[str, list[dict]] = {}
     ok = True
     if args.plant in ("stick_cylinder", "all"):

@@ -300,3 +300,58 @@ def test_one_cylinder_of_eq30_is_eq10(k_e: float, m_d: float, b_d: float) -> Non
         task_discrete_loop(task).response(w)[:, 0, 0], frequency_response(a.loop, w), rtol=1e-7
     )
     assert b.margins.gain == pytest.approx(a.margins.gain, rel=1e-5)
+
+
+def backhoe_variants() -> list[TaskLoopParameters]:
+    """The backhoe's loop at its digging pose with a few grounds and targets, both models."""
+    import dataclasses
+
+    _, spec, traj = spec_from(DIG)
+    plant_toml = tomllib.loads((ROOT / "plant_fmu" / "backhoe" / "plant.toml").read_text())
+    plant = {
+        v["name"]: float(v["start"])
+        for v in plant_toml["variable"]
+        if v.get("causality") == "parameter"
+    }
+    from types import SimpleNamespace
+
+    out = []
+    for k_n, scale in [(2.5e5, 1.0), (1.2e7, 1.0), (2.5e5, 0.5)]:
+        imp = spec.impedance
+        s2 = dataclasses.replace(spec, impedance=dataclasses.replace(imp, m_d=imp.m_d * scale))
+        scenario = SimpleNamespace(controller=s2, trajectory=traj, path=Path("x.toml"), name="x")
+        for model_name in ("hydraulic", "pd"):
+            p, _ = bh.loop_parameters(
+                scenario, plant | {"ground_K_n_N_m": k_n}, (3.0, -0.02, -2.1), model_name
+            )
+            out.append(p)
+    return out
+
+
+def test_the_backhoe_encirclements_count_the_unstable_closed_loop_poles() -> None:
+    # Z = N + P against the eigenvalues of the sampled closed loop; the set has stable and
+    # unstable loops, and the loop lighter than the arm fails the condition with P > 0
+    results = [analyse_task(p) for p in backhoe_variants()]
+    assert all(r.consistent for r in results), [
+        (r.encirclements, r.open_loop_unstable, r.closed_loop_unstable) for r in results
+    ]
+    assert {r.stable for r in results} == {True, False}
+    light = results[4]
+    assert not light.condition_holds
+    assert light.open_loop_unstable > 0
+    assert not light.stable
+    assert results[0].condition_holds
+    assert results[0].stable
+
+
+def test_the_gain_margin_is_the_loop_factor_that_reaches_the_boundary() -> None:
+    from controller.stability import task_discrete_loop
+
+    p = backhoe_variants()[0]
+    result = analyse_task(p)
+    gm = result.margins.gain
+    assert 1.0 < gm < 10.0
+    loop = task_discrete_loop(p)
+    for factor, n_unstable in [(0.97, 0), (1.03, 2)]:
+        poles = loop.closed_loop_poles(factor * gm)
+        assert int(np.sum(np.abs(poles) > 1.0)) == n_unstable, factor

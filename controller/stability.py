@@ -583,16 +583,16 @@ def oscillation_ratio(
 
 # --------------------------------------------------------------------------- task space, eq 30
 #
-# The backhoe (§4.2): n cylinders in cylinder space, linearised at a pose. The law is
+# The excavator arm of §4.2: n cylinders in cylinder space, linearised at a pose. The law is
 # eq 25, l_d = P̂⁻¹ A₁⁻¹ [A₂ l₀ + J_cᵀ g − f − f_e0], the environment eq 26 in task space,
 # and the load-pin forces f = A₃ l + … (eq 19 with eq 26, eq 31). The closed loop is
 # [I + Q A₁⁻¹ A₃] l = … (eq 30): stable when Q and A₁⁻¹ are (for A₁⁻¹ the condition
 # M_D > J_R⁻ᵀ D J_R⁻¹, checked first) and det[I + Q A₁⁻¹ A₃] does not encircle the origin
 # (the multivariable Nyquist criterion). As for one cylinder the sampled loop decides: each
-# cylinder's position loop is its PD (eq 33) at the sampling rate around the valve as a
-# velocity source through the spool lag, with the velocity gain G_i = a_i/K_p,i from its
-# identified pole; the law's A₁⁻¹ by backward Euler and P̂⁻¹ by backward differences (as
-# controller.plants.backhoe runs them); the command held over the period (ZOH).
+# cylinder's position loop is its PD (eq 33) at the sampling rate around its valve and
+# cylinder (task_plant: a flow source into the cylinder's oil spring moving the arm, or a
+# velocity source), the velocity gain G_i = a_i/K_p,i from its identified pole; the law's A₁⁻¹ by backward Euler and P̂⁻¹ by backward differences (as
+# the arm's control program runs them); the command held over the period (ZOH).
 
 
 #: The cylinders' models of the task-space analysis (see :func:`task_plant`).
@@ -795,7 +795,7 @@ def task_plant(p: TaskLoopParameters) -> tuple[NDArray[np.float64], ...]:
       displacement its flow would give, m), into the cylinder's oil spring ``k_h``: the load
       pin reads ``f = k_h (x_v − l) − c l̇``, and the arm with the ground moves by eq 19 and
       eq 26, ``(M_R + JᵀM_e J) l̈ = f − JᵀB_e J l̇ − JᵀK_e J l``. At low frequency it is the
-      ``pd`` model; above the hydraulic resonances (a few Hz on a backhoe) the oil spring, not
+      ``pd`` model; above the hydraulic resonances (a few Hz on an excavator arm) the oil spring, not
       the command, sets the inertial force.
     """
     n, T = p.n, p.dt_s

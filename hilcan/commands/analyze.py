@@ -15,7 +15,7 @@ With the stiffening rope (rope_model = 1) K_e is the largest stiffness it reache
 rope_stiffness_N_m (the worst case for stability).
 
 A plant whose control program provides ``stability(scenario, plant_parameters, pose)``
-(the backhoe: the multivariable criterion of eq 30 at a pose, --pose X,Z,PHI) is analysed
+(e.g. the multivariable criterion of eq 30 at a pose, --pose X,Z,PHI) is analysed
 by it; the command prints its report and draws its figure.
 """
 

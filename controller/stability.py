@@ -591,8 +591,9 @@ def oscillation_ratio(
 # (the multivariable Nyquist criterion). As for one cylinder the sampled loop decides: each
 # cylinder's position loop is its PD (eq 33) at the sampling rate around its valve and
 # cylinder (task_plant: a flow source into the cylinder's oil spring moving the arm, or a
-# velocity source), the velocity gain G_i = a_i/K_p,i from its identified pole; the law's A₁⁻¹ by backward Euler and P̂⁻¹ by backward differences (as
-# the arm's control program runs them); the command held over the period (ZOH).
+# velocity source), the velocity gain G_i = a_i/K_p,i from its identified pole; the law's
+# A₁⁻¹ by backward Euler and P̂⁻¹ by backward differences (as the arm's control program
+# runs them); the command held over the period (ZOH).
 
 
 #: The cylinders' models of the task-space analysis (see :func:`task_plant`).
@@ -795,8 +796,8 @@ def task_plant(p: TaskLoopParameters) -> tuple[NDArray[np.float64], ...]:
       displacement its flow would give, m), into the cylinder's oil spring ``k_h``: the load
       pin reads ``f = k_h (x_v − l) − c l̇``, and the arm with the ground moves by eq 19 and
       eq 26, ``(M_R + JᵀM_e J) l̈ = f − JᵀB_e J l̇ − JᵀK_e J l``. At low frequency it is the
-      ``pd`` model; above the hydraulic resonances (a few Hz on an excavator arm) the oil spring, not
-      the command, sets the inertial force.
+        ``pd`` model; above the hydraulic resonances (a few Hz on an excavator arm) the oil
+      spring, not the command, sets the inertial force.
     """
     n, T = p.n, p.dt_s
     g = np.diag(p.velocity_gain_m_per_s_per_v)
@@ -1037,27 +1038,27 @@ class TaskStabilityResult:
 
 
 def loop_gain_margin(loop: TaskLoop, iterations: int = 40) -> tuple[float, float]:
-    """The factor ``k`` on the whole loop (the forces fed to the law) nearest to 1 (in log)
-    at which the sampled closed loop ``A + k B C`` gains or loses unstable poles, and the
-    frequency of the pole that crosses the unit circle there, rad/s.
+    """The factor ``k`` on the whole loop (the forces fed to the law), nearest to 1 in log,
+    at which the sampled closed loop ``A + k B C`` changes verdict, and the frequency of the
+    pole that crosses the unit circle there, rad/s.
 
-    From eigenvalues, not from a plot: ``k > 1`` on a stable loop is how much more loop
-    gain it takes to go unstable (the gain margin); ``k < 1`` on an unstable one how much
-    less it takes to settle. ``(inf, nan)`` when no ``k`` in 1e-3..1e3 changes the count.
+    From eigenvalues, not from a plot: on a stable loop ``k`` is how much more (or less)
+    loop gain makes it unstable (the gain margin, ``k > 1`` for the usual loop); on an
+    unstable one, the factor that would make it stable (``k < 1``: how far beyond the
+    boundary it is). ``(inf, nan)`` when no ``k`` in 1e-3..1e3 does (e.g. A₁⁻¹ unstable).
     """
-    unstable = lambda k: int(np.sum(np.abs(loop.closed_loop_poles(k)) > 1.0 + 1e-9))  # noqa: E731
-    at_one = unstable(1.0)
+    stable = lambda k: bool(np.all(np.abs(loop.closed_loop_poles(k)) <= 1.0 + 1e-9))  # noqa: E731
+    at_one = stable(1.0)
     best = (math.inf, math.nan)
     for direction in (1.0, -1.0):
         grid = np.geomspace(1.0, 1e3 if direction > 0 else 1e-3, 61)
-        counts = [unstable(k) for k in grid]
-        change = next((i for i, c in enumerate(counts) if c != at_one), None)
+        change = next((i for i, k in enumerate(grid) if stable(k) != at_one), None)
         if change is None:
             continue
         lo, hi = grid[change - 1], grid[change]
         for _ in range(iterations):
             mid = math.sqrt(lo * hi)
-            lo, hi = (mid, hi) if unstable(mid) == at_one else (lo, mid)
+            lo, hi = (mid, hi) if stable(mid) == at_one else (lo, mid)
         if abs(math.log(hi)) < abs(math.log(best[0])):
             poles = loop.closed_loop_poles(hi)
             z = poles[int(np.argmin(np.abs(np.abs(poles) - 1.0)))]

@@ -1113,7 +1113,7 @@ def run_metrics(reader: TraceReader) -> dict[str, object]:
         out["eq 12 f_z(0) predicted N"] = round(float(dc["force_predicted"][1]), 1)
         out["eq 12 f_z(0) co-simulated N"] = round(float(dc["force_measured"][1]), 1)
     spec = reader.metadata().get("scenario", {})
-    if spec.get("trajectory.kind") == '"pulse"':
+    if spec.get("trajectory.kind") == "pulse":
         out |= _pulse_figures(spec, data, controller, plant)
     return out
 

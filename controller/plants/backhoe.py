@@ -1061,7 +1061,10 @@ def dc_check(
     f_xe0 = np.diag(_diag(controller, "f_xe0_"))
     ground = ground_matrices(plant)
     contact = data["contact"] > 0.5
-    entry = float(data["x"][np.flatnonzero(contact)[0]]) if contact.any() else math.nan
+    # x_e's tangential part: where the tip last entered the ground before the window
+    starts = np.flatnonzero(contact & ~np.r_[False, contact[:-1]])
+    starts = starts[starts <= np.flatnonzero(window)[0]] if window.any() else starts
+    entry = float(data["x"][starts[-1]]) if len(starts) else math.nan
     x_e = np.array([entry, float(ground["z_e"]), 0.0])
     x0 = np.array([float(np.mean(data[f"x0_{n}"][window])) for n in TASK])
     measured = np.array([float(np.mean(data[n][window])) for n in TASK])

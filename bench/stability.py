@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -262,9 +263,8 @@ BACKHOE_SETS: tuple[BackhoeSet, ...] = tuple(
 )
 
 
-def check_backhoe(ps: BackhoeSet, work: Path, duration_s: float = 4.0) -> dict[str, object]:
+def check_backhoe(ps: BackhoeSet, work: Path, duration_s: float = 5.0) -> dict[str, object]:
     """Analysis (eq 30) and co-simulation of one backhoe set (see the module's docstring)."""
-    from controller.plants.backhoe import analysis_pose
     from controller.stability import analyse_task
     from hilcan.commands.analyze import _plant_defaults
 
@@ -285,14 +285,16 @@ def check_backhoe(ps: BackhoeSet, work: Path, duration_s: float = 4.0) -> dict[s
     ratio = oscillation_ratio(
         t, f, (BACKHOE_STEP_S + 0.1, BACKHOE_STEP_S + 1.1), (duration_s - 1.0, duration_s)
     )
-    late = t > duration_s - 0.3
-    tip = np.array(
-        [float(np.mean(reader.series(TRUTH_TOPIC, n)[1][late])) for n in ("tip_x_m", "tip_z_m")]
-    )
-    expected = analysis_pose(scenario, plant)[:2] + np.array(
-        [0.0, -0.005 * 1e5 / (1e5 + ps.k_n_n_per_m)]
-    )
-    drift = float(np.max(np.abs(tip - expected)))
+    # where eq 12 puts the settled tip (x_e where it entered the ground), against the run
+    from controller.plants.backhoe import _aligned, _run_numbers, dc_check
+
+    data, numbers = _aligned(reader), _run_numbers(reader)
+    window = data["t"] > duration_s - 0.3 if data is not None else None
+    if data is None or numbers is None or not (data["contact"][window] > 0.5).all():
+        drift = math.inf  # out of the ground at the end: it ran away
+    else:
+        dc = dc_check(data, *numbers, window)
+        drift = float(np.max(np.abs(dc["measured"][:2] - dc["predicted"][:2])))
     verdict = (
         "diverges" if drift > DRIFT_M else ("settles" if ratio < SETTLED_RATIO else "oscillates")
     )
@@ -370,7 +372,7 @@ def identify_poles(work: Path) -> dict[str, float]:
 
 
 def backhoe_table(
-    sets: tuple[BackhoeSet, ...] = BACKHOE_SETS, duration_s: float = 4.0
+    sets: tuple[BackhoeSet, ...] = BACKHOE_SETS, duration_s: float = 5.0
 ) -> list[dict]:
     """Every set of ``sets`` (see :func:`check_backhoe`)."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -389,7 +391,9 @@ def markdown(rows: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--duration", type=float, default=4.0, help="run length, s")
+    parser.add_argument(
+        "--duration", type=float, default=4.0, help="run length, s (the backhoe's 1 s longer)"
+    )
     parser.add_argument("--json", type=Path, metavar="PATH", help="write the rows as JSON")
     parser.add_argument(
         "--plant",
@@ -420,7 +424,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"with P = a/(s+a) and the spool lag (eq35 model): {agree35} of {len(rows)}")
         ok &= agree == len(rows)
     if args.plant in ("backhoe", "all"):
-        rows = out["backhoe"] = backhoe_table(duration_s=args.duration)
+        rows = out["backhoe"] = backhoe_table(duration_s=args.duration + 1.0)
         print(markdown(rows))
         agree = sum(bool(r["agree"]) for r in rows)
         agree_pd = sum(bool(r["pd agrees"]) for r in rows)

@@ -355,3 +355,70 @@ def test_the_gain_margin_is_the_loop_factor_that_reaches_the_boundary() -> None:
     for factor, n_unstable in [(0.97, 0), (1.03, 2)]:
         poles = loop.closed_loop_poles(factor * gm)
         assert int(np.sum(np.abs(poles) > 1.0)) == n_unstable, factor
+
+
+# ---- against the co-simulation (the backhoe FMU over CAN, lockstep) ---------------------------
+
+
+def test_eq12_dc_against_a_lockstep_run(tmp_path: Path) -> None:
+    # the shipped dig: the tip settles where eq 12 in task space puts it
+    from cosim_checks import run_lockstep
+
+    from can_bridge.trace import TraceReader
+
+    metrics = bh.run_metrics(TraceReader(run_lockstep("backhoe_dig", tmp_path)))
+    assert metrics["eq 12 z(0) predicted mm"] == pytest.approx(-50.0 / 3.5, abs=0.5)
+    assert abs(metrics["eq 12 z(0) error mm"]) < DC_TOLERANCE_MM
+    assert abs(metrics["eq 12 x(0) error mm"]) < DC_TOLERANCE_MM
+    assert metrics["eq 12 f_z(0) co-simulated N"] == pytest.approx(
+        metrics["eq 12 f_z(0) predicted N"], rel=0.1
+    )
+
+
+#: How close the co-simulated steady state comes to eq 12's, mm (docs/stability.md).
+DC_TOLERANCE_MM = 2.0
+
+
+def test_analyze_stability_on_the_backhoe(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import json
+
+    from hilcan.cli import main
+
+    png = tmp_path / "nyquist.png"
+    assert main(["analyze", "stability", "backhoe_dig", "--png", str(png)]) == 0
+    out = capsys.readouterr().out
+    assert "condition M_D > J_R^-T D J_R^-1: holds" in out
+    assert "verdict: STABLE" in out
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert main(["analyze", "stability", "backhoe_dig", "--pose", "2.5,-0.02,-2.1", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["pose"]["x"] == pytest.approx([2.5, -0.02, -2.1])
+    assert result["sampled"]["stable"] is True
+    assert main(["analyze", "stability", "backhoe_dig", "--pose", "2.5,-0.02"]) == 1
+    assert "--pose" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("name", "stable"),
+    [
+        ("far-default", True),  # the default design reaching out: GM 3.6 dB
+        ("near-kn-1.2e7", False),  # stiff ground close in: a 58 Hz pair at |z| = 1.08
+        ("near-light", False),  # M_D below the arm's inertia: the condition fails first
+    ],
+)
+def test_the_eq30_verdict_agrees_with_the_lockstep_cosimulation(
+    tmp_path: Path, name: str, stable: bool
+) -> None:
+    from bench.stability import BACKHOE_SETS, check_backhoe
+
+    row = check_backhoe(next(s for s in BACKHOE_SETS if s.name == name), tmp_path)
+    assert (row["analysis"] == "stable") is stable, row
+    if stable:
+        assert row["co-simulation"] == "settles", row
+        assert row["tip drift mm"] < 1.0  # and where eq 12 puts it
+    else:
+        assert row["co-simulation"] in ("oscillates", "diverges"), row
+    assert (row["condition"] == "holds") is (name != "near-light")
+    assert row["agree"], row

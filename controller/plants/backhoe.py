@@ -786,8 +786,10 @@ TARGET_DEFAULTS: dict[str, float] = {
 #: Each cylinder's position-loop pole a_i (1/s) of P_i = a_i/(s + a_i), P̂⁻¹ = 1 + s/a_i.
 #: The stick's is eq 35's (4.55 1/s); the boom's and bucket's valves are sized with their
 #: bores so that they move at the stick's speed per volt, hence the same pole with the same
-#: gains. ``python -m bench.stability --identify`` identifies all three from a position-mode
-#: run (controller.identify.first_order_pole, as §5.1 does): docs/stability.md.
+#: gains. ``python -m bench.stability --identify`` fits all three from a position-mode run
+#: (controller.identify.first_order_pole, as §5.1 does): boom 4.30, bucket 4.58 1/s; the
+#: stick 8.9 1/s from the 7 mm it moves in that run (the valve's overlap dominates such small
+#: steps), so the default stays eq 35's (docs/stability.md).
 POLE_DEFAULTS: dict[str, float] = {f"pole_{c}_per_s": 4.55 for c in CYLINDERS}
 
 

@@ -43,6 +43,8 @@ SHIPPED = (
 SHIPPED_ARM = ("arm_circle", "arm_s5_corner")
 #: The payload arm's scenarios (checked in tests/test_payload_control.py).
 SHIPPED_PAYLOAD = ("payload_impulse", "payload_impulse_conventional", "payload_static_hold")
+#: The backhoe's scenarios (checked in tests/test_backhoe_control.py).
+SHIPPED_BACKHOE = ("backhoe_dig", "backhoe_pulsed")
 
 VALID = """\
 name = "t"
@@ -79,7 +81,9 @@ def one_problem(path: Path, line: int, label: str) -> str:
 
 
 def test_the_shipped_scenarios_are_listed() -> None:
-    assert tuple(list_scenarios()) == tuple(sorted(SHIPPED + SHIPPED_ARM + SHIPPED_PAYLOAD))
+    assert tuple(list_scenarios()) == tuple(
+        sorted(SHIPPED + SHIPPED_ARM + SHIPPED_PAYLOAD + SHIPPED_BACKHOE)
+    )
     assert DEFAULT_SCENARIO in list_scenarios()
 
 
@@ -167,7 +171,8 @@ def test_values_are_read(tmp_path: Path) -> None:
 
 def test_an_unknown_name_is_a_config_error() -> None:
     with pytest.raises(
-        ConfigError, match="shipped scenarios: arm_circle, arm_s5_corner, environment_id"
+        ConfigError,
+        match="shipped scenarios: arm_circle, arm_s5_corner, backhoe_dig, backhoe_pulsed, env",
     ):
         load_scenario("no_such_scenario")
 

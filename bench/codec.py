@@ -64,12 +64,16 @@ def typical_values(spec: MessageSpec) -> dict[str, object]:
 def _encode_and_check_us(spec: MessageSpec, calls: int, repeats: int) -> tuple[float, float]:
     values = typical_values(spec)
     sender = Sender(spec)
-    frames = [sender.encode(values) for _ in range(15)]  # one counter cycle
+    # one counter cycle (Profile 1: 15 frames), or, for a long counter (Profile 4: 65536),
+    # as many frames as the checks take, so that the counter never jumps back
+    modulus = spec.e2e.counter_modulus
+    n_frames = modulus if modulus <= 16 else calls * repeats
+    frames = [sender.encode(values) for _ in range(n_frames)]
     receiver = Receiver(spec, max_delta_counter_init=14)
     k = [0]
 
     def check() -> None:
-        arb, data = frames[k[0] % 15]
+        arb, data = frames[k[0] % n_frames]
         k[0] += 1
         receiver.check(arb, data)
 

@@ -1698,9 +1698,9 @@ def stability_boundary(
     """
     import dataclasses
 
-    from can_bridge.scenario import scenario_from_text
     from controller.stability import analyse, discrete_loop
     from hilcan.commands.analyze import loop_parameters
+    from hilcan.scenario import scenario_from_text
 
     def stable_by_poles(q: Any) -> bool:
         loop = discrete_loop(q)

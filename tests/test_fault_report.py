@@ -216,7 +216,10 @@ def check_flood_max(r: Row) -> None:
     """As fast as the rogue can send, the flood fills the receivers' queues: the loop's
     frames wait behind it. What holds is the fail-safe: if commands go missing for the
     timeout, the valve is neutral, and the loop recovers once the queue drains."""
-    assert r.injected > 1000
+    # how many frames the rogue sends in the window's 30 cycles depends on how fast the
+    # loop runs here (864 to several thousand seen): at least ten a cycle, many times the
+    # loop's own traffic (about four frames a cycle), is what makes it a flood
+    assert r.injected > 300
     all_detected(r, "unknown_id")
     fail_safe(r)
     if r.safe:

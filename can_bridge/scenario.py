@@ -71,11 +71,12 @@ from types import MappingProxyType
 from typing import Any
 
 from can_bridge.faultspec import FaultSpec, check_faults
-from can_bridge.machines import Machine, load_machine
+from can_bridge.machines import Machine
 from can_bridge.protocol.secoc import SecuritySpec, check_security
 from can_bridge.sections import (
     DEFAULT_SCENARIO,
     SCENARIO_DIR,
+    RunDerived,
     RunMode,
     RunSpec,
     add_scenario_arguments,
@@ -136,7 +137,7 @@ class BridgeSpec:
 
 
 @dataclass(frozen=True)
-class Scenario:
+class Scenario(RunDerived):
     """A checked scenario.
 
     Attributes
@@ -193,28 +194,6 @@ class Scenario:
     program: Any = field(default=None, repr=False)
     #: ``[bus]``: the wire model in lockstep (off by default, see :mod:`can_bridge.timedbus`).
     bus: BusTiming = field(default_factory=BusTiming)
-
-    @property
-    def dt_s(self) -> float:
-        """Tick period, s."""
-        return self.run.dt_s
-
-    @property
-    def n_ticks(self) -> int:
-        """Number of ticks of the run."""
-        return self.run.n_ticks
-
-    @property
-    def machine(self) -> Machine | None:
-        """The user's own machine (``[run] machine``), or None for the shipped plant."""
-        return None if self.run.machine is None else load_machine(self.run.machine)
-
-    @property
-    def protocol_source(self) -> str:
-        """What :func:`~can_bridge.protocol.load_protocol` takes: the plant's name, or the
-        user's machine's DBC."""
-        machine = self.machine
-        return self.run.plant if machine is None else str(machine.protocol)
 
     def make_trajectory(self) -> Any:
         """The nominal trajectory at this scenario's tick period and duration.

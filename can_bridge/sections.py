@@ -108,6 +108,36 @@ class RunSpec:
         return round(self.duration_s * self.rate_hz)
 
 
+class RunDerived:
+    """What a reading of a scenario derives from its ``[run]``: a mixin of the bridge's
+    :class:`~can_bridge.scenario.Scenario` and the controller's
+    :class:`~controller.config.ControllerConfig`, each with a ``run`` field."""
+
+    run: RunSpec
+
+    @property
+    def dt_s(self) -> float:
+        """Tick period, s."""
+        return self.run.dt_s
+
+    @property
+    def n_ticks(self) -> int:
+        """Number of ticks of the run."""
+        return self.run.n_ticks
+
+    @property
+    def machine(self) -> Machine | None:
+        """The user's own machine (``[run] machine``), or None for a shipped plant."""
+        return None if self.run.machine is None else load_machine(self.run.machine)
+
+    @property
+    def protocol_source(self) -> str:
+        """What :func:`~can_bridge.protocol.load_protocol` takes: the plant's name, or the
+        machine folder's DBC."""
+        machine = self.machine
+        return self.run.plant if machine is None else str(machine.protocol)
+
+
 # --------------------------------------------------------------------------- finding files
 
 

@@ -18,10 +18,10 @@ from pathlib import Path
 from typing import Any
 
 from can_bridge.faultspec import FaultSpec, check_faults
-from can_bridge.machines import Machine, load_machine
 from can_bridge.protocol.secoc import SecuritySpec, check_security
 from can_bridge.sections import (
     DEFAULT_SCENARIO,
+    RunDerived,
     RunSpec,
     check_top,
     raise_problems,
@@ -38,7 +38,7 @@ __all__ = ["ControllerConfig", "config_from_args", "load_config"]
 
 
 @dataclass(frozen=True)
-class ControllerConfig:
+class ControllerConfig(RunDerived):
     """What the controller node reads of a scenario.
 
     It has the attributes of a whole scenario
@@ -74,28 +74,6 @@ class ControllerConfig:
     faults: FaultSpec = field(default_factory=FaultSpec)
     security: SecuritySpec = field(default_factory=SecuritySpec)
     fault_args: tuple[str, ...] = ()
-
-    @property
-    def dt_s(self) -> float:
-        """Tick period, s."""
-        return self.run.dt_s
-
-    @property
-    def n_ticks(self) -> int:
-        """Number of ticks of the run."""
-        return self.run.n_ticks
-
-    @property
-    def machine(self) -> Machine | None:
-        """The user's own machine (``[run] machine``), or None for a shipped plant."""
-        return None if self.run.machine is None else load_machine(self.run.machine)
-
-    @property
-    def protocol_source(self) -> str:
-        """What :func:`~can_bridge.protocol.load_protocol` takes: the plant's name, or the
-        machine folder's DBC."""
-        machine = self.machine
-        return self.run.plant if machine is None else str(machine.protocol)
 
     def make_trajectory(self) -> Any:
         """The nominal trajectory at this tick period and duration, as the program makes it."""

@@ -24,7 +24,9 @@ running bridge and controller, every bad frame counted; ``bench/fuzz.py``), ``so
 time by phase; ``bench/profile_ops.py``), ``sweep`` (a 64-run sweep on 1 vs 2 workers,
 and each engine's per-run overhead; ``bench/sweep.py``) and ``bitrate`` (the stick
 cylinder's impedance loop at 250, 125 and 50 kbit/s with the bus's own timing: delay,
-response, stability margin; ``bench/bitrate.py``).
+response, stability margin; ``bench/bitrate.py``) and ``realtime`` (the realtime runs alone,
+10 minutes per rate by default, ``--rt-duration``; as root the private namespace keeps
+SCHED_FIFO available to ``--rt-priority``).
 """
 
 from __future__ import annotations
@@ -34,9 +36,9 @@ import json
 import math
 import sys
 import time
-from pathlib import Path
 
 from bench import codec, floor, fmu_step, loop, sections
+from bench.args import add_arguments
 from bench.common import write
 from hilcan.scenario import load_scenario, with_overrides
 
@@ -73,15 +75,7 @@ def run(quick: bool, rt_priority: int | None = None) -> dict[str, object]:
     say("3/7 recording overhead ...")
     results["recording"] = sections.recording_overhead(duration)
     say("4/7 realtime at 300 Hz and 1 kHz, each beside the machine's floor (cyclictest) ...")
-    results["realtime"] = []
-    for rate in (300.0, 1000.0):
-        rt = sections.realtime(rate, rt_duration, rt_priority)
-        rt["cyclictest"] = base_floor = floor.cyclictest(round(1e6 / rate), rt_duration)
-        p99 = rt.get("lateness_p99")
-        if "p99_us" in base_floor and isinstance(p99, float) and math.isfinite(p99):
-            floor_p99_s = base_floor["p99_us"] / 1e6  # type: ignore[operator]
-            rt["lateness_p99_to_cyclictest_p99"] = p99 / rate / max(floor_p99_s, 1e-6)
-        results["realtime"].append(rt)
+    results["realtime"] = realtime_beside_floor(RT_RATES_HZ, rt_duration, rt_priority)
     say("5/7 bus load ...")
     results["bus_load"] = sections.bus_loads(2.0 if quick else 10.0)
     say("6/7 growth with frames per cycle ...")
@@ -95,6 +89,41 @@ def run(quick: bool, rt_priority: int | None = None) -> dict[str, object]:
     if not ok:
         results["cross_process_skipped"] = why
     return results
+
+
+#: The realtime sections' loop rates, Hz.
+RT_RATES_HZ = (300.0, 1000.0)
+
+
+def realtime_beside_floor(
+    rates_hz: tuple[float, ...], duration_s: float, rt_priority: int | None
+) -> list[dict[str, object]]:
+    """A realtime run per rate, each followed by cyclictest at the same interval and for
+    the same time, and the run's lateness p99 as a ratio to cyclictest's p99."""
+    out = []
+    for rate in rates_hz:
+        rt = sections.realtime(rate, duration_s, rt_priority)
+        rt["cyclictest"] = base_floor = floor.cyclictest(round(1e6 / rate), duration_s)
+        p99 = rt.get("lateness_p99")
+        if "p99_us" in base_floor and isinstance(p99, float) and math.isfinite(p99):
+            floor_p99_s = base_floor["p99_us"] / 1e6  # type: ignore[operator]
+            rt["lateness_p99_to_cyclictest_p99"] = p99 / rate / max(floor_p99_s, 1e-6)
+        out.append(rt)
+    return out
+
+
+def print_realtime(runs: list[dict]) -> None:
+    print("\n== realtime (fractions of the period)")
+    for rt in runs:
+        base = rt.get("cyclictest", {})
+        print("  " + ", ".join(f"{k} {_fmt(v)}" for k, v in rt.items() if k != "cyclictest"))
+        if "p99_us" in base:
+            print(
+                f"    floor (cyclictest {base['command']}): p50 {base['p50_us']} µs, "
+                f"p99 {base['p99_us']} µs, p99.9 {base['p999_us']} µs, max {base['max_us']} µs"
+            )
+        else:
+            print(f"    floor: {base.get('skipped', 'not measured')}")
 
 
 def print_table(r: dict) -> None:
@@ -115,17 +144,7 @@ def print_table(r: dict) -> None:
         print(f"  {k:40} {v['median_us']:8.2f}")
     print("\n== MCAP recording (two processes)")
     print("  " + ", ".join(f"{k} {_fmt(v)}" for k, v in r["recording"].items()))
-    print("\n== realtime (fractions of the period)")
-    for rt in r["realtime"]:
-        base = rt.get("cyclictest", {})
-        print("  " + ", ".join(f"{k} {_fmt(v)}" for k, v in rt.items() if k != "cyclictest"))
-        if "p99_us" in base:
-            print(
-                f"    floor (cyclictest {base['command']}): p50 {base['p50_us']} µs, "
-                f"p99 {base['p99_us']} µs, p99.9 {base['p999_us']} µs, max {base['max_us']} µs"
-            )
-        else:
-            print(f"    floor: {base.get('skipped', 'not measured')}")
+    print_realtime(r["realtime"])
     print("\n== bus load (worst-case stuffing)")
     for name, loads in r["bus_load"]["load"].items():
         print(f"  {name:16} " + "  ".join(f"{b} {v:6.1%}" for b, v in loads.items()))
@@ -154,48 +173,6 @@ def main(argv: list[str] | None = None) -> int:
     )
     add_arguments(parser)
     return run_args(parser.parse_args(argv))
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--quick", action="store_true", help="short runs (under 2 minutes)")
-    parser.add_argument("--out", type=Path, help="folder for bench.json (default bench/results)")
-    parser.add_argument(
-        "--rt-priority",
-        type=int,
-        metavar="N",
-        help="realtime runs under SCHED_FIFO priority N when permitted",
-    )
-    add_only_arguments(parser)
-
-
-def add_only_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--only fuzz|soak`` and their sizes (also used by ``hilcan bench``)."""
-    parser.add_argument(
-        "--only",
-        choices=ONLY,
-        help="run one long benchmark not in the default set: fuzz (random frames into a "
-        "running loop), soak (lockstep cycles with recording; memory and descriptors), trace "
-        "(trace cost per call on the loop, before/after, and lockstep slowdown), trace-soak "
-        "(one recorded hour at 300 Hz; memory), sweep (a sweep's speed-up on 1 vs 2 "
-        "workers, each engine's per-run overhead), profile (the one-process lockstep loop "
-        "per operation, traced and untraced, and the default `hilcan run`'s wall time by phase) "
-        "or bitrate (the stick cylinder's impedance loop at 250, 125 and 50 kbit/s on the wire "
-        "model)",
-    )
-    parser.add_argument(
-        "--frames", type=int, metavar="N", help="--only fuzz: random frames (default 10^6)"
-    )
-    parser.add_argument(
-        "--cycles",
-        type=int,
-        metavar="N",
-        help="--only soak: lockstep cycles (default 10^6); --only trace-soak: recorded cycles "
-        "(default 1.08 M, an hour at 300 Hz)",
-    )
-
-
-#: The benchmarks ``--only`` runs, none of them part of the default run.
-ONLY = ("fuzz", "soak", "trace", "trace-soak", "sweep", "profile", "bitrate")
 
 
 def run_only(args: argparse.Namespace) -> int:
@@ -233,6 +210,13 @@ def run_only(args: argparse.Namespace) -> int:
         print(f"wrote {png}")
         r = {k: v for k, v in r.items() if not k.startswith("_")}
         ok = True
+    elif args.only == "realtime":
+        duration = args.rt_duration or (30.0 if args.quick else 600.0)
+        say(f"realtime: {len(RT_RATES_HZ)} rates of {duration:g} s, each beside cyclictest ...")
+        runs = realtime_beside_floor(RT_RATES_HZ, duration, args.rt_priority)
+        print_realtime(runs)
+        r = {"duration_s": duration, "rt_priority": args.rt_priority, "runs": runs}
+        ok = all("error" not in rt for rt in runs)
     elif args.only == "sweep":
         from bench import sweep
 

@@ -29,20 +29,12 @@ from pathlib import Path
 
 import can
 
-from bench.common import per_call_us, write
+from bench.common import netns_prefix, per_call_us, write
 from can_bridge.bus import BusConfig, open_bus
 from can_bridge.protocol import MessageSpec, Receiver, Sender, available_protocols, load_protocol
 from can_bridge.protocol import compiled as compiled_codec
 
 #: The private network namespace udp_multicast may run in (DESIGN), as bench/sections.py.
-NETNS = [
-    "unshare",
-    "-rn",
-    "sh",
-    "-c",
-    'ip link set lo up multicast on && ip route add 224.0.0.0/4 dev lo && exec "$@"',
-    "netns",
-]
 _PING_ID = 0x18FF7021
 _PONG_ID = 0x18FF7122
 
@@ -193,7 +185,7 @@ def _ping(pings: int) -> dict[str, float]:
 def udp_multicast_ping_pong(pings: int, timeout_s: float = 120.0) -> dict[str, object]:
     """Two processes over udp_multicast in a private network namespace."""
     proc = subprocess.run(
-        [*NETNS, sys.executable, "-m", "bench.codec", "--ping", str(pings)],
+        [*netns_prefix(), sys.executable, "-m", "bench.codec", "--ping", str(pings)],
         capture_output=True,
         text=True,
         timeout=timeout_s,

@@ -14,6 +14,21 @@ from hilcan import __version__
 
 RESULTS = Path(__file__).parent / "results"
 
+#: Sets up loopback multicast inside the namespace, then runs the rest of the command line.
+_NETNS_SETUP = 'ip link set lo up multicast on && ip route add 224.0.0.0/4 dev lo && exec "$@"'
+
+
+def netns_prefix() -> list[str]:
+    """The command prefix that runs a command in a private network namespace with
+    multicast on loopback (python-can's udp_multicast stays inside it).
+
+    As real root the namespace is made without a user namespace (``unshare -n``), so the
+    nodes inside may still take SCHED_FIFO and mlockall; otherwise as a mapped root
+    (``unshare -rn``), where the kernel refuses SCHED_FIFO.
+    """
+    flags = "-n" if os.geteuid() == 0 else "-rn"
+    return ["unshare", flags, "sh", "-c", _NETNS_SETUP, "netns"]
+
 
 def per_call_us(fn: Callable[[], None], calls: int, repeats: int) -> dict[str, float]:
     """Time ``calls`` calls of ``fn`` ``repeats`` times; µs per call statistics."""

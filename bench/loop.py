@@ -23,7 +23,7 @@ from pathlib import Path
 
 import can
 
-from bench.common import write
+from bench.common import netns_prefix, write
 from can_bridge.runner import run_bridge
 from controller.plants.stick_cylinder import make_law
 from controller.runner import run_controller
@@ -98,12 +98,7 @@ def two_processes(duration_s: float, tmp: Path | None = None) -> float | None:
     if shutil.which("unshare") is None:
         return None
     cmd = [
-        "unshare",
-        "-rn",
-        "sh",
-        "-c",
-        'ip link set lo up multicast on && ip route add 224.0.0.0/4 dev lo && exec "$@"',
-        "x",
+        *netns_prefix(),
         sys.executable,
         "-m",
         "hilcan",

@@ -19,7 +19,7 @@ import cantools
 import numpy as np
 from cantools.database.conversion import LinearConversion
 
-from bench.common import per_call_us
+from bench.common import netns_prefix, per_call_us
 from can_bridge.bus import BusConfig
 from can_bridge.protocol import available_protocols, bus_load, load_protocol
 from can_bridge.protocol.frames import to_can_message
@@ -29,15 +29,6 @@ from hilcan import launcher
 from hilcan.scenario import load_scenario, with_overrides
 from plant_fmu import fmu_path
 from plant_fmu.runtime import PlantInstance
-
-NETNS = [
-    "unshare",
-    "-rn",
-    "sh",
-    "-c",
-    'ip link set lo up multicast on && ip route add 224.0.0.0/4 dev lo && exec "$@"',
-    "netns",
-]
 
 
 def cross_process_available() -> tuple[bool, str]:
@@ -62,7 +53,10 @@ def _run_in_netns(out: Path, overrides: str, run_kwargs: str, timeout_s: float) 
         "print(json.dumps(r.bridge))"
     )
     proc = subprocess.run(
-        [*NETNS, sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout_s
+        [*netns_prefix(), sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
     )
     if proc.returncode != 0:
         return {"error": proc.stderr[-2000:]}

@@ -268,9 +268,16 @@ class Trajectory(abc.ABC):
         Tick period, s (``t = tick * dt_s``).
     """
 
+    #: :meth:`value_m` evaluates the vectorised form a block of this many ticks at a time
+    #: and answers from it: one numpy call per block instead of one per tick (a 1-element
+    #: numpy evaluation costs about 25 µs, most of the control app's step).
+    BLOCK_TICKS: ClassVar[int] = 1024
+
     def __init__(self, spec: TrajectorySpec, dt_s: float) -> None:
         self.spec: TrajectorySpec = spec
         self.dt_s: float = dt_s
+        self._block_start: int | None = None
+        self._block: list[float] = []
 
     def _times_s(self, ticks: NDArray[np.int64]) -> NDArray[np.float64]:
         return ticks.astype(np.float64) * self.dt_s  # t = k * dt, never t += dt
@@ -297,7 +304,8 @@ class Trajectory(abc.ABC):
         return self._values(k.astype(np.int64))
 
     def value_m(self, tick: int) -> float:
-        """``l₀`` at one tick (the vectorised form on one element: the same number).
+        """``l₀`` at one tick (the vectorised form's number, from its block of
+        :data:`BLOCK_TICKS` ticks).
 
         Parameters
         ----------
@@ -309,7 +317,11 @@ class Trajectory(abc.ABC):
         float
             ``l₀(k * dt_s)``, m.
         """
-        return float(self.values_m(np.array([tick], dtype=np.int64))[0])
+        start = tick - tick % self.BLOCK_TICKS
+        if start != self._block_start:
+            self._block = self.values_m(np.arange(start, start + self.BLOCK_TICKS)).tolist()
+            self._block_start = start
+        return self._block[tick - start]
 
 
 class _Constant(Trajectory):

@@ -14,6 +14,7 @@ import can
 
 from can_bridge.bus import BusConfig
 from can_bridge.busfaults import silences
+from can_bridge.machines import machine_dir
 from can_bridge.mapping import Mapping, load_mapping
 from can_bridge.node import Bridge, BridgeStats
 from can_bridge.pacedbus import PacedBus
@@ -23,6 +24,7 @@ from can_bridge.scenario import Scenario
 from can_bridge.skeleton import LateClock, NodeIO
 from can_bridge.timedbus import TimedBus, WireLog, bitrates, fit_problem, run_traffic, timed_bus
 from can_bridge.trace import TraceWriter
+from can_bridge.trace.view3d import VIEW_FILE, View3D, load_view, record_view, view_every
 from can_bridge.wire import Wire
 from hilcan import __version__
 from hilcan.errors import FmuError
@@ -42,11 +44,29 @@ def prepare(scenario: Scenario, fmu: str | Path | None = None) -> tuple[Path, Pr
         mapping = load_mapping(machine.mapping, protocol, fmu_file)
         for warning in mapping.warnings:
             log.warning("%s", warning)
+        machine_view(scenario, fmu_file)  # checked before a bus is opened too
         return fmu_file, protocol, mapping
     fmu_file = Path(fmu) if fmu else fmu_path(scenario.run.plant)
     protocol = secure_protocol(load_protocol(scenario.run.plant), scenario.security)
     mapping = load_mapping(scenario.run.plant, protocol, fmu_file)
+    machine_view(scenario, fmu_file)
     return fmu_file, protocol, mapping
+
+
+def machine_view(scenario: Scenario, fmu_file: Path) -> View3D | None:
+    """The machine's 3-D view (its folder's ``view3d.toml``, checked against the plant's
+    outputs), or None when it has none. See :mod:`can_bridge.trace.view3d`.
+
+    Raises
+    ------
+    ConfigError
+        Every problem of the view file at once.
+    """
+    folder = scenario.machine.folder if scenario.machine else machine_dir(scenario.run.plant)
+    path = folder / VIEW_FILE
+    if not path.is_file():
+        return None
+    return load_view(path, _variables(scenario, fmu_file, "output"))
 
 
 def _variables(scenario: Scenario, fmu_file: Path, causality: str) -> list[str]:
@@ -124,6 +144,11 @@ def run_bridge(
             io.attach(protocol.path.name, protocol.path.read_bytes(), "text/x-dbc")
             io.attach(mapping.path.name, mapping.path.read_bytes(), "application/toml")
             io.attach(scenario.path.name, scenario.source_text.encode(), "application/toml")
+            view = machine_view(scenario, fmu_file)
+            if view is not None and io.trace is not None:  # its /tf: merge() makes it
+                n = scenario.n_ticks if n_cycles is None else n_cycles
+                every = view_every(scenario.run.rate_hz, n)
+                record_view(io.trace, view, scenario.dt_s, every)
             bridge = Bridge(
                 plant,
                 protocol,

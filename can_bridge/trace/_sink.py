@@ -8,6 +8,7 @@ kind:
 ``(FRAME, channel_id, t, log_t, arb_id, extended, data, direction, node)``
 ``(RECORD, channel_id, t, log_t, values)``
 ``(EVENT, channel_id, t, log_t, kind, detail)``
+``(MESSAGE, channel_id, t, log_t, payload)``: JSON bytes encoded by the caller
 ``(REGISTER, topic, channel_id, fields, schema_name, schema_data or None, schema_id)``
 ``(METADATA, name, data)``, ``(ATTACH, name, media_type, data, t)``
 ``(FLUSH, token)``: close the chunk, flush the file, then ``on_flush(token)``
@@ -36,7 +37,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("can_bridge.trace.writer")
 
-FRAME, RECORD, EVENT, REGISTER, METADATA, ATTACH, FLUSH, NOTES = range(8)
+FRAME, RECORD, EVENT, REGISTER, METADATA, ATTACH, FLUSH, NOTES, MESSAGE = range(9)
 
 TRACE_METADATA = "hilcan.trace"
 """Name of the metadata record with the records a writer dropped or rejected (when any)."""
@@ -219,6 +220,8 @@ class Sink:
                 payload = dumps(
                     {"timestamp": {"sec": sec, "nsec": nsec}, "kind": event_kind, "detail": detail}
                 )
+            elif kind == MESSAGE:
+                _, channel_id, t, log_t, payload = item
             else:
                 self._file_record(item)
                 continue

@@ -17,7 +17,7 @@ import json
 import math
 import sys
 import time
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, TextIO
@@ -476,6 +476,7 @@ def redecode_to_mcap(
     decoded = iter(redecode(reader, decoder, direction, node, progress))
     pending = next(decoded, None)
     schemas = _record_fields(reader)
+    fixed = _fixed_schemas(reader, schemas)
     clock = reader.clock  # the copy keeps the source's anchor (a "receive" clock becomes a
     # plant clock on the same anchor: the copy's log times are anchor + plant time)
     with TraceWriter(
@@ -522,6 +523,8 @@ def redecode_to_mcap(
                 )
             elif topic == EVENTS_TOPIC:
                 trace.event(t_ns, str(message.get("kind")), message.get("detail") or {})
+            elif topic in fixed:  # not a flat record (/tf, /robot_description): as it is
+                trace.message(t_ns, topic, fixed[topic], message)
             else:
                 fields = schemas.get(topic)
                 values = {k: v for k, v in message.items() if k != "timestamp"}
@@ -564,6 +567,34 @@ def _record_fields(reader: TraceReader) -> dict[str, Any]:
         }
         if len(fields) == len(props) - 1:
             out[channel.topic] = fields
+    return out
+
+
+def _fixed_schemas(reader: TraceReader, records: Mapping[str, Any]) -> dict[str, Any]:
+    """The JSON schema (titled with its name) of each topic that is neither a flat record
+    nor frames or events: copied message for message."""
+    from mcap.reader import make_reader
+
+    out: dict[str, Any] = {}
+    with open(reader.path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    if summary is None:
+        return out
+    for channel in summary.channels.values():
+        schema = summary.schemas.get(channel.schema_id)
+        if (
+            schema is None
+            or schema.encoding != "jsonschema"
+            or channel.topic in records
+            or channel.topic in (FRAMES_TOPIC, EVENTS_TOPIC)
+        ):
+            continue
+        try:
+            data = json.loads(schema.data)
+        except ValueError:
+            continue
+        if isinstance(data, dict):
+            out[channel.topic] = {**data, "title": schema.name}
     return out
 
 

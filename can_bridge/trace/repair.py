@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import heapq
 import itertools
+import json
 import os
 import struct
 import tempfile
@@ -23,7 +24,8 @@ from hilcan.errors import TraceError
 from . import _mcapread
 from ._mcapfile import Compression, Scanner, compression_type, inspect
 from ._mcapwrite import McapStream
-from ._schema import CLOCK_METADATA, clock_metadata
+from ._schema import CLOCK_METADATA, clock_metadata, schema_bytes
+from .view3d import FRAME_TRANSFORM_SCHEMA, TF_TOPIC, VIEW_METADATA
 
 #: Uncompressed bytes per chunk of a merged or recovered file (mcap's writer's default).
 _CHUNK_SIZE = 1024 * 1024
@@ -143,6 +145,11 @@ class _Copy:
             bytes(message.data),
             message.sequence,
         )
+        self.messages += 1
+
+    def raw(self, channel_id: int, log_time: int, publish_time: int, data: bytes) -> None:
+        """A message made here (not copied from an input)."""
+        self.writer.message(channel_id, log_time, publish_time, data, 0)
         self.messages += 1
 
     def finish(self) -> None:
@@ -299,6 +306,11 @@ def merge(
     of all inputs are kept (identical ones once). A truncated input is merged as far as
     :func:`recover` can read it, and the report says so.
 
+    An input with a ``hilcan.view3d`` metadata record (the bridge of a machine with a 3-D
+    view) gets its ``/tf`` here: a ``foxglove.FrameTransform`` per URDF link per view cycle,
+    from the joint positions of its ``/plant/truth`` records, stamped with their log time in
+    the merged file (:mod:`can_bridge.trace.view3d`); not when an input has ``/tf`` already.
+
     Parameters
     ----------
     inputs
@@ -361,12 +373,24 @@ def merge(
                 if anchors:
                     merged.update(_anchor_fields(common))
                 copy.metadata(CLOCK_METADATA, merged)
-            for reader in readers:
+            views: dict[int, _View] = {}
+            # inputs that carry their transforms already (merged before) get no more
+            derive = not any(_has_topic(reader, TF_TOPIC) for reader in readers)
+            for index, reader in enumerate(readers):
+                view_record: dict[str, str] | None = None
                 for record in reader.iter_metadata():
                     if record.name != CLOCK_METADATA:
                         copy.metadata(record.name, record.metadata)
+                    if record.name == VIEW_METADATA:
+                        view_record = dict(record.metadata)
+                attachments = {}
                 for attachment in reader.iter_attachments():
                     copy.attachment(attachment)
+                    attachments[attachment.name] = bytes(attachment.data)
+                if view_record is not None and derive:
+                    view = _View.make(view_record, attachments, str(paths[index]), copy)
+                    if view is not None:
+                        views[index] = view
             for name, data in (extra_metadata or {}).items():
                 copy.metadata(name, data)
             channel_ids: dict[tuple[int, int], int] = {}
@@ -382,6 +406,9 @@ def merge(
                     channel_ids[key] = copy.channel(channel, copy.schema(schema), str(paths[index]))
                 copy.message(channel_ids[key], message, log_time)
                 counts[index] += 1
+                view = views.get(index)
+                if view is not None and channel.topic == view.source:
+                    view.derive(copy, message, log_time)
             copy.finish()
     return MergeReport(
         output=out_path,
@@ -418,6 +445,67 @@ def _tagged(
         )
         t = log_time if anchor_ns is None else anchor_ns + publish
         yield index, schemas.get(channel.schema_id), channel, message, t
+
+
+class _View:
+    """The ``/tf`` transforms :func:`merge` makes from one input's joint positions (see
+    :mod:`can_bridge.trace.view3d`): one ``foxglove.FrameTransform`` per URDF joint per view
+    cycle, stamped with the merged file's log time of the record they come from."""
+
+    def __init__(
+        self, source: str, transforms: Any, dt_ns: int, every: int, channel_id: int
+    ) -> None:
+        self.source = source
+        self.transforms = transforms
+        self.dt_ns = dt_ns
+        self.every = every
+        self.channel_id = channel_id
+
+    @classmethod
+    def make(
+        cls, record: Mapping[str, str], attachments: Mapping[str, bytes], origin: str, copy: _Copy
+    ) -> _View | None:
+        """The view a ``hilcan.view3d`` record asks for, or None (with a warning) when it
+        cannot be made."""
+        from hilcan.errors import ConfigError
+
+        from .view3d import LinkTransforms
+
+        try:
+            urdf = attachments[record["urdf"]].decode()
+            transforms = LinkTransforms(urdf, json.loads(record["joints"]))
+            dt_ns, every = int(record["dt_ns"]), int(record["every"])
+            source = record["source"]
+        except (KeyError, ValueError, UnicodeDecodeError, ConfigError, ImportError) as exc:
+            copy.warnings.append(f"{origin}: no 3-D view ({VIEW_METADATA}): {exc!r}")
+            return None
+        schema = Schema(
+            id=0,
+            name=str(FRAME_TRANSFORM_SCHEMA["title"]),
+            encoding="jsonschema",
+            data=schema_bytes(FRAME_TRANSFORM_SCHEMA),
+        )
+        channel = Channel(id=0, topic=TF_TOPIC, message_encoding="json", schema_id=0, metadata={})
+        channel_id = copy.channel(channel, copy.schema(schema), origin)
+        return cls(source, transforms, max(dt_ns, 1), max(every, 1), channel_id)
+
+    def derive(self, copy: _Copy, message: Message, log_time: int) -> None:
+        """The transforms of one source record, when its cycle is a view cycle."""
+        if round(message.publish_time / self.dt_ns) % self.every:
+            return
+        try:
+            values = json.loads(message.data)
+        except ValueError:
+            return
+        if not isinstance(values, dict):
+            return
+        for payload in self.transforms.messages(log_time, values):
+            copy.raw(self.channel_id, log_time, message.publish_time, payload)
+
+
+def _has_topic(reader: McapReader, topic: str) -> bool:
+    summary = reader.get_summary()
+    return summary is not None and any(c.topic == topic for c in summary.channels.values())
 
 
 def _clock_of(reader: McapReader) -> dict[str, str] | None:

@@ -91,6 +91,7 @@ from ._sink import (
     EVENT,
     FLUSH,
     FRAME,
+    MESSAGE,
     METADATA,
     NOTES,
     RECORD,
@@ -618,6 +619,51 @@ class TraceWriter:
             entry, (EVENT, entry.channel_id, t_ns, log_t, kind, _schema.jsonable(detail or {}))
         )
 
+    def message(
+        self, t_ns: int, topic: str, schema: Mapping[str, Any], message: Mapping[str, Any]
+    ) -> None:
+        """Record one JSON message of a fixed schema (``/robot_description``, ...).
+
+        Encoded at the call, on the caller's thread: for messages written once or rarely,
+        not on a loop's hot path (use :meth:`record` there).
+
+        Parameters
+        ----------
+        t_ns
+            Plant time in integer nanoseconds (publish time; log time per ``clock``).
+        topic
+            The topic; its schema is registered on first use.
+        schema
+            A JSON Schema whose ``title`` is the schema's name (e.g. ``std_msgs/String``).
+        message
+            The message, JSON-able (non-finite floats are refused).
+
+        Raises
+        ------
+        TraceError
+            The topic is reserved or holds another schema, the schema has no title, or the
+            message is not JSON.
+        """
+        if type(t_ns) is not int or not 0 <= t_ns < _T_MAX:
+            t_ns = _check_time(t_ns, f"{self.path}: {topic}")
+        where = f"{self.path}: {topic}"
+        name = schema.get("title")
+        if not isinstance(name, str) or not name:
+            raise TraceError(f"{where}: the schema needs a title (its name)")
+        if topic in (FRAMES_TOPIC, EVENTS_TOPIC):
+            raise TraceError(f"{where}: topic is reserved; use frame() or event()")
+        entry = self._topics.get(topic)
+        if entry is None:
+            entry = self._register(topic, name, schema, None)
+        elif entry.fields is not None:
+            raise TraceError(f"{where}: the topic holds flat records; use record()")
+        try:
+            payload = _schema.encode(message)
+        except (TypeError, ValueError) as exc:
+            raise TraceError(f"{where}: message is not JSON: {exc}") from exc
+        log_t = time.time_ns() if self._receive else t_ns + self._offset
+        self._put(entry, (MESSAGE, entry.channel_id, t_ns, log_t, payload))
+
     # -- file-level records ----------------------------------------------------------------
 
     def metadata(self, name: str, data: Mapping[str, str]) -> None:
@@ -804,7 +850,7 @@ class TraceWriter:
         if self._failure is not None or not batch:
             return
         last = batch[-1]
-        if last[0] in (FRAME, RECORD, EVENT):
+        if last[0] in (FRAME, RECORD, EVENT, MESSAGE):
             self._last_times = (last[2], last[3])
         try:
             if self._process is not None:

@@ -241,3 +241,17 @@ def test_a_fixed_schema_message_is_checked(tmp_path: Path) -> None:
         trace.message(5, "/x", {"title": "x"}, {"v": 1})
     ((topic, t, message),) = list(TraceReader(tmp_path / "t.mcap").messages(["/x"]))
     assert (topic, t, message) == ("/x", 5, {"v": 1})
+
+
+def test_a_redecoded_copy_keeps_the_3d_view(run, tmp_path: Path) -> None:
+    """``hilcan trace decode --out x.mcap`` copies /tf and /robot_description as they are."""
+    from can_bridge.trace.export import FrameDecoder, redecode_to_mcap
+
+    name, scenario, out, _, _, _ = run
+    dbc = ROOT / "can_bridge" / "machines" / scenario.run.plant / f"{scenario.run.plant}.dbc"
+    copy = tmp_path / f"{name}-redecoded.mcap"
+    redecode_to_mcap(TraceReader(out), FrameDecoder(dbc), copy)
+    before, after = TraceReader(out), TraceReader(copy)
+    for topic in (TF_TOPIC, ROBOT_DESCRIPTION_TOPIC):
+        assert list(after.messages([topic])) == list(before.messages([topic]))
+    assert _tf_by_time(copy) == _tf_by_time(out)  # log times (the stamps) kept too

@@ -14,6 +14,10 @@ wall-clock anchor plus plant time in lockstep, the receive time in realtime, as 
     flat records of numbers, booleans and strings.
 ``/events``
     ``kind`` and free-form ``detail``.
+``/robot_description``, ``/tf``
+    a machine with a 3-D view: its URDF (``std_msgs/String``) and every link's
+    ``foxglove.FrameTransform``, whose ``timestamp`` is the log time
+    (:mod:`can_bridge.trace.view3d`).
 """
 
 import importlib

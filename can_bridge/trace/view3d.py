@@ -111,8 +111,10 @@ class UrdfJoint:
     kind: str
     parent: str
     child: str
-    xyz: tuple[float, float, float]
-    axis: tuple[float, float, float]
+    xyz: tuple[float, ...]
+    """Origin of the child link in the parent link, m."""
+    axis: tuple[float, ...]
+    """Axis of motion in the child link."""
 
 
 @dataclass(frozen=True)
@@ -158,8 +160,8 @@ def urdf_joints(root: ET.Element) -> list[UrdfJoint]:
                 kind=joint.get("type", ""),
                 parent=parent.get("link", "") if parent is not None else "",
                 child=child.get("link", "") if child is not None else "",
-                xyz=_floats(origin.get("xyz") if origin is not None else None, (0.0,) * 3),  # type: ignore[arg-type]
-                axis=_floats(axis.get("xyz") if axis is not None else None, (1.0, 0.0, 0.0)),  # type: ignore[arg-type]
+                xyz=_floats(origin.get("xyz") if origin is not None else None, (0.0,) * 3),
+                axis=_floats(axis.get("xyz") if axis is not None else None, (1.0, 0.0, 0.0)),
             )
         )
     return out
@@ -206,7 +208,9 @@ def load_view(path: str | Path, outputs: Sequence[str]) -> View3D:
     problems: list[str] = []
     unknown = set(data) - {"urdf", "joints", "look"}
     problems += [f"{path}: unknown key {k!r}" for k in sorted(unknown)]
-    urdf_path = resolve_file(str(data.get("urdf", "")), path.parent)
+    if not isinstance(data.get("urdf"), str) or not data["urdf"]:
+        raise ConfigError(f'{path}: needs urdf = "<package:path or file>"')
+    urdf_path = resolve_file(data["urdf"], path.parent)
     try:
         urdf_text = urdf_path.read_text(encoding="utf-8")
         root = ET.fromstring(urdf_text)

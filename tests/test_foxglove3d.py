@@ -255,3 +255,62 @@ def test_a_redecoded_copy_keeps_the_3d_view(run, tmp_path: Path) -> None:
     for topic in (TF_TOPIC, ROBOT_DESCRIPTION_TOPIC):
         assert list(after.messages([topic])) == list(before.messages([topic]))
     assert _tf_by_time(copy) == _tf_by_time(out)  # log times (the stamps) kept too
+
+
+def test_the_layout_shows_what_the_trace_holds(run) -> None:
+    """The machine's layout: a 3-D panel on the URDF's root frame with /robot_description
+    shown, and plots whose every path is a field of the run's trace."""
+    _, scenario, out, _, _, root = run
+    layout = json.loads(
+        (ROOT / "can_bridge" / "machines" / scenario.run.plant / "foxglove_layout.json").read_text()
+    )
+    panels = layout["configById"]
+    (three_d,) = [v for k, v in panels.items() if k.startswith("3D!")]
+    assert three_d["followTf"] == root
+    assert three_d["topics"][ROBOT_DESCRIPTION_TOPIC]["visible"] is True
+    reader = TraceReader(out)
+    fields = {t: set(next(m for _, _, m in reader.messages([t]))) for t in reader.topics()}
+    paths = [p["value"] for k, v in panels.items() if k.startswith("Plot!") for p in v["paths"]]
+    assert len(paths) >= 8
+    for path in paths:
+        topic, field = path.rsplit(".", 1)
+        assert field in fields.get(topic, set()), path
+
+    def leaves(node: object) -> list[str]:
+        if isinstance(node, str):
+            return [node]
+        assert isinstance(node, dict)
+        return leaves(node["first"]) + leaves(node["second"])
+
+    assert sorted(leaves(layout["layout"])) == sorted(panels)
+
+
+def test_the_shapes_join_the_frames(run) -> None:
+    """Each link cylinder of the published URDF runs from its link's origin to a child
+    joint's origin (its pose through pinocchio's own rpy convention)."""
+    import xml.etree.ElementTree as ET
+
+    _, _, out, urdf, _, _ = run
+    (description,) = [m for _, _, m in TraceReader(out).messages([ROBOT_DESCRIPTION_TOPIC])]
+    shown = ET.fromstring(description["data"])
+    origins: dict[str, list[np.ndarray]] = {}
+    for joint in ET.fromstring(urdf.read_text()).findall("joint"):
+        xyz = joint.find("origin").get("xyz")  # type: ignore[union-attr]
+        origins.setdefault(joint.find("parent").get("link"), []).append(  # type: ignore[union-attr]
+            np.array([float(v) for v in xyz.split()])
+        )
+    n = 0
+    for link in shown.findall("link"):
+        for visual in link.findall("visual"):
+            if visual.find("material").get("name") != "hilcan_link":  # type: ignore[union-attr]
+                continue
+            origin = visual.find("origin")
+            mid = np.array([float(v) for v in origin.get("xyz").split()])  # type: ignore[union-attr]
+            rpy = np.array([float(v) for v in origin.get("rpy").split()])  # type: ignore[union-attr]
+            length = float(visual.find("geometry/cylinder").get("length"))  # type: ignore[union-attr, arg-type]
+            axis = pin.rpy.rpyToMatrix(*rpy)[:, 2]
+            start, end = mid - axis * length / 2, mid + axis * length / 2
+            assert np.allclose(start, 0.0, atol=1e-8)
+            assert any(np.allclose(end, o, atol=1e-8) for o in origins[link.get("name")])
+            n += 1
+    assert n >= 2

@@ -31,22 +31,22 @@ from hilcan.errors import ConfigError, TraceError
 from hilcan.scenario import load_scenario
 
 ROOT = Path(__file__).parent.parent
-#: scenario, run length (s), its URDF, the frame the chain ends in, the root link
+#: scenario, run length (s), its URDF, the frames the chains end in, the root link
 CASES = {
-    "payload_static_hold": (0.4, "payload_arm/payload_arm.urdf", "payload", "world"),
-    "arm_circle": (1.2, "two_link_arm/two_link_arm.urdf", "end_effector", "base_link"),
+    "payload_static_hold": (0.4, "payload_arm/payload_arm.urdf", ("tool0", "payload"), "world"),
+    "arm_circle": (1.2, "two_link_arm/two_link_arm.urdf", ("end_effector",), "base_link"),
 }
 
 
 @pytest.fixture(scope="module", params=sorted(CASES))
 def run(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory):
     name = request.param
-    duration, urdf, tip, root = CASES[name]
+    duration, urdf, tips, root = CASES[name]
     scenario = with_overrides(load_scenario(name), duration_s=duration)
     out = tmp_path_factory.mktemp(name) / f"{name}.mcap"
     config = BusConfig(interface="virtual", channel=f"hilcan-test-3d-{name}")
     launcher.run(scenario, config, out, show_progress=False, say=lambda _: None)
-    return name, scenario, out, ROOT / "plant_fmu" / urdf, tip, root
+    return name, scenario, out, ROOT / "plant_fmu" / urdf, tips, root
 
 
 def _tf_by_time(path: Path) -> dict[int, dict[str, dict]]:
@@ -171,7 +171,7 @@ def test_transforms_validate_and_come_once_per_link_per_view_cycle(run) -> None:
 def test_the_chain_is_pinocchios_placement_of_the_recorded_joints(run) -> None:
     """Composed from one cycle's /tf messages, the tip's pose in the root frame equals
     pinocchio's placement computed here from the /plant/truth joint angles, within 1e-9."""
-    _, _, out, urdf, tip, root = run
+    _, _, out, urdf, tips, root = run
     model = pin.buildModelFromUrdf(str(urdf))
     data = model.createData()
     reader = TraceReader(out)
@@ -184,11 +184,12 @@ def test_the_chain_is_pinocchios_placement_of_the_recorded_joints(run) -> None:
         record = truth[stamp - anchor]
         q = np.array([record[f"q_{i}_rad"] for i in range(1, model.nq + 1)])
         pin.framesForwardKinematics(model, data, q)
-        expected = data.oMf[model.getFrameId(tip, pin.FrameType.BODY)].homogeneous
-        got = _chain(tfs[stamp], tip, root)
-        assert np.max(np.abs(got - expected)) < 1e-9
+        for frame in tips:
+            expected = data.oMf[model.getFrameId(frame, pin.FrameType.BODY)].homogeneous
+            got = _chain(tfs[stamp], frame, root)
+            assert np.max(np.abs(got - expected)) < 1e-9, frame
         poses.append(got)
-    if tip == "end_effector":  # the arm moves: the chain is not a constant
+    if tips == ("end_effector",):  # the arm moves: the chain is not a constant
         assert np.linalg.norm(poses[0][:3, 3] - poses[1][:3, 3]) > 1e-3
 
 

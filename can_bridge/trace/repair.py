@@ -460,6 +460,7 @@ class _View:
         self.dt_ns = dt_ns
         self.every = every
         self.channel_id = channel_id
+        self.last: int | None = None  # the tick of the last view cycle
 
     @classmethod
     def make(
@@ -490,9 +491,13 @@ class _View:
         return cls(source, transforms, max(dt_ns, 1), max(every, 1), channel_id)
 
     def derive(self, copy: _Copy, message: Message, log_time: int) -> None:
-        """The transforms of one source record, when its cycle is a view cycle."""
-        if round(message.publish_time / self.dt_ns) % self.every:
+        """The transforms of one source record, when its cycle is a view cycle: the first,
+        then each ``every`` cycles after the last (k % every == 0 when no cycle is missing;
+        a realtime run that skipped one takes the next)."""
+        tick = round(message.publish_time / self.dt_ns)
+        if self.last is not None and tick < self.last + self.every:
             return
+        self.last = tick
         try:
             values = json.loads(message.data)
         except ValueError:

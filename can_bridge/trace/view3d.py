@@ -23,7 +23,8 @@ Time: the 3-D panel looks a transform up at the playback time by the transform's
 therefore its log time (anchor + plant time in lockstep, the receive time in realtime), not
 plant time as on hilcan's other topics; its publish time is plant time, as everywhere.
 
-View rate: every ``every``-th cycle (``k % every == 0``), at most :data:`VIEW_RATE_HZ` and
+View rate: every ``every``-th cycle (``k % every == 0``; in a realtime run that skipped
+cycles, the first recorded ``every`` cycles after the last), at most :data:`VIEW_RATE_HZ` and
 at most :data:`MAX_SAMPLES` per link in a run (Foxglove keeps 10,000 transforms per frame;
 between two it interpolates).
 """

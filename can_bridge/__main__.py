@@ -56,6 +56,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="auto",
         help="machine: 'progress DONE TOTAL' lines on stdout (for launchers)",
     )
+    parser.add_argument(
+        "--ls-bus-fmu",
+        type=Path,
+        metavar="PATH",
+        help="host this FMI-LS-BUS CAN network FMU (its own ECUs) instead of the plant FMU "
+        "(lockstep; `hilcan export-fmu --ls-bus` makes one)",
+    )
     add_bus_timing_arguments(parser)
     add_bus_arguments(parser)
 
@@ -93,6 +100,7 @@ def run(args: argparse.Namespace, read_program: ReadProgram | None = None) -> in
             progress=progress,
             on_ready=on_ready,
             rt_priority=getattr(args, "rt_priority", None),
+            ls_bus_fmu=args.ls_bus_fmu,
         )
     except KeyboardInterrupt:  # `hilcan bridge` calls run() itself
         return 130

@@ -25,7 +25,7 @@ from can_bridge.timedbus import TimedBus, WireLog, bitrates, fit_problem, run_tr
 from can_bridge.trace import TraceWriter
 from can_bridge.wire import Wire
 from hilcan import __version__
-from hilcan.errors import FmuError
+from hilcan.errors import ConfigError, FmuError
 from plant_fmu import fmu_path, load_plant
 from plant_fmu.runtime import PlantInstance, fmu_variables
 
@@ -70,6 +70,7 @@ def run_bridge(
     rt_priority: int | None = None,
     open_plant: Callable[..., AbstractContextManager[PlantInstance]] | None = None,
     trace_writer: Literal["thread", "process"] = "process",
+    ls_bus_fmu: Path | None = None,
 ) -> BridgeStats:
     """Run the bridge for the scenario (``n_cycles`` defaults to its duration).
 
@@ -77,9 +78,15 @@ def run_bridge(
     :class:`PlantInstance` itself: a new instance, freed when the run ends); a sweep passes
     one that resets an instance it keeps between runs. ``trace_writer`` is the trace's
     writer (:class:`TraceWriter`'s ``writer``): ``"thread"`` saves a sweep's run the start
-    of a writer process.
+    of a writer process. ``ls_bus_fmu``: host this FMI-LS-BUS network FMU (the machine's
+    ECUs inside it, :mod:`can_bridge.lsbus`) instead of running the ECUs here.
     """
     fmu_file, protocol, mapping = prepare(scenario, fmu)
+    if ls_bus_fmu is not None:
+        return _run_lsbus(
+            scenario, bus, trace_path, Path(ls_bus_fmu), protocol, mapping, n_cycles,
+            lockstep_wait_s, progress, on_ready, trace_writer,
+        )  # fmt: skip
     outputs = _variables(scenario, fmu_file, "output")
     clock = LateClock(scenario.dt_s)  # the bridge, once built: the fault clock and time stamps
     _report_fit(scenario, protocol, mapping)
@@ -153,6 +160,76 @@ def run_bridge(
                 summary["bus"] = bus_figures
             io.summary("bridge_summary", summary)
             return stats
+
+
+def _run_lsbus(
+    scenario: Scenario,
+    bus: can.BusABC | BusConfig,
+    trace_path: Path | None,
+    fmu: Path,
+    protocol: Protocol,
+    mapping: Mapping,
+    n_cycles: int | None,
+    lockstep_wait_s: float,
+    progress: Callable[[int, int], None] | None,
+    on_ready: Callable[..., None] | None,
+    trace_writer: Literal["thread", "process"],
+) -> BridgeStats:
+    """:func:`run_bridge` with the ECUs inside an FMI-LS-BUS network FMU."""
+    from can_bridge.lsbus import LsBusNode
+
+    if scenario.run.mode.value != "lockstep" or scenario.bus.enabled:
+        raise ConfigError("an FMI-LS-BUS network FMU is hosted in lockstep on an ideal bus only")
+    parameters: dict[str, float] = {
+        **dict(scenario.plant_parameters),
+        "cycle_period_s": scenario.dt_s,
+        "command_timeout_s": scenario.bridge.command_timeout_s,
+    }
+    with NodeIO(
+        bus,
+        protocol,
+        trace_path,
+        node="bridge",
+        mode="lockstep",
+        rx_rules=scenario.faults.bridge_rx,
+        silences=silences(scenario.faults.rogue, "bridge"),
+        trace_writer=trace_writer,
+    ) as io:
+        node = LsBusNode(
+            fmu,
+            io.bus,
+            protocol,
+            mapping.command,
+            mapping.status,
+            dt_s=scenario.dt_s,
+            parameters=parameters,
+            trace=io.trace,
+            lockstep_wait_s=lockstep_wait_s,
+        )
+        try:
+            io.metadata(
+                "bridge",
+                {
+                    "hilcan": __version__,
+                    "fmu": str(fmu),
+                    "fmu_guid": node.guid,
+                    "mode": "lockstep",
+                    "dt_s": repr(scenario.dt_s),
+                    "ls_bus": node.terminal.network,
+                },
+            )
+            if io.trace is not None:
+                params = {name: repr(node.get(name)) for name in _variables(scenario, fmu, "parameter")}
+                io.metadata("plant_parameters", params)
+            io.attach(protocol.path.name, protocol.path.read_bytes(), "text/x-dbc")
+            io.attach(scenario.path.name, scenario.source_text.encode(), "application/toml")
+            if on_ready is not None:
+                on_ready(node)
+            stats = node.run(scenario.n_ticks if n_cycles is None else n_cycles, progress)
+            io.summary("bridge_summary", dict(stats.as_dict()))
+            return stats
+        finally:
+            node.close()
 
 
 # ---- the wire model (lockstep with the bus's timing) ---------------------------------

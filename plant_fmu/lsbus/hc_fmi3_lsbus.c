@@ -509,7 +509,8 @@ static void on_rx_data(hc_instance *c, const fmi3UInt8 *data, size_t size) {
             c->format_errors++; /* a length that cannot be: the rest cannot be parsed */
             return;
         }
-        if (!FMI3_LS_BUS_READ_NEXT_OPERATION_DIRECT(buffer, size, pos, op)) {
+        /* the macro is a bare conditional expression: parenthesised before negation */
+        if (!(FMI3_LS_BUS_READ_NEXT_OPERATION_DIRECT(buffer, size, pos, op))) {
             c->format_errors++;
             return;
         }

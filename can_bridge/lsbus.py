@@ -389,17 +389,20 @@ class LsBusNode:
             self._slave.setClock([self.terminal.rx_clock], [True])
             self._slave.setBinary([self.terminal.rx_data], [b"".join(rx)])
         self._slave.updateDiscreteStates()
-        if got is not None and "commands_accepted" in self._vars:
-            if self.get("commands_accepted") > accepted and self.trace is not None:
-                decoded = self.protocol.decode(*got)
-                signals = {k: float(getattr(v, "value", v)) for k, v in decoded.signals.items()}
-                self.trace.signals(t_ns, self.command.name, signals)
+        if got is not None and self.trace is not None and self._accepted_since(accepted):
+            decoded = self.protocol.decode(*got)  # the valve ECU took it: its signals
+            signals = {k: float(getattr(v, "value", v)) for k, v in decoded.signals.items()}
+            self.trace.signals(t_ns, self.command.name, signals)
         self._slave.enterStepMode()
         self._slave.doStep(
             currentCommunicationPoint=self.tick * self.dt_s, communicationStepSize=self.dt_s
         )
         self._slave.enterEventMode()
         self._account(state)
+
+    def _accepted_since(self, accepted: float) -> bool:
+        """Whether the FMU's valve ECU accepted a command since it counted ``accepted``."""
+        return "commands_accepted" in self._vars and self.get("commands_accepted") > accepted
 
     def _account(self, state_before: float) -> None:
         """The FMU's counts into the run's statistics; a valve state change as an event."""

@@ -26,8 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from can_bridge.mapping import Mapping, load_mapping
-from can_bridge.protocol import Protocol, load_protocol
-from can_bridge.protocol import cgen
+from can_bridge.protocol import Protocol, cgen, load_protocol
 from can_bridge.protocol.frames import SENSORS_VALID
 from hilcan import __version__
 from hilcan.errors import BuildError, ConfigError
@@ -64,7 +63,13 @@ ECU_COUNTS = (  # Int32 outputs: (name, vr, macro, description)
     ("tx_overflow", 920, "TX_OVERFLOW", "Frames lost because the send queue was full"),
     ("safe_state_entries", 921, "SAFE_STATE_ENTRIES", "Entries into FAULT_DISABLED"),
 )
-VR_RX_DATA, VR_RX_CLOCK, VR_TX_DATA, VR_TX_CLOCK, VR_BUS_NOTIFICATIONS = 1001, 1002, 1003, 1004, 1005
+VR_RX_DATA, VR_RX_CLOCK, VR_TX_DATA, VR_TX_CLOCK, VR_BUS_NOTIFICATIONS = (
+    1001,
+    1002,
+    1003,
+    1004,
+    1005,
+)
 #: The valve ECU's E2E receiver: Profile 1's MaxDeltaCounterInit (Receiver's default).
 MAX_DELTA_COUNTER_INIT = 1
 
@@ -257,19 +262,19 @@ def model_description(
         outputs.append(vr)
     mime = q(MIME_TYPE)
     lines += [
-        f"    <Binary name={q(terminal.name('Rx_Data'))} valueReference=\"{VR_RX_DATA}\""
+        f'    <Binary name={q(terminal.name("Rx_Data"))} valueReference="{VR_RX_DATA}"'
         f' causality="input" variability="discrete" clocks="{VR_RX_CLOCK}" mimeType={mime}'
         ' description="Bus operations received (CAN Transmit, Confirm, Arbitration Lost,'
         ' Bus Error)">',
         '      <Start value=""/>',
         "    </Binary>",
-        f"    <Clock name={q(terminal.name('Rx_Clock'))} valueReference=\"{VR_RX_CLOCK}\""
+        f'    <Clock name={q(terminal.name("Rx_Clock"))} valueReference="{VR_RX_CLOCK}"'
         ' causality="input" variability="discrete" intervalVariability="triggered"'
         ' description="Ticks when Rx_Data carries operations"/>',
-        f"    <Binary name={q(terminal.name('Tx_Data'))} valueReference=\"{VR_TX_DATA}\""
+        f'    <Binary name={q(terminal.name("Tx_Data"))} valueReference="{VR_TX_DATA}"'
         f' causality="output" variability="discrete" clocks="{VR_TX_CLOCK}" mimeType={mime}'
         ' description="Bus operations sent (Configuration, CAN Transmit)"/>',
-        f"    <Clock name={q(terminal.name('Tx_Clock'))} valueReference=\"{VR_TX_CLOCK}\""
+        f'    <Clock name={q(terminal.name("Tx_Clock"))} valueReference="{VR_TX_CLOCK}"'
         ' causality="output" variability="discrete" intervalVariability="triggered"'
         ' description="Ticks when Tx_Data carries operations (fmi3DoStep: eventHandlingNeeded)"/>',
         f'    <Boolean name="BusNotifications" valueReference="{VR_BUS_NOTIFICATIONS}"'
@@ -385,6 +390,8 @@ def export_lsbus_fmu(
         The mapping does not fit the plant or its DBC.
     """
     plant = plant_build.load_plant(plant_name)
+    if plant.is_cxx:
+        raise BuildError(f"{plant.name}: the network FMU builds C plants only (for now)")
     protocol = load_protocol(plant_name)
     mapping = load_mapping(plant_name, protocol, fmu_path(plant_name, build=True))
     for message in [*(s.message for s in mapping.sensors), mapping.status, mapping.command]:
@@ -444,8 +451,6 @@ def export_lsbus_fmu(
             *((p, list(plant_build.CODEC_CFLAGS)) for p in codec_sources),
             (src / "hc_e2e.c", list(plant_build.CODEC_CFLAGS)),
         ]
-        if plant.is_cxx:
-            raise BuildError(f"{plant.name}: the network FMU builds C plants only (for now)")
         for n, (source, flags) in enumerate(units):
             obj = work / f"{n}_{source.stem}.o"
             cmd = [cc, *flags, "-fvisibility=default", *warn, f"-I{src}", "-c", str(source)]

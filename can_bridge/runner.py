@@ -219,7 +219,9 @@ def _run_lsbus(
                 },
             )
             if io.trace is not None:
-                params = {name: repr(node.get(name)) for name in _variables(scenario, fmu, "parameter")}
+                params = {
+                    name: repr(node.get(name)) for name in _variables(scenario, fmu, "parameter")
+                }
                 io.metadata("plant_parameters", params)
             io.attach(protocol.path.name, protocol.path.read_bytes(), "text/x-dbc")
             io.attach(scenario.path.name, scenario.source_text.encode(), "application/toml")

@@ -32,6 +32,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "faults": ("faults", "fault classes: run each as a short lockstep run, report the table"),
     "sweep": ("sweep", "many lockstep runs over scenario keys: a process pool, Dask or Ray"),
     "bench": ("bench", "run the benchmarks; print a table and write JSON"),
+    "export-fmu": ("export_fmu", "export a machine as an FMI 3.0 FMI-LS-BUS network FMU"),
 }
 
 

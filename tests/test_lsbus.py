@@ -244,6 +244,34 @@ def test_bus_notifications_arbitration_lost_and_bus_errors_resend(fmu: Path) -> 
         d.close()
 
 
+@pytest.mark.parametrize("event_mode", [False, True])
+def test_fmpy_simulate_runs_it_but_carries_no_frames(fmu: Path, event_mode: bool) -> None:
+    """What ``fmpy.simulate_fmu`` drives (docs/ls-bus.md): it steps the FMU and, with
+    ``use_event_mode``, enters Event Mode when the FMU asks, but it reads no clock and no
+    binary: the frames go nowhere, no command comes, the valve stays NOT_READY."""
+    import fmpy
+
+    result = fmpy.simulate_fmu(
+        str(fmu),
+        stop_time=0.5,
+        step_size=DT_S,
+        output_interval=DT_S,
+        use_event_mode=event_mode,
+        output=["extension_m", "u_V", "valve_state", "tx_overflow", "frames_confirmed"],
+    )
+    last = result[-1]
+    assert last["time"] == pytest.approx(0.5)
+    assert last["valve_state"] == 0  # NOT_READY: no command ever came
+    assert np.all(result["u_V"] == 0.0)  # neutral throughout
+    assert last["extension_m"] == pytest.approx(0.2, abs=1e-3)  # l_init_m: at rest
+    if event_mode:  # each event published the cycle's frames (to nobody): none piled up
+        assert last["tx_overflow"] == 0
+        assert last["frames_confirmed"] == 2 * 151 + 6  # two sensor frames a cycle + status
+    else:  # no event ever: the send queue fills and drops its oldest frames, counted
+        assert last["tx_overflow"] > 0
+        assert last["frames_confirmed"] == 0
+
+
 def _short(name: str, duration_s: float):
     scenario = load_scenario(name)
     return dataclasses.replace(

@@ -8,11 +8,15 @@ importer and the bus simulation between its terminal and a real python-can bus:
   is answered by a Confirm operation (the FMU's ``BusNotifications`` is set);
 - each frame read from the bus goes into ``Rx_Data`` as a CAN Transmit operation.
 
-Lockstep only, one event per cycle (t_k = k * dt): in Event Mode at t_k the FMU's frames
-go out, the node waits (as :class:`can_bridge.node.Bridge` does) for the command that
-answers cycle k, hands over every frame read meanwhile, then ``fmi3DoStep`` to t_{k+1}.
-Frames pass with no wire time (an ideal bus), so the run is the one ``hilcan run`` makes
-with the Python ECUs: the same frames, in the same order, at the same plant times.
+Lockstep only (t_k = k * dt): in Event Mode at t_k the FMU's frames go out, the node waits
+(as :class:`can_bridge.node.Bridge` does) for the command that answers cycle k and hands
+over every frame read meanwhile, then ``fmi3DoStep`` to t_{k+1}. On the ideal bus that is
+one event per cycle, and the run is the one ``hilcan run`` makes with the Python ECUs: the
+same frames, in the same order, at the same plant times. With the bus's timing (a
+:class:`~can_bridge.timedbus.TimedBus`, the wire model in plant time) the received frames
+are handed over at the command's arrival on the modelled wire: ``fmi3DoStep`` to it, an
+event there, ``fmi3DoStep`` on to t_{k+1} (a variable communication step, which the network
+FMU declares), as the bridge splits its step; the Confirms come with them.
 
 The operations' layout is FMI-LS-BUS's (``fmi3LsBusCan.h``): little-endian, packed, an
 8-byte header of op code and total length.
@@ -35,6 +39,7 @@ import can
 from can_bridge.node import BridgeStats
 from can_bridge.protocol import Protocol
 from can_bridge.rt import tick_ns
+from can_bridge.timedbus import TimedBus
 from can_bridge.trace import TraceWriter
 from hilcan.errors import ConfigError, FmuError
 
@@ -202,6 +207,8 @@ class LsBusNode:
         As :class:`can_bridge.node.Bridge`'s.
     node_name : str
         The node's name in the trace.
+    timed : TimedBus, optional
+        ``bus`` is (or wraps) this wire model: hand the frames over at their modelled arrival.
     """
 
     def __init__(
@@ -218,6 +225,7 @@ class LsBusNode:
         lockstep_wait_s: float = 1.0,
         lockstep_retry_s: float = 0.02,
         node_name: str = "bridge",
+        timed: TimedBus | None = None,
     ) -> None:
         from fmpy import extract, read_model_description
         from fmpy.fmi3 import FMU3Slave
@@ -236,6 +244,8 @@ class LsBusNode:
         self.lockstep_wait_s = lockstep_wait_s
         self.lockstep_retry_s = lockstep_retry_s
         self.stats = BridgeStats()
+        self.timed = timed
+        self._carry: list[bytes] = []  # timed: frames that reach the FMU after t_{k+1}
         self.tick = 0
         self._missed_last = False
         self._stopped = False
@@ -379,26 +389,58 @@ class LsBusNode:
 
     def _cycle(self) -> None:
         t_ns = tick_ns(self.tick, self.dt_s)
-        rx = self._transmit(t_ns)
+        rx = [*self._carry, *self._transmit(t_ns)]
+        self._carry = []
         if self.trace is not None:
             self.trace.record(t_ns, "/plant/truth", self.outputs())
         accepted = self.get("commands_accepted") if "commands_accepted" in self._vars else 0.0
         state = self.get("valve_state") if "valve_state" in self._vars else math.nan
         got = self._wait_command(t_ns, rx)
+        offset_s = 0.0  # when, after t_k, the frames read reach the FMU
+        if self.timed is not None:
+            offset_s = self._arrival_offset(got, t_ns)
+            if offset_s >= self.dt_s:  # not by t_{k+1}: handed over at the next event
+                self._carry, rx = rx, []
+            elif offset_s > 0.0:
+                self._leave_event()
+                self._do_step(self.tick * self.dt_s, offset_s)
+                self._slave.enterEventMode()
+                rx += self._transmit(t_ns)  # a frame sent again (lost arbitration), if any
         if rx:
             self._slave.setClock([self.terminal.rx_clock], [True])
             self._slave.setBinary([self.terminal.rx_data], [b"".join(rx)])
-        self._slave.updateDiscreteStates()
+        self._leave_event()
         if got is not None and self.trace is not None and self._accepted_since(accepted):
             decoded = self.protocol.decode(*got)  # the valve ECU took it: its signals
             signals = {k: float(getattr(v, "value", v)) for k, v in decoded.signals.items()}
             self.trace.signals(t_ns, self.command.name, signals)
-        self._slave.enterStepMode()
-        self._slave.doStep(
-            currentCommunicationPoint=self.tick * self.dt_s, communicationStepSize=self.dt_s
-        )
+        rest = self.dt_s - offset_s if 0.0 < offset_s < self.dt_s else self.dt_s
+        self._do_step(self.tick * self.dt_s + (self.dt_s - rest), rest)
         self._slave.enterEventMode()
         self._account(state)
+
+    def _leave_event(self) -> None:
+        self._slave.updateDiscreteStates()
+        self._slave.enterStepMode()
+
+    def _do_step(self, t_s: float, h_s: float) -> None:
+        self._slave.doStep(currentCommunicationPoint=t_s, communicationStepSize=h_s)
+
+    def _arrival_offset(self, got: tuple[int, bytes] | None, t_ns: int) -> float:
+        """Timed: the command's arrival after t_k on the modelled wire, s (0 without one;
+        ``dt_s`` or more when it has not arrived by t_{k+1})."""
+        assert self.timed is not None
+        t1_ns = tick_ns(self.tick + 1, self.dt_s)
+        self.timed.wire.play_until(t1_ns)  # every frame that starts before the next sample
+        if got is None:
+            return 0.0
+        frame = self.timed.arrival(can.Message(arbitration_id=got[0], data=got[1]))
+        if frame is None:
+            return 0.0
+        if not frame.done or frame.end_ns >= t1_ns:
+            return self.dt_s
+        self.stats.latency_s.append((frame.end_ns - t_ns) / 1e9)
+        return max(frame.end_ns - t_ns, 0) / 1e9
 
     def _accepted_since(self, accepted: float) -> bool:
         """Whether the FMU's valve ECU accepted a command since it counted ``accepted``."""

@@ -175,16 +175,20 @@ def _run_lsbus(
     on_ready: Callable[..., None] | None,
     trace_writer: Literal["thread", "process"],
 ) -> BridgeStats:
-    """:func:`run_bridge` with the ECUs inside an FMI-LS-BUS network FMU."""
+    """:func:`run_bridge` with the ECUs inside an FMI-LS-BUS network FMU (lockstep; on the
+    wire model when the scenario asks for the bus's timing)."""
     from can_bridge.lsbus import LsBusNode
 
-    if scenario.run.mode.value != "lockstep" or scenario.bus.enabled:
-        raise ConfigError("an FMI-LS-BUS network FMU is hosted in lockstep on an ideal bus only")
+    if scenario.run.mode.value != "lockstep":
+        raise ConfigError("an FMI-LS-BUS network FMU is hosted in lockstep only")
     parameters: dict[str, float] = {
         **dict(scenario.plant_parameters),
         "cycle_period_s": scenario.dt_s,
         "command_timeout_s": scenario.bridge.command_timeout_s,
     }
+    clock = LateClock(scenario.dt_s)
+    _report_fit(scenario, protocol, mapping)
+    wire = _BusTiming(scenario, protocol, mapping, clock)
     with NodeIO(
         bus,
         protocol,
@@ -193,6 +197,9 @@ def _run_lsbus(
         mode="lockstep",
         rx_rules=scenario.faults.bridge_rx,
         silences=silences(scenario.faults.rogue, "bridge"),
+        clock=clock,
+        timing=wire if scenario.bus.enabled else None,
+        fault_listener=wire.fault,
         trace_writer=trace_writer,
     ) as io:
         node = LsBusNode(
@@ -205,7 +212,9 @@ def _run_lsbus(
             parameters=parameters,
             trace=io.trace,
             lockstep_wait_s=lockstep_wait_s,
+            timed=wire.timed,
         )
+        clock.attach(node)
         try:
             io.metadata(
                 "bridge",
@@ -228,7 +237,11 @@ def _run_lsbus(
             if on_ready is not None:
                 on_ready(node)
             stats = node.run(scenario.n_ticks if n_cycles is None else n_cycles, progress)
-            io.summary("bridge_summary", dict(stats.as_dict()))
+            summary: dict[str, object] = dict(stats.as_dict())
+            bus_figures = wire.summary(node)  # type: ignore[arg-type]
+            if bus_figures is not None:
+                summary["bus"] = bus_figures
+            io.summary("bridge_summary", summary)
             return stats
         finally:
             node.close()

@@ -36,8 +36,11 @@ from can_bridge.lsbus import (
 )
 from can_bridge.lsbus_fmu import export_lsbus_fmu
 from can_bridge.protocol import load_protocol
+from can_bridge.rt import tick_ns
 from can_bridge.runner import run_bridge
+from can_bridge.scenario import with_bus_timing
 from can_bridge.trace import FRAMES_TOPIC, TRUTH_TOPIC, TraceReader
+from can_bridge.wire import WIRE_TOPIC as WIRE
 from controller.runner import run_controller
 from hilcan import launcher
 from hilcan.scenario import load_scenario
@@ -357,6 +360,42 @@ def test_a_hosted_run_gives_the_trace_of_hilcan_run(fmu: Path, tmp_path: Path) -
         ]
         assert len(frames_ref) > 3 * n
         assert frames_ls == frames_ref, node
+
+
+def test_on_the_wire_model_a_hosted_run_keeps_the_wire_delays(fmu: Path, tmp_path: Path) -> None:
+    """With the bus's timing (``--bus-timing exact``, 250 kbit/s) the host hands the frames
+    over at their modelled arrival, mid-step: the plant, the decoded signals and each
+    command's latency are those of ``hilcan run --bus-timing``; on the wire only the status
+    frame of the valve's first state change goes one cycle later (sent by the FMU at its
+    next communication point, not mid-cycle), and the ControllerStatus behind it waits."""
+    scenario = with_bus_timing(_short("pulsed", COMPARE_S), "exact", None)
+    reference = launcher.run(scenario, BusConfig(), tmp_path / "ref.mcap", show_progress=False)
+    bridge_path, controller_path, stats = _run_hosted(scenario, fmu, tmp_path)
+    ref = TraceReader(reference.trace)
+    hosted = {"bridge": TraceReader(bridge_path), "controller": TraceReader(controller_path)}
+    for node, topic, signal in [
+        ("controller", "/can/decoded/StickSensors", "Extension"),
+        ("controller", "/controller/internals", "l0_m"),
+        ("bridge", TRUTH_TOPIC, "extension_m"),
+        ("bridge", TRUTH_TOPIC, "load_pin_force_N"),
+    ]:
+        t_ref, v_ref = ref.series(topic, signal)
+        t_ls, v_ls = hosted[node].series(topic, signal)
+        assert np.array_equal(t_ref, t_ls), (topic, signal)
+        assert np.array_equal(v_ref, v_ls), (topic, signal)
+    # the wire delayed each command by its frames' bits: 2 sensor frames + the command
+    assert len(stats.latency_s) == scenario.n_ticks
+    assert min(stats.latency_s) > 1e-3
+    assert stats.as_dict()["latency_max_s"] == reference.bridge["latency_max_s"]
+    assert stats.as_dict()["latency_p50_s"] == reference.bridge["latency_p50_s"]
+    wire_ref = [(d["message"], d["start_ns"], d["end_ns"]) for _, _, d in ref.messages([WIRE])]
+    wire_ls = [
+        (d["message"], d["start_ns"], d["end_ns"]) for _, _, d in hosted["bridge"].messages([WIRE])
+    ]
+    assert len(wire_ref) == len(wire_ls)
+    moved = sorted(set(wire_ref) - set(wire_ls))
+    assert [m for m, _, _ in moved] == ["ControllerStatus", "ValveStatus"]
+    assert all(start < tick_ns(2, DT_S) for _, start, _ in moved)  # the first two cycles only
 
 
 @pytest.mark.slow

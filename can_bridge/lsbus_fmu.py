@@ -345,7 +345,7 @@ def _lsbus_paths() -> list[Path]:
     return [
         LSBUS_DIR / "hc_fmi3_lsbus.c",
         LSBUS_DIR / "hc_lsbus.h",
-        LSBUS_DIR / "LICENSE-fmi-ls-bus.txt",
+        LSBUS_DIR / "LICENSE.fmi-ls-bus.txt",
         *sorted((LSBUS_DIR / "include").glob("*.h")),
     ]
 
@@ -440,7 +440,9 @@ def export_lsbus_fmu(
         (src / "hc_vars.h").write_text(plant_build.vars_header(plant, guid))
         (src / "hc_lsbus_machine.h").write_text(header)
         codec_sources = cgen.generate_sources([protocol.path], protocol.path.parent, src)
-        shutil.copy2(plant_build.HERE.parent / "LICENSE", src / "LICENSE.txt")
+        project_license = plant_build.HERE.parent / "LICENSE"  # in a checkout, not a wheel
+        if project_license.is_file():
+            shutil.copy2(project_license, src / "LICENSE.txt")
         cc = plant_build.find_compiler(cxx=False)
         warn = plant_build.warning_flags()
         objects: list[Path] = []

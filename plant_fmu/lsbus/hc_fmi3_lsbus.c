@@ -25,7 +25,7 @@
  * Copyright (c) 2026 the hilcan developers. BSD-2-Clause.
  * The FMI 3.0 headers are (c) Modelica Association Project FMI, BSD-2-Clause, as shipped
  * with FMPy; the FMI-LS-BUS headers are (c) Modelica Association Project FMI,
- * BSD-2-Clause, from github.com/modelica/fmi-ls-bus (headers/), see LICENSE-fmi-ls-bus.txt.
+ * BSD-2-Clause, from github.com/modelica/fmi-ls-bus (headers/), see LICENSE.fmi-ls-bus.txt.
  */
 #include <math.h>
 #include <stdarg.h>

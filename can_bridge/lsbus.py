@@ -24,6 +24,7 @@ The operations' layout is FMI-LS-BUS's (``fmi3LsBusCan.h``): little-endian, pack
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import struct
@@ -124,6 +125,13 @@ def operations(buffer: bytes) -> Iterator[Operation]:
         else:
             yield Operation(op_code, raw=raw)
         pos += length
+
+
+def _log_message(_env: object, status: int, category: bytes, message: bytes) -> None:
+    """The FMU's log messages into this module's logger (FMPy's default prints them)."""
+    text = message.decode(errors="replace") if isinstance(message, bytes) else str(message)
+    cat = category.decode(errors="replace") if isinstance(category, bytes) else str(category)
+    log.log(logging.ERROR if status >= 3 else logging.INFO, "FMU [%s] %s", cat, text)
 
 
 @dataclass(frozen=True)
@@ -228,7 +236,10 @@ class LsBusNode:
         timed: TimedBus | None = None,
     ) -> None:
         from fmpy import extract, read_model_description
+        from fmpy.fmi1 import FMICallException
         from fmpy.fmi3 import FMU3Slave
+
+        self._call_error = FMICallException
 
         self.fmu = Path(fmu)
         self.terminal = find_terminal(self.fmu)
@@ -266,15 +277,26 @@ class LsBusNode:
             modelIdentifier=md.coSimulation.modelIdentifier,
             instanceName=node_name,
         )
-        self._slave.instantiate(eventModeUsed=True)
+        try:
+            self._slave.instantiate(eventModeUsed=True, logMessage=_log_message)
+        except Exception as exc:  # FMPy raises a bare Exception when instantiation fails
+            raise FmuError(f"{self.fmu.name}: fmi3InstantiateCoSimulation failed ({exc})") from exc
         self._free = True
         try:
             self._set_parameters(dict(parameters or {}))
             self._slave.enterInitializationMode(startTime=0.0)
             self._slave.exitInitializationMode()  # -> Event Mode: the sensor set of cycle 0
-        except Exception:
+        except FMICallException as exc:
+            self.close()
+            raise self._fmu_error(exc) from exc
+        except BaseException:
             self.close()
             raise
+
+    def _fmu_error(self, exc: Exception) -> FmuError:
+        function = str(getattr(exc, "function", ""))
+        status = getattr(exc, "status", None)
+        return FmuError(f"{self.fmu.name}: {function} failed (status {status})", function, status)
 
     def _set_parameters(self, parameters: dict[str, float]) -> None:
         if self.terminal.bus_notifications is not None:
@@ -314,8 +336,9 @@ class LsBusNode:
         """Free the FMU instance (idempotent)."""
         if self._free:
             self._free = False
-            try:
-                self._slave.terminate()
+            try:  # an instance that failed, or never initialised, refuses to terminate
+                with contextlib.suppress(self._call_error):
+                    self._slave.terminate()
             finally:
                 self._slave.freeInstance()
 
@@ -472,7 +495,10 @@ class LsBusNode:
         t0 = time.monotonic()
         try:
             while self.tick < n_cycles and not self._stopped:
-                self._cycle()
+                try:
+                    self._cycle()
+                except self._call_error as exc:
+                    raise self._fmu_error(exc) from exc
                 self.tick += 1
                 self.stats.cycles = self.tick
                 if progress is not None:

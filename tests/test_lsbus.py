@@ -27,6 +27,7 @@ from can_bridge.bus import BusConfig
 from can_bridge.lsbus import (
     OP_CAN_TRANSMIT,
     OP_CONFIGURATION,
+    LsBusNode,
     arbitration_lost,
     bus_error,
     can_transmit,
@@ -43,6 +44,7 @@ from can_bridge.trace import FRAMES_TOPIC, TRUTH_TOPIC, TraceReader
 from can_bridge.wire import WIRE_TOPIC as WIRE
 from controller.runner import run_controller
 from hilcan import launcher
+from hilcan.errors import ConfigError, FmuError
 from hilcan.scenario import load_scenario
 
 #: Plant time of the lockstep comparison, s: past the first pulse edge of ``pulsed`` (1.5 s).
@@ -273,6 +275,21 @@ def test_fmpy_simulate_runs_it_but_carries_no_frames(fmu: Path, event_mode: bool
     else:  # no event ever: the send queue fills and drops its oldest frames, counted
         assert last["tx_overflow"] > 0
         assert last["frames_confirmed"] == 0
+
+
+def test_a_bad_parameter_is_one_fmu_error_naming_the_call(fmu: Path) -> None:
+    protocol = load_protocol("stick_cylinder")
+    bus = can.Bus(interface="virtual", channel=f"lsbus-bad-{time.monotonic_ns()}")
+    try:
+        with pytest.raises(FmuError, match="fmi3SetFloat64") as caught:
+            LsBusNode(fmu, bus, protocol, "ValveCommand", "ValveStatus", dt_s=DT_S,
+                      parameters={"stroke_m": -1.0})  # fmt: skip
+        assert caught.value.function == "fmi3SetFloat64"
+        with pytest.raises(ConfigError, match="no variable 'strok_m'"):
+            LsBusNode(fmu, bus, protocol, "ValveCommand", "ValveStatus", dt_s=DT_S,
+                      parameters={"strok_m": 1.0})  # fmt: skip
+    finally:
+        bus.shutdown()
 
 
 def _short(name: str, duration_s: float):

@@ -341,6 +341,25 @@ def manifest() -> str:
     )
 
 
+def build_description(model_identifier: str, sources: list[str]) -> str:
+    """``sources/buildDescription.xml`` (FMI 3.0): what ``fmpy compile`` and other importers
+    compile the binary from (one C11 source file set; the ECUs' file needs C11)."""
+    q = xml.quoteattr
+    return "\n".join(
+        [
+            '<?xml version="1.0" encoding="UTF-8"?>',
+            '<fmiBuildDescription fmiVersion="3.0">',
+            f"  <BuildConfiguration modelIdentifier={q(model_identifier)}>",
+            '    <SourceFileSet language="C11">',
+            *(f"      <SourceFile name={q(name)}/>" for name in sources),
+            "    </SourceFileSet>",
+            "  </BuildConfiguration>",
+            "</fmiBuildDescription>",
+            "",
+        ]
+    )
+
+
 def _lsbus_paths() -> list[Path]:
     return [
         LSBUS_DIR / "hc_fmi3_lsbus.c",
@@ -458,6 +477,9 @@ def export_lsbus_fmu(
             cmd = [cc, *flags, "-fvisibility=default", *warn, f"-I{src}", "-c", str(source)]
             plant_build._run([*cmd, "-o", str(obj)], f"compiling {source.name} ({identifier})")
             objects.append(obj)
+        (src / "buildDescription.xml").write_text(
+            build_description(identifier, [source.name for source, _ in units])
+        )
         lib = work / f"{identifier}.so"
         plant_build._run(
             [cc, "-shared", "-o", str(lib), *map(str, objects), "-lm"], f"linking {lib.name}"

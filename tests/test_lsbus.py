@@ -157,6 +157,40 @@ def test_fmpy_validate_accepts_it_and_it_carries_one_can_terminal(fmu: Path) -> 
     assert by_name[members["Tx_Clock"]].get("intervalVariability") == "triggered"
 
 
+def test_fmpy_compile_rebuilds_it_from_its_sources(fmu: Path, tmp_path: Path) -> None:
+    """The FMU carries its sources and buildDescription.xml: ``fmpy compile`` (CMake) makes
+    a binary that sends the very frames the exported one sends."""
+    if shutil.which("cmake") is None:
+        pytest.fail("cmake is needed (.ci/run installs it)")
+    rebuilt = tmp_path / fmu.name
+    shutil.copy2(fmu, rebuilt)
+    with zipfile.ZipFile(rebuilt) as z:
+        original_binary = z.read(f"binaries/x86_64-linux/{fmu.stem}.so")
+    proc = subprocess.run(
+        [sys.executable, "-m", "fmpy", "compile", str(rebuilt)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    with zipfile.ZipFile(rebuilt) as z:
+        assert z.read(f"binaries/x86_64-linux/{fmu.stem}.so") != original_binary  # replaced
+    sent = []
+    for path in (fmu, rebuilt):
+        d = Driver(path)
+        try:
+            frames = []
+            for _ in range(5):
+                frames += _frames(d.tx())
+                d.step()
+            sent.append(frames)
+        finally:
+            d.close()
+    assert len(sent[0]) >= 10
+    assert sent[0] == sent[1]
+
+
 def test_the_sensor_ecu_broadcasts_e2e_protected_frames_each_cycle(driver: Driver) -> None:
     protocol = load_protocol("stick_cylinder")
     first = driver.tx()

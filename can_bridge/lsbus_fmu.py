@@ -54,7 +54,7 @@ ECU_COUNTS = (  # Int32 outputs: (name, vr, macro, description)
     ("valve_fault_reason", 911, "FAULT_REASON", "Raw FaultReason of the status message"),
     ("commands_accepted", 912, "COMMANDS_ACCEPTED", "Valid commands answering the newest set"),
     ("commands_stale", 913, "COMMANDS_STALE", "Valid commands answering another sensor set"),
-    ("commands_missing", 914, "COMMANDS_MISSING", "Cycles that started with no command"),
+    ("commands_missing", 914, "COMMANDS_MISSING", "Cycles that ended with no command applied"),
     ("frames_dropped", 915, "FRAMES_DROPPED", "Frames rejected (E2E, source, range, ID)"),
     ("frames_confirmed", 916, "CONFIRMED", "Frames sent and confirmed"),
     ("arbitration_lost", 917, "ARBITRATION_LOST", "Arbitration Lost operations received"),

@@ -240,6 +240,7 @@ def test_the_valve_ecu_checks_applies_and_times_out_to_neutral(driver: Driver) -
     driver.step()
     assert driver.int("frames_dropped") == 2
     assert driver.int("commands_stale") == 1
+    assert driver.int("commands_missing") == 1  # cycle 1 ended with no command applied
     assert driver.real("u_V") == 1.25
     # no valid command for command_timeout_s (50 ms = 15 cycles at 300 Hz): neutral
     states = []

@@ -124,6 +124,7 @@ typedef struct {
     double applied[HC_LS_NCOMMAND];
     double taken[HC_LS_NCOMMAND];
     int have_taken;          /* a valid command answering the newest sensor set came */
+    int took_in_cycle;       /* the valve applied a command in the cycle being run */
     long long last_valid_tick;  /* -1: none yet */
     int last_reject;         /* fault reason of the last rejected command (raw), -1 none */
     int valve_state;         /* raw State of the status message */
@@ -436,8 +437,8 @@ static void valve_update(hc_instance *c) {
         memcpy(c->applied, c->taken, sizeof c->applied);
         c->valve_state = HC_LS_STATE_DEVICE_ACTIVE;
         c->fault_reason = HC_LS_REASON_NONE;
+        c->took_in_cycle = 1;
     } else {
-        c->commands_missing++;
         if (c->last_valid_tick < 0 || c->tick - c->last_valid_tick >= c->timeout_ticks) {
             memcpy(c->applied, hc_ls_neutral, sizeof c->applied);
             if (c->last_valid_tick >= 0) {
@@ -642,6 +643,7 @@ static void reset_ecus(hc_instance *c) {
     c->max_delta = HC_LS_MAX_DELTA_INIT;
     memcpy(c->applied, hc_ls_neutral, sizeof c->applied);
     c->have_taken = 0;
+    c->took_in_cycle = 0;
     c->last_valid_tick = -1;
     c->last_reject = -1;
     c->valve_state = HC_LS_STATE_NOT_READY;
@@ -1414,6 +1416,8 @@ fmi3Status fmi3DoStep(fmi3Instance instance, fmi3Float64 currentCommunicationPoi
     plant_outputs(&c->model, c->model.x);
     const double t_next = c->start_time + (double)(c->tick + 1) * c->cycle_period_s;
     if (c->model.time_s >= t_next - 1e-9 * (1.0 + fabs(t_next))) {
+        if (!c->took_in_cycle) c->commands_missing++;
+        c->took_in_cycle = 0;
         c->tick++; /* a cycle boundary: the next sensor set */
         send_sensors(c);
     }

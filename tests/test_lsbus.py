@@ -27,6 +27,7 @@ from can_bridge.bus import BusConfig
 from can_bridge.lsbus import (
     OP_CAN_TRANSMIT,
     OP_CONFIGURATION,
+    OP_FORMAT_ERROR,
     LsBusNode,
     arbitration_lost,
     bus_error,
@@ -278,8 +279,13 @@ def test_bus_notifications_arbitration_lost_and_bus_errors_resend(fmu: Path) -> 
         assert d.int("arbitration_lost") == 1
         assert d.int("bus_errors") == 1
         assert d.int("frames_confirmed") == len(first) - 1 + len(again) - 1
-        d.rx(b"\x99\x00\x00\x00\x08\x00\x00\x00")  # an operation this FMU does not know
+        unknown = b"\x99\x00\x00\x00\x08\x00\x00\x00"  # an operation this FMU does not know
+        d.rx(unknown)
         assert d.int("format_errors") == 1
+        d.step()  # answered by a Format Error operation that carries it
+        (answer,) = [op for op in d.tx() if op.op_code == OP_FORMAT_ERROR]
+        assert struct.unpack_from("<H", answer.raw, 8)[0] == len(unknown)
+        assert answer.raw[10:] == unknown
     finally:
         d.close()
 

@@ -143,6 +143,8 @@ typedef struct {
     int tx_clock;            /* Tx_Clock ticked and not yet read */
     int rx_clock;
     int bus_notifications;   /* BusNotifications: Confirm etc. will come */
+    fmi3UInt8 bad_op[64];    /* the first bytes of the last corrupt operation received */
+    size_t bad_op_size;      /* 0: no Format Error to send */
     int configured;          /* the Configuration operations went out */
 } hc_instance;
 
@@ -304,6 +306,11 @@ static void publish(hc_instance *c) {
             &c->tx_info, FMI3_LS_BUS_CAN_CONFIG_PARAM_ARBITRATION_LOST_BEHAVIOR_BUFFER_AND_RETRANSMIT);
         c->configured = 1;
     }
+    if (c->bad_op_size > 0) {
+        FMI3_LS_BUS_CREATE_OP_FORMAT_ERROR(&c->tx_info, (fmi3LsBusDataLength)c->bad_op_size,
+                                           c->bad_op);
+        c->bad_op_size = 0;
+    }
     size_t n = 0;
     for (; n < c->pending.count; n++) {
         hc_frame *f = &c->pending.items[n];
@@ -456,6 +463,14 @@ static void valve_update(hc_instance *c) {
     }
 }
 
+/* A corrupt operation: counted, and answered by a Format Error operation carrying it (its
+ * first bytes) at the next communication point. */
+static void format_error(hc_instance *c, const fmi3UInt8 *op, size_t size) {
+    c->format_errors++;
+    c->bad_op_size = size < sizeof c->bad_op ? size : sizeof c->bad_op;
+    memcpy(c->bad_op, op, c->bad_op_size);
+}
+
 /* One operation of Rx_Data. */
 static void on_operation(hc_instance *c, const fmi3LsBusOperationHeader *op) {
     hc_frame f;
@@ -463,7 +478,7 @@ static void on_operation(hc_instance *c, const fmi3LsBusOperationHeader *op) {
         case FMI3_LS_BUS_CAN_OP_CAN_TRANSMIT: {
             const fmi3LsBusCanOperationCanTransmit *t = (const fmi3LsBusCanOperationCanTransmit *)op;
             if (op->length < sizeof *t || op->length != sizeof *t + t->dataLength) {
-                c->format_errors++;
+                format_error(c, (const fmi3UInt8 *)op, op->length);
                 return;
             }
             receive(c, t->id, t->ide, t->rtr, t->data, t->dataLength);
@@ -489,12 +504,15 @@ static void on_operation(hc_instance *c, const fmi3LsBusOperationHeader *op) {
             }
             return;
         }
+        case FMI3_LS_BUS_OP_FORMAT_ERROR:
+            c->format_errors++; /* another node could not parse ours: counted, not answered */
+            return;
         case FMI3_LS_BUS_CAN_OP_CONFIGURATION:
         case FMI3_LS_BUS_CAN_OP_STATUS:
         case FMI3_LS_BUS_CAN_OP_WAKEUP:
             return; /* the bus simulation's business: nothing for these ECUs to do */
         default:
-            c->format_errors++;
+            format_error(c, (const fmi3UInt8 *)op, op->length);
             return;
     }
 }
@@ -507,12 +525,13 @@ static void on_rx_data(hc_instance *c, const fmi3UInt8 *data, size_t size) {
     while (pos < size) {
         if (((size - pos) >= sizeof(fmi3LsBusOperationHeader)) &&
             ((fmi3LsBusOperationHeader *)(buffer + pos))->length < sizeof(fmi3LsBusOperationHeader)) {
-            c->format_errors++; /* a length that cannot be: the rest cannot be parsed */
+            /* a length that cannot be: the rest cannot be parsed */
+            format_error(c, buffer + pos, size - pos);
             return;
         }
         /* the macro is a bare conditional expression: parenthesised before negation */
         if (!(FMI3_LS_BUS_READ_NEXT_OPERATION_DIRECT(buffer, size, pos, op))) {
-            c->format_errors++;
+            format_error(c, buffer + pos, size - pos);
             return;
         }
         on_operation(c, op);
@@ -655,6 +674,7 @@ static void reset_ecus(hc_instance *c) {
     c->unconfirmed.count = 0;
     c->tx_clock = c->rx_clock = 0;
     c->configured = 0;
+    c->bad_op_size = 0;
     for (size_t s = 0; s < HC_LS_NSENSOR; s++) c->sensors[s].counter = 0;
     c->status.counter = 0;
     FMI3_LS_BUS_BUFFER_INFO_INIT(&c->tx_info, c->tx_buffer, sizeof c->tx_buffer);

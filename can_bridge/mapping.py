@@ -4,6 +4,13 @@ One TOML file per machine (``can_bridge/machines/<plant>/mapping.toml``). It is 
 completely against the FMU's model description and the protocol at start-up,
 so that a mapping error stops the run before the first frame, with every
 problem listed.
+
+``[valve_ecu] command`` names the command message, or a list of messages that together
+form one cycle's **command set** (a command too large for one frame, e.g. six joint torques
+in classic 8-byte frames): the controller sends every frame of the set each cycle, each
+echoing the cycle, and the valve ECU applies a cycle's command only when the whole set for
+that cycle has arrived valid (:class:`can_bridge.node.Bridge`). ``[valve_ecu.signals]``
+then maps the signals of all of them; each signal belongs to one message of the set.
 """
 
 from __future__ import annotations
@@ -40,7 +47,9 @@ class Mapping:
     plant: str
     protocol: str
     sensors: tuple[SensorBinding, ...]
-    command: str
+    #: The command set: the message(s) the valve ECU needs, all for the same cycle, to
+    #: apply a command (one message for most machines).
+    commands: tuple[str, ...]
     status: str
     command_signals: tuple[tuple[str, str], ...]  # (DBC signal, FMU input)
     neutral: dict[str, float]
@@ -48,6 +57,11 @@ class Mapping:
     #: What the user is told but not stopped for: a DBC signal whose range does not cover
     #: the mapped variable's declared range (values outside it cannot be carried).
     warnings: tuple[str, ...] = ()
+
+    @property
+    def command(self) -> str:
+        """The command message (the first of the command set)."""
+        return self.commands[0]
 
     @property
     def fmu_inputs(self) -> list[str]:
@@ -58,11 +72,15 @@ class Mapping:
         return [fmu for s in self.sensors for _, fmu in s.signals]
 
 
-def mapping_path(name_or_path: str | os.PathLike[str]) -> Path:
+def mapping_path(name_or_path: str | os.PathLike[str], variant: str | None = None) -> Path:
+    """The mapping file: ``name_or_path`` itself, or the mapping of the plant of that name
+    (of its protocol ``variant``, when given: ``mapping_<variant>.toml``)."""
     p = Path(name_or_path)
     if p.suffix == ".toml" or p.exists():
         return p
-    return mapping_file(str(name_or_path))
+    if variant is None:
+        return mapping_file(str(name_or_path))
+    return mapping_file(str(name_or_path), variant=variant)
 
 
 def _line_of(text: str, key: str) -> int:
@@ -77,10 +95,17 @@ def _line_of(text: str, key: str) -> int:
 
 
 def load_mapping(
-    name_or_path: str | os.PathLike[str], protocol: Protocol, fmu: str | os.PathLike[str]
+    name_or_path: str | os.PathLike[str],
+    protocol: Protocol,
+    fmu: str | os.PathLike[str],
+    variant: str | None = None,
 ) -> Mapping:
-    """Load and check a mapping against ``protocol`` and the FMU's model description."""
-    path = mapping_path(name_or_path)
+    """Load and check a mapping against ``protocol`` and the FMU's model description.
+
+    ``name_or_path`` is a mapping file or a plant's name; ``variant`` chooses the mapping
+    of one of the plant's protocol variants (see :func:`mapping_path`).
+    """
+    path = mapping_path(name_or_path, variant)
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
@@ -186,16 +211,29 @@ def load_mapping(
             f"{where(key)}: [valve_ecu] unknown key {key!r} (known: {', '.join(valve_keys)})"
         )
     command, status = valve.get("command", ""), valve.get("status", "")
-    cmd_spec = message(command, "command")
+    commands = _command_set(command, where("command"), problems)
+    cmd_specs = [spec for name in commands if (spec := message(name, "command")) is not None]
+    for spec in cmd_specs:
+        missing = [s for s in ("Mode", "CycleEcho") if s not in spec.payload_signals]
+        if missing:
+            problems.append(
+                f"{where('command')}: command message {spec.name} has no "
+                f"{' or '.join(missing)} signal (the valve ECU reads both)"
+            )
     message(status, "status")
     cmd_pairs = []
     for sig, var in table(valve, "signals", "valve_ecu.signals").items():
-        if cmd_spec is not None and sig not in cmd_spec.payload_signals:
-            problems.append(f"{where(sig)}: message {command} has no signal {sig!r}")
+        owners = [spec for spec in cmd_specs if sig in spec.payload_signals]
+        if len(cmd_specs) == len(commands) and not owners:
+            problems.append(f"{where(sig)}: message {' / '.join(commands)} has no signal {sig!r}")
             continue
-        low, high, unit = (
-            cmd_spec.signal_range(sig) if cmd_spec is not None else (-math.inf, math.inf, "")
-        )
+        if len(owners) > 1:
+            problems.append(
+                f"{where(sig)}: signal {sig!r} is in {' and '.join(o.name for o in owners)}: "
+                "a command set's signal must be in one of its messages"
+            )
+            continue
+        low, high, unit = owners[0].signal_range(sig) if owners else (-math.inf, math.inf, "")
         check_fmu(str(var), "input", unit, sig, (low, high))
         cmd_pairs.append((sig, str(var)))
     neutral = {}
@@ -227,13 +265,29 @@ def load_mapping(
         plant=str(data["plant"]),
         protocol=protocol.name,
         sensors=tuple(sensors),
-        command=command,
+        commands=commands,
         status=status,
         command_signals=tuple(cmd_pairs),
         neutral=neutral,
         applied=tuple(applied),
         warnings=tuple(warnings),
     )
+
+
+def _command_set(value: object, at: str, problems: list[str]) -> tuple[str, ...]:
+    """``[valve_ecu] command``: one message name, or a list of distinct names (a set)."""
+    if not isinstance(value, list):
+        return (str(value),)  # one message (an unknown name is the protocol's problem)
+    names = value
+    if not names or not all(isinstance(n, str) and n for n in names):
+        problems.append(
+            f"{at}: [valve_ecu] command must be a message name or a non-empty list of them, "
+            f"got {value!r}"
+        )
+        return tuple(str(n) for n in names) or ("",)
+    if len(set(names)) != len(names):
+        problems.append(f"{at}: [valve_ecu] command names a message twice: {value!r}")
+    return tuple(names)
 
 
 def _number(value: object) -> float | None:

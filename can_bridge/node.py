@@ -7,7 +7,11 @@ Each cycle k (t_k = k * dt, an integer tick):
    sensor messages carrying ``Cycle = k mod 256`` (E2E counter + CRC);
 2. **valve ECU** — take the command answering cycle k (E2E, source address and
    echoed cycle checked). ``lockstep`` waits for it (or a wall-clock wait limit);
-   ``realtime`` takes it if it arrives before the next period boundary;
+   ``realtime`` takes it if it arrives before the next period boundary. A machine
+   whose command takes several frames (the mapping's command *set*) needs every frame
+   of the set, each valid and echoing cycle k, before it applies any of it: a partial
+   or mixed-cycle set is dropped and counted, never applied (the valve holds, then
+   falls to neutral on the timeout, as without a command);
 3. commands missing or invalid for ``command_timeout_s`` of plant time put the
    spools to neutral (CiA 408 ``FAULT_DISABLED``), reported in ``ValveStatus``
    and in the trace; valid commands bring it back to ``DEVICE_ACTIVE``;
@@ -104,7 +108,8 @@ class BridgeStats:
     wall_s: float = 0.0
     commands_accepted: int = 0
     commands_late: int = 0  # lockstep: waited out; realtime: deadline missed
-    stale_commands: int = 0  # valid, but echoing another cycle: dropped
+    stale_commands: int = 0  # valid command frames, but echoing another cycle: dropped
+    partial_command_sets: int = 0  # cycles with only part of the command set: not applied
     cycles_skipped: int = 0  # realtime: started over a period late, no sensor set sent
     drops: collections.Counter[str] = field(default_factory=collections.Counter)
     safe_state_entries: int = 0
@@ -131,6 +136,7 @@ class BridgeStats:
             "commands_accepted": self.commands_accepted,
             "commands_late": self.commands_late,
             "stale_commands": self.stale_commands,
+            "partial_command_sets": self.partial_command_sets,
             "cycles_skipped": self.cycles_skipped,
             "frames_dropped": dict(self.drops),
             "safe_state_entries": self.safe_state_entries,
@@ -217,8 +223,16 @@ class Bridge:
         self.status_every = max(1, round(STATUS_EVERY_S / dt_s))
         self._senders = [(s, protocol.sender(s.message)) for s in mapping.sensors]
         self._status_sender = protocol.sender(mapping.status)
-        self._command_rx = protocol.receiver(mapping.command)
-        self._command_modes = self._command_rx.spec.choices("Mode")
+        # the command set (one message for most machines): a receiver, the Mode value
+        # table and the mapped signals of each of its messages
+        self._command_rx = {name: protocol.receiver(name) for name in mapping.commands}
+        self._command_modes = {n: rx.spec.choices("Mode") for n, rx in self._command_rx.items()}
+        self._command_parts = {
+            name: tuple(sig for sig, _ in mapping.command_signals if sig in rx.spec.payload_signals)
+            for name, rx in self._command_rx.items()
+        }
+        # the frames of this cycle's command set taken so far: message -> (values, ACTIVE)
+        self._set_parts: dict[str, tuple[dict[str, float], bool]] = {}
         self._cmd_index = {sig: n for n, (sig, _) in enumerate(mapping.command_signals)}
         self._neutral = [mapping.neutral[var] for _, var in mapping.command_signals]
         self._applied = list(self._neutral)
@@ -294,9 +308,10 @@ class Bridge:
 
     def _on_frame(
         self, msg: can.Message, tick: int, t_ns: int | None = None
-    ) -> tuple[dict[str, float], int] | None:
+    ) -> tuple[str, dict[str, float], bool, int] | None:
         """Check one received frame (recorded at trace time ``t_ns``, default now);
-        returns (command values, echoed cycle) for a valid command, else None (counted)."""
+        returns (message, its command values, Mode ACTIVE, echoed cycle) for a valid frame
+        of the command set, else None (counted)."""
         frame = from_can_message(msg)
         t_ns = self._log_ns(tick) if t_ns is None else t_ns
         if frame is None:
@@ -310,9 +325,10 @@ class Bridge:
             self.stats.drops[RxStatus.UNKNOWN_ID.value] += 1
             self._unknown.count(arb_id, t_ns)
             return None
-        if match.spec.name != self.mapping.command:
+        receiver = self._command_rx.get(match.spec.name)
+        if receiver is None:
             return None  # another node's broadcast (e.g. ControllerStatus): not ours to act on
-        result = self._command_rx.check(arb_id, data)
+        result = receiver.check(arb_id, data)
         if not result.ok:
             self.stats.drops[result.status.value] += 1
             self._last_reject = result.status
@@ -330,10 +346,42 @@ class Bridge:
             return None
         if self.trace is not None:
             self.trace.signals(t_ns, result.message, _numeric(result.signals))
-        values = {sig: float(result.signals[sig]) for sig, _ in self.mapping.command_signals}
-        if self._command_modes.get(int(result.signals.get("Mode", -1))) != "ACTIVE":
-            values = {sig: self._neutral[self._cmd_index[sig]] for sig in values}
-        return values, int(result.signals["CycleEcho"])
+        name = match.spec.name
+        values = {sig: float(result.signals[sig]) for sig in self._command_parts[name]}
+        active = self._command_modes[name].get(int(result.signals.get("Mode", -1))) == "ACTIVE"
+        return name, values, active, int(result.signals["CycleEcho"])
+
+    def _take_part(
+        self, name: str, values: dict[str, float], active: bool
+    ) -> dict[str, float] | None:
+        """One valid frame of the command set answering this cycle; returns the whole
+        command once every frame of the set is in (neutral unless every frame says
+        ACTIVE), else None."""
+        self._set_parts[name] = (values, active)
+        if len(self._set_parts) < len(self._command_rx):
+            return None
+        parts, self._set_parts = self._set_parts, {}
+        if not all(active for _, active in parts.values()):
+            return {sig: self._neutral[n] for sig, n in self._cmd_index.items()}
+        command: dict[str, float] = {}
+        for part, _ in parts.values():
+            command.update(part)
+        return command
+
+    def _drop_partial_set(self, tick: int) -> None:
+        """The cycle ends with only part of its command set: dropped, counted, recorded."""
+        if not self._set_parts:
+            return
+        arrived = [n for n in self._command_rx if n in self._set_parts]
+        self._set_parts = {}
+        self.stats.partial_command_sets += 1
+        if self.trace is not None:
+            missing = [n for n in self._command_rx if n not in arrived]
+            self.trace.event(
+                self._log_ns(tick),
+                "command_set_partial",
+                {"cycle": tick, "arrived": arrived, "missing": missing},
+            )
 
     # ---- the valve ECU ---------------------------------------------------------
 
@@ -484,11 +532,13 @@ class Bridge:
         cycle = tick % 256
         wait = self.lockstep_retry_s if self._missed_last else self.lockstep_wait_s
         end = time.monotonic() + wait
+        self._set_parts = {}
         while True:
             remaining = end - time.monotonic()
             msg = self.bus.recv(timeout=max(remaining, 0.0))
             if msg is None:
                 if remaining <= 0.0:
+                    self._drop_partial_set(tick)
                     self.stats.commands_late += 1
                     self._missed_last = True
                     if self.trace is not None:
@@ -502,13 +552,16 @@ class Bridge:
             got = self._on_frame(msg, tick)
             if got is None:
                 continue
-            values, echo = got
-            if echo == cycle:
+            name, values, active, echo = got
+            if echo != cycle:
+                self.stats.stale_commands += 1
+                continue
+            command = self._take_part(name, values, active)
+            if command is not None:
                 self.stats.commands_accepted += 1
                 self._missed_last = False
-                self._command_msg = msg
-                return values
-            self.stats.stale_commands += 1
+                self._command_msg = msg  # the frame that completed the set
+                return command
 
     def _step_timed(self, tick: int, command: dict[str, float] | None) -> None:
         """Lockstep with the bus's timing: the valve takes the command at its arrival on the
@@ -547,12 +600,14 @@ class Bridge:
 
         A valid command echoing another cycle answers older sensor data than the
         newest set sent (``tick``'s): it is stale, dropped and counted, never
-        applied. A cycle that starts past its boundary still drains what has
-        arrived (without blocking, so nothing queues), but takes none of it.
+        applied; so is a command set of which only part answers ``tick``. A cycle
+        that starts past its boundary still drains what has arrived (without
+        blocking, so nothing queues), but takes none of it.
         """
         cycle = tick % 256
         self._stale_in_cycle = 0
         self._command_rx_ns = -1
+        self._set_parts = {}
         boundary = self._t0_wall + tick_ns(tick + 1, self.dt_s)
         for _ in range(MAX_DRAIN):
             now = time.monotonic_ns()
@@ -565,15 +620,19 @@ class Bridge:
             got = self._on_frame(msg, tick, t_in - self._t0_wall)  # recorded as read
             if got is None:
                 continue
-            values, echo = got
-            if echo == cycle and t_in < boundary:
+            name, values, active, echo = got
+            if echo != cycle or t_in >= boundary:
+                self.stats.stale_commands += 1
+                self._stale_in_cycle += 1
+                continue
+            command = self._take_part(name, values, active)
+            if command is not None:
                 self.stats.commands_accepted += 1
                 latency_s = (t_in - self._sent_ns) / 1e9
                 self.stats.latency_s.append(latency_s)
                 self._command_rx_ns = t_in
-                return values, tick - (cycle - echo) % 256, latency_s
-            self.stats.stale_commands += 1
-            self._stale_in_cycle += 1
+                return command, tick - (cycle - echo) % 256, latency_s
+        self._drop_partial_set(tick)
         self.stats.commands_late += 1
         if self.trace is not None:
             self.trace.event(self._log_ns(tick), "deadline_miss", {"cycle": tick})

@@ -34,7 +34,7 @@ log = logging.getLogger(__name__)
 
 def prepare(scenario: Scenario, fmu: str | Path | None = None) -> tuple[Path, Protocol, Mapping]:
     """Everything checkable before a bus is opened: FMU, DBC, mapping (the shipped plant's,
-    or the user's machine folder's)."""
+    its protocol variant's (``[run] protocol``), or the user's machine folder's)."""
     machine = scenario.machine
     if machine is not None:
         fmu_file = Path(fmu) if fmu else machine.fmu
@@ -44,8 +44,8 @@ def prepare(scenario: Scenario, fmu: str | Path | None = None) -> tuple[Path, Pr
             log.warning("%s", warning)
         return fmu_file, protocol, mapping
     fmu_file = Path(fmu) if fmu else fmu_path(scenario.run.plant)
-    protocol = secure_protocol(load_protocol(scenario.run.plant), scenario.security)
-    mapping = load_mapping(scenario.run.plant, protocol, fmu_file)
+    protocol = secure_protocol(load_protocol(scenario.protocol_source), scenario.security)
+    mapping = load_mapping(scenario.run.plant, protocol, fmu_file, scenario.run.protocol)
     return fmu_file, protocol, mapping
 
 
@@ -207,15 +207,16 @@ def _report_fit(scenario: Scenario, protocol: Protocol, mapping: Mapping) -> Non
     its rate (from the DBC and the rates, worst-case stuffing)."""
     if not scenario.bus.enabled:
         return
+    loop = {s.message for s in mapping.sensors} | set(mapping.commands)
     traffic = run_traffic(
         protocol,
         scenario.dt_s,
         [s.message for s in mapping.sensors],
         mapping.command,
-        {  # the status messages (and any other) at their DBC cycle times
-            m.name: m.cycle_time_us / 1e6
-            for m in protocol.messages
-            if m.name != mapping.command and m.name not in {s.message for s in mapping.sensors}
+        {  # the rest of the command set every tick; the status messages (and any other)
+            # at their DBC cycle times
+            **{name: scenario.dt_s for name in mapping.commands[1:]},
+            **{m.name: m.cycle_time_us / 1e6 for m in protocol.messages if m.name not in loop},
         },
     )
     nominal, data = bitrates(scenario.bus, protocol)

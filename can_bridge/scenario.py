@@ -21,6 +21,7 @@ has a default)::
     duration_s = 12.0                # > 0, a whole number of ticks
     rate_hz = 300.0                  # control and bus rate, > 0
     mode = "lockstep"                # lockstep | realtime
+    protocol = "classic"             # optional: a protocol variant of the plant's machine
     [plant]                          # FMU parameter start values by FMI name
     rope_contact_m = 0.45
     [controller]
@@ -241,6 +242,7 @@ class Scenario(RunDerived):
                 "mode": self.run.mode.value,
                 "app": self.run.app,
                 "machine": None if self.run.machine is None else str(self.run.machine),
+                "protocol": self.run.protocol,
                 "dt_s": self.dt_s,
                 "n_ticks": self.n_ticks,
             },

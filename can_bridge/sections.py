@@ -27,7 +27,7 @@ from typing import Any, Protocol, TypeVar
 
 import hilcan
 from can_bridge.faultspec import FaultSpec, add_fault_lines
-from can_bridge.machines import NAME_RE, Machine, load_machine
+from can_bridge.machines import NAME_RE, Machine, load_machine, protocol_file, protocol_variants
 from can_bridge.tomlcheck import TOML_ERROR_RE, Checker, Key, gt0, one_of
 from hilcan.errors import ConfigError
 
@@ -88,6 +88,9 @@ class RunSpec:
     machine : Path or None
         The user's own machine folder (FMU, DBC, mapping: :func:`can_bridge.machines.load_machine`)
         instead of the shipped plant's.
+    protocol : str or None
+        A protocol variant of the shipped plant (``"classic"``: its machine folder's
+        ``<plant>_classic.dbc`` and ``mapping_classic.toml``), None for its own protocol.
     """
 
     plant: str = "stick_cylinder"
@@ -96,6 +99,7 @@ class RunSpec:
     mode: RunMode = RunMode.LOCKSTEP
     app: str | None = None
     machine: Path | None = None
+    protocol: str | None = None
 
     @property
     def dt_s(self) -> float:
@@ -132,10 +136,14 @@ class RunDerived:
 
     @property
     def protocol_source(self) -> str:
-        """What :func:`~can_bridge.protocol.load_protocol` takes: the plant's name, or the
-        machine folder's DBC."""
+        """What :func:`~can_bridge.protocol.load_protocol` takes: the plant's name, its
+        protocol variant's DBC (``[run] protocol``), or the machine folder's DBC."""
         machine = self.machine
-        return self.run.plant if machine is None else str(machine.protocol)
+        if machine is not None:
+            return str(machine.protocol)
+        if self.run.protocol is not None:
+            return str(protocol_file(self.run.plant, variant=self.run.protocol))
+        return self.run.plant
 
 
 # --------------------------------------------------------------------------- finding files
@@ -196,6 +204,7 @@ RUN_KEYS: dict[str, Key] = {
     "mode": Key(str, RunSpec.mode.value, one_of(*(m.value for m in RunMode))),
     "app": Key(str, None),
     "machine": Key(str, None),
+    "protocol": Key(str, None),
 }
 
 TOP_KEYS: dict[str, Key] = {
@@ -269,7 +278,10 @@ class RunSection:
         plant's name (None when the plant is wrong)."""
         if self.machine is not None:
             return str(self.machine.protocol)
-        return self.values.get("plant")
+        plant, variant = self.values.get("plant"), self.values.get("protocol")
+        if plant is not None and variant is not None:
+            return str(protocol_file(plant, variant=variant))
+        return plant
 
     def spec(self) -> RunSpec:
         """The checked section (call only once the file has no problems)."""
@@ -281,6 +293,7 @@ class RunSection:
             mode=RunMode(run["mode"]),
             app=run["app"],
             machine=None if self.machine is None else self.machine.folder,
+            protocol=run["protocol"],
         )
 
 
@@ -321,6 +334,7 @@ def read_run(
             "machine, a folder with your FMU, DBC and mapping)",
         )
         run.pop("plant")
+    _check_variant(checker, run, own)
     dt_s: float | None = 1.0 / run["rate_hz"] if "rate_hz" in run else None
     if dt_s is not None and "duration_s" in run:
         ticks = run["duration_s"] * run["rate_hz"]
@@ -332,6 +346,34 @@ def read_run(
                 f"{run['rate_hz']!r} Hz ({ticks:.6g} ticks)",
             )
     return RunSection(run, own, dt_s)
+
+
+def _check_variant(checker: Checker, run: dict[str, Any], machine: Machine | None) -> None:
+    """``[run] protocol``: a protocol variant of the shipped plant (dropped on a problem)."""
+    variant = run.get("protocol")
+    if variant is None:
+        return
+    if machine is not None or run.get("machine") is not None:
+        checker.add(
+            "run",
+            "protocol",
+            "chooses a variant of a shipped plant's protocol; a machine folder has its own DBC",
+        )
+        run["protocol"] = None
+        return
+    plant = run.get("plant")
+    if plant is None:  # the plant is wrong: already listed
+        return
+    known = protocol_variants(plant)
+    if variant not in known:
+        checker.add(
+            "run",
+            "protocol",
+            f"plant {plant!r} has no protocol variant {variant!r} (its variants: "
+            f"{', '.join(known) or 'none'}; a variant is <plant>_<variant>.dbc with "
+            "mapping_<variant>.toml in its machine folder)",
+        )
+        run["protocol"] = None
 
 
 def raise_problems(checker: Checker) -> None:

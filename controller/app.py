@@ -64,7 +64,14 @@ class AppOutput:
 
 
 class ControlApp(Protocol):
-    """A machine's control program as the controller node drives it."""
+    """A machine's control program as the controller node drives it.
+
+    An app whose command does not fit one frame (six joint torques in classic 8-byte
+    frames) may also have ``command_messages``, a tuple of message names: its command set.
+    The node then sends every one of them each cycle, each with ``Mode`` and ``CycleEcho``
+    and its share of the step's command signals (a signal belongs to the message that
+    carries it); ``command_message`` is the set's first.
+    """
 
     #: Sensor messages that make one cycle's complete set, all carrying the same ``Cycle``.
     sensor_messages: tuple[str, ...]

@@ -9,7 +9,9 @@ or from the excavator's own ECUs.
 - **update**: run the machine's control program (a
   :class:`~controller.app.ControlApp`) once on that complete set; time is the
   controller's own tick (counted from the sensors' cycle counter);
-- **write**: answer with the app's command message echoing the cycle.
+- **write**: answer with the app's command message echoing the cycle (or, for an app
+  whose command takes several frames, every frame of its command set, each echoing the
+  cycle; the valve ECU applies the set only whole).
 
 Missing or invalid sensor frames give neutral commands and a fault state
 (the app's status message); a complete, valid set brings it back.
@@ -153,12 +155,19 @@ class ControllerNode:
         self._cycles = CycleUnwrap(first_tick=0, repeat_is_wrap=True)
         self._consumed = (*self._sensor_messages, app.actuator_status_message)
         self._receivers = protocol.receivers(list(self._consumed))
-        self._command = protocol.sender(app.command_message)
-        self._command_signals = [
-            s for s in self._command.spec.payload_signals if s not in ("Mode", "CycleEcho")
+        # the command set: the app's command message, or its command_messages (several
+        # frames per cycle), each with its own signals
+        names = tuple(getattr(app, "command_messages", None) or (app.command_message,))
+        self._commands = [protocol.sender(name) for name in names]
+        self._command_parts = [
+            [s for s in sender.spec.payload_signals if s not in ("Mode", "CycleEcho")]
+            for sender in self._commands
         ]
+        self._command_signals = [s for part in self._command_parts for s in part]
         self._command_ranges = {
-            s: self._command.spec.signal_range(s) for s in self._command_signals
+            s: sender.spec.signal_range(s)
+            for sender, part in zip(self._commands, self._command_parts, strict=True)
+            for s in part
         }
         self._status_sender = protocol.sender(app.status_message)
         self._pending: dict[int, dict[str, dict[str, float]]] = {}
@@ -198,19 +207,26 @@ class ControllerNode:
             self.trace.frame(self._t_ns(), arb_id, data, "tx", self.node)
 
     def _send_command(self, cycle: int, command: dict[str, float] | None) -> None:
-        """The command answering ``cycle``: the app's values clamped to their DBC
-        ranges, or NEUTRAL (zeros) when there are none or one is not finite."""
-        values: dict[str, float | int | str]
-        if command is None or not all(math.isfinite(command[s]) for s in self._command_signals):
-            values = {"Mode": "NEUTRAL", "CycleEcho": cycle}
-            values.update({s: 0.0 for s in self._command_signals})
+        """The command answering ``cycle`` (every frame of the command set): the app's
+        values clamped to their DBC ranges, or NEUTRAL (zeros) when there are none or
+        one is not finite."""
+        neutral = command is None or not all(
+            math.isfinite(command[s]) for s in self._command_signals
+        )
+        if neutral:
             self.stats.neutral_commands += 1
-        else:
-            values = {"Mode": "ACTIVE", "CycleEcho": cycle}
-            for s in self._command_signals:
-                lo, hi, _ = self._command_ranges[s]
-                values[s] = min(max(command[s], lo), hi)
-        self._send(*self._command.encode(values))
+        for sender, part in zip(self._commands, self._command_parts, strict=True):
+            values: dict[str, float | int | str]
+            if neutral:
+                values = {"Mode": "NEUTRAL", "CycleEcho": cycle}
+                values.update({s: 0.0 for s in part})
+            else:
+                assert command is not None
+                values = {"Mode": "ACTIVE", "CycleEcho": cycle}
+                for s in part:
+                    lo, hi, _ = self._command_ranges[s]
+                    values[s] = min(max(command[s], lo), hi)
+            self._send(*sender.encode(values))
 
     def _send_status(self) -> None:
         self._send(

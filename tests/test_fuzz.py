@@ -746,7 +746,8 @@ def test_bridge_frame_handler_counts_every_rejected_frame_once(
                 assert ok  # a valid frame sent in order is accepted
             track_missed(missed, sent, result)
             if got is not None:
-                values, echo = got
+                name, values, _, echo = got
+                assert name == command
                 assert set(values) == {sig for sig, _ in bridge.mapping.command_signals}
                 assert 0 <= echo <= 255
 

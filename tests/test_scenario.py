@@ -42,7 +42,12 @@ SHIPPED = (
 #: The two-link arm's scenarios (checked in tests/test_arm_control.py).
 SHIPPED_ARM = ("arm_circle", "arm_s5_corner")
 #: The payload arm's scenarios (checked in tests/test_payload_control.py).
-SHIPPED_PAYLOAD = ("payload_impulse", "payload_impulse_conventional", "payload_static_hold")
+SHIPPED_PAYLOAD = (
+    "payload_impulse",
+    "payload_impulse_classic",  # on the classic CAN fallback (tests/test_payload_classic.py)
+    "payload_impulse_conventional",
+    "payload_static_hold",
+)
 #: The backhoe's scenarios (checked in tests/test_backhoe_control.py).
 SHIPPED_BACKHOE = ("backhoe_dig", "backhoe_pulsed")
 

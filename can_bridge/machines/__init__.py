@@ -6,6 +6,10 @@ A machine is the CAN side of a plant, as the bus sees it::
         <name>.dbc      the protocol: frame IDs, signals, scaling, ranges, cycle times
         secoc.dbc       optional: the authenticated command layout (SecOC-style overlay)
         mapping.toml    FMU variables <-> DBC signals (see :mod:`can_bridge.mapping`)
+        <name>_<variant>.dbc + mapping_<variant>.toml
+                        optional: another protocol of the same machine (e.g. ``classic``,
+                        a classic CAN fallback of a CAN FD protocol), chosen by a
+                        scenario's ``[run] protocol = "<variant>"``
 
 Nothing else lists machines: :func:`machines` is the folders that hold a protocol.
 
@@ -31,6 +35,7 @@ __all__ = [
     "machines",
     "mapping_file",
     "protocol_file",
+    "protocol_variants",
     "secoc_file",
 ]
 
@@ -46,9 +51,10 @@ def machine_dir(name: str, root: Path | None = None) -> Path:
     return (MACHINES_DIR if root is None else root) / name
 
 
-def protocol_file(name: str, root: Path | None = None) -> Path:
-    """The protocol DBC of machine ``name`` (it need not exist)."""
-    return machine_dir(name, root) / f"{name}.dbc"
+def protocol_file(name: str, root: Path | None = None, variant: str | None = None) -> Path:
+    """The protocol DBC of machine ``name`` (it need not exist): ``<name>.dbc``, or
+    ``<name>_<variant>.dbc`` for one of its protocol variants."""
+    return machine_dir(name, root) / (f"{name}.dbc" if variant is None else f"{name}_{variant}.dbc")
 
 
 def secoc_file(name: str, root: Path | None = None) -> Path:
@@ -56,9 +62,22 @@ def secoc_file(name: str, root: Path | None = None) -> Path:
     return machine_dir(name, root) / "secoc.dbc"
 
 
-def mapping_file(name: str, root: Path | None = None) -> Path:
-    """The FMU <-> DBC mapping of machine ``name`` (it need not exist)."""
-    return machine_dir(name, root) / "mapping.toml"
+def mapping_file(name: str, root: Path | None = None, variant: str | None = None) -> Path:
+    """The FMU <-> DBC mapping of machine ``name`` (it need not exist): ``mapping.toml``, or
+    ``mapping_<variant>.toml`` for one of its protocol variants."""
+    return machine_dir(name, root) / (
+        "mapping.toml" if variant is None else f"mapping_{variant}.toml"
+    )
+
+
+def protocol_variants(name: str, root: Path | None = None) -> list[str]:
+    """The protocol variants of machine ``name``: each ``<variant>`` with both
+    ``<name>_<variant>.dbc`` and ``mapping_<variant>.toml`` in its folder."""
+    folder = machine_dir(name, root)
+    if not folder.is_dir():
+        return []
+    found = (p.stem[len(name) + 1 :] for p in folder.glob(f"{name}_*.dbc"))
+    return sorted(v for v in found if NAME_RE.match(v) and mapping_file(name, root, v).is_file())
 
 
 def machines(root: Path | None = None) -> list[str]:

@@ -1,5 +1,7 @@
 """The payload arm's control program: Aghili's impedance control of a manipulator carrying a
-heavy payload, on the ``payload_arm`` CAN FD protocol.
+heavy payload, on the ``payload_arm`` CAN FD protocol (or its classic CAN fallback,
+``payload_arm_classic``: a scenario's ``[run] protocol = "classic"``; the same signals in
+nine sensor frames and a command set of three frames, see :data:`PROTOCOLS`).
 
 Task space is the payload frame {C} (origin at the payload's centre of mass, axes fixed in
 the payload): ν = col(v, ω) = J(q) q̇ with J the frame's body Jacobian, so L = 1 in eq (1)
@@ -61,6 +63,7 @@ if TYPE_CHECKING:
     from can_bridge.trace import TraceReader
 
 __all__ = [
+    "PROTOCOLS",
     "SENSOR_MESSAGES",
     "ArmModel",
     "HoldSpec",
@@ -75,6 +78,16 @@ __all__ = [
 ]
 
 SENSOR_MESSAGES = ("ArmJoints", "WristWrench")
+#: The messages of each of the plant's protocols (by DBC name): the sensor set and the
+#: command set. The classic fallback carries two 20-bit signals per 8-byte frame.
+PROTOCOLS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "payload_arm": (SENSOR_MESSAGES, ("TorqueCommand",)),
+    "payload_arm_classic": (
+        tuple(f"{kind}{pair}" for kind in ("ArmAngles", "ArmSpeeds") for pair in ("12", "34", "56"))
+        + tuple(f"WristWrench{n}" for n in (1, 2, 3)),
+        tuple(f"TorqueCommand{pair}" for pair in ("12", "34", "56")),
+    ),
+}
 LAWS = ("proposed", "conventional")
 FORMS = ("sampled", "printed")
 AXES = ("x", "y", "z")
@@ -326,14 +339,24 @@ def pose_error(r: NDArray, p: NDArray, r_d: NDArray, p_d: NDArray) -> NDArray:
 
 
 class PayloadApp:
-    """Joint angles and speeds and the wrist wrench in; joint torques out."""
+    """Joint angles and speeds and the wrist wrench in; joint torques out.
 
-    sensor_messages = SENSOR_MESSAGES
-    command_message = "TorqueCommand"
+    ``protocol`` names the protocol (a key of :data:`PROTOCOLS`) whose messages it reads
+    and writes; the signals are the same in each.
+    """
+
     status_message = "ControllerStatus"
     actuator_status_message = "MotorStatus"
 
-    def __init__(self, spec: PayloadControllerSpec, model: ArmModel, dt_s: float) -> None:
+    def __init__(
+        self,
+        spec: PayloadControllerSpec,
+        model: ArmModel,
+        dt_s: float,
+        protocol: str = "payload_arm",
+    ) -> None:
+        self.sensor_messages, self.command_messages = PROTOCOLS[protocol]
+        self.command_message = self.command_messages[0]
         self.spec = spec
         self.model = model
         self.m_p = payload_inertia(spec.payload_mass_kg, spec.inertia)
@@ -353,7 +376,10 @@ class PayloadApp:
         return self.spec.law.upper()
 
     def step(self, tick: int, sensors: Mapping[str, Mapping[str, float]]) -> AppOutput:
-        s, w = sensors["ArmJoints"], sensors["WristWrench"]
+        s: dict[str, float] = {}  # every message's signals (the names are unique per set)
+        for part in sensors.values():
+            s.update(part)
+        w = s
         q = np.array([s[f"Q{i}"] for i in range(1, 7)], dtype=float)
         qd = np.array([s[f"Qd{i}"] for i in range(1, 7)], dtype=float)
         wrench_s = np.array(
@@ -610,7 +636,10 @@ def make_app(scenario: Scenario) -> PayloadApp:
     assert isinstance(spec, PayloadControllerSpec)
     viscous = np.array(spec.joint_viscous_n_m_s_rad)
     model = ArmModel(spec.nominal_urdf, spec.payload_link, spec.sensor_frame, spec.com_m, viscous)
-    return PayloadApp(spec, model, scenario.dt_s)
+    protocol = Path(scenario.protocol_source).stem  # the plant's DBC or its variant's
+    return PayloadApp(
+        spec, model, scenario.dt_s, protocol if protocol in PROTOCOLS else "payload_arm"
+    )
 
 
 def default_presets(scenario_name: str) -> tuple[str, ...]:

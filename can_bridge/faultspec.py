@@ -239,8 +239,10 @@ def _protocol_message(plant_name: str | None, name: str | None) -> Any:
         if name is None:
             mapping = tomllib.loads(mapping_file(plant_name).read_text(encoding="utf-8"))
             name = mapping["valve_ecu"]["command"]
+            if isinstance(name, list):  # a command set: the rogue's default is its first
+                name = name[0]
         return protocol.message(str(name))
-    except (HilcanError, OSError, KeyError, tomllib.TOMLDecodeError):
+    except (HilcanError, OSError, KeyError, IndexError, tomllib.TOMLDecodeError):
         return None
 
 

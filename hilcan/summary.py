@@ -47,6 +47,8 @@ def summarise(path: Path) -> dict[str, object]:
         "frames dropped (bridge)": bridge.get("frames_dropped", {}),
         "frames dropped (controller)": controller.get("frames_dropped", {}),
     }
+    if bridge.get("partial_command_sets"):  # a machine whose command takes several frames
+        out["partial command sets dropped"] = bridge["partial_command_sets"]
     if meta.get("bridge", {}).get("mode") == "realtime":
         out["stale commands dropped"] = bridge.get("stale_commands", "?")
         out["cycles skipped (bridge)"] = bridge.get("cycles_skipped", "?")

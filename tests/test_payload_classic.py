@@ -22,7 +22,7 @@ import pytest
 from can_bridge.bus import BusConfig
 from can_bridge.machines import mapping_file, protocol_file, protocol_variants
 from can_bridge.mapping import load_mapping
-from can_bridge.node import Bridge
+from can_bridge.node import Bridge, BridgeStats
 from can_bridge.protocol import load_protocol
 from can_bridge.protocol.frames import CLASSIC_MAX_DLC, from_can_message, to_can_message
 from can_bridge.runner import run_bridge
@@ -57,11 +57,15 @@ def impulse(tmp_path_factory: pytest.TempPathFactory) -> launcher.RunResult:
     return _run(load_scenario(SCENARIO), tmp_path_factory.mktemp("classic"))
 
 
-@pytest.fixture(scope="module")
-def heard() -> list[can.Message]:
-    """Every frame of a short run of the scenario (0.4 s) as a third node on the bus hears
-    it: the bridge and the controller run here, each on its own bus of one virtual channel."""
-    scenario = with_overrides(load_scenario(SCENARIO), duration_s=0.4)
+def _run_nodes(
+    scenario: Scenario, traces: tuple[Path | None, Path | None] = (None, None), wait_s: float = 1.0
+) -> tuple[BridgeStats, list[can.Message]]:
+    """The bridge and the controller run here, each on its own bus of one virtual channel,
+    with a third node that hears every frame: the bridge's statistics and the frames.
+
+    ``traces``: the bridge's and the controller's trace files. ``wait_s``: how long the
+    lockstep bridge waits for each command set, also after a cycle that went unanswered
+    (its default retry is short: a loaded machine could make a whole set late there)."""
     channel = f"hilcan-classic-{time.monotonic_ns()}"
     buses = [can.Bus(interface="virtual", channel=channel) for _ in range(3)]
     bridge_bus, controller_bus, listener = buses
@@ -70,26 +74,39 @@ def heard() -> list[can.Message]:
     def controller() -> None:
         try:
             run_controller(
-                scenario, controller_bus, None, max_cycles=scenario.n_ticks, sensor_timeout_s=2.0
+                scenario,
+                controller_bus,
+                traces[1],
+                max_cycles=scenario.n_ticks,
+                sensor_timeout_s=4 * wait_s,
             )
         except BaseException as exc:  # reported below
             errors.append(exc)
 
+    def ready(bridge: Bridge) -> None:
+        bridge.lockstep_retry_s = wait_s
+
     thread = threading.Thread(target=controller, daemon=True)
     try:
         thread.start()
-        run_bridge(scenario, bridge_bus, None)
+        stats = run_bridge(scenario, bridge_bus, traces[0], lockstep_wait_s=wait_s, on_ready=ready)
         thread.join(10.0)
         assert not thread.is_alive()
         assert not errors, errors
         out = []
         while (msg := listener.recv(timeout=0.0)) is not None:
             out.append(msg)
-        return out
+        return stats, out
     finally:
         thread.join(5.0)
         for bus in buses:
             bus.shutdown()
+
+
+@pytest.fixture(scope="module")
+def heard() -> list[can.Message]:
+    """Every frame of a short run of the scenario (0.4 s) as a third node on the bus hears it."""
+    return _run_nodes(with_overrides(load_scenario(SCENARIO), duration_s=0.4))[1]
 
 
 def test_the_scenario_chooses_the_classic_variant() -> None:
@@ -104,6 +121,41 @@ def test_the_scenario_chooses_the_classic_variant() -> None:
     )
     assert mapping.commands == COMMAND_SET
     assert [s.message for s in mapping.sensors] == list(PROTOCOLS["payload_arm_classic"][0])
+
+
+@pytest.mark.parametrize(
+    ("command", "signal", "expected"),
+    [
+        ('["TorqueCommand12", "TorqueCommand12"]', None, "names a message twice"),
+        ("[]", None, "must be a message name or a non-empty list of them"),
+        (
+            None,
+            'Torque7 = "tau_6_N_m"',
+            "message TorqueCommand12 / TorqueCommand34 / TorqueCommand56 has no signal 'Torque7'",
+        ),
+        (
+            '["TorqueCommand12", "TorqueCommand34", "MotorStatus"]',
+            None,
+            "command message MotorStatus has no Mode or CycleEcho signal",
+        ),
+    ],
+)
+def test_a_wrong_command_set_is_a_mapping_problem(
+    tmp_path: Path, command: str | None, signal: str | None, expected: str
+) -> None:
+    text = mapping_file("payload_arm", variant="classic").read_text(encoding="utf-8")
+    if command is not None:
+        text = text.replace(
+            'command = ["TorqueCommand12", "TorqueCommand34", "TorqueCommand56"]',
+            f"command = {command}",
+        )
+    if signal is not None:
+        text = text.replace("[valve_ecu.signals]\n", f"[valve_ecu.signals]\n{signal}\n")
+    path = tmp_path / "mapping_classic.toml"
+    path.write_text(text, encoding="utf-8")
+    with pytest.raises(ConfigError) as info:
+        load_mapping(path, _protocol(), fmu_path("payload_arm"))
+    assert any(expected in p for p in info.value.problems), info.value.problems
 
 
 def test_an_unknown_variant_is_refused_with_the_known_ones(tmp_path: Path) -> None:
@@ -182,26 +234,30 @@ def test_every_frame_is_a_classic_frame_of_at_most_8_bytes(
 
 
 @pytest.fixture(scope="module")
-def dropped(tmp_path_factory: pytest.TempPathFactory) -> launcher.RunResult:
+def dropped(tmp_path_factory: pytest.TempPathFactory) -> tuple[BridgeStats, Path, Path]:
     """The classic impulse scenario, short, with every TorqueCommand34 lost on the bridge's
-    receive path for ten cycles."""
+    receive path for ten cycles: the bridge's statistics and the two nodes' traces."""
     scenario = with_overrides(load_scenario(SCENARIO), duration_s=0.6)
     rule = (
         f'bridge_rx = {{ drop_p = 1.0, ids = ["TorqueCommand34"], start_s = {DROP_START_S}, '
         f"stop_s = {DROP_STOP_S}, seed = 3 }}"
     )
     scenario = with_faults(scenario, [rule])
-    return _run(scenario, tmp_path_factory.mktemp("drop"))
+    folder = tmp_path_factory.mktemp("drop")
+    traces = (folder / "bridge.mcap", folder / "controller.mcap")
+    stats, _ = _run_nodes(scenario, traces, wait_s=0.5)
+    return stats, *traces
 
 
 def test_a_partial_command_set_is_dropped_counted_and_never_applied(
-    dropped: launcher.RunResult,
+    dropped: tuple[BridgeStats, Path, Path],
 ) -> None:
     """Each cycle whose TorqueCommand34 was lost (or failed E2E): a partial set, counted and
     recorded, and none of its torques applied, not even those of the two frames that did
     arrive valid: every joint's motor torque over that step is the previous cycle's (the
     ECU holds)."""
-    reader = TraceReader(dropped.trace)
+    stats, bridge_trace, controller_trace = dropped
+    reader = TraceReader(bridge_trace)
     events = [d for _, _, d in reader.messages([EVENTS_TOPIC])]
     lost = [e for e in events if e.get("kind") == "fault_injected"]
     partial = [e["detail"] for e in events if e.get("kind") == "command_set_partial"]
@@ -211,11 +267,13 @@ def test_a_partial_command_set_is_dropped_counted_and_never_applied(
     (resync,) = [e for e in events if e.get("kind") == "frame_dropped"]
     assert resync["detail"]["message"] == "TorqueCommand34"
     assert resync["detail"]["reason"] == "wrong_sequence"
-    assert dropped.bridge["partial_command_sets"] == len(lost) + 1 == len(partial)
-    assert dropped.bridge["commands_accepted"] + len(partial) == 150  # 0.6 s at 250 Hz
+    assert stats.partial_command_sets == len(lost) + 1 == len(partial)
+    assert stats.commands_accepted + len(partial) == 150  # 0.6 s at 250 Hz
+    assert stats.commands_late == len(partial)
+    assert stats.stale_commands == 0
     assert {tuple(e["missing"]) for e in partial} == {("TorqueCommand34",)}
     assert {tuple(e["arrived"]) for e in partial} == {("TorqueCommand12", "TorqueCommand56")}
-    assert dropped.bridge["safe_state_entries"] == 0  # 40 ms < the 50 ms timeout: held
+    assert stats.safe_state_entries == 0  # 40 ms < the 50 ms timeout: held
     cycles = sorted(int(e["cycle"]) for e in partial)
     assert cycles == list(range(cycles[0], cycles[0] + len(cycles)))
     assert cycles[0] == round(DROP_START_S * 250)
@@ -229,7 +287,7 @@ def test_a_partial_command_set_is_dropped_counted_and_never_applied(
     for k in cycles:
         np.testing.assert_array_equal(tau[row[k + 1]], tau[row[cycles[0]]])
     # the controller asked for other torques in those cycles (its law kept running)
-    t_int, tau1_cmd = reader.series(INTERNALS_TOPIC, "tau_1_n_m")
+    t_int, tau1_cmd = TraceReader(controller_trace).series(INTERNALS_TOPIC, "tau_1_n_m")
     asked = {round(x * 250): v for x, v in zip(t_int, tau1_cmd, strict=True)}
     assert any(abs(asked[k] - tau[row[cycles[0]], 0]) > 1e-3 for k in cycles)
     # and the first whole set after the window is applied again

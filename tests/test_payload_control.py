@@ -18,6 +18,7 @@ from controller.plants.payload_arm import (
     ArmModel,
     conventional_law,
     impedance_problems,
+    inner_outer_law,
     kappa,
     payload_inertia,
     proposed_law,
@@ -25,6 +26,7 @@ from controller.plants.payload_arm import (
     run_metrics,
     sampled_conventional,
     sampled_estimate,
+    sampled_inner_outer,
     sampled_proposed,
     target_velocity,
 )
@@ -109,6 +111,34 @@ def test_sampled_forms_have_the_closed_loops_of_the_laws() -> None:
         xdd = np.linalg.solve(m_t, u + f_ext - h_t)
         np.testing.assert_allclose(
             (M_D + M_P) @ xdd, M_D @ a_star + f_ext - bias, rtol=1e-9, atol=1e-9
+        )
+
+
+def test_inner_outer_loops_give_the_target_impedance_when_the_arm_follows_them() -> None:
+    """(14)-(18): the estimate (16) is f_ext exactly when the payload's acceleration is the
+    outer loop's ẍ* ((17): the error is -M_p (ẍ* - ẍ)); the inner loop (18) then makes ẍ*
+    the arm's acceleration on (5a), and (13) holds: M_d ẍ + h_d = f_ext. The sampled form
+    gives the same with f̂ = f_ext. A velocity or position error adds M_t G (ẋ* - ẋ, x* - x)
+    to the acceleration, nothing else."""
+    rng = np.random.default_rng(12)
+    for _ in range(5):
+        m_m, h_m, h_p, h_d = _spd(rng), rng.normal(size=6), rng.normal(size=6), rng.normal(size=6)
+        f_ext = rng.normal(size=6) * 10
+        m_t, h_t = m_m + M_P, h_m + h_p
+        xdd_target = np.linalg.solve(M_D, f_ext - h_d)  # (13)
+        f_s = f_ext - M_P @ xdd_target - h_p  # (2) with the payload at the target acceleration
+        zero = np.zeros(6)
+        u, xdd_star, f_star = inner_outer_law(m_t, h_t, M_P, h_p, M_D, h_d, f_s, zero, zero, 9, 3)
+        np.testing.assert_allclose(xdd_star, xdd_target, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(f_star, f_ext, rtol=1e-9, atol=1e-9)  # (16), (17)
+        xdd = np.linalg.solve(m_t, u + f_ext - h_t)  # (5a)
+        np.testing.assert_allclose(M_D @ xdd + h_d, f_ext, rtol=1e-9, atol=1e-9)  # (13)
+        u2, xdd2, _ = sampled_inner_outer(m_t, h_t, M_D, h_d, f_ext, zero, zero, 9, 3)
+        np.testing.assert_allclose((u2, xdd2), (u, xdd_star), rtol=1e-9, atol=1e-9)
+        dv, dx = rng.normal(size=6), rng.normal(size=6)
+        u3, _, _ = sampled_inner_outer(m_t, h_t, M_D, h_d, f_ext, dv, dx, 9.0, 3.0)
+        np.testing.assert_allclose(
+            np.linalg.solve(m_t, u3 - u2), 3.0 * dv + 9.0 * dx, rtol=1e-9, atol=1e-9
         )
 
 
@@ -277,6 +307,58 @@ def test_conventional_law_peaks_at_three_quarters(
     force[:, 0] = f
     apparent = target_velocity(force, float(np.median(np.diff(t))), M_D + M_P, 1.0)
     assert peak["measured peak"] == pytest.approx(float(np.max(apparent[:, 0])), rel=0.05)
+
+
+@pytest.fixture(scope="module")
+def inner_outer_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, object]]:
+    return _run("payload_impulse_inner_outer", tmp_path_factory.mktemp("inner_outer"))
+
+
+def test_inner_outer_loops_follow_the_target_model(
+    inner_outer_run: tuple[Path, dict[str, object]],
+) -> None:
+    """The experiment's own form, (14)-(18), over CAN FD: each pulse's velocity peak within
+    5 % of the target model's, and the force estimate follows the applied wrench (Fig 3)."""
+    trace, _ = inner_outer_run
+    peaks = _peaks(trace)
+    assert [p["axis"] for p in peaks] == ["v_x_m_s", "w_x_rad_s"]
+    for p in peaks:
+        assert p["ratio"] == pytest.approx(1.0, abs=0.05), p
+    reader = TraceReader(trace)
+    assert reader.metadata()["scenario"]["controller.law"] == "inner_outer"
+    t_truth, applied = reader.series(TRUTH_TOPIC, "f_applied_x_N")
+    t_int, est = reader.series(INTERNALS_TOPIC, "fext_f_x_n")
+    _, i_truth, i_int = np.intersect1d(t_truth, t_int, return_indices=True)
+    error = est[i_int][1:] - applied[i_truth][:-1]  # sample k sees the wrench of step k-1
+    assert np.sqrt(np.mean(error**2)) < 0.5
+
+
+def test_inner_loop_holds_the_target_against_friction_the_model_lacks(tmp_path: Path) -> None:
+    """What the inner loop is for (section III: robustness to the arm's dynamics): with the
+    joints' viscous friction left out of the controller's model, the proposed law's moment
+    pulse falls short of the target model, and the inner/outer loops, whose feedback G acts on
+    the error to the integrated target, come closer to it."""
+    base = Path(launcher.__file__).parent / "scenarios" / "payload_impulse_inner_outer.toml"
+    urdf = URDF.as_posix()
+    ratios = {}
+    for law in ("proposed", "inner_outer"):
+        text = base.read_text().replace('law = "inner_outer"', f'law = "{law}"')
+        text = text.replace(
+            "joint_viscous_n_m_s_rad = [2.0, 2.0, 1.0, 0.5, 0.5, 0.5]",
+            "joint_viscous_n_m_s_rad = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]",
+        )
+        text = text.replace('"../../plant_fmu/payload_arm/payload_arm.urdf"', f'"{urdf}"')
+        text = text.replace("pulse_axes = 9", "pulse_axes = 8").replace(
+            "pulse_start_s = 0.3", "pulse_start_s = 0.1"
+        )
+        text = text.replace("duration_s = 3.5", "duration_s = 1.6")
+        text = text.replace('name = "payload_impulse_inner_outer"', f'name = "unmodelled_{law}"')
+        path = tmp_path / f"{law}.toml"
+        path.write_text(text)
+        (peak,) = _peaks(run_lockstep(path, tmp_path))
+        ratios[law] = peak["ratio"]
+    assert ratios["proposed"] < 0.9, ratios
+    assert abs(1.0 - ratios["inner_outer"]) < 0.5 * abs(1.0 - ratios["proposed"]), ratios
 
 
 def test_presets_draw(impulse_run: tuple[Path, dict[str, object]], tmp_path: Path) -> None:

@@ -18,6 +18,9 @@ mass, inertia and centre of mass (in the sensor frame). Per sample:
               Γ = 1 − M_m M_d⁻¹ (1 − M_p M_d⁻¹)⁻¹                                    (8b)
     conventional: (8a) with M_p ≡ 0 (h_p ≡ 0 too), the sensor tared at the first sample
               (its static weight reading removed): apparent inertia M_d + M_p
+    inner/outer loops (14)-(18): ẍ* from the outer loop (14a), M_Δ ẍ* + h_Δ = f_s, the
+              estimate f*_ext (16), the inner loop (18) u = M_t ẍ* + h_t − f*_ext
+              + M_t (G_d (ẋ* − ẋ) + G_p (x* − x)), ẋ* and x* − x integrated per sample
     τ = Jᵀ u
 
 That is ``form = "printed"``. It needs f_s of the same instant as the acceleration it
@@ -27,7 +30,8 @@ printed conventional one diverges. The default ``form = "sampled"`` realises eac
 loop with f_ext estimated from (2) at the last sample, f̂ = f_s + h_p + M_p ẍ (ẍ from the
 differenced encoder speeds of the last period): proposed, (7b) u = M_t(a* + M_d⁻¹f̂) + h_t − f̂
 (whose closed loop is (8a)'s); conventional, the closed loop (8) with M_p ≡ 0 gives,
-(M_d + M_p)ẍ = M_d a* + f_ext − (h_p − h_p,0).
+(M_d + M_p)ẍ = M_d a* + f_ext − (h_p − h_p,0); inner/outer, f̂ in place of (16), whose outer
+loop (14a) is then the target (13) itself, M_d ẍ* + h_d = f̂ (:func:`sampled_inner_outer`).
 
 A configuration whose M_d makes 1 − M_p M_d⁻¹ singular, (10)–(12), is refused. The run's
 summary reports ‖Δ_m‖ of (22) at the initial pose and κ of (24)/(32) for the inner-loop gains
@@ -75,7 +79,7 @@ __all__ = [
 ]
 
 SENSOR_MESSAGES = ("ArmJoints", "WristWrench")
-LAWS = ("proposed", "conventional")
+LAWS = ("proposed", "conventional", "inner_outer")
 FORMS = ("sampled", "printed")
 AXES = ("x", "y", "z")
 VELOCITY_NAMES = tuple(f"v_{a}_m_s" for a in AXES) + tuple(f"w_{a}_rad_s" for a in AXES)
@@ -172,6 +176,72 @@ def external_force_estimate(
     """Eq (7a) with x_d ≡ 0: f_ext = (1 − M_p M_d⁻¹)⁻¹ (f_s + h_p + M_p a*)."""
     eye = np.eye(len(h_p))
     return np.linalg.solve(eye - m_p @ np.linalg.inv(m_d), f_s + h_p + m_p @ a_star)
+
+
+def inner_outer_law(
+    m_t: NDArray,
+    h_t: NDArray,
+    m_p: NDArray,
+    h_p: NDArray,
+    m_d: NDArray,
+    h_d: NDArray,
+    f_s: NDArray,
+    velocity_error: NDArray,
+    position_error: NDArray,
+    g_p_1_s2: float,
+    g_d_1_s: float,
+) -> tuple[NDArray, NDArray, NDArray]:
+    """The inner/outer-loop form (13)-(18): the input u, the outer loop's acceleration ẍ*
+    and the external force estimate f*_ext.
+
+    Outer loop, (14a): M_Δ ẍ* + h_Δ = f_s with M_Δ = M_d − M_p, h_Δ = h_d − h_p (the
+    target (13) less the payload's dynamics (2)). The estimate (16): f*_ext =
+    (1 + M_p M_Δ⁻¹) f_s + h_p − M_p M_Δ⁻¹ h_Δ. Inner loop, (18): u = M_t ẍ* + h_t − f*_ext
+    + M_t (G_d (ẋ* − ẋ) + G_p (x* − x)), with ``velocity_error`` ẋ* − ẋ and
+    ``position_error`` x* − x (the caller integrates ẍ* by (14b)).
+    """
+    m_delta = m_d - m_p
+    h_delta = h_d - h_p
+    xdd_star = np.linalg.solve(m_delta, f_s - h_delta)  # (14a)
+    m_p_m_delta_inv = m_p @ np.linalg.inv(m_delta)
+    f_ext = f_s + m_p_m_delta_inv @ f_s + h_p - m_p_m_delta_inv @ h_delta  # (16)
+    return inner_loop(m_t, h_t, xdd_star, f_ext, velocity_error, position_error, g_p_1_s2, g_d_1_s)
+
+
+def sampled_inner_outer(
+    m_t: NDArray,
+    h_t: NDArray,
+    m_d: NDArray,
+    h_d: NDArray,
+    f_hat: NDArray,
+    velocity_error: NDArray,
+    position_error: NDArray,
+    g_p_1_s2: float,
+    g_d_1_s: float,
+) -> tuple[NDArray, NDArray, NDArray]:
+    """The inner/outer loops with the sampled estimate f̂ = f_s + h_p + M_p ẍ (see
+    :func:`sampled_estimate`) in place of (16): the outer loop is the target (13) itself,
+    M_d ẍ* + h_d = f̂ (what (14a) gives once f̂ replaces f_s + h_p + M_p ẍ*), and the inner
+    loop is (18) with f̂. Returns u, ẍ*, f̂."""
+    xdd_star = np.linalg.solve(m_d, f_hat - h_d)  # (13)
+    return inner_loop(m_t, h_t, xdd_star, f_hat, velocity_error, position_error, g_p_1_s2, g_d_1_s)
+
+
+def inner_loop(
+    m_t: NDArray,
+    h_t: NDArray,
+    xdd_star: NDArray,
+    f_ext: NDArray,
+    velocity_error: NDArray,
+    position_error: NDArray,
+    g_p_1_s2: float,
+    g_d_1_s: float,
+) -> tuple[NDArray, NDArray, NDArray]:
+    """(18): u = M_t ẍ* + h_t − f_ext + M_t (G_d (ẋ* − ẋ) + G_p (x* − x)). Returns u, ẍ*,
+    f_ext."""
+    feedback = g_d_1_s * velocity_error + g_p_1_s2 * position_error
+    u = m_t @ xdd_star + h_t - f_ext + m_t @ feedback  # (18)
+    return u, xdd_star, f_ext
 
 
 def impedance_problems(m_p: NDArray, m_d: NDArray) -> list[str]:
@@ -347,6 +417,9 @@ class PayloadApp:
         self._pose_d: tuple[NDArray, NDArray] | None = None
         self._tare: NDArray | None = None
         self._delta_m0: float | None = None
+        # the inner/outer loop's state: ẋ* of (14b), and x* − x integrated from ẋ* − ẋ
+        self._nu_star: NDArray | None = None
+        self._position_error = np.zeros(6)
 
     @property
     def mode(self) -> str:
@@ -383,7 +456,21 @@ class PayloadApp:
         xdd_last = np.zeros(6) if self._nu_last is None else (nu - self._nu_last) / self._dt_s
         self._nu_last = nu
         m_t, h_t = t["M_m"] + self.m_p, t["h_m"] + h_p  # (5b), (5c)
-        if spec.form == "printed" and spec.law == "proposed":
+        if spec.law == "inner_outer":
+            if self._nu_star is None:
+                self._nu_star = nu.copy()
+            h_d = self.d_d @ nu + self.k_d @ e  # (13) with x_d ≡ 0
+            errors = (self._nu_star - nu, self._position_error, spec.g_p_1_s2, spec.g_d_1_s)
+            if spec.form == "printed":
+                u, xdd_star, f_ext = inner_outer_law(
+                    m_t, h_t, self.m_p, h_p, self.m_d, h_d, f_s, *errors
+                )
+            else:
+                f_hat = sampled_estimate(f_s, h_p, self.m_p, xdd_last)
+                u, xdd_star, f_ext = sampled_inner_outer(m_t, h_t, self.m_d, h_d, f_hat, *errors)
+            self._position_error = self._position_error + self._dt_s * (self._nu_star - nu)
+            self._nu_star = self._nu_star + self._dt_s * xdd_star  # (14b), forward Euler
+        elif spec.form == "printed" and spec.law == "proposed":
             u, _ = proposed_law(t["M_m"], t["h_m"], self.m_p, h_p, self.m_d, a_star, f_s)
             f_ext = external_force_estimate(self.m_p, h_p, self.m_d, a_star, f_s)  # (7a)
         elif spec.form == "printed":
@@ -440,7 +527,8 @@ class PayloadControllerSpec:
     nominal_urdf : Path
         The arm's nominal URDF (relative to the scenario).
     law : str
-        ``proposed`` (8a)-(8b) or ``conventional`` ((8) with M_p ≡ 0).
+        ``proposed`` (8a)-(8b), ``conventional`` ((8) with M_p ≡ 0) or ``inner_outer``
+        (the inner/outer loops (14)-(18)).
     form : str
         ``sampled`` (default): the law's closed loop with f_ext estimated from (2) at the
         last sample (the payload's acceleration from differenced encoder speeds), see
@@ -466,7 +554,8 @@ class PayloadControllerSpec:
     k_d_1_s2 : float
         K_d = k M_d (0: the paper's experiment).
     g_p_1_s2, g_d_1_s : float
-        Inner-loop gains G_p = g_p 1, G_d = g_d 1 for κ of (24) (reported, not used).
+        Inner-loop gains G_p = g_p 1, G_d = g_d 1: κ of (24) (reported for every law) and
+        the inner loop (18) of ``inner_outer``.
     joint_viscous_n_m_s_rad : tuple of 6 float
         The arm's joint viscous friction as the controller knows it (part of h'_m), N·m·s/rad.
     """

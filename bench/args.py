@@ -8,18 +8,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from can_bridge.rt import add_rt_priority_argument
+
 __all__ = ["ONLY", "add_arguments"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true", help="short runs (under 2 minutes)")
     parser.add_argument("--out", type=Path, help="folder for bench.json (default bench/results)")
-    parser.add_argument(
-        "--rt-priority",
-        type=int,
-        metavar="N",
-        help="realtime runs under SCHED_FIFO priority N when permitted",
-    )
+    add_rt_priority_argument(parser, "the realtime sections")
     add_only_arguments(parser)
 
 

@@ -18,6 +18,7 @@ from can_bridge.bus import (
     stop_on_sigterm,
 )
 from can_bridge.progress import Progress
+from can_bridge.rt import add_rt_priority_argument
 from can_bridge.runner import prepare, run_bridge
 from can_bridge.scenario import (
     ReadProgram,
@@ -34,12 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--fmu", type=Path, help="plant FMU (default: the scenario plant's built FMU)"
     )
-    parser.add_argument(
-        "--rt-priority",
-        type=int,
-        metavar="N",
-        help="realtime: run under SCHED_FIFO priority N when permitted",
-    )
+    add_rt_priority_argument(parser, "the bridge")
     parser.add_argument(
         "--mode", choices=["lockstep", "realtime"], help="override the scenario's mode"
     )

@@ -28,6 +28,7 @@ with at most one summary event per identifier per second).
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import ctypes
 import ctypes.util
@@ -55,6 +56,37 @@ PR_SET_TIMERSLACK, PR_GET_TIMERSLACK = 29, 30
 CPU_INDEX = {"bridge": 0, "controller": 1}
 #: At most one ``unknown_frames`` event per identifier per this much trace time, ns.
 UNKNOWN_EVENT_EVERY_NS = 1_000_000_000
+#: The SCHED_FIFO priority the command lines ask for in realtime mode unless told otherwise
+#: (cyclictest's ``-p 80`` too); ``--rt-priority 0`` keeps the default scheduler.
+DEFAULT_RT_PRIORITY = 80
+
+
+def _rt_priority(text: str) -> int | None:
+    value = int(text)
+    if not 0 <= value <= 99:
+        raise argparse.ArgumentTypeError(f"{value} is not a priority from 0 to 99")
+    return value or None
+
+
+def add_rt_priority_argument(parser: argparse.ArgumentParser, who: str) -> None:
+    """``--rt-priority N`` for a command line: SCHED_FIFO at ``N`` in realtime mode, by
+    default :data:`DEFAULT_RT_PRIORITY`; ``0`` gives ``None`` (the default scheduler).
+
+    Parameters
+    ----------
+    parser : argparse.ArgumentParser
+        The parser to add the option to.
+    who : str
+        What runs under it, for the help text ("both nodes", "the bridge", ...).
+    """
+    parser.add_argument(
+        "--rt-priority",
+        type=_rt_priority,
+        default=DEFAULT_RT_PRIORITY,
+        metavar="N",
+        help=f"realtime: run {who} under SCHED_FIFO priority N when permitted, with one "
+        f"warning line when not (default {DEFAULT_RT_PRIORITY}; 0: the default scheduler)",
+    )
 
 
 def tick_ns(tick: int, dt_s: float) -> int:

@@ -12,6 +12,7 @@ import argparse
 import sys
 
 from can_bridge.bus import add_bus_arguments, config_from_args, stop_on_sigterm
+from can_bridge.rt import add_rt_priority_argument
 from can_bridge.sections import add_scenario_arguments
 from can_bridge.skeleton import node_main
 from controller.config import config_from_args as controller_config
@@ -44,12 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=["lockstep", "realtime"],
         help="override the scenario's mode (realtime: skip-and-count overload policy)",
     )
-    parser.add_argument(
-        "--rt-priority",
-        type=int,
-        metavar="N",
-        help="realtime: run under SCHED_FIFO priority N when permitted",
-    )
+    add_rt_priority_argument(parser, "the controller")
     parser.add_argument("--ready", action="store_true", help="print 'ready' once the bus is open")
     add_bus_arguments(parser)
 

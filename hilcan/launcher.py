@@ -344,7 +344,8 @@ def _run_processes(
         repr(_sensor_timeout(scenario, lockstep_wait_s)),
         "--mode",
         scenario.run.mode.value,
-        *(["--rt-priority", str(rt_priority)] if rt_priority is not None else []),
+        "--rt-priority",
+        str(rt_priority or 0),  # 0: none asked for (the nodes' own default is 80)
         *flags,
     ]
     bridge_cmd = [
@@ -360,7 +361,8 @@ def _run_processes(
         "--progress",
         "machine",
         *_bus_timing_flags(scenario),
-        *(["--rt-priority", str(rt_priority)] if rt_priority is not None else []),
+        "--rt-priority",
+        str(rt_priority or 0),  # 0: none asked for (the nodes' own default is 80)
         *flags,
     ]
     result = RunResult(Path(), False, config.describe(), 0.0)

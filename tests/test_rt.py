@@ -242,3 +242,21 @@ def test_a_flood_in_a_run_is_counted_per_identifier(tmp_path: Path) -> None:
     # both nodes: one event at once, at most one a second after, one at the end
     assert 2 <= len(unknown) <= 6, unknown
     assert sum(int(e["detail"]["frames"]) for e in unknown) == 2 * injected
+
+
+def test_realtime_command_lines_ask_for_sched_fifo_unless_told_not_to() -> None:
+    import argparse
+
+    from can_bridge.__main__ import add_arguments as bridge_arguments
+    from controller.__main__ import add_arguments as controller_arguments
+
+    parsers = []
+    for add in (bridge_arguments, controller_arguments):
+        parsers.append(argparse.ArgumentParser())
+        add(parsers[-1])
+    for parser in parsers:
+        assert parser.parse_args([]).rt_priority == rt.DEFAULT_RT_PRIORITY == 80
+        assert parser.parse_args(["--rt-priority", "0"]).rt_priority is None
+        assert parser.parse_args(["--rt-priority", "50"]).rt_priority == 50
+        with pytest.raises(SystemExit):
+            parser.parse_args(["--rt-priority", "100"])

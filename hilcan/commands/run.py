@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from can_bridge.bus import add_bus_arguments, config_from_args
+from can_bridge.rt import add_rt_priority_argument
 from can_bridge.timedbus import add_bus_timing_arguments
 from hilcan.scenario import (
     DEFAULT_SCENARIO,
@@ -59,12 +60,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         metavar="S",
         help="lockstep: wall-clock wait for each command before stepping on, s",
     )
-    p.add_argument(
-        "--rt-priority",
-        type=int,
-        metavar="N",
-        help="realtime: run both nodes under SCHED_FIFO priority N when permitted",
-    )
+    add_rt_priority_argument(p, "both nodes")
     p.add_argument(
         "--plot",
         action="store_true",

@@ -43,6 +43,7 @@ import can
 from can_bridge.mapping import Mapping
 from can_bridge.protocol import Protocol, RxStatus
 from can_bridge.protocol.frames import SENSORS_VALID, from_can_message, to_can_message
+from can_bridge.protocol.secoc import signed_sets
 from can_bridge.rt import (
     CycleCost,
     UnknownFrames,
@@ -216,6 +217,11 @@ class Bridge:
         self.fault_reason = "NONE"
         self.status_every = max(1, round(STATUS_EVERY_S / dt_s))
         self._senders = [(s, protocol.sender(s.message)) for s in mapping.sensors]
+        # SecOC profile: the authenticator frame sent after each sensor set (none when plain)
+        self._set_senders = [
+            protocol.set_sender(name)  # type: ignore[attr-defined]
+            for name in signed_sets(protocol, [s.message for s in mapping.sensors])
+        ]
         self._status_sender = protocol.sender(mapping.status)
         self._command_rx = protocol.receiver(mapping.command)
         self._command_modes = self._command_rx.spec.choices("Mode")
@@ -270,6 +276,7 @@ class Bridge:
     def _send_sensors(self, tick: int, outputs: list[float]) -> None:
         cycle = tick % 256
         t_ns = self._log_ns(tick)
+        sent: dict[str, bytes] = {}
         for (binding, sender), positions in zip(self._senders, self._sensor_pos, strict=True):
             values: dict[str, float | int] = {"SensorStatus": SENSORS_VALID, "Cycle": cycle}
             for (sig, _), pos in zip(binding.signals, positions, strict=True):
@@ -279,6 +286,9 @@ class Bridge:
                 values[sig] = min(max(x, lo), hi) if math.isfinite(x) else lo
             arb_id, data = sender.encode(values)
             self._send(arb_id, data, t_ns)
+            sent[binding.message] = data
+        for set_sender in self._set_senders:
+            self._send(*set_sender.encode(cycle, sent), t_ns)
 
     def _send_status(self, tick: int) -> None:
         values: dict[str, float | str] = {

@@ -42,6 +42,7 @@ from can_bridge.protocol.frames import (
     from_can_message,
     to_can_message,
 )
+from can_bridge.protocol.secoc import signed_sets
 from can_bridge.rt import CycleCost, UnknownFrames, realtime_section, tick_ns
 from can_bridge.trace import INTERNALS_TOPIC, TraceWriter
 from controller.app import ControlApp
@@ -138,7 +139,10 @@ class ControllerNode:
         self.protocol = protocol
         self.bus = bus
         self.app = app
-        self._sensor_messages = tuple(app.sensor_messages)
+        self._app_messages = tuple(app.sensor_messages)
+        # SecOC profile: a set is complete only with its authenticator (none when plain)
+        self._set_auth = signed_sets(protocol, self._app_messages)
+        self._sensor_messages = (*self._app_messages, *self._set_auth)
         self.dt_s = dt_s
         self.sensor_timeout_s = sensor_timeout_s
         self.max_cycles = max_cycles
@@ -284,7 +288,10 @@ class ControllerNode:
         self._frame_cycle = cycle
         if cycle == self._last_cycle or (self._deferred and cycle == self._deferred[0]):
             return  # a late sibling of the set already answered (e.g. after a corrupt frame)
-        status_ok = int(result.signals["SensorStatus"]) & SENSORS_VALID == SENSORS_VALID
+        status_ok = (
+            result.message in self._set_auth
+            or int(result.signals["SensorStatus"]) & SENSORS_VALID == SENSORS_VALID
+        )
         parts = self._pending.setdefault(cycle, {})
         parts[result.message] = dict(result.signals) if status_ok else {}
         if all(m in parts for m in self._sensor_messages):
@@ -349,6 +356,8 @@ class ControllerNode:
     def _step(self, cycle: int, parts: dict[str, dict[str, float]]) -> None:
         self._advance_tick(cycle)
         self._last_set_wall = time.monotonic()
+        if self._set_auth:  # the app gets its own messages only
+            parts = {m: parts[m] for m in self._app_messages}
         out = self.app.step(self.tick, parts)
         law_done_ns = time.monotonic_ns()
         self._send_command(cycle, out.command if out.ok else None)

@@ -355,12 +355,13 @@ def test_a_plant_without_an_overlay_cannot_turn_the_profile_on(
 # ---- bus load -----------------------------------------------------------------------------
 
 
-def test_bus_load_cost_is_three_bytes_on_the_valve_command() -> None:
+def test_bus_load_cost_is_three_bytes_on_the_command_and_one_frame_per_sensor_set() -> None:
     off, on = bus_load(PLAIN), bus_load(secured_layout(PLAIN))
     rate_hz = 1e6 / PLAIN.message("ValveCommand").cycle_time_us
     extra = (frame_bits_worst_case(8) - frame_bits_worst_case(5)) * rate_hz
+    extra += frame_bits_worst_case(8) * 1e6 / PLAIN.message("StickSensors").cycle_time_us
     assert on.bits_per_s - off.bits_per_s == pytest.approx(extra)
-    assert [m.name for m in on.messages] == [m.name for m in off.messages]
+    assert [m.name for m in on.messages] == [m.name for m in off.messages] + ["StickSensorsAuth"]
 
 
 # ---- a masquerading node on a lockstep co-simulation -----------------------------------------

@@ -106,7 +106,52 @@ def codec_costs(calls: int, repeats: int) -> dict[str, object]:
     medians = {
         key: statistics.median(r[key] for r in rows.values()) for key in next(iter(rows.values()))
     }
-    return {"compiled_available": compiled_codec.available(), "messages": rows, "median": medians}
+    return {
+        "compiled_available": compiled_codec.available(),
+        "messages": rows,
+        "median": medians,
+        "secoc": secoc_costs(calls, repeats),
+    }
+
+
+def secoc_costs(calls: int, repeats: int) -> dict[str, dict[str, float]]:
+    """µs per encode + MAC and per check + MAC verification of every authenticated frame
+    (docs/secoc.md): a secured command, and a sensor set's authenticator (its check with
+    the set's frames already accepted)."""
+    from can_bridge.protocol.secoc import CommandKey, SecuredProtocol, secured_plants, signed_sets
+
+    out = {}
+    n = calls * repeats
+    for plant in secured_plants():
+        proto = SecuredProtocol(
+            load_protocol(plant), CommandKey(bytes(16), source="bench"), freshness_window=300
+        )
+        names_all = [m.name for m in proto.plain.messages]
+        for name in proto.secured_messages:
+            if name not in signed_sets(proto, names_all):  # a secured message, same values
+                tx, values = proto.sender(name), typical_values(proto.message(name))
+                frames = iter([tx.encode(values) for _ in range(n)])
+                encode = lambda tx=tx, values=values: tx.encode(values)  # noqa: E731
+                rx = proto.receivers([name])
+            else:  # a set authenticator over one fixed set of its messages' frames
+                tx = proto.set_sender(name)
+                names = [m.name for m in tx.layout.covers]
+                covered = {
+                    m: proto.sender(m).encode(typical_values(proto.message(m))) for m in names
+                }
+                sent = {m: d for m, (_, d) in covered.items()}
+                frames = iter([tx.encode(7, sent) for _ in range(n)])
+                encode = lambda tx=tx, sent=sent: tx.encode(7, sent)  # noqa: E731
+                rx = proto.receivers([*names, name])
+                for m in names:
+                    rx.by_name[m].frames.put(m, 7, sent[m])
+            check = lambda rx=rx, frames=frames: rx.check(*next(frames))  # noqa: E731
+            out[f"{plant}:{name}"] = {
+                "encode_mac_us": per_call_us(encode, calls, repeats)["median_us"],
+                "check_verify_us": per_call_us(check, calls, repeats)["median_us"],
+            }
+            assert rx.by_name[name].accepted == n, rx.drops  # every frame checked verified
+    return out
 
 
 # ---- transport floor ----------------------------------------------------------------------
@@ -243,6 +288,11 @@ def print_report(codec: Mapping[str, object], floor: Mapping[str, object] | None
             f"  {name:34} {r['encode_cantools_us']:7.2f} -> {r['encode_compiled_us']:6.2f}"
             f"  {r['check_cantools_us']:7.2f} -> {r['check_compiled_us']:6.2f}"
             f"   ×{r['encode_speedup']:5.1f} ×{r['check_speedup']:5.1f}"
+        )
+    for name, r in dict(codec.get("secoc") or {}).items():
+        print(
+            f"  SecOC {name:28} encode+MAC {r['encode_mac_us']:6.2f}  "
+            f"check+verify {r['check_verify_us']:6.2f}"
         )
     if floor is None:
         return

@@ -24,7 +24,7 @@ import pytest
 from cryptography.hazmat.primitives.ciphers import algorithms
 from cryptography.hazmat.primitives.cmac import CMAC
 
-from can_bridge.protocol import RxResult, RxStatus, load_protocol
+from can_bridge.protocol import RxResult, RxStatus, frame_bits_worst_case, load_protocol
 from can_bridge.protocol.codec import Sender
 from can_bridge.protocol.frames import from_can_message, to_can_message
 from can_bridge.protocol.secoc import (
@@ -473,3 +473,17 @@ while time.monotonic() - t0 < 120:
         bus.send(can.Message(arbitration_id=arb_id, data=bytes.fromhex(data), is_extended_id=True))
         time.sleep(0.01)
 """
+
+
+def test_bus_load_secoc_shows_the_set_frame_and_the_extra_bits(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from hilcan.cli import main
+
+    assert main(["bus-load", "--secoc"]) == 0
+    out = capsys.readouterr().out
+    rows = {line.split()[0]: line.split() for line in out.splitlines() if line.strip()}
+    assert rows[AUTH][1:3] == ["0x0cff1221", "8"]
+    hz = 1e6 / PLAIN.message("ValveCommand").cycle_time_us
+    extra = (frame_bits_worst_case(8) - frame_bits_worst_case(5) + frame_bits_worst_case(8)) * hz
+    assert f"+{extra:.0f} bit/s over the plain protocol's" in out

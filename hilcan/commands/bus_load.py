@@ -43,6 +43,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         action="store_true",
         help="also show 250k, 500k and 1M bit/s",
     )
+    parser.add_argument(
+        "--secoc",
+        action="store_true",
+        help="with the plant's authenticated (SecOC-style) layout: signed commands and "
+        "sensor sets (docs/secoc.md)",
+    )
     return parser
 
 
@@ -93,6 +99,19 @@ def format_table(loads: list[BusLoad], title: str) -> str:
 def run(args: argparse.Namespace) -> int:
     """Print the bus-load table; exit status 0 (a high load is reported, not an error)."""
     protocol = load_protocol(args.dbc if args.dbc else args.plant or DEFAULT_PROTOCOL)
+    secoc = ""
+    if args.secoc:
+        from can_bridge.protocol.secoc import overlay_path, secured_layout
+
+        plain = bus_load(protocol)
+        protocol = secured_layout(protocol)
+        secured = bus_load(protocol)
+        secoc = (
+            f"\nauthenticated layout {overlay_path(protocol.name)}: "
+            f"+{secured.bits_per_s - plain.bits_per_s:.0f} bit/s over the plain protocol's "
+            f"{plain.bits_per_s:.0f} (+{(secured.load - plain.load) * 100:.2f} points "
+            f"at {protocol.bitrate} bit/s)"
+        )
     bitrates = list(args.bitrate or [protocol.bitrate])
     if args.standard_bitrates:
         bitrates += [b for b in STANDARD_BITRATES if b not in bitrates]
@@ -104,5 +123,5 @@ def run(args: argparse.Namespace) -> int:
         f"{protocol.bitrate} bit/s{fd}; 29-bit data frames, worst-case bit stuffing, "
         f"exact cycle times"
     )
-    print(format_table(loads, title))
+    print(format_table(loads, title) + secoc)
     return 0

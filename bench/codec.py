@@ -289,11 +289,11 @@ def print_report(codec: Mapping[str, object], floor: Mapping[str, object] | None
             f"  {r['check_cantools_us']:7.2f} -> {r['check_compiled_us']:6.2f}"
             f"   ×{r['encode_speedup']:5.1f} ×{r['check_speedup']:5.1f}"
         )
-    for name, r in dict(codec.get("secoc") or {}).items():
-        print(
-            f"  SecOC {name:28} encode+MAC {r['encode_mac_us']:6.2f}  "
-            f"check+verify {r['check_verify_us']:6.2f}"
-        )
+    secoc = dict(codec.get("secoc") or {})
+    if secoc:
+        print(f"  {'SecOC-style profile (µs, median)':34} {'encode+MAC':>18} {'check+verify':>18}")
+    for name, r in secoc.items():
+        print(f"  {name:34} {r['encode_mac_us']:18.2f} {r['check_verify_us']:18.2f}")
     if floor is None:
         return
     print("\n== transport floor: bare python-can ping-pong (µs round trip)")

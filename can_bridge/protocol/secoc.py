@@ -19,6 +19,12 @@ CRC is computed last, over all bytes, MAC included, so corruption on the wire is
 still reported as a CRC failure and only a frame that is intact but not
 authentic as :attr:`~can_bridge.protocol.RxStatus.AUTH_FAILED`.
 
+A sensor set is signed as a whole: the overlay adds a *set authenticator*
+message (its ``SecOCSignedSet`` attribute names the messages it covers), sent
+after the set, whose MAC covers every frame of the set as sent. The controller
+completes a set only when its authenticator verifies over the frames it
+accepted (:class:`SetSender`, :class:`SetReceiver`, :class:`CoveredReceiver`).
+
 Freshness: the full freshness value is a per-message frame counter, 0 for the
 first frame of a session. What the frame carries of it is the Profile 1 alive
 counter, ``freshness mod 15``: the counter is already there, so all the free bits
@@ -29,6 +35,11 @@ candidates in turn (one MAC per 15 frames of window). A frame that is not
 authentic never touches the E2E counter state, so a forger cannot push the real
 controller's next frame out as a repetition. See docs/secoc.md for what this
 protects against and what it costs.
+
+Sessions: with a state folder (:class:`SessionStore`) the full freshness value
+is ``session << 32 | n``; a sender takes a new session at every start, a
+receiver accepts only sessions newer than the last one it stored, so frames
+recorded in an earlier session are refused.
 
 >>> from can_bridge.protocol import load_protocol
 >>> key = CommandKey(bytes(range(16)), source="example")
@@ -450,11 +461,11 @@ class SetLayout:
     covers: tuple[MessageSpec, ...]
     mac_offset: int
     mac_bytes: int
+    #: Names of the covered messages, in MAC order.
+    names: tuple[str, ...] = dataclasses.field(init=False)
 
-    @property
-    def names(self) -> tuple[str, ...]:
-        """Names of the covered messages."""
-        return tuple(m.name for m in self.covers)
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "names", tuple(m.name for m in self.covers))
 
 
 def overlay_path(plant: str) -> Path:
@@ -1214,7 +1225,8 @@ class SetReceiver(SecuredReceiver):
         assert isinstance(layout, SetLayout)
         cycle = int(signals[CYCLE_SIGNAL])
         got = self.frames.get(cycle)
-        missing = [n for n in layout.names if n not in got]
-        if missing:
+        try:
+            return b"".join([got[n] for n in layout.names]) + data[1 : layout.mac_offset]
+        except KeyError:
+            missing = [n for n in layout.names if n not in got]
             return f"set of cycle {cycle} incomplete: no {', '.join(missing)} accepted"
-        return b"".join(got[n] for n in layout.names) + data[1 : layout.mac_offset]

@@ -43,7 +43,7 @@ import can
 from can_bridge.mapping import Mapping
 from can_bridge.protocol import Protocol, RxStatus
 from can_bridge.protocol.frames import SENSORS_VALID, from_can_message, to_can_message
-from can_bridge.protocol.secoc import signed_sets
+from can_bridge.protocol.secoc import set_senders
 from can_bridge.rt import (
     CycleCost,
     UnknownFrames,
@@ -218,10 +218,7 @@ class Bridge:
         self.status_every = max(1, round(STATUS_EVERY_S / dt_s))
         self._senders = [(s, protocol.sender(s.message)) for s in mapping.sensors]
         # SecOC profile: the authenticator frame sent after each sensor set (none when plain)
-        self._set_senders = [
-            protocol.set_sender(name)  # type: ignore[attr-defined]
-            for name in signed_sets(protocol, [s.message for s in mapping.sensors])
-        ]
+        self._set_senders = set_senders(protocol, [s.message for s in mapping.sensors])
         self._status_sender = protocol.sender(mapping.status)
         self._command_rx = protocol.receiver(mapping.command)
         self._command_modes = self._command_rx.spec.choices("Mode")

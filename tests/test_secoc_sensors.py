@@ -10,6 +10,7 @@ rogue node forging sensor sets, in one process and across processes.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import os
@@ -453,10 +454,17 @@ def test_signed_sensors_and_sessions_across_processes(tmp_path: Path) -> None:
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     run3 = TraceReader(tmp_path / "s3.mcap")
-    bridge = json.loads(run3.metadata()["bridge_summary"]["json"])["frames_dropped"]
-    assert controller_drops(run3).get("auth_failed", 0) >= 50, controller_drops(run3)
-    assert bridge.get("auth_failed", 0) >= 50, bridge
-    assert forged_sets_acted_on(run3)[1] >= 100  # a replay costs cycles, it moves nothing
+    # every replayed frame that reached a node was refused for its MAC and freshness
+    replayed = {f"{arb_id:08X}#{data.upper()}" for arb_id, data in recorded}
+    dropped = [
+        e["detail"]
+        for _, _, e in run3.messages([EVENTS_TOPIC])
+        if e["kind"] == "frame_dropped" and e["detail"].get("frame") in replayed
+    ]
+    assert {d["reason"] for d in dropped} == {"auth_failed"}
+    by_message = collections.Counter(d["message"] for d in dropped)
+    assert by_message[AUTH] >= 50, by_message  # at the controller
+    assert by_message["ValveCommand"] >= 50, by_message  # at the valve ECU
     assert (state / f"stick_cylinder.{AUTH}.rx").read_text() == "3\n"
     assert (state / "stick_cylinder.ValveCommand.rx").read_text() == "3\n"
 
@@ -487,3 +495,19 @@ def test_bus_load_secoc_shows_the_set_frame_and_the_extra_bits(
     hz = 1e6 / PLAIN.message("ValveCommand").cycle_time_us
     extra = (frame_bits_worst_case(8) - frame_bits_worst_case(5) + frame_bits_worst_case(8)) * hz
     assert f"+{extra:.0f} bit/s over the plain protocol's" in out
+
+
+def test_the_codec_bench_reports_each_authenticated_frame(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from bench.codec import codec_costs, print_report
+
+    codec = codec_costs(20, 2)
+    assert set(codec["secoc"]) == {"stick_cylinder:ValveCommand", f"stick_cylinder:{AUTH}"}
+    for row in codec["secoc"].values():
+        assert 0 < row["encode_mac_us"] < 1e4
+        assert 0 < row["check_verify_us"] < 1e4
+    print_report(codec, None)
+    out = capsys.readouterr().out
+    assert "SecOC-style profile" in out
+    assert f"stick_cylinder:{AUTH}" in out

@@ -682,6 +682,14 @@ def signed_sets(protocol: Protocol, messages: Iterable[str]) -> tuple[str, ...]:
     return tuple(name for name, (_, layout) in protocol._sets.items() if set(layout.names) & chosen)
 
 
+def set_senders(protocol: Protocol, messages: Iterable[str]) -> list[SetSender]:
+    """A :class:`SetSender` for each of :func:`signed_sets` (none for a plain protocol);
+    each starts a new session."""
+    if not isinstance(protocol, SecuredProtocol):
+        return []
+    return [protocol.set_sender(name) for name in signed_sets(protocol, messages)]
+
+
 # --------------------------------------------------------------------------- protocol
 
 

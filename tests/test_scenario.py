@@ -46,6 +46,7 @@ SHIPPED_PAYLOAD = (
     "payload_impulse",
     "payload_impulse_classic",  # on the classic CAN fallback (tests/test_payload_classic.py)
     "payload_impulse_conventional",
+    "payload_impulse_inner_outer",
     "payload_static_hold",
 )
 #: The backhoe's scenarios (checked in tests/test_backhoe_control.py).

@@ -9,8 +9,9 @@ for ``hilcan run --plot`` and ``hilcan trace plot``.
 
 from __future__ import annotations
 
+import inspect
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -74,13 +75,15 @@ def scenario_presets(reader: TraceReader) -> tuple[str, ...]:
     return tuple(str(n) for n in names) if isinstance(names, list) else ()
 
 
-def draw(name: str, reader: TraceReader) -> Figure:
-    """Draw preset ``name`` from the trace.
+def draw(name: str, reader: TraceReader, others: Sequence[TraceReader] = ()) -> Figure:
+    """Draw preset ``name`` from the trace, with ``others`` (more runs) on it when the
+    preset compares runs (it takes an ``others`` argument).
 
     Raises
     ------
     ConfigError
-        Unknown preset (the message lists the presets of the trace's plant, or all).
+        Unknown preset (the message lists the presets of the trace's plant, or all), or
+        other runs given to a preset that draws one.
     """
     plant = plant_of(reader)
     program = program_of(reader)
@@ -91,4 +94,9 @@ def draw(name: str, reader: TraceReader) -> Figure:
     if name not in known:
         where = f" of plant {plant!r}" if plant is not None else ""
         raise ConfigError(f"unknown preset {name!r}; presets{where}: {', '.join(known)}")
-    return known[name](reader)
+    preset = known[name]
+    if not others:
+        return preset(reader)
+    if "others" not in inspect.signature(preset).parameters:
+        raise ConfigError(f"preset {name!r} draws one run; it takes no other runs (--with)")
+    return preset(reader, others=others)

@@ -31,6 +31,7 @@ from controller.plants.payload_arm import (
     target_velocity,
 )
 from hilcan import launcher
+from hilcan.cli import main
 from hilcan.errors import ConfigError
 from hilcan.figures import draw
 from hilcan.scenario import load_scenario
@@ -359,6 +360,26 @@ def test_inner_loop_holds_the_target_against_friction_the_model_lacks(tmp_path: 
         ratios[law] = peak["ratio"]
     assert ratios["proposed"] < 0.9, ratios
     assert abs(1.0 - ratios["inner_outer"]) < 0.5 * abs(1.0 - ratios["proposed"]), ratios
+
+
+def test_fig4_draws_both_laws_on_one_plot(
+    impulse_run: tuple[Path, dict[str, object]],
+    conventional_run: tuple[Path, dict[str, object]],
+    tmp_path: Path,
+) -> None:
+    """The issue's "show both on one plot": the proposed law's Fig 4 with the conventional
+    run's measured velocity drawn on it (``hilcan trace plot --preset aghili_fig4 --with``)."""
+    alone = draw("aghili_fig4", TraceReader(impulse_run[0]))
+    both = draw("aghili_fig4", TraceReader(impulse_run[0]), [TraceReader(conventional_run[0])])
+    labels = [line.get_label() for ax in both.axes for line in ax.get_lines()]
+    assert "measured v_x_m_s (conventional)" in labels
+    assert len(labels) == sum(len(ax.get_lines()) for ax in alone.axes) + 1
+    with pytest.raises(ConfigError, match="draws one run"):
+        draw("payload_wrench", TraceReader(impulse_run[0]), [TraceReader(conventional_run[0])])
+    out = tmp_path / "fig4.png"
+    cli = ["trace", "plot", str(impulse_run[0]), "--preset", "aghili_fig4"]
+    assert main([*cli, "--with", str(conventional_run[0]), "-o", str(out)]) == 0
+    assert out.stat().st_size > 10_000
 
 
 def test_presets_draw(impulse_run: tuple[Path, dict[str, object]], tmp_path: Path) -> None:

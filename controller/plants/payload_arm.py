@@ -45,7 +45,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import xml.etree.ElementTree as ET
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
@@ -826,14 +826,27 @@ def run_metrics(reader: TraceReader) -> dict[str, object]:
 # --------------------------------------------------------------------------- figures
 
 
-def aghili_fig4(reader: TraceReader) -> Figure:
+def aghili_fig4(reader: TraceReader, others: Sequence[TraceReader] = ()) -> Figure:
     """Aghili Fig 4: the payload's measured velocities against the target model's (6),
-    simulated from the applied wrench, and the conventional law's apparent model (M_d + M_p)."""
+    simulated from the applied wrench, and the conventional law's apparent model (M_d + M_p).
+
+    ``others``: more runs of the same pulses (e.g. the conventional law's, or the inner/outer
+    loops'), whose measured velocities are drawn beside, labelled by their law.
+    """
     fig, (top, bottom) = new_figure(2)
     spec = _spec_of(reader)
     data = _aligned(reader)
     if spec is None or data is None:
         return fig
+    for other in others:
+        other_spec, other_data = _spec_of(other), _aligned(other)
+        if other_spec is None or other_data is None:
+            continue
+        for k in range(6):
+            if np.any(other_data["force"][:, k] != 0.0):
+                ax = top if k < 3 else bottom
+                label = f"measured {VELOCITY_NAMES[k]} ({other_spec.law})"
+                ax.plot(other_data["t"], other_data["nu"][:, k], "-.", label=label)
     t, force, nu = data["t"], data["force"], data["nu"]
     dt = float(np.median(np.diff(t)))
     target = target_velocity(force, dt, spec.m_d, spec.damping_time_s)

@@ -47,6 +47,16 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         help="a figure of the plant's paper (stick cylinder: fig3 fig5 fig6 fig7 fig8; two-link "
         "arm: lanzon_fig7 lanzon_fig24); default: the presets the trace's scenario names",
     )
+    plot.add_argument(
+        "--with",
+        dest="others",
+        action="append",
+        type=Path,
+        default=[],
+        metavar="TRACE",
+        help="another run drawn on the same preset, for presets that compare runs (payload "
+        "arm: aghili_fig4, e.g. the conventional law's run beside the proposed one's)",
+    )
     plot.add_argument("-o", "--out", type=Path, help="PNG file (default: TRACE-<preset>.png)")
     plot.add_argument("--dpi", type=int, default=120)
 
@@ -284,6 +294,8 @@ def _plot(args: argparse.Namespace) -> int:
 
     if args.signal and args.preset:
         raise ConfigError("give either --signal or --preset, not both")
+    if args.others and not args.preset:
+        raise ConfigError("--with draws other runs on a preset: give --preset too")
     signals = [plots.Signal.parse(s) for s in args.signal]
     reader = open_trace(args.trace)
     if signals:
@@ -304,7 +316,8 @@ def _plot(args: argparse.Namespace) -> int:
         raise ConfigError(f"the scenario names {len(names)} presets; -o takes one: give --preset")
     for name in names:
         out = args.out or args.trace.with_name(f"{args.trace.stem}-{name}.png")
-        plots.save_png(figures.draw(name, reader), out, dpi=args.dpi)
+        others = [open_trace(p) for p in args.others]
+        plots.save_png(figures.draw(name, reader, others), out, dpi=args.dpi)
         print(f"wrote {out}")
     return 0
 

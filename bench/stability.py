@@ -27,6 +27,7 @@ writes the table). docs/stability.md carries the tables.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import tempfile
@@ -46,6 +47,51 @@ from hilcan.scenario import load_scenario
 SETTLED_RATIO = 0.3
 
 STEP_S = 0.5
+#: The stick cylinder's l₀ steps 5 mm up at STEP_S and back down at DOWN_S (s): a limit cycle
+#: that coexists with a stable rest (a disturbance beyond an unstable cycle's amplitude
+#: reaches it) may be reached from one side only.
+DOWN_S = 2.5
+#: The step of l₀, m: each set is run twice, stepping up first and stepping down first.
+STEP_M = 0.005
+#: Run length of a stick-cylinder set, s.
+DURATION_S = 5.0
+#: The pulse's period, s: longer than the run (one step up, one down).
+PERIOD_S = 100.0
+
+
+def classify(
+    t_s: np.ndarray, x: np.ndarray, steps: tuple[float, ...], end_s: float
+) -> tuple[str, float]:
+    """The co-simulation's class, the same code for every set of both plants (a stick
+    cylinder set is run twice, stepping up first and down first, and takes the worse).
+
+    After each step of the trajectory (at ``steps``, the run ending at ``end_s``) the
+    peak-to-peak of ``x`` (the contact force) in the 0.9 s before the next step (or the end)
+    is set against that in the 0.9 s from 0.1 s after the step: **settles** when every ratio
+    is below :data:`SETTLED_RATIO`, else **oscillates** (growing, or sustained: a limit
+    cycle, or an unstable loop held by the valve's saturation or by loss of contact).
+
+    Returns
+    -------
+    tuple
+        The class and the largest ratio.
+    """
+    bounds = (*steps, end_s)
+    ratios = [
+        oscillation_ratio(t_s, x, (a + 0.1, a + 1.0), (b - 0.9, b))
+        for a, b in itertools.pairwise(bounds)
+    ]
+    worst = max(ratios)
+    return ("settles" if worst < SETTLED_RATIO else "oscillates"), worst
+
+
+def dominant_hz(t_s: np.ndarray, x: np.ndarray, window: tuple[float, float]) -> float:
+    """The strongest frequency of ``x`` in ``window`` (Hann-windowed FFT), Hz."""
+    sel = (t_s >= window[0]) & (t_s < window[1])
+    v = x[sel] - x[sel].mean()
+    spectrum = np.abs(np.fft.rfft(v * np.hanning(len(v))))
+    return float(np.fft.rfftfreq(len(v), float(np.median(np.diff(t_s[sel]))))[np.argmax(spectrum)])
+
 
 TEMPLATE = """\
 name = "{name}"
@@ -72,9 +118,9 @@ k_d_n_per_m = {k_d:g}
 [trajectory]
 kind = "pulse"
 base_m = 0.47
-amplitude_m = 0.005
-period_s = 1000.0
-duty = 0.5
+amplitude_m = {amplitude:g}
+period_s = {period:g}
+duty = {duty:g}
 rise_s = 0.01
 start_s = {step:g}
 """
@@ -90,8 +136,10 @@ class ParameterSet:
     b_d_n_s_per_m: float
     k_d_n_per_m: float = 1.0e5
 
-    def scenario_text(self, duration_s: float, rate_hz: float = 300.0) -> str:
-        """The scenario file of this set."""
+    def scenario_text(
+        self, duration_s: float, rate_hz: float = 300.0, step_m: float = STEP_M
+    ) -> str:
+        """The scenario file of this set (l₀ steps by ``step_m`` and back, m)."""
         return TEMPLATE.format(
             name=self.name,
             k_e=self.k_e_n_per_m,
@@ -101,6 +149,9 @@ class ParameterSet:
             duration=duration_s,
             rate=rate_hz,
             step=STEP_S,
+            period=PERIOD_S,
+            duty=(DOWN_S - STEP_S) / PERIOD_S,
+            amplitude=step_m,
         )
 
 
@@ -130,47 +181,74 @@ SETS: tuple[ParameterSet, ...] = (
 )
 
 
-def check(ps: ParameterSet, work: Path, duration_s: float = 4.0) -> dict[str, object]:
+def check(ps: ParameterSet, work: Path, duration_s: float = DURATION_S) -> dict[str, object]:
     """Analysis and co-simulation of one set.
 
     Returns
     -------
     dict
-        The set, the analysis (verdict, largest closed-loop pole modulus, its frequency,
-        margins), the co-simulation (force ratio, class) and whether they agree.
+        The set, the linear analysis (verdict, largest closed-loop pole modulus, its
+        frequency, margins), the describing-function analysis (verdict, limit cycle), the
+        co-simulation (force ratio, class, frequency) and whether they agree.
     """
-    path = work / f"{ps.name}.toml"
-    path.write_text(ps.scenario_text(duration_s))
-    scenario = load_scenario(path)
-    result = analyse(loop_parameters(scenario))
-    eq35 = analyse(loop_parameters(scenario, position_model="eq35"))
-    trace = work / f"{ps.name}.mcap"
-    launcher.run(
-        scenario, BusConfig(interface="virtual"), trace, show_progress=False, say=lambda *a: None
+    from controller.describing import analyse_nonlinear
+    from controller.stability import law_z
+    from hilcan.commands.analyze import _plant_defaults
+
+    runs = []
+    for sign, label in ((1.0, "up"), (-1.0, "down")):
+        path = work / f"{ps.name}-{label}.toml"
+        path.write_text(ps.scenario_text(duration_s, step_m=sign * STEP_M))
+        scenario = load_scenario(path)
+        trace = work / f"{ps.name}-{label}.mcap"
+        launcher.run(
+            scenario,
+            BusConfig(interface="virtual"),
+            trace,
+            show_progress=False,
+            say=lambda *a: None,
+        )
+        t, f = TraceReader(trace).series(TRUTH_TOPIC, "load_pin_force_N")
+        runs.append((*classify(t, f, (STEP_S, DOWN_S), duration_s), t, f))
+    verdict, ratio, t, f = max(runs, key=lambda r: r[1])  # the run farthest from settling
+    p = loop_parameters(scenario)
+    result = analyse(p)
+    plant = _plant_defaults("stick_cylinder") | {
+        k: float(v) for k, v in scenario.plant_parameters.items()
+    }
+    df = analyse_nonlinear(p, plant, law_z(p))
+    settles = verdict == "settles"
+    late = max(
+        ((STEP_S, DOWN_S), (DOWN_S, duration_s)),
+        key=lambda w: np.ptp(f[(t >= w[1] - 0.9) & (t < w[1])]),
     )
-    t, f = TraceReader(trace).series(TRUTH_TOPIC, "load_pin_force_N")
-    ratio = oscillation_ratio(t, f, (STEP_S + 0.1, STEP_S + 1.1), (duration_s - 1.0, duration_s))
-    settles = ratio < SETTLED_RATIO
+    cycle = df.cycle
     return {
         "set": ps.name,
         "K_e N/m": ps.k_e_n_per_m,
         "M_D kg": ps.m_d_kg,
         "B_D N s/m": ps.b_d_n_s_per_m,
-        "K_D N/m": ps.k_d_n_per_m,
-        "analysis": "stable" if result.stable else "unstable",
+        "linear": "stable" if result.stable else "unstable",
         "max |z|": round(abs(result.dominant_pole), 4),
         "pole Hz": round(result.dominant_hz, 1),
         "gain margin dB": round(result.margins.gain_db, 1),
         "phase margin deg": round(result.margins.phase_deg, 1),
+        "analysis": df.verdict,
+        "r max": round(float(df.balance.crossover_gain.max()), 2),
+        "cycle Hz": round(cycle.hz, 1) if cycle is not None else math.nan,
+        "cycle e mm": round(1e3 * cycle.amplitude_m, 2) if cycle is not None else math.nan,
+        "cycle f N": round(cycle.force_amplitude_n) if cycle is not None else math.nan,
         "force ptp ratio late/early": round(ratio, 3),
-        "co-simulation": "settles" if settles else "oscillates",
-        "agree": settles == result.stable,
-        "eq 35 model": "stable" if eq35.stable else "unstable",
-        "eq 35 agrees": settles == eq35.stable,
+        "co-simulation": verdict,
+        "co-sim Hz": round(dominant_hz(t, f, (late[1] - 0.9, late[1])), 1)
+        if not settles
+        else math.nan,
+        "agree": settles == (df.verdict == "stable"),
+        "linear agrees": settles == result.stable,
     }
 
 
-def table(sets: tuple[ParameterSet, ...] = SETS, duration_s: float = 4.0) -> list[dict]:
+def table(sets: tuple[ParameterSet, ...] = SETS, duration_s: float = DURATION_S) -> list[dict]:
     """Every set of ``sets`` (see :func:`check`)."""
     with tempfile.TemporaryDirectory() as tmp:
         return [check(ps, Path(tmp), duration_s) for ps in sets]
@@ -179,6 +257,9 @@ def table(sets: tuple[ParameterSet, ...] = SETS, duration_s: float = 4.0) -> lis
 # --------------------------------------------------------------------------- the backhoe
 
 BACKHOE_STEP_S = 1.8
+#: Run length of a backhoe set, s: a stiff-ground oscillation excited by the step can take
+#: 3 s to die out (near-kn-1.2e7), so the last second is 6 s after the step.
+BACKHOE_DURATION_S = 8.0
 #: A tip that ends farther than this from the analysed pose has run away (m).
 DRIFT_M = 0.02
 
@@ -263,7 +344,9 @@ BACKHOE_SETS: tuple[BackhoeSet, ...] = tuple(
 )
 
 
-def check_backhoe(ps: BackhoeSet, work: Path, duration_s: float = 5.0) -> dict[str, object]:
+def check_backhoe(
+    ps: BackhoeSet, work: Path, duration_s: float = BACKHOE_DURATION_S
+) -> dict[str, object]:
     """Analysis (eq 30) and co-simulation of one backhoe set (see the module's docstring)."""
     from controller.stability import analyse_task
     from hilcan.commands.analyze import _plant_defaults
@@ -275,16 +358,14 @@ def check_backhoe(ps: BackhoeSet, work: Path, duration_s: float = 5.0) -> dict[s
     plant = _plant_defaults("backhoe") | dict(scenario.plant_parameters)
     p, _ = program.loop_parameters(scenario, plant)
     result = analyse_task(p)
-    pd = analyse_task(program.loop_parameters(scenario, plant, model_name="pd")[0])
+    df_verdict, cycle, r_max = program.nonlinear_verdict(scenario, plant, p, result)
     trace = work / f"{ps.name}.mcap"
     launcher.run(
         scenario, BusConfig(interface="virtual"), trace, show_progress=False, say=lambda *a: None
     )
     reader = TraceReader(trace)
     t, f = reader.series(TRUTH_TOPIC, "ground_force_z_N")
-    ratio = oscillation_ratio(
-        t, f, (BACKHOE_STEP_S + 0.1, BACKHOE_STEP_S + 1.1), (duration_s - 1.0, duration_s)
-    )
+    settled, ratio = classify(t, f, (BACKHOE_STEP_S,), duration_s)
     # where eq 12 puts the settled tip (x_e where it entered the ground), against the run
     from controller.plants.backhoe import _aligned, _run_numbers, dc_check
 
@@ -295,27 +376,28 @@ def check_backhoe(ps: BackhoeSet, work: Path, duration_s: float = 5.0) -> dict[s
     else:
         dc = dc_check(data, *numbers, window)
         drift = float(np.max(np.abs(dc["measured"][:2] - dc["predicted"][:2])))
-    verdict = (
-        "diverges" if drift > DRIFT_M else ("settles" if ratio < SETTLED_RATIO else "oscillates")
-    )
+    verdict = "diverges" if drift > DRIFT_M else settled
     m = result.margins
+    settles = verdict == "settles"
     return {
         "set": ps.name,
         "pose (x, z, phi)": "(" + ", ".join(f"{v:g}" for v in POSES[ps.pose]) + ")",
         "K_n N/m": ps.k_n_n_per_m,
         "M_D (x, z, phi)": "/".join(f"{v:g}" for v in np.diag(p.m_d)),
         "condition": "holds" if result.condition_holds else "violated",
-        "analysis": "stable" if result.stable else "unstable",
+        "linear": "stable" if result.stable else "unstable",
         "max |z|": round(abs(result.dominant_pole or 0.0), 4),
         "pole Hz": round(result.dominant_hz, 1),
         "gain margin dB": round(m.gain_db, 1),
         "phase margin deg": round(m.phase_deg, 1),
+        "analysis": df_verdict,
+        "r max": round(r_max, 2),
+        "cycle Hz": round(cycle.hz, 1) if cycle is not None else math.nan,
         "force ptp ratio late/early": round(ratio, 3),
         "tip drift mm": round(1e3 * drift, 1),
         "co-simulation": verdict,
-        "agree": (verdict == "settles") == result.stable,
-        "pd model": "stable" if pd.stable else "unstable",
-        "pd agrees": (verdict == "settles") == pd.stable,
+        "agree": settles == (df_verdict == "stable"),
+        "linear agrees": settles == result.stable,
     }
 
 
@@ -372,7 +454,7 @@ def identify_poles(work: Path) -> dict[str, float]:
 
 
 def backhoe_table(
-    sets: tuple[BackhoeSet, ...] = BACKHOE_SETS, duration_s: float = 5.0
+    sets: tuple[BackhoeSet, ...] = BACKHOE_SETS, duration_s: float = BACKHOE_DURATION_S
 ) -> list[dict]:
     """Every set of ``sets`` (see :func:`check_backhoe`)."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -392,7 +474,10 @@ def markdown(rows: list[dict]) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
-        "--duration", type=float, default=4.0, help="run length, s (the backhoe's 1 s longer)"
+        "--duration",
+        type=float,
+        default=BACKHOE_DURATION_S,
+        help=f"run length of a backhoe set, s (default {BACKHOE_DURATION_S:g})",
     )
     parser.add_argument("--json", type=Path, metavar="PATH", help="write the rows as JSON")
     parser.add_argument(
@@ -416,22 +501,26 @@ def main(argv: list[str] | None = None) -> int:
     out: dict[str, list[dict]] = {}
     ok = True
     if args.plant in ("stick_cylinder", "all"):
-        rows = out["stick_cylinder"] = table(duration_s=args.duration)
+        rows = out["stick_cylinder"] = table()
         print(markdown(rows))
         agree = sum(bool(r["agree"]) for r in rows)
-        agree35 = sum(bool(r["eq 35 agrees"]) for r in rows)
-        print(f"\nanalysis (pd model) and co-simulation agree on {agree} of {len(rows)} sets")
-        print(f"with P = a/(s+a) and the spool lag (eq35 model): {agree35} of {len(rows)}")
+        agree_lin = sum(bool(r["linear agrees"]) for r in rows)
+        print(
+            f"\nthe describing-function analysis and the co-simulation agree on {agree} of "
+            f"{len(rows)} sets"
+        )
+        print(f"the linear eq 10 (pd model) alone: {agree_lin} of {len(rows)}")
         ok &= agree == len(rows)
     if args.plant in ("backhoe", "all"):
-        rows = out["backhoe"] = backhoe_table(duration_s=args.duration + 1.0)
+        rows = out["backhoe"] = backhoe_table(duration_s=args.duration)
         print(markdown(rows))
         agree = sum(bool(r["agree"]) for r in rows)
-        agree_pd = sum(bool(r["pd agrees"]) for r in rows)
+        agree_lin = sum(bool(r["linear agrees"]) for r in rows)
         print(
-            f"\nbackhoe: eq 30 (hydraulic model) and co-simulation agree on {agree} of {len(rows)}"
+            f"\nbackhoe: eq 30 with the valves' describing functions and the co-simulation "
+            f"agree on {agree} of {len(rows)}"
         )
-        print(f"with the cylinders as velocity sources (pd model): {agree_pd} of {len(rows)}")
+        print(f"the linear eq 30 (hydraulic model) alone: {agree_lin} of {len(rows)}")
         ok &= agree == len(rows)
     if args.json:
         args.json.write_text(json.dumps(out if args.plant == "all" else rows, indent=2))

@@ -65,9 +65,11 @@ __all__ = [
     "characteristic_loci",
     "closed_loop_poles",
     "continuous_loop",
+    "cylinder_space",
     "discrete_loop",
     "frequency_grid",
     "frequency_response",
+    "law_z",
     "loci_margins",
     "loop_gain_margin",
     "margins",
@@ -111,6 +113,11 @@ class LoopParameters:
         and wire time on the CAN bus, :mod:`can_bridge.wire`), s; 0: the ideal bus. It
         becomes whole periods of delay plus a fraction of one (modified z-transform of the
         held command).
+    us_extend_v, us_retract_v : float
+        Deadband compensation ``u_s`` of eq 34 (V), for the describing-function analysis
+        (:mod:`controller.describing`); the linear loop takes it as cancelling the overlap.
+    u_limit_v : float
+        The command's saturation, V (describing-function analysis).
     """
 
     m_d_kg: float
@@ -126,6 +133,9 @@ class LoopParameters:
     valve_lag_s: float = 0.0
     position_model: str = "pd"
     bus_delay_s: float = 0.0
+    us_extend_v: float = 1.0
+    us_retract_v: float = -1.3
+    u_limit_v: float = 5.0
 
     def __post_init__(self) -> None:
         numbers = {k: v for k, v in vars(self).items() if k != "position_model"}
@@ -134,7 +144,7 @@ class LoopParameters:
             for name, value in numbers.items()
             if not math.isfinite(value)
         ]
-        for name in ("m_d_kg", "k_d_n_per_m", "pole_per_s", "dt_s"):
+        for name in ("m_d_kg", "k_d_n_per_m", "pole_per_s", "dt_s", "u_limit_v"):
             if not numbers[name] > 0.0:
                 problems.append(f"{name} must be > 0, got {numbers[name]!r}")
         for name in (
@@ -255,6 +265,11 @@ def _controller_z(p: LoopParameters) -> tuple[NDArray[np.float64], NDArray[np.fl
         + p.k_d_n_per_m * T * T * np.array([1.0, 0.0, 0.0])
     )
     return np.polymul(pinv_num, h_num), np.polymul(pinv_den, h_den)
+
+
+def law_z(p: LoopParameters) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The law of eq 38 as it runs, ``K(z) = P̂⁻¹(z) H(z)`` (m/N): numerator, denominator."""
+    return _controller_z(p)
 
 
 def _zoh(a: NDArray, b: NDArray, dt_s: float) -> tuple[NDArray, NDArray]:
@@ -674,6 +689,31 @@ def oscillation_ratio(
 # runs them); the command held over the period (ZOH).
 
 
+def cylinder_space(
+    j_r: NDArray[np.float64], j_c: NDArray[np.float64], d: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The arm in cylinder space (eq 19): ``J = J_R J_c`` and ``M_R = J_cᵀ D J_c``.
+
+    The one implementation of eq 19, for the law (:class:`controller.plants.backhoe.Pose`)
+    and for the analysis (:class:`TaskLoopParameters`).
+
+    Parameters
+    ----------
+    j_r : (n, n) array
+        Arm Jacobian J_R, task velocity per joint rate (m/rad, rad/rad), eq 16.
+    j_c : (n, n) array
+        Cylinder Jacobian J_c, joint rate per cylinder speed (rad/m), eq 16.
+    d : (n, n) array
+        Joint-space inertia D(q), kg·m², eq 17.
+
+    Returns
+    -------
+    j, m_r : numpy.ndarray
+        ``J`` (task velocity per cylinder speed) and ``M_R`` (kg).
+    """
+    return j_r @ j_c, j_c.T @ d @ j_c
+
+
 #: The cylinders' models of the task-space analysis (see :func:`task_plant`).
 TASK_PLANTS = ("hydraulic", "pd")
 
@@ -770,12 +810,12 @@ class TaskLoopParameters:
     @property
     def j(self) -> NDArray[np.float64]:
         """J = J_R J_c (task velocity per cylinder speed), eq 19."""
-        return self.j_r @ self.j_c
+        return cylinder_space(self.j_r, self.j_c, self.d)[0]
 
     @property
     def m_r(self) -> NDArray[np.float64]:
         """M_R = J_cᵀ D J_c, the arm's inertia in cylinder space, kg (eq 19)."""
-        return self.j_c.T @ self.d @ self.j_c
+        return cylinder_space(self.j_r, self.j_c, self.d)[1]
 
     @property
     def a1(self) -> tuple[NDArray[np.float64], ...]:

@@ -151,7 +151,7 @@ def test_invalid_parameters_are_listed() -> None:
 def scenario_file(tmp_path: Path, name: str) -> Path:
     ps = next(s for s in SETS if s.name == name)
     path = tmp_path / f"{name}.toml"
-    path.write_text(ps.scenario_text(4.0))
+    path.write_text(ps.scenario_text(5.0))
     return path
 
 
@@ -217,21 +217,22 @@ def test_analyze_stability_refuses_a_scenario_without_the_impedance_loop(
 @pytest.mark.parametrize(
     ("name", "stable", "near"),
     [
-        ("paper", True, False),
-        ("stiff-3.1e6", True, True),  # 10 % below the K_e boundary (3.48e6 N/m)
-        ("stiff-3.9e6", False, True),  # 12 % above it
+        ("stiff-3.9e6", False, True),  # 12 % above the K_e boundary (3.48e6 N/m)
         ("stiff-6e6", False, False),
     ],
 )
 def test_the_verdict_agrees_with_the_lockstep_cosimulation(
     tmp_path: Path, name: str, stable: bool, near: bool
 ) -> None:
+    # the linear eq 10 beside the co-simulation where it decides (the stable sets and those
+    # it misjudges: tests/test_stability_describing.py, with the valve's nonlinearities)
     ps = next(s for s in SETS if s.name == name)
-    row = check(ps, tmp_path, duration_s=4.0)
-    assert (row["analysis"] == "stable") is stable
+    row = check(ps, tmp_path)
+    assert (row["linear"] == "stable") is stable
     if near:
         assert abs(row["gain margin dB"]) < 1.5  # close to the boundary
     assert row["co-simulation"] == ("settles" if stable else "oscillates"), row
+    assert row["linear agrees"]
     assert row["agree"]
     ratio = row["force ptp ratio late/early"]
     assert ratio < 0.05 if stable else ratio > 0.5  # clear of the classifier's 0.3

@@ -60,6 +60,7 @@ if TYPE_CHECKING:
 
     from can_bridge.scenario import Scenario
     from can_bridge.trace import TraceReader
+    from controller.describing import LimitCycle
     from controller.stability import TaskLoopParameters, TaskStabilityResult
 
 __all__ = [
@@ -177,13 +178,17 @@ class Pose:
 
     @property
     def j(self) -> NDArray[np.float64]:
-        """J = J_R J_c (eq 19)."""
-        return self.j_r @ self.j_c
+        """J = J_R J_c (eq 19, :func:`controller.stability.cylinder_space`)."""
+        from controller.stability import cylinder_space
+
+        return cylinder_space(self.j_r, self.j_c, self.d)[0]
 
     @property
     def m_r(self) -> NDArray[np.float64]:
-        """M_R = J_cᵀ D J_c, kg (eq 19)."""
-        return self.j_c.T @ self.d @ self.j_c
+        """M_R = J_cᵀ D J_c, kg (eq 19, :func:`controller.stability.cylinder_space`)."""
+        from controller.stability import cylinder_space
+
+        return cylinder_space(self.j_r, self.j_c, self.d)[1]
 
     @property
     def gravity_n(self) -> NDArray[np.float64]:
@@ -1383,6 +1388,60 @@ def result_dict(result: TaskStabilityResult) -> dict[str, Any]:
     }
 
 
+def nonlinear_verdict(
+    scenario: Scenario,
+    plant: Mapping[str, float],
+    p: TaskLoopParameters,
+    result: TaskStabilityResult,
+) -> tuple[str, LimitCycle | None, float]:
+    """The extended verdict on eq 30: the valves' nonlinearities by their describing function.
+
+    Each valve's chain (the PD of eq 33 with its deadband compensation u_s of eq 34, the
+    saturation, the spool lag and overlap: :class:`controller.describing.ValveChain`, the
+    three alike) scales the characteristic loci of the linear loop
+    (:func:`controller.describing.task_harmonic_balance`, the same tracking-error amplitude on
+    every cylinder). When the condition M_D > J_R⁻ᵀ D J_R⁻¹ fails, A₁⁻¹ itself is unstable:
+    "unstable", whatever the valves do.
+
+    Returns
+    -------
+    tuple
+        The verdict ("stable", "unstable", "limit cycle"), the limit cycle it refers to (or
+        None) and the largest loop gain at a phase crossover.
+    """
+    from controller.describing import ValveChain, task_harmonic_balance, verdict
+
+    if not result.condition_holds:
+        return "unstable", None, math.inf
+    pos = scenario.controller.position
+    overlap = [
+        (float(plant[f"{c}_deadband_pos_V"]), float(plant[f"{c}_deadband_neg_V"]))
+        for c in CYLINDERS
+    ]
+    if len(set(overlap)) != 1:
+        from hilcan.errors import ConfigError
+
+        raise ConfigError(
+            f"{scenario.path}: the describing-function analysis takes the three valves alike; "
+            f"their overlaps differ: {overlap}"
+        )
+    chain = ValveChain(
+        kp_v_per_m=pos.kp_v_per_m,
+        kv_v_s_per_m=pos.kv_v_s_per_m,
+        us_extend_v=pos.us_extend_v,
+        us_retract_v=pos.us_retract_v,
+        u_limit_v=min(pos.u_limit_v, float(plant["u_sat_V"])),
+        spool_lag_s=float(plant["spool_time_constant_s"]),
+        overlap_pos_v=overlap[0][0],
+        overlap_neg_v=overlap[0][1],
+        velocity_gain_m_per_s_per_v=float(p.velocity_gain_m_per_s_per_v[0]),
+        dt_s=p.dt_s,
+    )
+    hb = task_harmonic_balance(chain, result.loci_omega_rad_s, result.loci)
+    v, cycle = verdict(hb)
+    return v, cycle, float(hb.crossover_gain.max())
+
+
 def stability(
     scenario: Scenario, plant: Mapping[str, float], pose: tuple[float, float, float] | None = None
 ) -> StabilityReport:
@@ -1432,11 +1491,36 @@ def stability(
         f"eq 30 in s (no sampling): {c}, N = {continuous.encirclements}, "
         f"P = {continuous.open_loop_unstable}"
     )
+    extended, cycle, r_max = nonlinear_verdict(scenario, plant, p, sampled)
+    if extended == "limit cycle" and cycle is not None:
+        text = (
+            f"limit cycle predicted: ~{cycle.hz:.0f} Hz, amplitude {1e3 * cycle.amplitude_m:.2g} mm"
+        )
+    elif extended == "stable" and cycle is not None:
+        text = f"stable (disturbances beyond {1e3 * cycle.amplitude_m:.2g} mm would grow)"
+    else:
+        text = extended
+    lines.append(
+        "with the valves' nonlinearities (describing function of u_s, saturation, spool lag "
+        f"and overlap): {text} (largest loop gain at a phase crossover {r_max:.3g}; > 1 grows)"
+    )
     data = {
         "scenario": str(scenario.path),
         "pose": {"x": at.x.tolist(), "q": at.q.tolist()},
         "sampled": result_dict(sampled),
         "continuous": result_dict(continuous),
+        "describing_function": {
+            "verdict": extended,
+            "text": text,
+            "largest_crossover_gain": r_max,
+            "limit_cycle": None
+            if cycle is None
+            else {
+                "stable": cycle.stable,
+                "Hz": cycle.hz,
+                "tracking_error_amplitude_m": cycle.amplitude_m,
+            },
+        },
     }
 
     def figure() -> Figure:

@@ -14,6 +14,12 @@ and the continuous-time eq 10 for comparison; draws the polar plot as a PNG.
 With the stiffening rope (rope_model = 1) K_e is the largest stiffness it reaches,
 rope_stiffness_N_m (the worst case for stability).
 
+The linear verdict is followed by the extended one (controller/describing.py): harmonic
+balance with the describing function of the valve's nonlinearities (the deadband
+compensation u_s of eq 34, the command's saturation, the spool lag and overlap), the oil
+column and the seal friction: "stable", "unstable" or "limit cycle predicted: ~X Hz,
+amplitude Y".
+
 A plant whose control program provides ``stability(scenario, plant_parameters, pose)``
 (e.g. the multivariable criterion of eq 30 at a pose, --pose X,Z,PHI) is analysed
 by it; the command prints its report and draws its figure.
@@ -36,6 +42,7 @@ from hilcan.errors import ConfigError
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
+    from controller.describing import NonlinearResult
     from controller.stability import LoopParameters, StabilityResult
     from hilcan.scenario import Scenario
 
@@ -175,7 +182,43 @@ def loop_parameters(
         valve_lag_s=plant["spool_time_constant_s"] if valve_lag_s is None else valve_lag_s,
         dt_s=imp.dt_s,
         position_model=position_model,
+        us_extend_v=spec.position.us_extend_v,
+        us_retract_v=spec.position.us_retract_v,
+        u_limit_v=spec.position.u_limit_v,
     )
+
+
+def _nonlinear(scenario: Scenario, p: LoopParameters) -> NonlinearResult:
+    """The describing-function analysis of the scenario's loop (controller.describing)."""
+    from controller.describing import analyse_nonlinear
+    from controller.stability import law_z
+
+    plant = _plant_defaults(scenario.run.plant) | {
+        k: float(v) for k, v in scenario.plant_parameters.items()
+    }
+    return analyse_nonlinear(p, plant, law_z(p))
+
+
+def _nonlinear_dict(result: NonlinearResult) -> dict[str, Any]:
+    c = result.cycle
+    return {
+        "verdict": result.verdict,
+        "text": result.text,
+        "limit_cycle": None
+        if c is None
+        else {
+            "stable": c.stable,
+            "Hz": c.hz,
+            "tracking_error_amplitude_m": c.amplitude_m,
+            "force_amplitude_N": c.force_amplitude_n,
+        },
+        "largest_crossover_gain": float(result.balance.crossover_gain.max()),
+        "oil_stiffness_N_m": result.rod.oil_stiffness_n_per_m,
+        "velocity_gains_m_s_V": [
+            result.chain.velocity_gain_m_per_s_per_v,
+            result.chain.retract_gain,
+        ],
+    }
 
 
 def _pole_from_trace(path: Path) -> float:
@@ -285,6 +328,7 @@ def run(args: argparse.Namespace) -> int:
     )
     p = loop_parameters(scenario, pole, args.valve_lag, args.model)
     sampled = analyse(p)
+    nonlinear = _nonlinear(scenario, p)
     continuous = analyse(p, discrete=False)
     other = "eq35" if p.position_model == "pd" else "pd"
     alternative = analyse(dataclasses.replace(p, position_model=other))
@@ -311,6 +355,7 @@ def run(args: argparse.Namespace) -> int:
                     f"sampled_{other}": result_dict(
                         dataclasses.replace(p, position_model=other), alternative
                     ),
+                    "describing_function": _nonlinear_dict(nonlinear),
                     "png": str(args.png) if args.png else None,
                 },
                 indent=2,
@@ -349,6 +394,13 @@ def run(args: argparse.Namespace) -> int:
     a = "stable" if alternative.stable else "unstable"
     n_alt = alternative.encirclements
     print(f"sampled with the {other} model of the position loop: {a}, N = {n_alt}")
+    hb = nonlinear.balance
+    print(
+        f"with the valve's nonlinearities (describing function of u_s, saturation, spool lag "
+        f"and overlap; oil column {nonlinear.rod.oil_stiffness_n_per_m:.3g} N/m, seal "
+        f"friction): {nonlinear.text} (largest loop gain at a phase crossover "
+        f"{float(hb.crossover_gain.max()):.3g}; > 1 grows)"
+    )
     if args.png is not None:
         print(f"plot: {args.png}")
     return 0

@@ -1,0 +1,746 @@
+"""Describing-function analysis of the valve's nonlinearities in the contact loop.
+
+The linear loop of eq 10 (:mod:`controller.stability`) takes the position-controlled cylinder
+as linear: the PD of eq 33 around the valve, whose main-spool overlap the deadband
+compensation ``u_s`` of eq 34 is taken to cancel. In the co-simulation it does not, at the
+frequencies where the contact loop can go unstable: ``u_s`` is a relay (+1.0 V / −1.3 V,
+switched by the sign of the tracking error) *before* the spool's lag, the overlap a dead
+zone (no flow while the spool is within −1.3 V … +1.0 V) *after* it, and the command
+saturates at ±5 V. A fast, small tracking error leaves the spool inside the overlap (no
+flow at all: a dead zone for small fast signals), a large one saturates the command (the
+loop's gain falls with amplitude). Neither can be seen by a linear criterion.
+
+This module applies harmonic balance (the describing function) to that chain, sampled as it
+runs. Its input is the sequence of tracking errors ``e_k = l_d − l`` at the control instants;
+the chain (:class:`ValveChain`, :func:`chain_response`) is the PD with its backward
+difference, ``u_s``, the saturation, the held command, the spool's first-order lag (solved
+exactly between samples), the overlap and the velocity gain ``G`` beyond it. Its outputs
+are the rod's mean velocity over each period ``w_k = (l_{k+1} − l_k)/T`` and its velocity
+at the sample instants ``v_k`` (the environment's damping force). For ``e_k = b +
+A cos(ω k T)`` the describing functions are the ratios of the outputs' fundamentals to
+``A`` (:func:`describing_function`); the bias ``b`` is the one at which the rod's mean
+velocity is zero, as the loop's integrator (the rod's position) demands of any periodic
+solution.
+
+The rest of the loop is linear and sampled: ``l = T w/(z − 1)``, ``f = K_e l + B_e v``
+(eq 8, ``M_e = M_R = 0``), ``l_d = −P̂⁻¹(z) H(z) f`` (eq 38), ``e = l_d − l``. A periodic
+solution of amplitude ``A`` at ``ω`` exists where
+
+    1 + Λ(A, ω) = 0,   Λ = T N_w/(z − 1) + P̂⁻¹ H (K_e T N_w/(z − 1) + B_e N_v),  z = e^{jωT}
+
+(:func:`harmonic_balance`). For each amplitude the loop's "gain at its phase crossover"
+``r(A)`` (the largest ``−Λ`` where ``Λ`` is real and negative) says whether a disturbance of
+that size grows (``r > 1``) or decays; a limit cycle sits where ``r`` passes 1, and is
+stable (sustained) where ``r`` falls through 1 as ``A`` grows (Loeb's criterion). With the
+valve made linear (no ``u_s``, overlap or saturation) ``1 + Λ = 0`` is exactly the sampled
+loop's characteristic equation on the unit circle (tested against the eigenvalues of
+:func:`controller.stability.discrete_loop`).
+
+The verdict (:func:`verdict`): a stable limit cycle at ``(A*, f*)`` → "limit cycle"; else
+``r > 1`` at the largest amplitudes the valve can reach (the saturation does not bound the
+oscillation: it grows until contact is lost) → "unstable"; else "stable" (a disturbance of
+any size up to the largest analysed decays, or grows only beyond an unstable limit cycle
+that is reported).
+
+Pure functions, SI: m, m/s, V, s, rad/s.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import signal
+
+from hilcan.errors import ConfigError
+
+__all__ = [
+    "HarmonicBalance",
+    "LimitCycle",
+    "NonlinearResult",
+    "Rod",
+    "ValveChain",
+    "analyse_nonlinear",
+    "chain_response",
+    "describing_function",
+    "harmonic_balance",
+    "oil_stiffness",
+    "relative_describing_function",
+    "task_harmonic_balance",
+    "valve_velocity_gains",
+    "verdict",
+]
+
+
+@dataclass(frozen=True)
+class ValveChain:
+    """The sampled chain from the tracking error to the rod's velocity (SI).
+
+    Attributes
+    ----------
+    kp_v_per_m, kv_v_s_per_m : float
+        PD gains of eq 33, V/m and V·s/m.
+    us_extend_v, us_retract_v : float
+        Deadband compensation ``u_s`` of eq 34 for ``e >= 0`` and ``e < 0``, V.
+    u_limit_v : float
+        Saturation of the command, V.
+    spool_lag_s : float
+        The spool's time constant ``τ_v``, s.
+    overlap_pos_v, overlap_neg_v : float
+        The main spool's overlap: no flow for ``−overlap_neg_v < x_s < overlap_pos_v``, V.
+    velocity_gain_m_per_s_per_v : float
+        Rod velocity per volt of spool beyond the overlap, extending, m/(s·V).
+    retract_gain_m_per_s_per_v : float or None
+        The same retracting (None: as extending).
+    dt_s : float
+        Control period ``T``, s.
+    substeps : int
+        Points per period at which the spool is evaluated (midpoint rule).
+    """
+
+    kp_v_per_m: float
+    kv_v_s_per_m: float
+    us_extend_v: float
+    us_retract_v: float
+    u_limit_v: float
+    spool_lag_s: float
+    overlap_pos_v: float
+    overlap_neg_v: float
+    velocity_gain_m_per_s_per_v: float
+    dt_s: float
+    retract_gain_m_per_s_per_v: float | None = None
+    substeps: int = 4
+
+    def __post_init__(self) -> None:
+        values = {k: v for k, v in vars(self).items() if k != "substeps"}
+        values["retract_gain_m_per_s_per_v"] = self.retract_gain
+        problems = [f"{k} must be finite" for k, v in values.items() if not math.isfinite(v)]
+        for k in (
+            "spool_lag_s",
+            "dt_s",
+            "u_limit_v",
+            "velocity_gain_m_per_s_per_v",
+            "retract_gain_m_per_s_per_v",
+        ):
+            if not values[k] > 0.0:
+                problems.append(f"{k} must be > 0, got {values[k]!r}")
+        for k in ("kp_v_per_m", "kv_v_s_per_m", "overlap_pos_v", "overlap_neg_v"):
+            if not values[k] >= 0.0:
+                problems.append(f"{k} must be >= 0, got {values[k]!r}")
+        if self.substeps < 1:
+            problems.append("substeps must be >= 1")
+        if problems:
+            raise ConfigError("invalid valve chain", problems)
+
+    @property
+    def retract_gain(self) -> float:
+        """Rod velocity per volt of spool beyond the overlap, retracting, m/(s·V)."""
+        if self.retract_gain_m_per_s_per_v is None:
+            return self.velocity_gain_m_per_s_per_v
+        return self.retract_gain_m_per_s_per_v
+
+    def linear(self) -> ValveChain:
+        """The same chain with the valve made linear: no ``u_s``, overlap or saturation."""
+        from dataclasses import replace
+
+        return replace(
+            self,
+            us_extend_v=0.0,
+            us_retract_v=0.0,
+            u_limit_v=1e12,
+            overlap_pos_v=0.0,
+            overlap_neg_v=0.0,
+            retract_gain_m_per_s_per_v=None,
+        )
+
+
+def chain_response(
+    chain: ValveChain, e_m: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The chain driven by the tracking errors ``e_k`` (along the last axis).
+
+    Parameters
+    ----------
+    chain : ValveChain
+        The chain.
+    e_m : numpy.ndarray
+        Tracking errors ``l_d − l`` at the control instants, m; shape ``(..., K)``.
+
+    Returns
+    -------
+    w, v : numpy.ndarray
+        The rod's mean velocity over each period and its velocity at each sample instant
+        (before the new command acts), m/s, the shape of ``e_m``. The spool starts at rest
+        at the first command.
+    """
+    c = chain
+    e = np.asarray(e_m, dtype=float)
+    T, tau = c.dt_s, c.spool_lag_s
+    de = np.diff(e, axis=-1, prepend=e[..., :1]) / T  # backward difference, 0 at first
+    u = c.kp_v_per_m * e + c.kv_v_s_per_m * de + np.where(e >= 0.0, c.us_extend_v, c.us_retract_v)
+    u = np.clip(u, -c.u_limit_v, c.u_limit_v)  # eq 33, saturated
+    alpha = math.exp(-T / tau)
+    # x_{k+1} = α x_k + (1 − α) u_k, x_0 = u_0 (the spool at rest at the first command)
+    x = signal.lfilter([0.0, 1.0 - alpha], [1.0, -alpha], u, axis=-1)
+    x = x + u[..., :1] * alpha ** np.arange(e.shape[-1])
+    sigma = (np.arange(c.substeps) + 0.5) / c.substeps * T
+    decay = np.exp(-sigma / tau)
+    x_in = u[..., None] + (x - u)[..., None] * decay  # the spool within each period
+
+    g_pos, g_neg = c.velocity_gain_m_per_s_per_v, c.retract_gain
+
+    def flow(xs: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.where(
+            xs > c.overlap_pos_v,
+            g_pos * (xs - c.overlap_pos_v),
+            np.where(xs < -c.overlap_neg_v, g_neg * (xs + c.overlap_neg_v), 0.0),
+        )
+
+    return flow(x_in).mean(axis=-1), flow(x)
+
+
+def _samples(omega_rad_s: float, dt_s: float) -> tuple[int, int]:
+    """A transient to discard and a window of (close to) whole periods, in samples."""
+    skip = 60
+    if omega_rad_s * dt_s >= math.pi * (1.0 - 1e-9):
+        return skip, 128
+    period = 2.0 * math.pi / (omega_rad_s * dt_s)
+    periods = max(6, math.ceil(300.0 / period))
+    return skip, max(2, round(periods * period))
+
+
+def describing_function(
+    chain: ValveChain,
+    amplitude_m: NDArray[np.float64],
+    omega_rad_s: float,
+    iterations: int = 4,
+    biases: int = 9,
+) -> tuple[NDArray[np.complex128], NDArray[np.complex128], NDArray[np.float64]]:
+    """The describing functions of the chain for ``e_k = b + A cos(ω k T)``.
+
+    The bias ``b`` (per amplitude) is the one at which the rod's mean velocity is zero (the
+    loop's integrator demands it of a periodic solution): a grid of ``biases`` values over
+    ``|b| <= 1.05 A``, refined ``iterations`` times around the sign change; where the mean is
+    zero over a range of biases (the spool stays within its overlap), the middle of it.
+
+    Parameters
+    ----------
+    chain : ValveChain
+        The chain.
+    amplitude_m : numpy.ndarray
+        Amplitudes ``A`` of the tracking error, m (> 0).
+    omega_rad_s : float
+        Angular frequency, rad/s, up to the Nyquist frequency ``π/T``.
+    iterations, biases : int, optional
+        Refinements of the bias and values per refinement.
+
+    Returns
+    -------
+    n_w, n_v : numpy.ndarray of complex
+        Fundamentals of ``w`` and ``v`` over ``A`` (m/s per m), one per amplitude.
+    bias : numpy.ndarray
+        The bias ``b`` found, m.
+    """
+    amp = np.atleast_1d(np.asarray(amplitude_m, dtype=float))
+    T = chain.dt_s
+    skip, window = _samples(omega_rad_s, T)
+    k = np.arange(skip + window)
+    wave = np.cos(omega_rad_s * k * T)
+    lo = -1.05 * amp - 1e-9
+    hi = 1.05 * amp + 1e-9
+    for _ in range(iterations):
+        grid = lo[:, None] + (hi - lo)[:, None] * np.linspace(0.0, 1.0, biases)[None, :]
+        e = grid[..., None] + amp[:, None, None] * wave
+        w, _ = chain_response(chain, e)
+        mean = w[..., skip:].mean(axis=-1)
+        scale = chain.velocity_gain_m_per_s_per_v * 1e-9
+        neg, pos = mean < -scale, mean > scale
+        # the last bias with mean < 0 and the first with mean > 0 bracket the zero (or range)
+        i_lo = np.where(neg.any(axis=1), biases - 1 - np.argmax(neg[:, ::-1], axis=1), 0)
+        i_hi = np.where(pos.any(axis=1), np.argmax(pos, axis=1), biases - 1)
+        rows = np.arange(len(amp))
+        lo, hi = grid[rows, i_lo], grid[rows, np.maximum(i_hi, i_lo)]
+    bias = 0.5 * (lo + hi)
+    e = bias[:, None] + amp[:, None] * wave
+    w, v = chain_response(chain, e)
+    phasor = np.exp(-1j * omega_rad_s * k[skip:] * T)
+    factor = 1.0 if omega_rad_s * T >= math.pi * (1.0 - 1e-9) else 2.0
+    e1 = factor * ((e[:, skip:] - bias[:, None]) * phasor).mean(axis=-1)
+    w1 = factor * (w[:, skip:] * phasor).mean(axis=-1)
+    v1 = factor * (v[:, skip:] * phasor).mean(axis=-1)
+    return w1 / e1, v1 / e1, bias
+
+
+@dataclass(frozen=True)
+class LimitCycle:
+    """A periodic solution of the harmonic balance.
+
+    Attributes
+    ----------
+    amplitude_m : float
+        Amplitude of the tracking error ``e = l_d − l``, m.
+    hz : float
+        Frequency, Hz.
+    stable : bool
+        True for a sustained limit cycle (``r`` falls through 1 as the amplitude grows),
+        False for the boundary beyond which disturbances grow.
+    force_amplitude_n : float
+        Amplitude of the load-pin force's fundamental there, N.
+    """
+
+    amplitude_m: float
+    hz: float
+    stable: bool
+    force_amplitude_n: float
+
+
+@dataclass(frozen=True)
+class HarmonicBalance:
+    """The harmonic balance over amplitudes.
+
+    Attributes
+    ----------
+    amplitude_m : numpy.ndarray
+        Amplitudes of the tracking error analysed, m.
+    omega_rad_s : numpy.ndarray
+        Frequencies analysed, rad/s.
+    loop : numpy.ndarray of complex
+        ``Λ(A, ω)``, shape ``(len(amplitude_m), len(omega_rad_s))``.
+    crossover_gain : numpy.ndarray
+        ``r(A)``: the largest ``−Λ`` where ``Λ`` crosses the negative real axis (0: none).
+    crossover_rad_s : numpy.ndarray
+        The frequency of that crossing, rad/s (NaN: none).
+    limit_cycles : tuple of LimitCycle
+        Where ``r`` passes 1, smallest amplitude first.
+    """
+
+    amplitude_m: NDArray[np.float64]
+    omega_rad_s: NDArray[np.float64]
+    loop: NDArray[np.complex128]
+    crossover_gain: NDArray[np.float64]
+    crossover_rad_s: NDArray[np.float64]
+    limit_cycles: tuple[LimitCycle, ...]
+
+
+def _crossings(
+    w: NDArray[np.float64], lam: NDArray[np.complex128]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Per row of ``lam`` (over ``w``): the largest −Λ at a crossing of the negative real
+    axis (interpolated; the last point counts when Λ is real there, z = −1) and its ω."""
+    gain = np.zeros(lam.shape[0])
+    where = np.full(lam.shape[0], math.nan)
+    for i, row in enumerate(lam):
+        im = row.imag
+        for k in np.flatnonzero(np.sign(im[:-1]) != np.sign(im[1:])):
+            t = im[k] / (im[k] - im[k + 1]) if im[k] != im[k + 1] else 0.0
+            re = row[k].real + t * (row[k + 1].real - row[k].real)
+            if re < 0.0 and -re > gain[i]:
+                gain[i], where[i] = -re, w[k] + t * (w[k + 1] - w[k])
+        end = row[-1]
+        if abs(end.imag) <= 1e-6 * max(abs(end), 1e-30) and -end.real > gain[i]:
+            gain[i], where[i] = -end.real, w[-1]
+    return gain, where
+
+
+@dataclass(frozen=True)
+class Rod:
+    """The rod between the valve's flow and the environment (SI).
+
+    The valve's flow displaces ``x_v`` (m of rod travel); the oil in the two chambers is a
+    spring ``k_h`` between it and the rod, which carries its mass ``m``, the seal friction
+    ``F_c tanh(v/v_ε) + c_v v`` and the environment: ``m l̈ = k_h (x_v − l) − F_fric −
+    K_e l − B_e l̇``. The friction enters by its describing function at the rod's velocity
+    amplitude (:meth:`friction_damping`).
+
+    Attributes
+    ----------
+    oil_stiffness_n_per_m : float
+        ``k_h = β (A_A²/V_A + A_B²/V_B)`` at the operating point, N/m.
+    mass_kg : float
+        Moving mass on the cylinder's side of the load pin, kg.
+    friction_coulomb_n, friction_v_eps_m_s, friction_viscous_n_s_per_m : float
+        The seal friction's ``F_c`` (N), ``v_ε`` (m/s) and ``c_v`` (N·s/m).
+    """
+
+    oil_stiffness_n_per_m: float
+    mass_kg: float
+    friction_coulomb_n: float
+    friction_v_eps_m_s: float
+    friction_viscous_n_s_per_m: float
+
+    def friction_damping(self, velocity_amplitude_m_s: NDArray[np.float64]) -> NDArray:
+        """The friction's describing function for ``v = V sin θ``: ``c_v + (1/πV) ∫₀^{2π}
+        F_c tanh(V sin θ/v_ε) sin θ dθ``, N·s/m (``c_v + F_c/v_ε`` as ``V → 0``)."""
+        v = np.maximum(np.atleast_1d(np.asarray(velocity_amplitude_m_s, dtype=float)), 1e-12)
+        theta = (np.arange(256) + 0.5) * (2.0 * math.pi / 256)
+        s = np.sin(theta)
+        f = self.friction_coulomb_n * np.tanh(v[..., None] * s / self.friction_v_eps_m_s)
+        return self.friction_viscous_n_s_per_m + (f * s).mean(axis=-1) * 2.0 / v
+
+    def response(
+        self, omega_rad_s: NDArray, k_e_n_per_m: float, b_e_n_s_per_m: float, damping: NDArray
+    ) -> NDArray[np.complex128]:
+        """``l/x_v = k_h/(m s² + (c + B_e) s + k_h + K_e)`` at ``s = jω`` (``c``: ``damping``)."""
+        s = 1j * np.asarray(omega_rad_s, dtype=float)
+        k_h = self.oil_stiffness_n_per_m
+        return k_h / (self.mass_kg * s**2 + (damping + b_e_n_s_per_m) * s + k_h + k_e_n_per_m)
+
+
+def harmonic_balance(
+    chain: ValveChain,
+    controller_z: tuple[NDArray[np.float64], NDArray[np.float64]],
+    k_e_n_per_m: float,
+    b_e_n_s_per_m: float,
+    rod: Rod | None = None,
+    amplitude_m: NDArray[np.float64] | None = None,
+    omega_rad_s: NDArray[np.float64] | None = None,
+) -> HarmonicBalance:
+    """``Λ(A, ω)`` of the contact loop over amplitudes and frequencies, and its limit cycles.
+
+    ``Λ = (1 + K(z)(K_e + jω B_e)) R(jω) T N_w/(z − 1)``: the chain's mean velocity
+    ``N_w e`` integrated over the periods is the flow's displacement ``x_v``, the rod
+    (:class:`Rod`; ``R = 1`` without one: a rigid oil column) moves ``l = R x_v``, the
+    load pin reads ``f = K_e l + B_e l̇`` (eq 8), the law returns ``l_d = −K(z) f`` and
+    ``e = l_d − l``: ``(1 + Λ) e = 0``.
+
+    Parameters
+    ----------
+    chain : ValveChain
+        The valve chain.
+    controller_z : tuple of numpy.ndarray
+        Numerator and denominator in ``z`` of the law ``K(z) = P̂⁻¹(z) H(z)`` (eq 38), m/N.
+    k_e_n_per_m, b_e_n_s_per_m : float
+        The environment, N/m and N·s/m (eq 8).
+    rod : Rod, optional
+        The oil column, mass and friction between the valve and the environment.
+    amplitude_m : numpy.ndarray, optional
+        Tracking-error amplitudes, m (default 24 from 10 µm to 30 mm).
+    omega_rad_s : numpy.ndarray, optional
+        Frequencies, rad/s (default 1 Hz to the Nyquist frequency, 66 values).
+
+    Returns
+    -------
+    HarmonicBalance
+    """
+    T = chain.dt_s
+    amp = np.geomspace(1e-5, 3e-2, 24) if amplitude_m is None else np.asarray(amplitude_m)
+    if omega_rad_s is None:
+        omega_rad_s = np.concatenate(
+            [
+                np.geomspace(2.0 * math.pi, 0.96 * math.pi / T, 60),
+                np.linspace(0.97, 1.0, 6) * math.pi / T,
+            ]
+        )
+    w = np.asarray(omega_rad_s, dtype=float)
+    n_w = np.zeros((len(amp), len(w)), dtype=complex)
+    for j, om in enumerate(w):
+        n_w[:, j], _, _ = describing_function(chain, amp, float(om))
+    z = np.exp(1j * w * T)
+    k_num, k_den = controller_z
+    kz = np.polyval(k_num, z) / np.polyval(k_den, z)
+    x_v = T * n_w / (z - 1.0)  # flow displacement per unit e
+    if rod is None:
+        r = np.ones_like(x_v)
+    else:
+        k_h = rod.oil_stiffness_n_per_m
+        speed = np.abs(n_w) * amp[:, None] * k_h / (k_h + k_e_n_per_m)
+        c = rod.friction_damping(speed)
+        r = rod.response(w[None, :], k_e_n_per_m, b_e_n_s_per_m, c)
+    l_per_e = r * x_v
+    f_per_e = (k_e_n_per_m + 1j * w * b_e_n_s_per_m) * l_per_e
+    lam = l_per_e + kz * f_per_e
+    gain, where = _crossings(w, lam)
+    cycles = []
+    for i in range(len(amp) - 1):
+        g0, g1 = gain[i] - 1.0, gain[i + 1] - 1.0
+        if g0 == 0.0 or np.sign(g0) == np.sign(g1):
+            continue
+        t = g0 / (g0 - g1)
+        a_star = float(math.exp(math.log(amp[i]) + t * (math.log(amp[i + 1]) - math.log(amp[i]))))
+        i_near = i if t < 0.5 else i + 1
+        om = float(where[i_near])
+        j = int(np.argmin(np.abs(w - om)))
+        cycles.append(
+            LimitCycle(
+                amplitude_m=a_star,
+                hz=om / (2.0 * math.pi),
+                stable=bool(g1 < g0),
+                force_amplitude_n=float(abs(f_per_e[i_near, j]) * a_star),
+            )
+        )
+    return HarmonicBalance(
+        amplitude_m=amp,
+        omega_rad_s=w,
+        loop=lam,
+        crossover_gain=gain,
+        crossover_rad_s=where,
+        limit_cycles=tuple(cycles),
+    )
+
+
+def verdict(hb: HarmonicBalance) -> tuple[str, LimitCycle | None]:
+    """The extended verdict: ``"limit cycle"``, ``"unstable"`` or ``"stable"``.
+
+    A stable limit cycle (the smallest) → ``"limit cycle"`` with it; else ``r > 1`` at the
+    largest amplitude analysed (growth the saturation does not bound) → ``"unstable"``; else
+    ``"stable"``, with the unstable limit cycle beyond which disturbances would grow, if any.
+
+    Parameters
+    ----------
+    hb : HarmonicBalance
+
+    Returns
+    -------
+    tuple
+        The verdict and the limit cycle it refers to (or None).
+    """
+    sustained = [c for c in hb.limit_cycles if c.stable]
+    if sustained:
+        return "limit cycle", sustained[0]
+    if hb.crossover_gain[-1] > 1.0:
+        return "unstable", None
+    boundary = [c for c in hb.limit_cycles if not c.stable]
+    return "stable", boundary[0] if boundary else None
+
+
+def oil_stiffness(
+    bulk_modulus_pa: float,
+    area_a_m2: float,
+    area_b_m2: float,
+    volume_a_m3: float,
+    volume_b_m3: float,
+) -> float:
+    """The two chambers' oil spring on the rod, ``β (A_A²/V_A + A_B²/V_B)``, N/m."""
+    return bulk_modulus_pa * (area_a_m2**2 / volume_a_m3 + area_b_m2**2 / volume_b_m3)
+
+
+def valve_velocity_gains(
+    area_a_m2: float,
+    area_b_m2: float,
+    supply_pa: float,
+    rated_flow_m3_s: float,
+    rated_dp_pa: float,
+    u_sat_v: float,
+    overlap_pos_v: float,
+    overlap_neg_v: float,
+    load_n: float = 0.0,
+) -> tuple[float, float]:
+    """The rod's steady velocity per volt of spool beyond the overlap, from the orifices.
+
+    Both metering edges open together (four-way valve, orifice flow ``q = o q_n √(Δp/Δp_n)``,
+    opening ``o`` growing linearly from the overlap to full at ``u_sat_v``), tank at 0, the
+    rod pushing ``load_n`` against the environment: extending, ``A_A v = o k √(p_s − p_A)``,
+    ``A_B v = o k √p_B`` and ``p_A A_A − p_B A_B = F`` give ``v = o k √((A_A p_s − F)/(A_A³ +
+    A_B³))``; retracting, ``v = o k √((A_B p_s + F)/(A_A³ + A_B³))`` (``k = q_n/√Δp_n``).
+
+    Returns
+    -------
+    tuple of float
+        Extending and retracting gains, m/(s·V).
+    """
+    k = rated_flow_m3_s / math.sqrt(rated_dp_pa)
+    cube = area_a_m2**3 + area_b_m2**3
+    extend = k * math.sqrt(max(area_a_m2 * supply_pa - load_n, 0.0) / cube)
+    retract = k * math.sqrt(max(area_b_m2 * supply_pa + load_n, 0.0) / cube)
+    return extend / (u_sat_v - overlap_pos_v), retract / (u_sat_v - overlap_neg_v)
+
+
+@dataclass(frozen=True)
+class NonlinearResult:
+    """The describing-function verdict on the stick cylinder's contact loop.
+
+    Attributes
+    ----------
+    verdict : str
+        ``"stable"``, ``"unstable"`` or ``"limit cycle"`` (:func:`verdict`).
+    cycle : LimitCycle or None
+        The sustained limit cycle (``"limit cycle"``), or the unstable one beyond which
+        disturbances grow (``"stable"``), if any.
+    balance : HarmonicBalance
+        The harmonic balance behind it.
+    chain : ValveChain
+    rod : Rod
+    """
+
+    verdict: str
+    cycle: LimitCycle | None
+    balance: HarmonicBalance
+    chain: ValveChain
+    rod: Rod
+
+    @property
+    def text(self) -> str:
+        """One line: the verdict with the limit cycle's frequency and amplitudes."""
+        c = self.cycle
+        if self.verdict == "limit cycle" and c is not None:
+            return (
+                f"limit cycle predicted: ~{c.hz:.0f} Hz, amplitude {1e3 * c.amplitude_m:.1g} mm "
+                f"of l_d - l, {c.force_amplitude_n:.0f} N of force"
+            )
+        if self.verdict == "stable" and c is not None:
+            return (
+                f"stable (disturbances beyond {1e3 * c.amplitude_m:.2g} mm of l_d - l at "
+                f"~{c.hz:.0f} Hz would grow)"
+            )
+        return self.verdict
+
+
+def analyse_nonlinear(
+    p: object, plant: dict[str, float], controller_z: tuple[NDArray, NDArray]
+) -> NonlinearResult:
+    """The describing-function analysis of the stick cylinder's loop (see the module).
+
+    Parameters
+    ----------
+    p : controller.stability.LoopParameters
+        The linear loop (gains, environment, rate).
+    plant : dict
+        The plant's parameters (``hc_cylinder`` names: bore, rod, dead volumes, bulk modulus,
+        supply, valve rating, overlap, saturation, friction, piston mass, rope contact).
+    controller_z : tuple of numpy.ndarray
+        The law ``K(z) = P̂⁻¹(z) H(z)`` (:func:`controller.stability.law_z`).
+
+    Returns
+    -------
+    NonlinearResult
+    """
+    a_a = 0.25 * math.pi * plant["bore_diameter_m"] ** 2
+    a_b = a_a - 0.25 * math.pi * plant["rod_diameter_m"] ** 2
+    l_m = plant["rope_contact_m"]  # the contact: where the loop rests
+    k_h = oil_stiffness(
+        plant["bulk_modulus_Pa"],
+        a_a,
+        a_b,
+        plant["dead_volume_A_m3"] + a_a * l_m,
+        plant["dead_volume_B_m3"] + a_b * (plant["stroke_m"] - l_m),
+    )
+    rod = Rod(
+        oil_stiffness_n_per_m=k_h,
+        mass_kg=plant["piston_mass_kg"] + plant.get("load_mass_kg", 0.0),
+        friction_coulomb_n=plant["friction_coulomb_N"],
+        friction_v_eps_m_s=plant["friction_v_eps_m_s"],
+        friction_viscous_n_s_per_m=plant["friction_viscous_Ns_m"],
+    )
+    g_ext, g_ret = valve_velocity_gains(
+        a_a,
+        a_b,
+        plant["p_supply_Pa"] - plant.get("p_tank_Pa", 0.0),
+        plant["valve_rated_flow_m3_s"],
+        plant["valve_rated_dp_Pa"],
+        plant["u_sat_V"],
+        plant["deadband_pos_V"],
+        plant["deadband_neg_V"],
+    )
+    chain = ValveChain(
+        kp_v_per_m=p.kp_v_per_m,
+        kv_v_s_per_m=p.kv_v_s_per_m,
+        us_extend_v=p.us_extend_v,
+        us_retract_v=p.us_retract_v,
+        u_limit_v=min(p.u_limit_v, plant["u_sat_V"]),
+        spool_lag_s=plant["spool_time_constant_s"],
+        overlap_pos_v=plant["deadband_pos_V"],
+        overlap_neg_v=plant["deadband_neg_V"],
+        velocity_gain_m_per_s_per_v=g_ext,
+        retract_gain_m_per_s_per_v=g_ret,
+        dt_s=p.dt_s,
+    )
+    hb = harmonic_balance(chain, controller_z, p.k_e_n_per_m, p.b_e_n_s_per_m, rod=rod)
+    v, cycle = verdict(hb)
+    return NonlinearResult(verdict=v, cycle=cycle, balance=hb, chain=chain, rod=rod)
+
+
+def relative_describing_function(
+    chain: ValveChain, amplitude_m: NDArray[np.float64], omega_rad_s: NDArray[np.float64]
+) -> NDArray[np.complex128]:
+    """``n(A, ω) = N_w/N_w,lin``: the chain's describing function over that of the same chain
+    made linear (:meth:`ValveChain.linear`), shape ``(len(A), len(ω))``, dimensionless.
+
+    The factor by which the valve's nonlinearities scale a linear loop that takes the valve
+    as linear (1: no effect; 0: the spool stays within its overlap).
+    """
+    amp = np.asarray(amplitude_m, dtype=float)
+    w = np.asarray(omega_rad_s, dtype=float)
+    out = np.zeros((len(amp), len(w)), dtype=complex)
+    lin = chain.linear()
+    for j, om in enumerate(w):
+        n, _, _ = describing_function(chain, amp, float(om))
+        n_lin, _, _ = describing_function(lin, amp[:1], float(om))
+        out[:, j] = n / n_lin[0]
+    return out
+
+
+def task_harmonic_balance(
+    chain: ValveChain,
+    omega_rad_s: NDArray[np.float64],
+    loci: NDArray[np.complex128],
+    amplitude_m: NDArray[np.float64] | None = None,
+    grid_rad_s: NDArray[np.float64] | None = None,
+) -> HarmonicBalance:
+    """The harmonic balance of a multivariable loop whose valves are all ``chain``.
+
+    Each cylinder's valve enters the linear loop ``L(ω)`` (eq 30, broken at the forces,
+    :func:`controller.stability.analyse_task`) through its chain; with the same tracking-error
+    amplitude ``A`` on every cylinder (the describing functions then scale ``L`` by the one
+    factor ``n(A, ω)``, :func:`relative_describing_function`), the characteristic loci of the
+    loop with the valves' nonlinearities are ``n λ_k``. ``Λ`` here is the locus that comes
+    nearest to −1 at each frequency; the rest is :func:`harmonic_balance`'s.
+
+    Parameters
+    ----------
+    chain : ValveChain
+        Every cylinder's valve chain (the backhoe's three are alike).
+    omega_rad_s, loci : numpy.ndarray
+        The linear loop's characteristic loci ``λ_k(ω)``, shape ``(len(ω), n)``.
+    amplitude_m : numpy.ndarray, optional
+        Tracking-error amplitudes, m (default 20 from 10 µm to 30 mm).
+    grid_rad_s : numpy.ndarray, optional
+        The frequencies at which ``n`` is computed (interpolated between; default 50 from
+        1 Hz to the Nyquist frequency).
+
+    Returns
+    -------
+    HarmonicBalance
+        ``force_amplitude_n`` of its cycles is NaN (not computed for the loop broken at the
+        forces).
+    """
+    T = chain.dt_s
+    amp = np.geomspace(1e-5, 3e-2, 20) if amplitude_m is None else np.asarray(amplitude_m)
+    grid = np.geomspace(2.0 * math.pi, math.pi / T, 50) if grid_rad_s is None else grid_rad_s
+    n_grid = relative_describing_function(chain, amp, grid)
+    w = np.asarray(omega_rad_s, dtype=float)
+    keep = (w >= grid[0]) & (w <= grid[-1])
+    w = w[keep]
+    lam_k = np.asarray(loci)[keep]
+    lw, lg = np.log(w), np.log(grid)
+    n = np.array([np.interp(lw, lg, row.real) + 1j * np.interp(lw, lg, row.imag) for row in n_grid])
+    gain = np.zeros(len(amp))
+    where = np.full(len(amp), math.nan)
+    rows = []
+    for k in range(lam_k.shape[1]):
+        lam = n * lam_k[None, :, k]
+        g, om = _crossings(w, lam)
+        better = g > gain
+        gain, where = np.where(better, g, gain), np.where(better, om, where)
+        rows.append(lam)
+    stacked = np.stack(rows)  # (n, len(A), len(ω)): the locus nearest to −1 per point
+    nearest = np.argmin(np.abs(stacked + 1.0), axis=0)
+    lam_near = np.take_along_axis(stacked, nearest[None], axis=0)[0]
+    cycles = []
+    for i in range(len(amp) - 1):
+        g0, g1 = gain[i] - 1.0, gain[i + 1] - 1.0
+        if g0 == 0.0 or np.sign(g0) == np.sign(g1):
+            continue
+        t = g0 / (g0 - g1)
+        a_star = float(math.exp(math.log(amp[i]) + t * (math.log(amp[i + 1]) - math.log(amp[i]))))
+        om = float(where[i if t < 0.5 else i + 1])
+        cycles.append(LimitCycle(a_star, om / (2.0 * math.pi), bool(g1 < g0), math.nan))
+    return HarmonicBalance(
+        amplitude_m=amp,
+        omega_rad_s=w,
+        loop=lam_near,
+        crossover_gain=gain,
+        crossover_rad_s=where,
+        limit_cycles=tuple(cycles),
+    )

@@ -1,0 +1,156 @@
+"""The describing-function analysis of the valve's nonlinearities (controller/describing.py)
+against the linear loop and against the lockstep co-simulation."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bench.stability import SETS, check
+from controller.describing import (
+    Rod,
+    ValveChain,
+    chain_response,
+    describing_function,
+    harmonic_balance,
+    valve_velocity_gains,
+)
+from controller.stability import LoopParameters, analyse, law_z
+from hilcan.cli import main
+from hilcan.errors import ConfigError
+
+T = 1.0 / 300.0
+
+
+def chain(**kw: float) -> ValveChain:
+    values = dict(
+        kp_v_per_m=100.0,
+        kv_v_s_per_m=15.0,
+        us_extend_v=1.0,
+        us_retract_v=-1.3,
+        u_limit_v=5.0,
+        spool_lag_s=0.02,
+        overlap_pos_v=1.0,
+        overlap_neg_v=1.3,
+        velocity_gain_m_per_s_per_v=0.0455,
+        dt_s=T,
+    )
+    return ValveChain(**(values | kw))
+
+
+def test_the_linear_chain_has_the_describing_function_of_its_transfer_function() -> None:
+    # no u_s, overlap or saturation: N_w is G · lag · PD, sampled (a mean over each period)
+    c = chain().linear()
+    w = 2 * math.pi * 20.0
+    n_w, _, bias = describing_function(c, np.array([1e-3, 1e-2]), w)
+    z = np.exp(1j * w * T)
+    alpha = math.exp(-T / 0.02)
+    pd = 100.0 + 15.0 * (1 - 1 / z) / T
+    # mean over a period of the spool, x_{k+1} = α x_k + (1 − α) u_k, inside each period
+    x_over_u = (1 - alpha) / (z - alpha)
+    inside = 1.0 - (1.0 - alpha) * 0.02 / T  # ∫₀^T e^{−σ/τ} dσ / T = (1 − α) τ/T
+    mean = (1 - inside) + inside * x_over_u  # u + (x − u) · that
+    expected = 0.0455 * pd * mean
+    assert n_w == pytest.approx(np.full(2, expected), rel=0.03)
+    assert np.all(np.abs(bias) < 1e-6)  # no asymmetry: the rod at rest without a bias
+
+
+def test_small_fast_errors_leave_the_spool_inside_its_overlap() -> None:
+    # the deadband compensation alternating with the error averages out in the spool lag
+    n_w, _, _ = describing_function(chain(), np.array([1e-5, 1e-4]), math.pi / T)
+    assert np.all(np.abs(n_w) == 0.0)
+    n_lin, _, _ = describing_function(chain().linear(), np.array([1e-5]), math.pi / T)
+    assert abs(n_lin[0]) > 10.0
+
+
+def test_a_constant_error_moves_the_rod_at_the_valve_gain() -> None:
+    e = np.full(400, 2e-3)  # u = K_p e + u_s = 1.2 V, 0.2 V beyond the overlap
+    w, v = chain_response(chain(), e)
+    assert w[-1] == pytest.approx(0.0455 * 0.2, rel=1e-6)
+    assert v[-1] == pytest.approx(w[-1], rel=1e-6)
+
+
+def test_the_orifices_give_the_identified_valve_gain() -> None:
+    # eq 35's a = 4.55 1/s at K_p = 100 V/m is G = 0.0455 m/s per V: the plant's orifices
+    # at 200 bar give it extending (the FMU reproduces eq 35), a little less retracting
+    area_a = math.pi / 4 * 0.08**2
+    area_b = area_a - math.pi / 4 * 0.045**2
+    g_ext, g_ret = valve_velocity_gains(area_a, area_b, 2e7, 4.4e-4, 3.5e6, 5.0, 1.0, 1.3)
+    assert g_ext == pytest.approx(4.55 / 100.0, rel=0.02)
+    assert 0.8 * g_ext < g_ret < g_ext
+
+
+def test_the_friction_describing_function_falls_with_the_velocity() -> None:
+    rod = Rod(1.8e7, 30.0, 800.0, 0.005, 4000.0)
+    c = rod.friction_damping(np.array([1e-5, 0.05, 0.5]))
+    assert c[0] == pytest.approx(4000.0 + 800.0 / 0.005, rel=1e-3)  # the slope at rest
+    assert c[1] == pytest.approx(4000.0 + 4 * 800.0 / (math.pi * 0.05), rel=0.05)  # Coulomb
+    assert c[0] > c[1] > c[2]
+
+
+@pytest.mark.parametrize(("k_e", "stable"), [(2.5e6, True), (3.9e6, False)])
+def test_the_linear_harmonic_balance_is_the_linear_verdict(k_e: float, stable: bool) -> None:
+    # rigid oil column, linear valve: 1 + Λ = 0 is the sampled loop's characteristic
+    # equation on the unit circle, so the crossover gain passes 1 where eq 10 changes verdict
+    p = LoopParameters(388.9, 1.61e4, 1e5, 0.22, 4.55, k_e, 300.0, T, valve_lag_s=0.02)
+    hb = harmonic_balance(chain().linear(), law_z(p), k_e, 300.0, amplitude_m=np.array([1e-3]))
+    assert analyse(p).stable is stable
+    assert (hb.crossover_gain[0] < 1.0) is stable
+    assert abs(hb.crossover_gain[0] - 1.0) > 0.1
+    assert 2 * math.pi * 35 < hb.crossover_rad_s[0] < 2 * math.pi * 50  # the 40 Hz crossing
+
+
+def test_invalid_chain_parameters_are_listed() -> None:
+    with pytest.raises(ConfigError) as info:
+        chain(spool_lag_s=0.0, dt_s=-1.0, kp_v_per_m=math.nan)
+    assert len(info.value.problems) == 3
+
+
+def test_analyze_stability_prints_the_extended_verdict(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import json
+
+    ps = next(s for s in SETS if s.name == "md-130")
+    path = tmp_path / "md-130.toml"
+    path.write_text(ps.scenario_text(5.0))
+    assert main(["analyze", "stability", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "verdict: STABLE" in out  # the linear eq 10
+    assert "limit cycle predicted: ~" in out  # and what the valve makes of it
+    assert main(["analyze", "stability", str(path), "--json"]) == 0
+    df = json.loads(capsys.readouterr().out)["describing_function"]
+    assert df["verdict"] == "limit cycle"
+    assert df["limit_cycle"]["stable"] is True
+    assert 10.0 < df["limit_cycle"]["Hz"] < 30.0
+
+
+# ---- against the co-simulation ------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("name", "analysis", "linear"),
+    [
+        ("paper", "stable", "stable"),
+        ("stiff-3.1e6", "limit cycle", "stable"),  # r ≈ 1.03: at the boundary
+        ("md-130", "limit cycle", "stable"),
+        ("light-1.0", "stable", "unstable"),  # the 150 Hz mode inside the overlap
+    ],
+)
+def test_the_extended_verdict_agrees_with_the_lockstep_cosimulation(
+    tmp_path: Path, name: str, analysis: str, linear: str
+) -> None:
+    ps = next(s for s in SETS if s.name == name)
+    row = check(ps, tmp_path)
+    assert row["analysis"] == analysis, row
+    assert row["linear"] == linear, row  # where eq 10 alone is right and where it is not
+    settles = analysis == "stable"
+    assert row["co-simulation"] == ("settles" if settles else "oscillates"), row
+    assert row["agree"]
+    ratio = row["force ptp ratio late/early"]
+    assert ratio < 0.05 if settles else ratio > 0.5  # clear of the classifier's 0.3
+    if not settles:  # the predicted frequency is the co-simulation's
+        assert row["cycle Hz"] == pytest.approx(row["co-sim Hz"], rel=0.2)

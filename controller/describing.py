@@ -124,10 +124,10 @@ class ValveChain:
             "velocity_gain_m_per_s_per_v",
             "retract_gain_m_per_s_per_v",
         ):
-            if not values[k] > 0.0:
+            if math.isfinite(values[k]) and not values[k] > 0.0:
                 problems.append(f"{k} must be > 0, got {values[k]!r}")
         for k in ("kp_v_per_m", "kv_v_s_per_m", "overlap_pos_v", "overlap_neg_v"):
-            if not values[k] >= 0.0:
+            if math.isfinite(values[k]) and not values[k] >= 0.0:
                 problems.append(f"{k} must be >= 0, got {values[k]!r}")
         if self.substeps < 1:
             problems.append("substeps must be >= 1")

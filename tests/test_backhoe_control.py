@@ -391,6 +391,7 @@ def test_analyze_stability_on_the_backhoe(
     out = capsys.readouterr().out
     assert "condition M_D > J_R^-T D J_R^-1: holds" in out
     assert "verdict: STABLE" in out
+    assert "with the valves' nonlinearities (describing function" in out
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert main(["analyze", "stability", "backhoe_dig", "--pose", "2.5,-0.02,-2.1", "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
@@ -401,21 +402,25 @@ def test_analyze_stability_on_the_backhoe(
 
 
 @pytest.mark.parametrize(
-    ("name", "stable"),
+    ("name", "analysis", "linear"),
     [
-        ("far-default", True),  # the default design reaching out: GM 3.6 dB
-        ("near-kn-1.2e7", False),  # stiff ground close in: a 58 Hz pair at |z| = 1.08
-        ("near-light", False),  # M_D below the arm's inertia: the condition fails first
+        ("far-default", "stable", "stable"),  # the default design reaching out: GM 3.6 dB
+        # stiff ground close in: a 58 Hz pair at |z| = 1.08 in the linear eq 30, which the
+        # valves' overlap holds (the describing function; the oscillation the step excites
+        # dies out within 3 s)
+        ("near-kn-1.2e7", "stable", "unstable"),
+        ("near-light", "unstable", "unstable"),  # M_D below the arm's inertia: the condition
     ],
 )
 def test_the_eq30_verdict_agrees_with_the_lockstep_cosimulation(
-    tmp_path: Path, name: str, stable: bool
+    tmp_path: Path, name: str, analysis: str, linear: str
 ) -> None:
     from bench.stability import BACKHOE_SETS, check_backhoe
 
     row = check_backhoe(next(s for s in BACKHOE_SETS if s.name == name), tmp_path)
-    assert (row["analysis"] == "stable") is stable, row
-    if stable:
+    assert row["analysis"] == analysis, row
+    assert row["linear"] == linear, row
+    if analysis == "stable":
         assert row["co-simulation"] == "settles", row
         assert row["tip drift mm"] < 1.0  # and where eq 12 puts it
     else:

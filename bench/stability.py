@@ -327,6 +327,11 @@ class BackhoeSet:
 
 _LIGHT = (("m_d_x_kg", 194.0), ("m_d_z_kg", 194.0), ("m_d_phi_kg_m2", 75.0))
 
+
+def _damping(b_d: float) -> tuple[tuple[str, float], ...]:
+    return (("b_d_x_n_s_per_m", b_d), ("b_d_z_n_s_per_m", b_d))
+
+
 #: Per pose: the default design on soft and stiff ground either side of the boundary the
 #: analysis finds (K_n* ≈ 7e6 N/m far, 7.5e6 N/m near), and a target lighter than the arm
 #: (M_D halved: M_D > J_R⁻ᵀ D J_R⁻¹ fails, A₁⁻¹ is unstable).
@@ -341,6 +346,11 @@ BACKHOE_SETS: tuple[BackhoeSet, ...] = tuple(
         ("kn-1.2e7", 1.2e7, ()),
         ("light", 2.5e5, _LIGHT),
     )
+) + tuple(
+    # a lightly damped target on stiff ground (the stick cylinder's md-* family): the
+    # extended verdict's boundary, which the sets above do not come near
+    BackhoeSet(f"{pose}-bd{b_d:g}-kn4e6", pose, 4.0e6, _damping(b_d))
+    for pose, b_d in (("near", 1500.0), ("near", 3000.0), ("far", 1500.0))
 )
 
 
@@ -384,6 +394,7 @@ def check_backhoe(
         "pose (x, z, phi)": "(" + ", ".join(f"{v:g}" for v in POSES[ps.pose]) + ")",
         "K_n N/m": ps.k_n_n_per_m,
         "M_D (x, z, phi)": "/".join(f"{v:g}" for v in np.diag(p.m_d)),
+        "B_D (x, z)": "/".join(f"{v:g}" for v in np.diag(p.b_d)[:2]),
         "condition": "holds" if result.condition_holds else "violated",
         "linear": "stable" if result.stable else "unstable",
         "max |z|": round(abs(result.dominant_pole or 0.0), 4),

@@ -22,19 +22,21 @@ A cos(ω k T)`` the describing functions are the ratios of the outputs' fundamen
 velocity is zero, as the loop's integrator (the rod's position) demands of any periodic
 solution.
 
-The rest of the loop is linear and sampled: ``l = T w/(z − 1)``, ``f = K_e l + B_e v``
-(eq 8, ``M_e = M_R = 0``), ``l_d = −P̂⁻¹(z) H(z) f`` (eq 38), ``e = l_d − l``. A periodic
-solution of amplitude ``A`` at ``ω`` exists where
+The rest of the loop is linear: the flow's displacement ``x_v = T w/(z − 1)`` moves the rod
+through the oil column, the piston's mass and the seal friction (:class:`Rod`, the friction by
+its own describing function at the rod's velocity amplitude), ``l = R(jω) x_v``; the load pin
+reads ``f = K_e l + B_e l̇`` (eq 8, ``M_e = M_R = 0``), the law returns ``l_d = −P̂⁻¹(z) H(z)
+f`` (eq 38) and ``e = l_d − l``. A periodic solution of amplitude ``A`` at ``ω`` exists where
 
-    1 + Λ(A, ω) = 0,   Λ = T N_w/(z − 1) + P̂⁻¹ H (K_e T N_w/(z − 1) + B_e N_v),  z = e^{jωT}
+    1 + Λ(A, ω) = 0,   Λ = (1 + P̂⁻¹ H (K_e + jω B_e)) R(jω) T N_w/(z − 1),  z = e^{jωT}
 
 (:func:`harmonic_balance`). For each amplitude the loop's "gain at its phase crossover"
-``r(A)`` (the largest ``−Λ`` where ``Λ`` is real and negative) says whether a disturbance of
+``r(A)`` (the largest ``−Λ`` where ``Λ`` is real and negative) says whether an oscillation of
 that size grows (``r > 1``) or decays; a limit cycle sits where ``r`` passes 1, and is
 stable (sustained) where ``r`` falls through 1 as ``A`` grows (Loeb's criterion). With the
-valve made linear (no ``u_s``, overlap or saturation) ``1 + Λ = 0`` is exactly the sampled
-loop's characteristic equation on the unit circle (tested against the eigenvalues of
-:func:`controller.stability.discrete_loop`).
+valve made linear (no ``u_s``, overlap or saturation) and the oil rigid (``R = 1``),
+``1 + Λ = 0`` is the sampled loop's characteristic equation on the unit circle (tested: ``r``
+passes 1 where :func:`controller.stability.analyse` changes verdict).
 
 The verdict (:func:`verdict`): a stable limit cycle at ``(A*, f*)`` → "limit cycle"; else
 ``r > 1`` at the largest amplitudes the valve can reach (the saturation does not bound the
@@ -48,13 +50,18 @@ Pure functions, SI: m, m/s, V, s, rad/s.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy import signal
 
 from hilcan.errors import ConfigError
+
+if TYPE_CHECKING:
+    from controller.stability import LoopParameters
 
 __all__ = [
     "HarmonicBalance",
@@ -588,7 +595,7 @@ class NonlinearResult:
 
 
 def analyse_nonlinear(
-    p: object, plant: dict[str, float], controller_z: tuple[NDArray, NDArray]
+    p: LoopParameters, plant: Mapping[str, float], controller_z: tuple[NDArray, NDArray]
 ) -> NonlinearResult:
     """The describing-function analysis of the stick cylinder's loop (see the module).
 
@@ -596,7 +603,7 @@ def analyse_nonlinear(
     ----------
     p : controller.stability.LoopParameters
         The linear loop (gains, environment, rate).
-    plant : dict
+    plant : mapping
         The plant's parameters (``hc_cylinder`` names: bore, rod, dead volumes, bulk modulus,
         supply, valve rating, overlap, saturation, friction, piston mass, rope contact).
     controller_z : tuple of numpy.ndarray
@@ -690,7 +697,7 @@ def task_harmonic_balance(
     Parameters
     ----------
     chain : ValveChain
-        Every cylinder's valve chain (the backhoe's three are alike).
+        Every cylinder's valve chain (all alike).
     omega_rad_s, loci : numpy.ndarray
         The linear loop's characteristic loci ``λ_k(ω)``, shape ``(len(ω), n)``.
     amplitude_m : numpy.ndarray, optional

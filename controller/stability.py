@@ -694,7 +694,7 @@ def cylinder_space(
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """The arm in cylinder space (eq 19): ``J = J_R J_c`` and ``M_R = J_cᵀ D J_c``.
 
-    The one implementation of eq 19, for the law (:class:`controller.plants.backhoe.Pose`)
+    The one implementation of eq 19, for the task-space law (its pose's J and M_R)
     and for the analysis (:class:`TaskLoopParameters`).
 
     Parameters

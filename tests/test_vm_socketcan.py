@@ -5,10 +5,15 @@ The VM boots once for this module and runs tests/vm/guest_socketcan.sh; each of 
 lines is one test here. The guest's whole output and the measured figures are printed into
 pytest's output (also when everything passes), so CI's log keeps them. Skipped, with the
 reason, when this host cannot run the VM; `.ci/vm_deps.sh` installs what it needs.
+
+``HILCAN_VM_STEPS="NAME ..."`` (the guest script's own option) runs only those steps, and
+only their tests here count them: ``HILCAN_VM_STEPS="modprobe-vcan setup-vcan paced-vcan"
+pytest tests/test_vm_socketcan.py -k "paced or guest_step"``.
 """
 
 from __future__ import annotations
 
+import os
 import re
 import shlex
 from pathlib import Path
@@ -25,6 +30,9 @@ from vm.harness import (
 
 GUEST_SCRIPT = Path(__file__).parent / "vm" / "guest_socketcan.sh"
 STEPS = re.findall(r"^step (\S+) ", GUEST_SCRIPT.read_text(), flags=re.MULTILINE)
+SELECTED = os.environ.get("HILCAN_VM_STEPS", "").split()
+if SELECTED:
+    STEPS = [name for name in STEPS if name in SELECTED]
 
 pytestmark = pytest.mark.slow
 
@@ -37,7 +45,12 @@ def guest(request: pytest.FixtureRequest) -> VmResult:
     assert not isinstance(_host, str)
     # software emulation (no KVM here): the guest script takes 10-15 minutes on a quiet
     # 2-core machine, more on a loaded one
-    result = run_in_vm(f"bash {shlex.quote(str(GUEST_SCRIPT))}", host=_host, timeout_s=1800.0)
+    result = run_in_vm(
+        f"bash {shlex.quote(str(GUEST_SCRIPT))}",
+        host=_host,
+        env={"HILCAN_VM_STEPS": " ".join(SELECTED)} if SELECTED else None,
+        timeout_s=1800.0,
+    )
     capture = request.config.pluginmanager.getplugin("capturemanager")
     with capture.global_and_fixture_disabled():
         print(f"\n----- VM guest output ({GUEST_SCRIPT.name}, kernel {result.kernel}) -----")
@@ -108,3 +121,53 @@ def test_payload_arm_runs_on_an_fd_vcan0_and_candump_shows_fd_frames(guest: VmRe
     assert cycles >= 150, found
     assert found.get("payload_fd_frames", 0) >= 3 * cycles, found  # sensors + command each cycle
     assert "vcan0: up, mtu 16," in out  # and back to classic for the steps after
+
+
+# ---- realtime pacing: can_bridge.pacedbus on vcan0 against the wire model (issue 17) --------
+
+
+@needs_vm
+def test_paced_frames_on_vcan0_arrive_at_the_wire_models_times(guest: VmResult) -> None:
+    """tests/vm/pace_probe.py at 20 and 10 kbit/s on the guest's vcan0: every frame arrives
+    (kernel receive timestamp) no earlier than its end on the wire model, so vcan0 shows
+    the declared bitrate's timing; at the median later only by the floor measured in the
+    same run (the same wrapper at 1 Gbit/s, where the model's times are ~0: its p99);
+    consecutive frames spaced as the model spaces them; on the wire the model's
+    arbitration order, the lower identifier first in every pair that was pending at once.
+    The model's frame times are the host's, for the same payloads."""
+    from vm.pace_probe import MESSAGES, payload
+
+    from can_bridge.wire import Wire
+
+    found = metrics(step_output(guest.output, "paced-vcan"))
+    tolerance = found["pace_tolerance_us"]
+    bursts = 40
+    contested = 0
+    for bitrate in (20_000, 10_000):
+        tag = f"pace{bitrate // 1000}k"
+        assert found[f"{tag}_missing"] == 0, found
+        assert found[f"{tag}_wire_mismatches"] == 0, found
+        assert found[f"{tag}_won_on_wire"] == found[f"{tag}_contested_on_wire"], found
+        contested += found[f"{tag}_contested_on_wire"]
+        wire = Wire(bitrate)
+        for name, (arb_id, _) in MESSAGES.items():
+            times = sorted(
+                wire.duration_ns(wire.bits(arb_id, payload(name, k))) for k in range(bursts)
+            )
+            assert found[f"{tag}_{name}_wire_p50_us"] == pytest.approx(
+                times[(bursts - 1) // 2] / 1e3, abs=0.01
+            ), name
+            assert found[f"{tag}_{name}_error_min_us"] >= -20.0, (name, found)  # never early
+            assert found[f"{tag}_{name}_error_p50_us"] <= tolerance, (name, found)
+            model = found[f"{tag}_{name}_model_latency_p50_us"]
+            assert abs(found[f"{tag}_{name}_latency_p50_us"] - model) <= tolerance, name
+            assert model >= times[0] / 1e3  # at least its own frame time after it was sent
+        spacings = [  # the paced node's consecutive frames, in a quarter of the bursts or more
+            k.removesuffix("_model_us")
+            for k in found
+            if k.startswith(f"{tag}_spacing_") and k.endswith("_model_us")
+        ]
+        assert spacings, found
+        for key in spacings:
+            assert abs(found[f"{key}_us"] - found[f"{key}_model_us"]) <= tolerance, key
+    assert contested >= 1, "no two of the paced node's frames were ever pending at once"

@@ -455,6 +455,21 @@ def test_paced_bus_releases_frames_in_arbitration_order_at_their_modelled_end() 
         peer.shutdown()
 
 
+def test_the_vm_pacing_probe_holds_on_the_virtual_bus(capsys: pytest.CaptureFixture[str]) -> None:
+    """tests/vm/pace_probe.py (the VM's paced-vcan step) on python-can's virtual bus, whose
+    receive timestamps are taken in the send call: its checks hold here too, and it reports
+    the model's arbitration order (D, C, then B behind A) and the frames' wire times."""
+    from vm.pace_probe import main
+
+    assert main(["hilcan-pace-probe", "--interface", "virtual", "--bitrate", "20000",
+                 "--bursts", "12", "--period-ms", "50"]) == 0  # fmt: skip
+    out = capsys.readouterr().out
+    assert "pace20k: 20000 bit/s, 12 bursts; model orders ['ADCB']" in out
+    # A (29-bit, 8 bytes) on the idle bus: 142 stuffed bits at 20 kbit/s in every burst
+    assert "metric pace20k_A_wire_p50_us=7100" in out
+    assert "metric pace20k_wire_mismatches=0" in out
+
+
 def test_realtime_with_bus_timing_delays_the_sensor_set_by_its_wire_time(tmp_path: Path) -> None:
     from hilcan.summary import latency_breakdown
 

@@ -7,16 +7,20 @@
 # on after a failure and exits 1 if any step failed. The host test makes one pytest result per
 # step NAME it finds below, so a new check is one new `step` line (and a function if it needs
 # more than one command). Lines "metric NAME=VALUE" are collected and printed by the host.
+# HILCAN_VM_STEPS="NAME ..." runs only the steps named (the others neither run nor report):
+# for developing one step, with the steps it needs (modprobe-vcan setup-vcan ...).
 set -uo pipefail
 
 here=$(cd "$(dirname "$0")" && pwd)
 repo=$(cd "$here/../.." && pwd)
 probe=(python "$here/can_probe.py")
 failed=()
+only=" ${HILCAN_VM_STEPS:-} "
 
 step() {
     local name=$1 start status
     shift
+    [ -z "${HILCAN_VM_STEPS:-}" ] || [[ $only == *" $name "* ]] || return 0
     echo "=== step $name"
     start=$(date +%s.%N)
     "$@"
@@ -167,6 +171,8 @@ step burst-10000-frames "${probe[@]}" exchange vcan0 --frames 10000
 step roundtrip "${probe[@]}" roundtrip vcan0 --count 200
 step candump-sees-python-can "${probe[@]}" candump vcan0
 step python-can-sees-cansend "${probe[@]}" cansend vcan0
+# realtime pacing (can_bridge.pacedbus) against the wire model, and the floor of this host
+step paced-vcan python "$here/pace_probe.py" vcan0 --bitrate 20000 --bitrate 10000
 step cosim-pulsed-two-processes cosim_pulsed
 step cosim-arm-two-processes cosim_arm
 step cosim-kill-controller cosim_kill_controller

@@ -13,8 +13,8 @@ the bus idle and takes it; while it is on the wire, B, C and D are pending (if t
 sends them faster than the bus carries A), and the model's arbitration gives the bus to D
 (lowest identifier), then C, then B — not the order they were sent in. The low bitrates
 (10 and 20 kbit/s, the lowest CiA 301 ones) are for the VM: under software emulation a
-python-can send alone takes about a millisecond. The payloads change from burst to burst, and so do the stuff bits the exact
-model counts.
+python-can send alone takes about a millisecond. The payloads change from burst to burst,
+and so do the stuff bits the exact model counts.
 
 - Model: each frame's end on the wire model (``PacedBus.t0_ns + WireFrame.end_ns``).
 - Measured: A, B, C — the kernel's receive timestamp (SO_TIMESTAMPNS, CLOCK_REALTIME) of an

@@ -25,7 +25,8 @@ and so do the stuff bits the exact model counts.
   end), late by the host's scheduling.
 
 The floor, measured on the same host in the same run: the same wrapper, frames and bursts
-at 1 Gbit/s, where the model's times are ~0 (a frame takes ~0.1 µs): what is left is the
+at 1 Gbit/s, where the model's times are ~0 (a frame takes ~0.1 µs), in blocks of bursts
+interleaved with the other bitrates' (so that both see the same load): what is left is the
 wrapper's and the host's own lateness, and its p99 is the tolerance of the runs at real
 bitrates (their error p50, their latency and spacing p50 against the model's). For the
 record, its parts: vcan itself (the bursts written straight to the interface, unpaced: send
@@ -151,12 +152,13 @@ class Run:
     late_release_ns: list[int] = field(default_factory=list)
 
 
-def _bursts(bursts: int, period_s: float, send: Callable[[int], None]) -> None:
-    """Call ``send(k)`` at ``start + k * period`` (integer ticks, no accumulated sleep)."""
+def _bursts(numbers: range, period_s: float, send: Callable[[int], None]) -> None:
+    """Call ``send(k)`` for each burst number ``k``, the i-th at ``start + i * period``
+    (integer ticks, no accumulated sleep)."""
     start = time.monotonic_ns() + 50_000_000
     period_ns = round(period_s * 1e9)
-    for k in range(bursts):
-        delay = (start + k * period_ns - time.monotonic_ns()) / 1e9
+    for i, k in enumerate(numbers):
+        delay = (start + i * period_ns - time.monotonic_ns()) / 1e9
         if delay > 0:
             time.sleep(delay)
         send(k)
@@ -179,17 +181,23 @@ def run_unpaced(interface: str, channel: str, bursts: int, period_s: float, offs
             run.sent[(k, "D")] = time.monotonic_ns()
             peer.send(message("D", k))
 
-        _bursts(bursts, period_s, send)
+        _bursts(range(bursts), period_s, send)
         for (arb_id, data), t in drain(observer, offset_ns).items():
             run.arrived[(int.from_bytes(data[:2], "big"), BY_ID[arb_id])] = t
     return run
 
 
 def run_paced(
-    interface: str, channel: str, bitrate: int, bursts: int, period_s: float, offset_ns: int
-) -> Run:
-    """The bursts through :class:`PacedBus` at ``bitrate`` (exact stuffed frame times)."""
-    run = Run()
+    interface: str,
+    channel: str,
+    bitrate: int,
+    numbers: range,
+    period_s: float,
+    offset_ns: int,
+    run: Run,
+) -> None:
+    """Bursts ``numbers`` through :class:`PacedBus` at ``bitrate`` (exact stuffed frame
+    times), into ``run``."""
     carried: list[WireFrame] = []
     ids = [arb_id for arb_id, _ in MESSAGES.values()]
     with (
@@ -206,7 +214,7 @@ def run_paced(
         paced.send(message("A", WARM_UP))
         peer.send(message("D", WARM_UP))
         paced.recv(timeout=10.0)
-        time.sleep(0.2)
+        time.sleep(0.1)
         stop = threading.Event()
 
         def take() -> None:  # the paced node's receiver: D, after its wire time
@@ -224,8 +232,13 @@ def run_paced(
                     paced.send(message(name, k))
                 peer.send(message("D", k))
 
-            _bursts(bursts, period_s, send)
-            time.sleep(0.5)  # the last burst's frames released and taken
+            _bursts(numbers, period_s, send)
+            deadline = time.monotonic() + 10.0  # every frame released, and D taken
+            while time.monotonic() < deadline and (
+                len(carried) < len(MESSAGES) * len(numbers) + 2
+                or any((k, "D") not in run.arrived for k in numbers)
+            ):
+                time.sleep(0.05)
         finally:
             stop.set()
             taker.join()
@@ -237,12 +250,11 @@ def run_paced(
             run.sent[key] = paced.t0_ns + frame.ready_ns
             run.model_start[key] = paced.t0_ns + frame.start_ns
             run.model_end[key] = paced.t0_ns + frame.end_ns
-        run.late_release_ns = list(paced.release_late_ns)
+        run.late_release_ns += paced.release_late_ns
         for (arb_id, data), t in drain(observer, offset_ns).items():
             # D's own write is its send, not its arrival
             if arb_id != MESSAGES["D"][0] and int.from_bytes(data[:2], "big") != WARM_UP:
                 run.arrived[(int.from_bytes(data[:2], "big"), BY_ID[arb_id])] = t
-    return run
 
 
 def _order(times: dict[tuple[int, str], int], k: int) -> list[str]:
@@ -441,16 +453,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--bitrate", type=int, action="append", help="bit/s (repeatable)")
     parser.add_argument("--bursts", type=int, default=40)
     parser.add_argument("--period-ms", type=float, default=80.0)
+    parser.add_argument("--blocks", type=int, default=4, help="interleaved blocks of bursts")
     args = parser.parse_args(argv)
     bitrates = [FLOOR_BITRATE, *(args.bitrate or [10_000])]
     period_s = args.period_ms / 1e3
     offset_ns, uncertainty_ns = clock_offset_ns()
     wake = wake_lateness_ns()
     unpaced = run_unpaced(args.interface, args.channel, args.bursts, period_s, offset_ns)
-    paced = {
-        bitrate: run_paced(args.interface, args.channel, bitrate, args.bursts, period_s, offset_ns)
-        for bitrate in bitrates
-    }
+    # the runs in interleaved blocks, so that the floor and the bitrates sample the same
+    # stretch of the host's load (on a shared machine it changes from second to second)
+    paced = {bitrate: Run() for bitrate in bitrates}
+    size = -(-args.bursts // args.blocks)
+    for first in range(0, args.bursts, size):
+        numbers = range(first, min(first + size, args.bursts))
+        for bitrate in bitrates:
+            run_paced(
+                args.interface, args.channel, bitrate, numbers, period_s, offset_ns, paced[bitrate]
+            )
     problems = analyse(unpaced, paced, wake, uncertainty_ns, args.bursts)
     for problem in problems:
         print(f"FAILED: {problem}")

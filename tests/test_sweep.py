@@ -579,8 +579,8 @@ def test_bench_sweep_figures() -> None:
 
 
 def test_bench_only_sweep_is_a_choice() -> None:
-    import bench.__main__ as bench_main
+    from bench.args import ONLY
 
-    assert "sweep" in bench_main.ONLY
+    assert "sweep" in ONLY
     args = cli.build_parser("bench").parse_args(["bench", "--only", "sweep", "--quick"])
     assert args.only == "sweep"

@@ -463,8 +463,10 @@ def test_signed_sensors_and_sessions_across_processes(tmp_path: Path) -> None:
     ]
     assert {d["reason"] for d in dropped} == {"auth_failed"}
     by_message = collections.Counter(d["message"] for d in dropped)
-    assert by_message[AUTH] >= 50, by_message  # at the controller
-    assert by_message["ValveCommand"] >= 50, by_message  # at the valve ECU
+    # how many replays land inside the run follows the machine's load (a loaded CI machine
+    # gave 76 and 32): that some reached each node, and all were refused, is the property
+    assert by_message[AUTH] >= 10, by_message  # at the controller
+    assert by_message["ValveCommand"] >= 10, by_message  # at the valve ECU
     assert (state / f"stick_cylinder.{AUTH}.rx").read_text() == "3\n"
     assert (state / "stick_cylinder.ValveCommand.rx").read_text() == "3\n"
 

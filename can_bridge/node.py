@@ -285,9 +285,13 @@ class Bridge:
             self.trace.frame(t_ns, arb_id, data, "tx", self.node)
 
     def _send_sensors(self, tick: int, outputs: list[float]) -> None:
+        """The cycle's sensor set: every frame encoded first, then sent back to back, then
+        recorded, so the set leaves as one burst (the controller wakes once for it, and no
+        trace call sits between the sample and the last frame on the bus)."""
         cycle = tick % 256
         t_ns = self._log_ns(tick)
         sent: dict[str, bytes] = {}
+        frames: list[tuple[int, bytes]] = []
         for (binding, sender), positions in zip(self._senders, self._sensor_pos, strict=True):
             values: dict[str, float | int] = {"SensorStatus": SENSORS_VALID, "Cycle": cycle}
             for (sig, _), pos in zip(binding.signals, positions, strict=True):
@@ -295,11 +299,20 @@ class Bridge:
                 # A sensor saturates at its range; it never sends a non-finite value.
                 x = outputs[pos]
                 values[sig] = min(max(x, lo), hi) if math.isfinite(x) else lo
-            arb_id, data = sender.encode(values)
-            self._send(arb_id, data, t_ns)
-            sent[binding.message] = data
+            frame = sender.encode(values)
+            frames.append(frame)
+            sent[binding.message] = frame[1]
         for set_sender in self._set_senders:
-            self._send(*set_sender.encode(cycle, sent), t_ns)
+            frames.append(set_sender.encode(cycle, sent))
+        sent_n = 0
+        try:
+            for arb_id, data in frames:
+                self.bus.send(to_can_message(arb_id, data))
+                sent_n += 1
+        finally:  # what went out is recorded, even if a send failed
+            if self.trace is not None:
+                for arb_id, data in frames[:sent_n]:
+                    self.trace.frame(t_ns, arb_id, data, "tx", self.node)
 
     def _send_status(self, tick: int) -> None:
         values: dict[str, float | str] = {
@@ -441,7 +454,9 @@ class Bridge:
     def run(self, n_cycles: int, progress: Callable[[int, int], None] | None = None) -> BridgeStats:
         """Run ``n_cycles`` cycles (or until :meth:`stop`); returns the statistics."""
         if self.mode is Mode.REALTIME:
-            with realtime_section("bridge", self.rt_priority) as rt:
+            with realtime_section(
+                "bridge", self.rt_priority, [self.trace.thread_id] if self.trace is not None else []
+            ) as rt:
                 self.stats.sched_fifo = rt.sched_fifo
                 self.stats.rt = rt.as_dict()
                 return self._run(n_cycles, progress)

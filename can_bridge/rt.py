@@ -9,6 +9,16 @@ Realtime mode only (lockstep never calls :func:`realtime_section`):
 - **CPU affinity**: one core per node where two or more are allowed (the bridge
   on the first allowed core, the controller on the second);
 - **timer slack** of 1 ns (``PR_SET_TIMERSLACK``), so a sleep ends when asked;
+- **companion threads** (the node's trace writer thread): when the node took SCHED_FIFO,
+  SCHED_FIFO one priority below it. Such a thread takes the GIL; under the default
+  scheduler it could be preempted while holding it (by the other node's loop, or anything
+  else on its core) and leave the node's loop waiting for the GIL for as long: a
+  priority inversion, measured as most of the 1 kHz deadline misses. As a real-time
+  thread it is never preempted by ordinary tasks, and when the other node's loop takes its
+  core the kernel moves it to a core that is free (it is not pinned: under overload, when
+  its own node's loop takes all of its core, it still writes on the other one);
+- **the GIL's switch interval** lowered to :data:`SWITCH_INTERVAL_S` (from CPython's
+  5 ms), so a companion holding the GIL hands it over within that when the loop asks;
 - **gc**: collected, frozen and disabled after set-up, enabled again at teardown.
 
 Everything is undone on exit, so the embedded mode (both nodes as threads of one
@@ -38,9 +48,10 @@ import math
 import os
 import resource
 import shutil
+import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -52,6 +63,8 @@ SPIN_NS = 50_000
 MCL_CURRENT, MCL_FUTURE = 1, 2
 #: ``prctl`` option for the calling thread's timer slack (``<linux/prctl.h>``).
 PR_SET_TIMERSLACK, PR_GET_TIMERSLACK = 29, 30
+#: ``sys.setswitchinterval`` inside a realtime section, s (CPython's default is 5 ms).
+SWITCH_INTERVAL_S = 100e-6
 #: The core index (among the allowed cores) each node is pinned to.
 CPU_INDEX = {"bridge": 0, "controller": 1}
 #: At most one ``unknown_frames`` event per identifier per this much trace time, ns.
@@ -126,6 +139,7 @@ class RtReport:
     mlockall: bool = False
     cpu: int | None = None
     gc_frozen: bool = False
+    companions: int = 0  # threads serving the node taken under SCHED_FIFO just below it
 
     def as_dict(self) -> dict[str, object]:
         """The report as plain data (for the node summaries)."""
@@ -134,11 +148,13 @@ class RtReport:
             "mlockall": self.mlockall,
             "cpu": self.cpu,
             "gc_frozen": self.gc_frozen,
+            "companions": self.companions,
         }
 
 
 _lock = threading.Lock()
-_open = {"mlock": 0, "gc": 0, "sections": 0}
+_open = {"mlock": 0, "gc": 0, "sections": 0, "switch": 0}
+_switch_was = [0.005]
 _gc_was_enabled = [True]
 #: The cores the process may use, taken when its first section opens: a thread
 #: started inside a pinned one inherits one core, yet its node gets its own.
@@ -246,8 +262,31 @@ def _pin(role: str, allowed_set: set[int]) -> tuple[int | None, set[int] | None]
     return core, previous
 
 
+def _companions_join(threads: list[int], priority: int) -> list[tuple[int, int, os.sched_param]]:
+    """SCHED_FIFO at ``priority`` for each thread (native id); returns each thread taken
+    with the scheduler to restore."""
+    taken = []
+    for tid in threads:
+        try:
+            previous = (os.sched_getscheduler(tid), os.sched_getparam(tid))
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+        except OSError as exc:  # the thread ended, or a refusal: it runs as it was
+            log.debug("companion thread %d: %s", tid, exc.strerror or exc)
+            continue
+        taken.append((tid, *previous))
+    return taken
+
+
+def _companions_leave(taken: list[tuple[int, int, os.sched_param]]) -> None:
+    for tid, policy, param in taken:
+        with contextlib.suppress(OSError):  # a thread may have ended since
+            os.sched_setscheduler(tid, policy, param)
+
+
 @contextlib.contextmanager
-def realtime_section(role: str, priority: int | None = None) -> Iterator[RtReport]:
+def realtime_section(
+    role: str, priority: int | None = None, companions: Iterable[int | None] = ()
+) -> Iterator[RtReport]:
     """Run the calling thread's loop with real-time hygiene; undo all of it on exit.
 
     Parameters
@@ -256,6 +295,10 @@ def realtime_section(role: str, priority: int | None = None) -> Iterator[RtRepor
         ``"bridge"`` or ``"controller"``: picks the core (see :data:`CPU_INDEX`).
     priority
         SCHED_FIFO priority (1..99) to ask for; ``None`` keeps the default scheduler.
+    companions
+        Native ids (``threading.Thread.native_id``) of the threads that serve this loop
+        and take the GIL (its trace writer thread); ``None`` entries are skipped. When
+        SCHED_FIFO took, each runs under SCHED_FIFO at ``priority - 1``.
 
     Yields
     ------
@@ -280,6 +323,16 @@ def realtime_section(role: str, priority: int | None = None) -> Iterator[RtRepor
     report.cpu, previous_cpus = _pin(role, allowed)
     previous_slack = _set_timerslack(1)
     report.sched_fifo = try_sched_fifo(priority)
+    threads = [tid for tid in companions if tid is not None]
+    taken = []
+    if report.sched_fifo and priority is not None and threads:
+        taken = _companions_join(threads, max(1, priority - 1))
+    report.companions = len(taken)
+    with _lock:  # process-wide, as gc: set by the first section open, restored by the last
+        if _open["switch"] == 0:
+            _switch_was[0] = sys.getswitchinterval()
+            sys.setswitchinterval(min(_switch_was[0], SWITCH_INTERVAL_S))
+        _open["switch"] += 1
     with _lock:  # after set-up: what exists now lives to the end of the run
         if _open["gc"] == 0:
             _gc_was_enabled[0] = gc.isenabled()
@@ -291,8 +344,12 @@ def realtime_section(role: str, priority: int | None = None) -> Iterator[RtRepor
     try:
         yield report
     finally:
+        _companions_leave(taken)
         with _lock:
             _open["sections"] -= 1
+            _open["switch"] -= 1
+            if _open["switch"] == 0:
+                sys.setswitchinterval(_switch_was[0])
             _open["gc"] -= 1
             if _open["gc"] == 0:
                 gc.unfreeze()

@@ -54,7 +54,7 @@ log = logging.getLogger(__name__)
 STATUS_EVERY_S = 0.1
 #: Realtime: the controller side of each cycle's timeline (``time.monotonic_ns()``,
 #: one clock for every process on the host): the set read, the law done, the
-#: command sent; ``cycle`` is the sensors' cycle counter the command echoes.
+#: command handed to the bus (its last frame); ``cycle`` is the sensors' cycle counter it echoes.
 TIMELINE_TOPIC = "/controller/timeline"
 _TIMELINE_SCHEMA = {
     "cycle": "integer",
@@ -191,8 +191,17 @@ class ControllerNode:
         self._set_cpu: dict[int, int] = {}
         self._frame_cycle: int | None = None
         self._acted: int | None = None
+        self._sent_ns = 0  # when the last frame sent was handed to the bus (monotonic)
         self._frame_rx_ns = 0  # realtime: when the frame being handled was read (monotonic)
         self._set_rx_ns = 0  # realtime: when the frame completing the set acted on was read
+        # realtime: the received frames' trace records, written after the batch's command
+        self._rx_log: list[tuple[str, int, object, object]] | None = (
+            [] if realtime and trace is not None else None
+        )
+        # our own frames, echoed back by buses that loop them (udp_multicast): skipped first
+        self._own_ids = {
+            spec.arbitration_id for spec in protocol.messages if spec.sender == "CONTROLLER"
+        }
         self._unknown = UnknownFrames(
             (lambda t, d: trace.event(t, "unknown_frames", d)) if trace is not None else None
         )
@@ -206,7 +215,9 @@ class ControllerNode:
     # ---- write --------------------------------------------------------------
 
     def _send(self, arb_id: int, data: bytes) -> None:
-        self.bus.send(to_can_message(arb_id, data))
+        message = to_can_message(arb_id, data)
+        self._sent_ns = time.monotonic_ns()  # handed to the bus: before the peer can read it
+        self.bus.send(message)
         if self.trace is not None:
             self.trace.frame(self._t_ns(), arb_id, data, "tx", self.node)
 
@@ -270,7 +281,7 @@ class ControllerNode:
         if match.spec is not None and match.spec.sender == "CONTROLLER" and match.source_ok:
             return  # our own frames echoed back (receive_own_messages buses)
         if self.trace is not None:
-            self.trace.frame(self._t_ns(), arb_id, data, "rx", self.node)
+            self._trace_rx("frame", arb_id, data)
         if match.spec is None:  # counted per identifier; a flood is no event per frame
             self.stats.drops[RxStatus.UNKNOWN_ID.value] += 1
             self._unknown.count(arb_id, self._t_ns())
@@ -295,9 +306,7 @@ class ControllerNode:
                 )
             return
         if self.trace is not None:
-            self.trace.signals(
-                self._t_ns(), result.message, {k: float(v) for k, v in result.signals.items()}
-            )
+            self._trace_rx("signals", result.message, result.signals)
         if result.message not in self._sensor_messages:
             return  # the actuator's status: recorded above, not acted on
         cycle = int(result.signals["Cycle"])
@@ -326,6 +335,30 @@ class ControllerNode:
         for old in [c for c in self._pending if 0 < (cycle - c) % 256 < 128]:
             del self._pending[old]
             self.stats.lost_cycles += 1
+
+    def _trace_rx(self, kind: str, a: object, b: object) -> None:
+        """Record a received frame (``"frame"``: id, data) or its decoded signals
+        (``"signals"``: message, signals) at the current trace time; in realtime held
+        until the batch's command is out (:meth:`_flush_rx_trace`), so the trace calls are
+        not in the command's latency."""
+        if self._rx_log is not None:
+            self._rx_log.append((kind, self._t_ns(), a, b))
+            return
+        self._write_rx(kind, self._t_ns(), a, b)
+
+    def _write_rx(self, kind: str, t_ns: int, a: object, b: object) -> None:
+        assert self.trace is not None
+        if kind == "frame":
+            self.trace.frame(t_ns, a, b, "rx", self.node)  # type: ignore[arg-type]
+        else:
+            signals = {k: float(v) for k, v in b.items()}  # type: ignore[attr-defined]
+            self.trace.signals(t_ns, a, signals)  # type: ignore[arg-type]
+
+    def _flush_rx_trace(self) -> None:
+        if self._rx_log:
+            log_, self._rx_log = self._rx_log, []
+            for entry in log_:
+                self._write_rx(*entry)
 
     def _on_bad_sensor_frame(self) -> None:
         if self._pending:
@@ -411,7 +444,7 @@ class ControllerNode:
                     "cycle": cycle,
                     "sensors_rx_ns": self._set_rx_ns,
                     "law_done_ns": law_done_ns,
-                    "command_sent_ns": time.monotonic_ns(),
+                    "command_sent_ns": self._sent_ns,
                 },
                 _TIMELINE_SCHEMA,
             )
@@ -422,7 +455,9 @@ class ControllerNode:
         """Serve cycles until ``max_cycles``, :meth:`stop`, or ``idle_exit_s`` of silence."""
         if not self.realtime:
             return self._run()
-        with realtime_section("controller", self.rt_priority) as rt:
+        with realtime_section(
+            "controller", self.rt_priority, [self.trace.thread_id] if self.trace is not None else []
+        ) as rt:
             self.stats.rt = rt.as_dict()
             return self._run()
 
@@ -468,9 +503,11 @@ class ControllerNode:
             if msg is None:
                 break
             batch.append((msg, time.monotonic_ns()))
-        ids = self._sensor_ids
+        ids, own = self._sensor_ids, self._own_ids
         self._later = Counter(m.arbitration_id for m, _ in batch if m.arbitration_id in ids)
         for msg, read_ns in batch:
+            if msg.arbitration_id in own and msg.is_extended_id:
+                continue  # our own frame, echoed back
             if msg.arbitration_id in ids:
                 self._later[msg.arbitration_id] -= 1
             self._frame_rx_ns = read_ns
@@ -486,6 +523,7 @@ class ControllerNode:
             cpu = time.thread_time_ns()
             self._act(cycle, parts, rx_ns)
             self._charge(time.thread_time_ns() - cpu)
+        self._flush_rx_trace()
 
     def _charge(self, cpu_ns: int) -> None:
         """Add CPU time to the cycle of the frame just handled; close an acted cycle's cost."""

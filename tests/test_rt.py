@@ -154,6 +154,35 @@ def test_a_node_thread_started_inside_a_pinned_one_gets_its_own_core() -> None:
     assert os.sched_getaffinity(0) == allowed
 
 
+def test_the_trace_writer_thread_runs_just_below_its_node_under_sched_fifo() -> None:
+    """The writer thread takes the GIL beside the loop: under the default scheduler it could
+    be preempted holding it and stall the loop (a priority inversion), so a section that
+    took SCHED_FIFO gives it SCHED_FIFO one priority below, and gives it back after."""
+    if os.geteuid() != 0:
+        pytest.fail("runs as root (CI does): SCHED_FIFO needs it")
+    stop = threading.Event()
+    companion = threading.Thread(target=stop.wait, args=(10,))
+    companion.start()
+    tid = companion.native_id
+    assert tid is not None
+    try:
+        switch = sys.getswitchinterval()
+        with rt.realtime_section("bridge", 20, [tid, None]) as report:
+            assert report.sched_fifo
+            assert report.companions == 1
+            assert os.sched_getscheduler(tid) == os.SCHED_FIFO
+            assert os.sched_getparam(tid).sched_priority == 19
+            assert sys.getswitchinterval() <= rt.SWITCH_INTERVAL_S
+        assert os.sched_getscheduler(tid) == os.SCHED_OTHER
+        assert sys.getswitchinterval() == switch
+        with rt.realtime_section("bridge", None, [tid]) as report:  # no FIFO asked: left as is
+            assert report.companions == 0
+            assert os.sched_getscheduler(tid) == os.SCHED_OTHER
+    finally:
+        stop.set()
+        companion.join(10)
+
+
 def test_refused_sched_fifo_and_mlockall_are_one_warning_line_each() -> None:
     """Inside a user namespace SCHED_FIFO is refused (DESIGN); the loop runs on."""
     proc = in_userns(

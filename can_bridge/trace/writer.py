@@ -385,6 +385,13 @@ class TraceWriter:
         return dict(self._rejected)
 
     @property
+    def thread_id(self) -> int | None:
+        """The native id of the writer thread (``None``: no thread, or not started), for
+        :func:`~can_bridge.rt.realtime_section`'s companions: it takes the GIL beside the
+        loop."""
+        return self._thread.native_id if self._thread is not None else None
+
+    @property
     def backlog(self) -> int:
         """Records in the buffer, not yet written."""
         return len(self._queue)

@@ -751,3 +751,209 @@ def task_harmonic_balance(
         crossover_rad_s=where,
         limit_cycles=tuple(cycles),
     )
+
+
+@dataclass(frozen=True)
+class SealFriction:
+    """Each cylinder's seal friction ``F_c,i tanh(v/v_ε) + c_v,i v`` (SI).
+
+    Attributes
+    ----------
+    coulomb_n : (n,) array
+        Coulomb parts ``F_c,i``, N.
+    viscous_n_s_per_m : (n,) array
+        Viscous parts ``c_v,i``, N·s/m.
+    v_eps_m_s : float
+        The smoothing velocity ``v_ε``, m/s.
+    """
+
+    coulomb_n: NDArray[np.float64]
+    viscous_n_s_per_m: NDArray[np.float64]
+    v_eps_m_s: float
+
+    def damping(self, velocity_amplitude_m_s: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Each cylinder's friction by its describing function at its own velocity amplitude
+        (the last axis: the cylinders), N·s/m (:meth:`Rod.friction_damping`, per cylinder)."""
+        v = np.maximum(np.asarray(velocity_amplitude_m_s, dtype=float), 1e-12)
+        theta = (np.arange(64) + 0.5) * (2.0 * math.pi / 64)
+        s = np.sin(theta)
+        f = np.tanh(v[..., None] * s / self.v_eps_m_s)
+        coulomb = np.asarray(self.coulomb_n, dtype=float)
+        return np.asarray(self.viscous_n_s_per_m) + coulomb * (f * s).mean(axis=-1) * 2.0 / v
+
+
+def _interp_log(
+    grid_m: NDArray[np.float64], values: NDArray[np.complex128], amplitude_m: NDArray
+) -> NDArray[np.complex128]:
+    """``values[a, j]`` (over amplitudes ``grid_m`` per frequency j) at ``amplitude_m[..., j,
+    i]``, linear in log amplitude, clamped to the grid's ends."""
+    lg = np.log(grid_m)
+    x = np.clip(np.log(np.maximum(amplitude_m, 1e-300)), lg[0], lg[-1])
+    i0 = np.clip(np.searchsorted(lg, x) - 1, 0, len(lg) - 2)
+    t = (x - lg[i0]) / (lg[i0 + 1] - lg[i0])
+    j = np.arange(values.shape[1])[:, None]
+    j = np.broadcast_to(j, x.shape)
+    return values[i0, j] * (1.0 - t) + values[i0 + 1, j] * t
+
+
+def task_harmonic_balance_per_cylinder(
+    chain: ValveChain,
+    p: object,
+    friction: SealFriction,
+    amplitude_m: NDArray[np.float64] | None = None,
+    omega_rad_s: NDArray[np.float64] | None = None,
+    iterations: int = 6,
+) -> HarmonicBalance:
+    """The harmonic balance of eq 30's loop with each cylinder at its own amplitude.
+
+    The loop is broken at the valves: from the tracking errors ``e = l_d − l`` (one per
+    cylinder) each valve's chain gives its mean flow, ``x_v = T N_i(A_i, ω) e_i/(z − 1)``
+    (``N_i = n(A_i, ω) G_i N_lin``: the chain's describing function at cylinder i's own
+    amplitude ``A_i``, :func:`relative_describing_function`, times the cylinder's velocity
+    gain); the flow compresses each cylinder's oil spring ``k_h,i`` and moves the arm with the
+    ground (eq 19, eq 26): ``Z(jω) l = K_h x_v``, ``Z = (M_R + JᵀM_e J) s² + (C + JᵀB_e J) s +
+    K_h + JᵀK_e J``, ``C = diag(c_i(V_i))`` each seal's friction by its describing function at
+    its cylinder's velocity amplitude ``V_i = ω |l_i|`` (:meth:`SealFriction.damping`); the
+    load pins read ``f = K_h (x_v − l) − C l̇``; the law returns ``l_d = −P̂⁻¹ A₁(z)⁻¹ f``
+    (backward Euler, as it runs). So ``e = −Λ e``,
+
+        Λ(A, ω) = (P̂⁻¹ A₁⁻¹ F + R) T diag(N_i)/(z − 1),  R = Z⁻¹K_h,  F = K_h (I − R) − jω C R
+
+    and a periodic solution is an eigenvector ``e`` of Λ with eigenvalue −1. For each
+    amplitude ``A`` (of the largest ``|e_i|``) and frequency, each characteristic locus is
+    iterated to its fixed point: its eigenvector gives the relative amplitudes ``A_i/A``,
+    which set the describing functions and the friction, which give the next Λ. ``r(A)`` is
+    then the largest ``−λ`` where a locus crosses the negative real axis (as
+    :func:`harmonic_balance`). With every ``A_i`` equal and the friction at rest this is
+    :func:`task_harmonic_balance`'s loop in its mixed sampled/continuous form.
+
+    Parameters
+    ----------
+    chain : ValveChain
+        Every cylinder's valve chain (alike but for the velocity gain ``G_i``, taken from
+        ``p``: the relative describing function does not depend on it).
+    p : controller.stability.TaskLoopParameters
+        The loop at a pose (``hydraulic`` model: its oil springs).
+    friction : SealFriction
+        The seals' friction.
+    amplitude_m : numpy.ndarray, optional
+        Amplitudes of the largest tracking error, m (default 20 from 10 µm to 30 mm).
+    omega_rad_s : numpy.ndarray, optional
+        Frequencies, rad/s (default 56 from 1 Hz to the Nyquist frequency).
+    iterations : int, optional
+        Fixed-point iterations of the relative amplitudes.
+
+    Returns
+    -------
+    HarmonicBalance
+        ``loop`` is the locus nearest to −1 per point; ``force_amplitude_n`` of its cycles
+        is the largest load-pin force amplitude there, N.
+    """
+    T = chain.dt_s
+    amp = np.geomspace(1e-5, 3e-2, 20) if amplitude_m is None else np.asarray(amplitude_m)
+    if omega_rad_s is None:
+        omega_rad_s = np.geomspace(2.0 * math.pi, math.pi / T, 56)
+    w = np.asarray(omega_rad_s, dtype=float)
+    n = p.n  # type: ignore[attr-defined]
+    # the chain's relative describing function on a grid reaching below the smallest A (a
+    # cylinder that hardly moves in the mode), clamped there
+    grid = np.geomspace(0.1 * amp[0], amp[-1], len(amp) + 2)
+    n_rel = relative_describing_function(chain, grid, w)  # (len(grid), len(ω))
+    lin = chain.linear()
+    n_lin = (
+        np.array([describing_function(lin, np.array([1e-3]), float(om))[0][0] for om in w])
+        / chain.velocity_gain_m_per_s_per_v
+    )
+    g = np.asarray(p.velocity_gain_m_per_s_per_v, dtype=float)  # type: ignore[attr-defined]
+    z = np.exp(1j * w * T)
+    s = 1j * w
+    sb = (1.0 - 1.0 / z) / T  # backward Euler, as the law runs
+    m1, b1, k1 = p.a1  # type: ignore[attr-defined]
+    m3, b3, k3 = p.a3  # type: ignore[attr-defined]
+    k_h = np.diag(p.hydraulic_stiffness_n_per_m)  # type: ignore[attr-defined]
+    a1 = m1[None] * sb[:, None, None] ** 2 + b1[None] * sb[:, None, None] + k1[None]
+    law = (1.0 + np.asarray(p.tau_s)[None, :, None] * sb[:, None, None]) * np.linalg.inv(a1)  # type: ignore[attr-defined]
+    eye = np.eye(n)
+    zs = m3[None] * s[:, None, None] ** 2 + b3[None] * s[:, None, None] + (k_h + k3)[None]
+    integ = (T / (z - 1.0))[:, None, None]
+
+    def loop(rel: NDArray, scale: NDArray, c: NDArray) -> tuple[NDArray, tuple[NDArray, NDArray]]:
+        """Λ (len(A), len(ω), n, n) and the force per e, for per-cylinder amplitudes
+        ``scale[:, None, None] * |rel|`` (rel: (len(A), len(ω), n)), dampings ``c``."""
+        a_i = scale[:, None, None] * np.abs(rel)
+        nn = _interp_log(grid, n_rel, a_i) * (n_lin[None, :, None] * g[None, None, :])
+        x_v = integ[None] * (nn[..., None, :] * eye)  # x_v per e, diagonal
+        # velocity amplitude per cylinder: l = R x_v e, with friction from the last guess
+        zc = zs[None] + (s[None, :, None, None] * c[..., :, None] * eye)
+        r_mat = np.linalg.solve(zc, np.broadcast_to(k_h, zc.shape))
+        f_mat = (
+            k_h[None, None] @ (eye - r_mat)
+            - s[None, :, None, None] * (c[..., :, None] * eye) @ r_mat
+        )
+        g_x = law[None] @ f_mat + r_mat
+        lam = g_x @ x_v
+        return lam, (r_mat @ x_v, f_mat @ x_v)
+
+    # start: every cylinder alike, the friction at rest
+    shape = (len(amp), len(w), n)
+    rel = np.ones(shape, dtype=complex)
+    rest = np.broadcast_to(friction.damping(np.zeros(n)), shape)
+    lam, _ = loop(rel, amp, rest)
+    eigs, vecs = np.linalg.eig(lam)
+    # track the loci over frequency per amplitude (permutations nearest the previous)
+    import itertools
+
+    perms = np.array(list(itertools.permutations(range(n))))
+    for i in range(len(amp)):
+        for k in range(1, len(w)):
+            cost = np.abs(eigs[i, k][perms] - eigs[i, k - 1][None, :]).sum(axis=1)
+            best = perms[int(np.argmin(cost))]
+            eigs[i, k], vecs[i, k] = eigs[i, k][best], vecs[i, k][:, best]
+    loci = eigs.copy()
+    gain = np.zeros(len(amp))
+    where = np.full(len(amp), math.nan)
+    force = np.zeros(len(amp))
+    rows = []
+    for q in range(n):
+        lam_q, vec_q = loci[..., q], vecs[..., q]
+        damping_now = rest
+        rel = np.ones(shape, dtype=complex)
+        for it in range(iterations + 1):
+            lam, (l_per, f_per) = loop(rel, amp, damping_now)
+            e_new, v_new = np.linalg.eig(lam)
+            pick = np.argmin(np.abs(e_new - lam_q[..., None]), axis=-1)
+            lam_q = np.take_along_axis(e_new, pick[..., None], axis=-1)[..., 0]
+            vec_q = np.take_along_axis(v_new, pick[..., None, None], axis=-1)[..., 0]
+            if it == iterations:
+                break
+            rel = vec_q / np.max(np.abs(vec_q), axis=-1, keepdims=True)
+            l_amp = np.abs(np.einsum("awij,awj->awi", l_per, rel)) * amp[:, None, None]
+            damping_now = friction.damping(w[None, :, None] * l_amp)
+        f_amp = np.abs(np.einsum("awij,awj->awi", f_per, rel)).max(axis=-1) * amp[:, None]
+        gq, om = _crossings(w, lam_q)
+        better = gq > gain
+        idx = np.array([np.argmin(np.abs(w - o)) if math.isfinite(o) else 0 for o in om])
+        force = np.where(better, f_amp[np.arange(len(amp)), idx], force)
+        gain, where = np.where(better, gq, gain), np.where(better, om, where)
+        rows.append(lam_q)
+    stacked = np.stack(rows)
+    nearest = np.argmin(np.abs(stacked + 1.0), axis=0)
+    lam_near = np.take_along_axis(stacked, nearest[None], axis=0)[0]
+    cycles = []
+    for i in range(len(amp) - 1):
+        g0, g1 = gain[i] - 1.0, gain[i + 1] - 1.0
+        if g0 == 0.0 or np.sign(g0) == np.sign(g1):
+            continue
+        t = g0 / (g0 - g1)
+        a_star = float(math.exp(math.log(amp[i]) + t * (math.log(amp[i + 1]) - math.log(amp[i]))))
+        i_near = i if t < 0.5 else i + 1
+        om = float(where[i_near])
+        cycles.append(LimitCycle(a_star, om / (2.0 * math.pi), bool(g1 < g0), float(force[i_near])))
+    return HarmonicBalance(
+        amplitude_m=amp,
+        omega_rad_s=w,
+        loop=lam_near,
+        crossover_gain=gain,
+        crossover_rad_s=where,
+        limit_cycles=tuple(cycles),
+    )

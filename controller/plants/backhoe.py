@@ -1398,10 +1398,12 @@ def nonlinear_verdict(
 
     Each valve's chain (the PD of eq 33 with its deadband compensation u_s of eq 34, the
     saturation, the spool lag and overlap: :class:`controller.describing.ValveChain`, the
-    three alike) scales the characteristic loci of the linear loop
-    (:func:`controller.describing.task_harmonic_balance`, the same tracking-error amplitude on
-    every cylinder). When the condition M_D > J_R⁻ᵀ D J_R⁻¹ fails, A₁⁻¹ itself is unstable:
-    "unstable", whatever the valves do.
+    three alike) enters eq 30's loop at its own cylinder's tracking-error amplitude, and each
+    seal's friction by its describing function at its cylinder's velocity amplitude
+    (:func:`controller.describing.task_harmonic_balance_per_cylinder`: the relative
+    amplitudes are the critical locus's eigenvector, iterated to a fixed point). When the
+    condition M_D > J_R⁻ᵀ D J_R⁻¹ fails, A₁⁻¹ itself is unstable: "unstable", whatever the
+    valves do.
 
     Returns
     -------
@@ -1409,7 +1411,12 @@ def nonlinear_verdict(
         The verdict ("stable", "unstable", "limit cycle"), the limit cycle it refers to (or
         None) and the largest loop gain at a phase crossover.
     """
-    from controller.describing import ValveChain, task_harmonic_balance, verdict
+    from controller.describing import (
+        SealFriction,
+        ValveChain,
+        task_harmonic_balance_per_cylinder,
+        verdict,
+    )
 
     if not result.condition_holds:
         return "unstable", None, math.inf
@@ -1437,7 +1444,12 @@ def nonlinear_verdict(
         velocity_gain_m_per_s_per_v=float(p.velocity_gain_m_per_s_per_v[0]),
         dt_s=p.dt_s,
     )
-    hb = task_harmonic_balance(chain, result.loci_omega_rad_s, result.loci)
+    friction = SealFriction(
+        coulomb_n=np.array([float(plant[f"{c}_friction_coulomb_N"]) for c in CYLINDERS]),
+        viscous_n_s_per_m=np.array([float(plant[f"{c}_friction_viscous_Ns_m"]) for c in CYLINDERS]),
+        v_eps_m_s=float(plant["friction_v_eps_m_s"]),
+    )
+    hb = task_harmonic_balance_per_cylinder(chain, p, friction)
     v, cycle = verdict(hb)
     return v, cycle, float(hb.crossover_gain.max())
 

@@ -20,7 +20,7 @@ cylinder, and as *diverges* when the tip ends more than :data:`DRIFT_M` from whe
 analysis linearised.
 
 Run: ``python -m bench.stability`` (17 stick-cylinder sets, about a minute and a half;
-``--plant backhoe`` the 12 backhoe sets, about as long; ``--plant all`` both; ``--json PATH``
+``--plant backhoe`` the 15 backhoe sets, about as long; ``--plant all`` both; ``--json PATH``
 writes the table). docs/stability.md carries the tables.
 """
 

@@ -44,6 +44,13 @@ oscillation: it grows until contact is lost) → "unstable"; else "stable" (a di
 any size up to the largest analysed decays, or grows only beyond an unstable limit cycle
 that is reported).
 
+The backhoe (eq 30, three cylinders): :func:`task_harmonic_balance_per_cylinder` breaks the
+multivariable loop at the valves, gives each cylinder's chain its own amplitude (the
+eigenvector of the critical characteristic locus, iterated to a fixed point) and each seal's
+friction its describing function at its own cylinder's velocity amplitude
+(:class:`SealFriction`); :func:`task_harmonic_balance` is the cruder form with one amplitude
+on every cylinder and the friction linearised at rest.
+
 Pure functions, SI: m, m/s, V, s, rad/s.
 """
 
@@ -61,13 +68,14 @@ from scipy import signal
 from hilcan.errors import ConfigError
 
 if TYPE_CHECKING:
-    from controller.stability import LoopParameters
+    from controller.stability import LoopParameters, TaskLoopParameters
 
 __all__ = [
     "HarmonicBalance",
     "LimitCycle",
     "NonlinearResult",
     "Rod",
+    "SealFriction",
     "ValveChain",
     "analyse_nonlinear",
     "chain_response",
@@ -76,6 +84,7 @@ __all__ = [
     "oil_stiffness",
     "relative_describing_function",
     "task_harmonic_balance",
+    "task_harmonic_balance_per_cylinder",
     "valve_velocity_gains",
     "verdict",
 ]
@@ -798,7 +807,7 @@ def _interp_log(
 
 def task_harmonic_balance_per_cylinder(
     chain: ValveChain,
-    p: object,
+    p: TaskLoopParameters,
     friction: SealFriction,
     amplitude_m: NDArray[np.float64] | None = None,
     omega_rad_s: NDArray[np.float64] | None = None,
@@ -854,7 +863,7 @@ def task_harmonic_balance_per_cylinder(
     if omega_rad_s is None:
         omega_rad_s = np.geomspace(2.0 * math.pi, math.pi / T, 56)
     w = np.asarray(omega_rad_s, dtype=float)
-    n = p.n  # type: ignore[attr-defined]
+    n = p.n
     # the chain's relative describing function on a grid reaching below the smallest A (a
     # cylinder that hardly moves in the mode), clamped there
     grid = np.geomspace(0.1 * amp[0], amp[-1], len(amp) + 2)
@@ -864,15 +873,15 @@ def task_harmonic_balance_per_cylinder(
         np.array([describing_function(lin, np.array([1e-3]), float(om))[0][0] for om in w])
         / chain.velocity_gain_m_per_s_per_v
     )
-    g = np.asarray(p.velocity_gain_m_per_s_per_v, dtype=float)  # type: ignore[attr-defined]
+    g = np.asarray(p.velocity_gain_m_per_s_per_v, dtype=float)
     z = np.exp(1j * w * T)
     s = 1j * w
     sb = (1.0 - 1.0 / z) / T  # backward Euler, as the law runs
-    m1, b1, k1 = p.a1  # type: ignore[attr-defined]
-    m3, b3, k3 = p.a3  # type: ignore[attr-defined]
-    k_h = np.diag(p.hydraulic_stiffness_n_per_m)  # type: ignore[attr-defined]
+    m1, b1, k1 = p.a1
+    m3, b3, k3 = p.a3
+    k_h = np.diag(p.hydraulic_stiffness_n_per_m)
     a1 = m1[None] * sb[:, None, None] ** 2 + b1[None] * sb[:, None, None] + k1[None]
-    law = (1.0 + np.asarray(p.tau_s)[None, :, None] * sb[:, None, None]) * np.linalg.inv(a1)  # type: ignore[attr-defined]
+    law = (1.0 + np.asarray(p.tau_s)[None, :, None] * sb[:, None, None]) * np.linalg.inv(a1)
     eye = np.eye(n)
     zs = m3[None] * s[:, None, None] ** 2 + b3[None] * s[:, None, None] + (k_h + k3)[None]
     integ = (T / (z - 1.0))[:, None, None]
@@ -929,11 +938,11 @@ def task_harmonic_balance_per_cylinder(
             rel = vec_q / np.max(np.abs(vec_q), axis=-1, keepdims=True)
             l_amp = np.abs(np.einsum("awij,awj->awi", l_per, rel)) * amp[:, None, None]
             damping_now = friction.damping(w[None, :, None] * l_amp)
-        f_amp = np.abs(np.einsum("awij,awj->awi", f_per, rel)).max(axis=-1) * amp[:, None]
+        f_unit = np.abs(np.einsum("awij,awj->awi", f_per, rel)).max(axis=-1)  # N per m of A
         gq, om = _crossings(w, lam_q)
         better = gq > gain
         idx = np.array([np.argmin(np.abs(w - o)) if math.isfinite(o) else 0 for o in om])
-        force = np.where(better, f_amp[np.arange(len(amp)), idx], force)
+        force = np.where(better, f_unit[np.arange(len(amp)), idx], force)
         gain, where = np.where(better, gq, gain), np.where(better, om, where)
         rows.append(lam_q)
     stacked = np.stack(rows)
@@ -948,7 +957,9 @@ def task_harmonic_balance_per_cylinder(
         a_star = float(math.exp(math.log(amp[i]) + t * (math.log(amp[i + 1]) - math.log(amp[i]))))
         i_near = i if t < 0.5 else i + 1
         om = float(where[i_near])
-        cycles.append(LimitCycle(a_star, om / (2.0 * math.pi), bool(g1 < g0), float(force[i_near])))
+        cycles.append(
+            LimitCycle(a_star, om / (2.0 * math.pi), bool(g1 < g0), float(force[i_near]) * a_star)
+        )
     return HarmonicBalance(
         amplitude_m=amp,
         omega_rad_s=w,

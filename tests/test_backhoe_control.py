@@ -410,6 +410,11 @@ def test_analyze_stability_on_the_backhoe(
         # dies out within 3 s)
         ("near-kn-1.2e7", "stable", "unstable"),
         ("near-light", "unstable", "unstable"),  # M_D below the arm's inertia: the condition
+        # a lightly damped target on stiff ground: with one amplitude on all three cylinders
+        # and the friction at rest the describing function predicted a 15 Hz limit cycle;
+        # each cylinder at its own amplitude (the critical locus's eigenvector) and its seal
+        # friction at its own velocity, the loop settles, as the co-simulation does
+        ("near-bd1500-kn4e6", "stable", "unstable"),
     ],
 )
 def test_the_eq30_verdict_agrees_with_the_lockstep_cosimulation(

@@ -154,3 +154,55 @@ def test_the_extended_verdict_agrees_with_the_lockstep_cosimulation(
     assert ratio < 0.05 if settles else ratio > 0.5  # clear of the classifier's 0.3
     if not settles:  # the predicted frequency is the co-simulation's
         assert row["cycle Hz"] == pytest.approx(row["co-sim Hz"], rel=0.2)
+
+
+# ---- the backhoe's per-cylinder harmonic balance (eq 30) ------------------------------------
+
+
+def test_one_cylinder_of_the_per_cylinder_balance_is_the_stick_cylinders() -> None:
+    # md-130 (a 18 Hz limit cycle) as a one-cylinder eq 30 loop with the hydraulic model: the
+    # loop broken at the valve, the friction at the rod's own velocity amplitude, against the
+    # stick cylinder's harmonic balance with its Rod (a second implementation). The load pins
+    # read the oil's force, the stick's the rope's: alike when the rod has (almost) no mass.
+    from controller.describing import SealFriction, task_harmonic_balance_per_cylinder
+    from controller.stability import TaskLoopParameters
+
+    one = lambda v: np.array([[v]])  # noqa: E731
+    k_e, k_h, mass = 1e6, 1.8e7, 1e-3
+    stick = LoopParameters(130.0, 3000.0, 1e5, 0.22, 4.55, k_e, 300.0, T, valve_lag_s=0.02)
+    task = TaskLoopParameters(
+        *(one(v) for v in (1.0, 1.0, 0.0, 130.0, 3000.0, 1e5, mass, 300.0, k_e)),
+        np.array([0.22]),
+        np.array([4.55]),
+        np.array([100.0]),
+        np.array([15.0]),
+        0.02,
+        T,
+        hydraulic_stiffness_n_per_m=np.array([k_h]),
+        cylinder_damping_n_s_per_m=np.array([4000.0 + 800.0 / 0.005]),
+    )
+    amp = np.geomspace(1e-4, 3e-2, 14)
+    w = 2 * math.pi * np.geomspace(5.0, 140.0, 40)
+    rod = Rod(k_h, mass, 800.0, 0.005, 4000.0)
+    ref = harmonic_balance(chain(), law_z(stick), k_e, 300.0, rod, amp, w)
+    friction = SealFriction(np.array([800.0]), np.array([4000.0]), 0.005)
+    got = task_harmonic_balance_per_cylinder(chain(), task, friction, amp, w)
+    big = amp > 2e-3  # (at the onset, ~1 mm, r is steep in A: the friction's V differs)
+    assert got.crossover_gain[big] == pytest.approx(ref.crossover_gain[big], rel=0.05)
+    (c_ref,) = [c for c in ref.limit_cycles if c.stable]
+    (c_got,) = [c for c in got.limit_cycles if c.stable]
+    assert c_got.hz == pytest.approx(c_ref.hz, rel=0.05)
+    assert c_got.amplitude_m == pytest.approx(c_ref.amplitude_m, rel=0.1)
+    assert c_got.force_amplitude_n == pytest.approx(c_ref.force_amplitude_n, rel=0.1)
+
+
+def test_the_seal_friction_per_cylinder_is_the_rods() -> None:
+    from controller.describing import SealFriction
+
+    friction = SealFriction(np.array([1100.0, 800.0]), np.array([5600.0, 4000.0]), 0.005)
+    v = np.array([[1e-6, 0.02], [0.05, 0.3]])
+    c = friction.damping(v)
+    for i, (f_c, c_v) in enumerate(((1100.0, 5600.0), (800.0, 4000.0))):
+        rod = Rod(1e7, 1.0, f_c, 0.005, c_v)
+        assert c[:, i] == pytest.approx(rod.friction_damping(v[:, i]), rel=1e-3)
+    assert c[0, 0] == pytest.approx(5600.0 + 1100.0 / 0.005, rel=1e-3)  # at rest

@@ -1514,7 +1514,8 @@ def stability(
         text = extended
     lines.append(
         "with the valves' nonlinearities (describing function of u_s, saturation, spool lag "
-        f"and overlap): {text} (largest loop gain at a phase crossover {r_max:.3g}; > 1 grows)"
+        "and overlap, each cylinder at its own amplitude; seal friction by its describing "
+        f"function): {text} (largest loop gain at a phase crossover {r_max:.3g}; > 1 grows)"
     )
     data = {
         "scenario": str(scenario.path),

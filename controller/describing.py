@@ -56,6 +56,7 @@ Pure functions, SI: m, m/s, V, s, rad/s.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -833,8 +834,8 @@ def task_harmonic_balance_per_cylinder(
     iterated to its fixed point: its eigenvector gives the relative amplitudes ``A_i/A``,
     which set the describing functions and the friction, which give the next Λ. ``r(A)`` is
     then the largest ``−λ`` where a locus crosses the negative real axis (as
-    :func:`harmonic_balance`). With every ``A_i`` equal and the friction at rest this is
-    :func:`task_harmonic_balance`'s loop in its mixed sampled/continuous form.
+    :func:`harmonic_balance`). With ``iterations=0`` (every ``A_i`` equal, the friction at
+    rest) this is :func:`task_harmonic_balance`'s loop in its mixed sampled/continuous form.
 
     Parameters
     ----------
@@ -907,29 +908,25 @@ def task_harmonic_balance_per_cylinder(
     shape = (len(amp), len(w), n)
     rel = np.ones(shape, dtype=complex)
     rest = np.broadcast_to(friction.damping(np.zeros(n)), shape)
-    lam, _ = loop(rel, amp, rest)
-    eigs, vecs = np.linalg.eig(lam)
-    # track the loci over frequency per amplitude (permutations nearest the previous)
-    import itertools
-
+    first = loop(rel, amp, rest)
+    first_eig = np.linalg.eig(first[0])
+    loci = first_eig[0].copy()
+    # track the loci over frequency per amplitude (the permutation nearest the previous)
     perms = np.array(list(itertools.permutations(range(n))))
     for i in range(len(amp)):
         for k in range(1, len(w)):
-            cost = np.abs(eigs[i, k][perms] - eigs[i, k - 1][None, :]).sum(axis=1)
-            best = perms[int(np.argmin(cost))]
-            eigs[i, k], vecs[i, k] = eigs[i, k][best], vecs[i, k][:, best]
-    loci = eigs.copy()
+            cost = np.abs(loci[i, k][perms] - loci[i, k - 1][None, :]).sum(axis=1)
+            loci[i, k] = loci[i, k][perms[int(np.argmin(cost))]]
     gain = np.zeros(len(amp))
     where = np.full(len(amp), math.nan)
     force = np.zeros(len(amp))
     rows = []
     for q in range(n):
-        lam_q, vec_q = loci[..., q], vecs[..., q]
-        damping_now = rest
-        rel = np.ones(shape, dtype=complex)
+        lam_q = loci[..., q]
+        rel, damping_now = np.ones(shape, dtype=complex), rest
         for it in range(iterations + 1):
-            lam, (l_per, f_per) = loop(rel, amp, damping_now)
-            e_new, v_new = np.linalg.eig(lam)
+            lam, (l_per, f_per) = first if it == 0 else loop(rel, amp, damping_now)
+            e_new, v_new = first_eig if it == 0 else np.linalg.eig(lam)
             pick = np.argmin(np.abs(e_new - lam_q[..., None]), axis=-1)
             lam_q = np.take_along_axis(e_new, pick[..., None], axis=-1)[..., 0]
             vec_q = np.take_along_axis(v_new, pick[..., None, None], axis=-1)[..., 0]

@@ -31,6 +31,11 @@ _U64 = struct.Struct("<Q")
 #: Message record body up to its data: channel id, sequence, log time, publish time.
 _MESSAGE_HEAD = struct.Struct("<HIQQ")
 _OP_MESSAGE = 0x05
+_OP_MESSAGE_INDEX = 0x07
+#: Message index record body up to its entries: channel id, entries' length in bytes.
+_INDEX_HEAD = struct.Struct("<HI")
+#: One message index entry: log time, offset of the record in the uncompressed chunk.
+_INDEX_ENTRY = struct.Struct("<QQ")
 
 #: ``(log_time, publish_time, channel_id, sequence, data)``
 RawMessage = tuple[int, int, int, int, bytes]
@@ -42,26 +47,83 @@ def readable(summary: Summary | None) -> bool:
 
 
 class ChunkCache:
-    """The unpacked messages of the chunks read so far, up to ``budget_bytes`` of data.
+    """The chunks read so far, unpacked, up to ``budget_bytes`` of uncompressed records.
 
     A reader that reads a file several times over (a summary takes one topic after another)
-    then decompresses and unpacks each chunk once.
+    then decompresses each chunk once. A read of some channels takes their records through
+    the chunk's message indexes (the records of the other channels are not unpacked); a read
+    of all keeps the chunk's messages unpacked too.
     """
 
     def __init__(self, budget_bytes: int) -> None:
         self.budget_bytes = budget_bytes
-        self.chunks: dict[int, list[RawMessage]] = {}
+        self.chunks: dict[int, _Chunk] = {}
         self._used = 0
 
-    def get(self, stream: BinaryIO, chunk: ChunkIndex) -> list[RawMessage]:
-        """Every message of ``chunk``, from the cache or read (and kept while room is left)."""
-        messages = self.chunks.get(chunk.chunk_start_offset)
-        if messages is None:
-            messages = _chunk_messages(stream, chunk, None)
+    def get(
+        self, stream: BinaryIO, chunk: ChunkIndex, wanted: frozenset[int] | None = None
+    ) -> list[RawMessage]:
+        """The messages of ``chunk`` (of the channels ``wanted``, all when None) in file
+        order, from the cache or read (and kept while room is left)."""
+        kept = self.chunks.get(chunk.chunk_start_offset)
+        if kept is None:
+            kept = _Chunk(stream, chunk)
             if self._used + chunk.uncompressed_size <= self.budget_bytes:
-                self.chunks[chunk.chunk_start_offset] = messages
+                self.chunks[chunk.chunk_start_offset] = kept
                 self._used += chunk.uncompressed_size
-        return messages
+        if wanted is None:
+            if kept.messages is None:
+                kept.messages = _records(kept.raw, chunk, None)
+            return list(kept.messages)
+        if kept.messages is not None:
+            return [m for m in kept.messages if m[2] in wanted]
+        return kept.select(stream, wanted)
+
+
+class _Chunk:
+    """One chunk's uncompressed records, and its message indexes once read."""
+
+    def __init__(self, stream: BinaryIO, chunk: ChunkIndex) -> None:
+        self.index = chunk
+        self.raw = _chunk_records(stream, chunk)
+        self.messages: list[RawMessage] | None = None
+        self._offsets: dict[int, bytes] | None = None
+
+    def select(self, stream: BinaryIO, wanted: frozenset[int]) -> list[RawMessage]:
+        """The messages of the channels ``wanted``, in file order: through the message
+        indexes when the chunk has them, else by scanning its records."""
+        chunk = self.index
+        if not chunk.message_index_offsets:
+            return _records(self.raw, chunk, wanted)
+        if self._offsets is None:
+            self._offsets = _message_indexes(stream, chunk)
+        offsets: set[int] = set()
+        for channel in wanted:
+            entries = self._offsets.get(channel)
+            if entries is not None:
+                offsets.update(offset for _, offset in _INDEX_ENTRY.iter_unpack(entries))
+        raw, end = self.raw, len(self.raw)
+        head, unpack_head, unpack = (
+            _RECORD_HEAD.size,
+            _RECORD_HEAD.unpack_from,
+            _MESSAGE_HEAD.unpack_from,
+        )
+        body = _MESSAGE_HEAD.size
+        out: list[RawMessage] = []
+        for offset in sorted(offsets):
+            if offset + head + body > end:
+                raise ValueError(f"chunk at byte {chunk.chunk_start_offset}: an index overruns it")
+            opcode, length = unpack_head(raw, offset)
+            start = offset + head
+            stop = start + length
+            channel, sequence, log_time, publish = unpack(raw, start)
+            if opcode != _OP_MESSAGE or stop > end or channel not in wanted:
+                raise ValueError(
+                    f"chunk at byte {chunk.chunk_start_offset}: its message index does not "
+                    f"point at a message of channel {sorted(wanted)} (byte {offset})"
+                )
+            out.append((log_time, publish, channel, sequence, raw[start + body : stop]))
+        return out
 
 
 def iter_messages(
@@ -106,11 +168,7 @@ def iter_messages(
         if cache is None:
             messages = _chunk_messages(stream, chunk, wanted)
         else:
-            messages = cache.get(stream, chunk)
-            if wanted is not None:
-                messages = [m for m in messages if m[2] in wanted]
-            else:
-                messages = list(messages)
+            messages = cache.get(stream, chunk, wanted)
         following = chunks[n + 1] if n + 1 < len(chunks) else None
         apart = following is None or (chunk.message_end_time, chunk.chunk_start_offset) < (
             following.message_start_time,
@@ -137,6 +195,11 @@ def _chunk_messages(
     stream: BinaryIO, chunk: ChunkIndex, wanted: frozenset[int] | None
 ) -> list[RawMessage]:
     """The message records of one chunk, in file order."""
+    return _records(_chunk_records(stream, chunk), chunk, wanted)
+
+
+def _chunk_records(stream: BinaryIO, chunk: ChunkIndex) -> bytes:
+    """The uncompressed records of one chunk."""
     stream.seek(chunk.chunk_start_offset)
     record = stream.read(chunk.chunk_length)
     if len(record) < chunk.chunk_length:
@@ -165,6 +228,11 @@ def _chunk_messages(
         raise ValueError(f"unsupported chunk compression {compression!r}")
     if len(raw) != size:
         raise ValueError(f"chunk at byte {chunk.chunk_start_offset}: size mismatch")
+    return raw
+
+
+def _records(raw: bytes, chunk: ChunkIndex, wanted: frozenset[int] | None) -> list[RawMessage]:
+    """The message records of a chunk's uncompressed records (``wanted`` channels, or all)."""
     out: list[RawMessage] = []
     head, unpack_head, unpack = (
         _RECORD_HEAD.size,
@@ -184,4 +252,29 @@ def _chunk_messages(
         channel, sequence, log_time, publish = unpack(raw, start)
         if wanted is None or channel in wanted:
             out.append((log_time, publish, channel, sequence, raw[start + body : pos]))
+    return out
+
+
+def _message_indexes(stream: BinaryIO, chunk: ChunkIndex) -> dict[int, bytes]:
+    """The entries (log time, offset: 16 bytes each) of a chunk's message index records,
+    by channel id."""
+    stream.seek(chunk.chunk_start_offset + chunk.chunk_length)
+    block = stream.read(chunk.message_index_length)
+    if len(block) < chunk.message_index_length:
+        raise ValueError(f"message indexes of the chunk at byte {chunk.chunk_start_offset} cut off")
+    out: dict[int, bytes] = {}
+    pos, end = 0, len(block)
+    while pos < end:
+        opcode, length = _RECORD_HEAD.unpack_from(block, pos)
+        start = pos + _RECORD_HEAD.size
+        pos = start + length
+        if pos > end:
+            raise ValueError(f"message index after byte {chunk.chunk_start_offset} overruns")
+        if opcode != _OP_MESSAGE_INDEX:
+            continue
+        channel, size = _INDEX_HEAD.unpack_from(block, start)
+        entries = block[start + _INDEX_HEAD.size : start + _INDEX_HEAD.size + size]
+        if len(entries) != size or size % _INDEX_ENTRY.size:
+            raise ValueError(f"message index after byte {chunk.chunk_start_offset} is damaged")
+        out[channel] = out.get(channel, b"") + entries
     return out

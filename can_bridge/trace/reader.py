@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import json.scanner
 import re
 import struct
 from collections.abc import Iterable, Iterator
@@ -143,7 +144,7 @@ class TraceReader:
         """
         for topic, log_time, data in self._raw_messages(topics):
             try:
-                message = json.loads(data)
+                message = _loads(data)
             except ValueError as exc:
                 raise TraceError(
                     f"{self.path}: {topic}: message at {log_time} ns is not JSON: {exc}"
@@ -180,12 +181,20 @@ class TraceReader:
         values: list[Any] = []
         found = False
         first: dict[str, Any] | None = None
-        for _, log_time, message in self._series_messages(topic):
-            first = first if first is not None else message
-            value = _lookup(message, parts)
-            found = found or value is not None
-            times.append(log_time)
-            values.append(value)
+        if len(parts) == 1 and isinstance(parts[0], str):  # a top-level field: no path walk
+            name = parts[0]
+            for _, log_time, message in self._series_messages(topic):
+                first = first if first is not None else message
+                times.append(log_time)
+                values.append(message.get(name) if isinstance(message, dict) else None)
+            found = any(v is not None for v in values)
+        else:
+            for _, log_time, message in self._series_messages(topic):
+                first = first if first is not None else message
+                value = _lookup(message, parts)
+                found = found or value is not None
+                times.append(log_time)
+                values.append(value)
         if first is None:
             raise TraceError(
                 f"{self.path}: no messages on topic {topic!r}; topics: {sorted(self.topics())}"
@@ -293,6 +302,25 @@ def _clock(reader: SeekingReader) -> TraceClock | None:
             except ValueError:
                 return None
     return None
+
+
+_scan_object = json.scanner.make_scanner(json.JSONDecoder())
+
+
+def _loads(data: bytes) -> Any:
+    """``json.loads(data)``, the same value or error; a UTF-8 JSON object without
+    surrounding white space (what a trace's messages are) goes straight to the decoder's
+    scanner (json.loads first detects the encoding and strips white space, per message)."""
+    if isinstance(data, bytes) and data[:1] == b"{":
+        try:
+            text = data.decode()
+            value, end = _scan_object(text, 0)
+        except (UnicodeDecodeError, StopIteration, ValueError):
+            pass  # json.loads says why
+        else:
+            if end == len(text):
+                return value
+    return json.loads(data)
 
 
 def _parse_path(field: str, where: str) -> list[str | int]:

@@ -394,21 +394,29 @@ def merge(
             for name, data in (extra_metadata or {}).items():
                 copy.metadata(name, data)
             channel_ids: dict[tuple[int, int], int] = {}
+            known: list[dict[int, tuple[Channel, Schema | None]]] = [{} for _ in readers]
             tagged = [
-                _tagged(index, reader, stream, common if rebase[index] else None)
+                _tagged(index, reader, stream, common if rebase[index] else None, known[index])
                 for index, (reader, stream) in enumerate(zip(readers, streams, strict=True))
             ]
-            for index, schema, channel, message, log_time in heapq.merge(
-                *tagged, key=lambda item: item[4]
-            ):
-                key = (index, channel.id)
-                if key not in channel_ids:
-                    channel_ids[key] = copy.channel(channel, copy.schema(schema), str(paths[index]))
-                copy.message(channel_ids[key], message, log_time)
+            # the messages as tuples (t, input, publish, channel, sequence, data): the merge
+            # orders by t, then by input (no two heads of one input meet in its heap), so
+            # no key function and no record object per message
+            write = copy.writer.message
+            for t, index, publish, channel_id, sequence, data in heapq.merge(*tagged):
+                out_id = channel_ids.get((index, channel_id))
+                if out_id is None:
+                    channel, schema = known[index][channel_id]
+                    out_id = channel_ids[index, channel_id] = copy.channel(
+                        channel, copy.schema(schema), str(paths[index])
+                    )
+                write(out_id, t, publish, data, sequence)
                 counts[index] += 1
-                view = views.get(index)
-                if view is not None and channel.topic == view.source:
-                    view.derive(copy, message, log_time)
+                if views:
+                    view = views.get(index)
+                    if view is not None and known[index][channel_id][0].topic == view.source:
+                        view.derive(copy, publish, data, t)
+            copy.messages += sum(counts)
             copy.finish()
     return MergeReport(
         output=out_path,
@@ -422,29 +430,35 @@ def merge(
 
 
 def _tagged(
-    index: int, reader: McapReader, stream: BinaryIO, anchor_ns: int | None
-) -> Iterator[tuple[int, Schema | None, Channel, Message, int]]:
-    """Messages of one input with their log time in the merged file (re-anchored when
-    ``anchor_ns`` is given: anchor + publish time, i.e. + plant time). An indexed input is
-    read chunk by chunk (:mod:`._mcapread`, the same order as mcap's reader gives)."""
+    index: int,
+    reader: McapReader,
+    stream: BinaryIO,
+    anchor_ns: int | None,
+    known: dict[int, tuple[Channel, Schema | None]],
+) -> Iterator[tuple[int, int, int, int, int, bytes]]:
+    """Messages of one input as ``(t, index, publish_time, channel_id, sequence, data)``, ``t``
+    their log time in the merged file (re-anchored when ``anchor_ns`` is given: anchor +
+    publish time, i.e. + plant time). ``known`` gets each channel id's channel and schema
+    before its first message. An indexed input is read chunk by chunk (:mod:`._mcapread`,
+    the same order as mcap's reader gives)."""
     summary = reader.get_summary()
     if summary is None or not _mcapread.readable(summary):
         for schema, channel, message in reader.iter_messages(log_time_order=True):
-            t = message.log_time if anchor_ns is None else anchor_ns + message.publish_time
-            yield index, schema, channel, message, t
+            known.setdefault(channel.id, (channel, schema))
+            publish = message.publish_time
+            t = message.log_time if anchor_ns is None else anchor_ns + publish
+            yield t, index, publish, channel.id, message.sequence, bytes(message.data)
         return
-    channels, schemas = summary.channels, summary.schemas
-    for log_time, publish, channel_id, sequence, data in _mcapread.iter_messages(stream, summary):
-        channel = channels[channel_id]
-        message = Message(
-            channel_id=channel_id,
-            log_time=log_time,
-            data=data,
-            publish_time=publish,
-            sequence=sequence,
-        )
-        t = log_time if anchor_ns is None else anchor_ns + publish
-        yield index, schemas.get(channel.schema_id), channel, message, t
+    schemas = summary.schemas
+    for channel_id, channel in summary.channels.items():
+        known[channel_id] = (channel, schemas.get(channel.schema_id))
+    messages = _mcapread.iter_messages(stream, summary)
+    if anchor_ns is None:
+        for log_time, publish, channel_id, sequence, data in messages:
+            yield log_time, index, publish, channel_id, sequence, data
+    else:
+        for _, publish, channel_id, sequence, data in messages:
+            yield anchor_ns + publish, index, publish, channel_id, sequence, data
 
 
 class _View:
@@ -490,22 +504,22 @@ class _View:
         channel_id = copy.channel(channel, copy.schema(schema), origin)
         return cls(source, transforms, max(dt_ns, 1), max(every, 1), channel_id)
 
-    def derive(self, copy: _Copy, message: Message, log_time: int) -> None:
+    def derive(self, copy: _Copy, publish_time: int, data: bytes, log_time: int) -> None:
         """The transforms of one source record, when its cycle is a view cycle: the first,
         then each ``every`` cycles after the last (k % every == 0 when no cycle is missing;
         a realtime run that skipped one takes the next)."""
-        tick = round(message.publish_time / self.dt_ns)
+        tick = round(publish_time / self.dt_ns)
         if self.last is not None and tick < self.last + self.every:
             return
         self.last = tick
         try:
-            values = json.loads(message.data)
+            values = json.loads(data)
         except ValueError:
             return
         if not isinstance(values, dict):
             return
         for payload in self.transforms.messages(log_time, values):
-            copy.raw(self.channel_id, log_time, message.publish_time, payload)
+            copy.raw(self.channel_id, log_time, publish_time, payload)
 
 
 def _has_topic(reader: McapReader, topic: str) -> bool:

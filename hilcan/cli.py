@@ -8,6 +8,8 @@ the ``HilcanError`` tree print as one line and exit 1; ``--debug`` re-raises.
 from __future__ import annotations
 
 import argparse
+import atexit
+import gc
 import importlib
 import logging
 import sys
@@ -63,6 +65,13 @@ def build_parser(verb: str) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # At exit the interpreter's last garbage collections walk every object the command left
+    # (numpy's, cantools', the FMU's model description...): 50-100 ms of a short command's
+    # wall time. Frozen, they are left to the operating system, as any object still alive
+    # at exit is; reference counting frees (and closes, flushes) what it frees as before.
+    # Registered once, however many times main runs in a process.
+    atexit.unregister(gc.freeze)
+    atexit.register(gc.freeze)
     top = _top_parser().parse_args(argv)
     rest = list(top.args)
     # the global flags are welcome after the verb too (`hilcan run --debug`)

@@ -118,4 +118,10 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
+    code = main(sys.argv[1:])
+    # The file is closed and the final status said: the node waits for this process's exit
+    # (its teardown), which the interpreter's own shutdown would delay by tens of ms.
+    with contextlib.suppress(OSError, ValueError):
+        sys.stdout.flush()
+        sys.stderr.flush()
+    os._exit(code)

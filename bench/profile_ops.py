@@ -19,7 +19,11 @@
    split into interpreter start and imports, the set-up before the loop (scenario, FMU,
    DBC, mapping, the trace writers started), the bridge's loop, the teardown (traces
    finished, threads joined), the merge of the nodes' traces, and the summary read from
-   the merged trace. ``outside_loop_share`` is ``1 - loop / wall``.
+   the merged trace. ``outside_loop_share`` is ``1 - loop / wall``. The child inherits the
+environment as it is: with ``PYTHONDONTWRITEBYTECODE`` set (as on these machines), every
+module the run imports is compiled again at each run, which an installed hilcan (its
+bytecode compiled at install) does not do; ``--bytecode-cache`` measures that case too:
+a private bytecode cache (``PYTHONPYCACHEPREFIX``), warmed by one run that is not counted.
 
 The figures are medians over ``repeats`` runs. These machines are shared: read the ratios,
 and the load average printed with them.
@@ -344,14 +348,39 @@ def _between(marks: dict[str, int], start: str, end: str) -> float:
     return (marks[end] - marks[start]) / 1e9
 
 
-def run_profile(repeats: int) -> dict[str, Any]:
-    """Wall time of the default ``hilcan run`` by phase (medians over ``repeats``)."""
+def bytecode_state(environ: dict[str, str] | os._Environ[str]) -> str:
+    """What a child run with ``environ`` does with the bytecode of the modules it imports."""
+    if environ.get("PYTHONPYCACHEPREFIX") and not environ.get("PYTHONDONTWRITEBYTECODE"):
+        return f"cached in {environ['PYTHONPYCACHEPREFIX']}"
+    if environ.get("PYTHONDONTWRITEBYTECODE"):
+        return "compiled at each run (PYTHONDONTWRITEBYTECODE is set)"
+    return "cached next to the sources (__pycache__)"
+
+
+def run_profile(repeats: int, bytecode_cache: bool = False) -> dict[str, Any]:
+    """Wall time of the default ``hilcan run`` by phase (medians over ``repeats``).
+
+    ``bytecode_cache``: the child runs with a bytecode cache of its own in a temporary
+    folder, written by one more run before the measured ones (what an installed hilcan
+    does); else with the environment as it is."""
+    with tempfile.TemporaryDirectory(prefix="hilcan-pycache-") as cache:
+        base = dict(os.environ)
+        if bytecode_cache:
+            base.pop("PYTHONDONTWRITEBYTECODE", None)
+            base["PYTHONPYCACHEPREFIX"] = cache
+            _profile_runs(1, base)  # writes the cache
+        out = _profile_runs(repeats, base)
+        out["bytecode"] = bytecode_state(base)
+        return out
+
+
+def _profile_runs(repeats: int, base: dict[str, str]) -> dict[str, Any]:
     rows: dict[str, list[float]] = defaultdict(list)
     for _ in range(repeats):
         with tempfile.TemporaryDirectory() as tmp:
             read, write_end = os.pipe()
             env = {
-                **os.environ,
+                **base,
                 "HILCAN_PROFILE_FD": str(write_end),
                 # this checkout first, as the parent imports it (a relative PYTHONPATH too)
                 "PYTHONPATH": os.pathsep.join(
@@ -418,15 +447,18 @@ def load_average() -> str:
     return " ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
-def run_all(quick: bool) -> dict[str, Any]:
-    """Both sections."""
+def run_all(quick: bool, bytecode_cache: bool = False) -> dict[str, Any]:
+    """Both sections (the second also with a warm bytecode cache when ``bytecode_cache``)."""
     repeats = 3 if quick else 5
-    return {
+    out = {
         "load_average_before": load_average(),
         "loop": loop_profile(4.0 if quick else 10.0, repeats),
         "hilcan_run": run_profile(repeats),
-        "load_average_after": load_average(),
     }
+    if bytecode_cache:
+        out["hilcan_run_bytecode_cached"] = run_profile(repeats, bytecode_cache=True)
+    out["load_average_after"] = load_average()
+    return out
 
 
 def print_report(r: dict[str, Any]) -> None:
@@ -456,34 +488,55 @@ def print_report(r: dict[str, Any]) -> None:
                 shown_c = f"{c:8.1f}" if op.startswith(("bus", "other")) else ""
                 print(f"      {op:42} {shown_w:>8} {shown_c:>8}")
     print(f"  trace slowdown of the loop: {loop['trace_slowdown']:+.1%}")
-    run = r["hilcan_run"]
+    for key in ("hilcan_run", "hilcan_run_bytecode_cached"):
+        if key in r:
+            print_run(r[key])
+    print(f"  load average after: {r['load_average_after']}")
+
+
+def print_run(run: dict[str, Any]) -> None:
+    """The phase table of :func:`run_profile`'s result."""
     print("\n== default `hilcan run` (embedded, default scenario), wall time by phase (s)")
     if "error" in run:
         print(f"  failed: {run['error']}")
-    else:
-        s = run["seconds"]
-        print("  " + ", ".join(f"{k} {s[k]:.2f}" for k in ("wall", *PHASES, "exit")))
-        print(
-            f"  outside the loop {run['outside_loop_s']:.2f} s = "
-            f"{run['outside_loop_share']:.0%} of the wall time"
-        )
-        print(
-            "  CPU time of the process (s): "
-            + ", ".join(f"{k[4:]} {v:.2f}" for k, v in s.items() if k.startswith("cpu "))
-            + f"; outside the loop {run['outside_loop_cpu_share']:.0%} of it"
-        )
-    print(f"  load average after: {r['load_average_after']}")
+        return
+    print(f"  bytecode: {run['bytecode']}")
+    s = run["seconds"]
+    print("  " + ", ".join(f"{k} {s[k]:.2f}" for k in ("wall", *PHASES, "exit")))
+    print(
+        f"  outside the loop {run['outside_loop_s']:.2f} s = "
+        f"{run['outside_loop_share']:.0%} of the wall time"
+    )
+    print(
+        "  CPU time of the process (s): "
+        + ", ".join(f"{k[4:]} {v:.2f}" for k, v in s.items() if k.startswith("cpu "))
+        + f"; outside the loop {run['outside_loop_cpu_share']:.0%} of it"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.profile_ops", description=__doc__)
     parser.add_argument("--quick", action="store_true", help="shorter runs, 3 repeats")
+    parser.add_argument(
+        "--bytecode-cache",
+        action="store_true",
+        help="also measure `hilcan run` with its bytecode cached (as installed)",
+    )
+    parser.add_argument(
+        "--only-run", action="store_true", help="the second section only (`hilcan run`)"
+    )
     parser.add_argument("--child-run", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child_run is not None:
         _child_run(args.child_run)
         return 0
-    r = run_all(args.quick)
+    if args.only_run:
+        repeats = 3 if args.quick else 5
+        for cached in (False, True) if args.bytecode_cache else (False,):
+            print_run(run_profile(repeats, bytecode_cache=cached))
+        print(f"  load average after: {load_average()}")
+        return 0
+    r = run_all(args.quick, args.bytecode_cache)
     print_report(r)
     print(f"wrote {write('profile', r)}")
     return 0

@@ -16,6 +16,7 @@ falls back to ``mcap``'s reader.
 from __future__ import annotations
 
 import heapq
+import operator
 import struct
 from collections.abc import Collection, Iterator
 from typing import BinaryIO
@@ -187,8 +188,8 @@ def iter_messages(
         yield log_time, publish, channel, sequence, data
 
 
-def _log_time(message: RawMessage) -> int:
-    return message[0]
+#: The sort key of a message: its log time (a C-level key: no Python call per message).
+_log_time = operator.itemgetter(0)
 
 
 def _chunk_messages(

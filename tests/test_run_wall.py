@@ -141,6 +141,24 @@ def test_reading_some_topics_through_the_indexes_gives_what_mcaps_reader_gives(
             assert got.tolist() == want.tolist(), field
 
 
+def test_a_damaged_message_index_is_scanned_past(nodes: list[Path], tmp_path: Path) -> None:
+    trace = nodes[0]
+    with open(trace, "rb") as f:
+        summary = make_reader(f).get_summary()
+    first = min(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    channel, at = next(iter(first.message_index_offsets.items()))
+    topic = summary.channels[channel].topic
+    data = bytearray(trace.read_bytes())
+    assert data[at] == 0x07  # a message index record: its first entry's offset past the chunk
+    data[at + 1 + 8 + 2 + 4 + 8 : at + 1 + 8 + 2 + 4 + 16] = (2**40).to_bytes(8, "little")
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+    want = list(TraceReader(unindexed_copy(trace, tmp_path / "slow.mcap")).messages([topic]))
+    reader = TraceReader(damaged)
+    assert list(reader.messages([topic])) == want
+    assert list(reader.messages([topic])) == want  # again, from the cache
+
+
 @pytest.mark.parametrize(
     "data",
     [

@@ -89,13 +89,22 @@ class _Chunk:
         self.raw = _chunk_records(stream, chunk)
         self.messages: list[RawMessage] | None = None
         self._offsets: dict[int, bytes] | None = None
+        self._scan = False
 
     def select(self, stream: BinaryIO, wanted: frozenset[int]) -> list[RawMessage]:
         """The messages of the channels ``wanted``, in file order: through the message
-        indexes when the chunk has them, else by scanning its records."""
+        indexes when the chunk has them (and they are sound), else by scanning its records."""
         chunk = self.index
-        if not chunk.message_index_offsets:
-            return _records(self.raw, chunk, wanted)
+        if chunk.message_index_offsets and not self._scan:
+            try:
+                return self._indexed(stream, wanted)
+            except (ValueError, struct.error):
+                self._scan = True  # damaged indexes: this chunk is scanned from now on
+        return _records(self.raw, chunk, wanted)
+
+    def _indexed(self, stream: BinaryIO, wanted: frozenset[int]) -> list[RawMessage]:
+        """:meth:`select` through the message indexes; ValueError when they are unsound."""
+        chunk = self.index
         if self._offsets is None:
             self._offsets = _message_indexes(stream, chunk)
         offsets: set[int] = set()

@@ -44,8 +44,8 @@ oscillation: it grows until contact is lost) → "unstable"; else "stable" (a di
 any size up to the largest analysed decays, or grows only beyond an unstable limit cycle
 that is reported).
 
-The backhoe (eq 30, three cylinders): :func:`task_harmonic_balance_per_cylinder` breaks the
-multivariable loop at the valves, gives each cylinder's chain its own amplitude (the
+Several cylinders in task space (eq 30): :func:`task_harmonic_balance_per_cylinder` breaks
+the multivariable loop at the valves, gives each cylinder's chain its own amplitude (the
 eigenvector of the critical characteristic locus, iterated to a fixed point) and each seal's
 friction its describing function at its own cylinder's velocity amplitude
 (:class:`SealFriction`); :func:`task_harmonic_balance` is the cruder form with one amplitude

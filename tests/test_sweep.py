@@ -373,9 +373,13 @@ def test_ctrl_c_keeps_the_rows_and_resume_runs_the_rest(tmp_path: Path) -> None:
     journal = out / "rows.jsonl"
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and proc.poll() is None:
-        if journal.is_file() and len(journal.read_text().splitlines()) >= 2:
+        # at the first row: three runs left, so a slow poll on a loaded machine still
+        # interrupts the sweep (at the second, one short run was left, and CI once saw the
+        # sweep finish before the signal)
+        if journal.is_file() and len(journal.read_text().splitlines()) >= 1:
             break
         time.sleep(0.05)
+    assert proc.poll() is None, "the sweep ended before it could be interrupted"
     proc.send_signal(signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 130, stderr.decode()

@@ -9,6 +9,7 @@ import io
 import json
 import multiprocessing
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -383,9 +384,10 @@ def test_ctrl_c_keeps_the_rows_and_resume_runs_the_rest(tmp_path: Path) -> None:
     proc.send_signal(signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 130, stderr.decode()
-    assert "stopping: waiting for the 1 runs in progress" in stderr.decode()
+    stopping = re.search(r"stopping: waiting for the ([01]) runs in progress", stderr.decode())
+    assert stopping, stderr.decode()  # 0 when the signal fell between two runs
     first = read_table(out / "results.csv")
-    assert 2 <= len(first) < 4  # the run in progress finished and was kept
+    assert 1 + int(stopping[1]) <= len(first) < 4  # the run in progress finished and was kept
     assert "(interrupted)" in stdout.decode()
     before = journal.read_text().splitlines()
 

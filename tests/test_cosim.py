@@ -9,7 +9,6 @@ import shutil
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import can
@@ -190,9 +189,10 @@ def test_bad_frames_are_dropped_and_counted_and_nobody_crashes(tmp_path: Path) -
         )
 
     def rogue() -> None:
-        """Frames for both nodes' receive paths, every reason once, repeatedly."""
+        """Frames for both nodes' receive paths, every reason once, repeatedly; all sent
+        at the start (the buses queue them), so how many are read does not depend on how
+        fast the lockstep run is (CI once saw a run end after two of five spaced rounds)."""
         cmd, sens = proto.sender("ValveCommand"), proto.sender("StickPressures")
-        time.sleep(0.2)
         for _ in range(5):
             arb, data = cmd.encode({"Mode": "ACTIVE", "CycleEcho": 0, "SpoolCommand": 5.0})
             bad = bytes([data[0] ^ 0x01]) + data[1:]
@@ -210,7 +210,6 @@ def test_bad_frames_are_dropped_and_counted_and_nobody_crashes(tmp_path: Path) -
             frames += [(arb2, bytes([data2[0] ^ 0x80]) + data2[1:]), (arb2, data2[:2])]
             for a, d in frames:
                 buses[2].send(to_can_message(a, d))
-            time.sleep(0.05)
 
     ct = threading.Thread(target=controller)
     ct.start()

@@ -449,7 +449,9 @@ def test_with_the_profile_a_masquerading_node_never_moves_the_valve(tmp_path: Pa
     n = round(2.0 * 300)
     assert stats.cycles == n
     assert sent > n // 2
-    assert stats.drops["auth_failed"] >= sent - 2  # counted and dropped, like E2E failures
+    # counted and dropped, like E2E failures (less the few the rogue sends answering the
+    # last commands, after the bridge's last read: 5 on a loaded CI machine)
+    assert stats.drops["auth_failed"] >= sent - 10
     assert stats.commands_accepted == n  # every cycle answered by the genuine controller
     assert stats.safe_state_entries == 0
     assert stats.drops["repeated"] == stats.drops["wrong_sequence"] == 0

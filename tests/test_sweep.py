@@ -370,7 +370,15 @@ def test_ctrl_c_keeps_the_rows_and_resume_runs_the_rest(tmp_path: Path) -> None:
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "hilcan", "sweep", str(spec), "--workers", "1"]
     cmd += ["--out", str(out), "--format", "csv", "--no-progress"]
-    proc = subprocess.Popen(cmd, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        cmd,
+        env=env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        # a user's Ctrl-C: an ignored SIGINT inherited from the test process would leave it
+        # ignored in the sweep too (Python installs its handler only over the default)
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     journal = out / "rows.jsonl"
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and proc.poll() is None:

@@ -58,7 +58,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -469,24 +469,9 @@ def harmonic_balance(
     f_per_e = (k_e_n_per_m + 1j * w * b_e_n_s_per_m) * l_per_e
     lam = l_per_e + kz * f_per_e
     gain, where = _crossings(w, lam)
-    cycles = []
-    for i in range(len(amp) - 1):
-        g0, g1 = gain[i] - 1.0, gain[i + 1] - 1.0
-        if g0 == 0.0 or np.sign(g0) == np.sign(g1):
-            continue
-        t = g0 / (g0 - g1)
-        a_star = float(math.exp(math.log(amp[i]) + t * (math.log(amp[i + 1]) - math.log(amp[i]))))
-        i_near = i if t < 0.5 else i + 1
-        om = float(where[i_near])
-        j = int(np.argmin(np.abs(w - om)))
-        cycles.append(
-            LimitCycle(
-                amplitude_m=a_star,
-                hz=om / (2.0 * math.pi),
-                stable=bool(g1 < g0),
-                force_amplitude_n=float(abs(f_per_e[i_near, j]) * a_star),
-            )
-        )
+    cycles = _limit_cycles(
+        amp, gain, where, lambda i, om: float(abs(f_per_e[i, np.argmin(np.abs(w - om))]))
+    )
     return HarmonicBalance(
         amplitude_m=amp,
         omega_rad_s=w,
@@ -741,9 +726,26 @@ def task_harmonic_balance(
         better = g > gain
         gain, where = np.where(better, g, gain), np.where(better, om, where)
         rows.append(lam)
-    stacked = np.stack(rows)  # (n, len(A), len(ω)): the locus nearest to −1 per point
-    nearest = np.argmin(np.abs(stacked + 1.0), axis=0)
-    lam_near = np.take_along_axis(stacked, nearest[None], axis=0)[0]
+    return HarmonicBalance(
+        amplitude_m=amp,
+        omega_rad_s=w,
+        loop=_nearest_locus(rows),
+        crossover_gain=gain,
+        crossover_rad_s=where,
+        limit_cycles=_limit_cycles(amp, gain, where, lambda i, om: math.nan),
+    )
+
+
+def _limit_cycles(
+    amp: np.ndarray,
+    gain: np.ndarray,
+    where: np.ndarray,
+    force_per_m: Callable[[int, float], float],
+) -> tuple[LimitCycle, ...]:
+    """The limit cycles where the crossover gain passes 1 between two amplitudes: the
+    amplitude interpolated on a log scale, the frequency and the force per metre of
+    amplitude (``force_per_m(i, ω)``) at the nearer amplitude ``i``; stable when the
+    gain falls through 1."""
     cycles = []
     for i in range(len(amp) - 1):
         g0, g1 = gain[i] - 1.0, gain[i + 1] - 1.0
@@ -751,16 +753,24 @@ def task_harmonic_balance(
             continue
         t = g0 / (g0 - g1)
         a_star = float(math.exp(math.log(amp[i]) + t * (math.log(amp[i + 1]) - math.log(amp[i]))))
-        om = float(where[i if t < 0.5 else i + 1])
-        cycles.append(LimitCycle(a_star, om / (2.0 * math.pi), bool(g1 < g0), math.nan))
-    return HarmonicBalance(
-        amplitude_m=amp,
-        omega_rad_s=w,
-        loop=lam_near,
-        crossover_gain=gain,
-        crossover_rad_s=where,
-        limit_cycles=tuple(cycles),
-    )
+        i_near = i if t < 0.5 else i + 1
+        om = float(where[i_near])
+        cycles.append(
+            LimitCycle(
+                amplitude_m=a_star,
+                hz=om / (2.0 * math.pi),
+                stable=bool(g1 < g0),
+                force_amplitude_n=force_per_m(i_near, om) * a_star,
+            )
+        )
+    return tuple(cycles)
+
+
+def _nearest_locus(rows: list[np.ndarray]) -> np.ndarray:
+    """Per (amplitude, ω), the characteristic locus nearest to −1 (rows: one per locus)."""
+    stacked = np.stack(rows)
+    nearest = np.argmin(np.abs(stacked + 1.0), axis=0)
+    return np.take_along_axis(stacked, nearest[None], axis=0)[0]
 
 
 @dataclass(frozen=True)
@@ -942,26 +952,11 @@ def task_harmonic_balance_per_cylinder(
         force = np.where(better, f_unit[np.arange(len(amp)), idx], force)
         gain, where = np.where(better, gq, gain), np.where(better, om, where)
         rows.append(lam_q)
-    stacked = np.stack(rows)
-    nearest = np.argmin(np.abs(stacked + 1.0), axis=0)
-    lam_near = np.take_along_axis(stacked, nearest[None], axis=0)[0]
-    cycles = []
-    for i in range(len(amp) - 1):
-        g0, g1 = gain[i] - 1.0, gain[i + 1] - 1.0
-        if g0 == 0.0 or np.sign(g0) == np.sign(g1):
-            continue
-        t = g0 / (g0 - g1)
-        a_star = float(math.exp(math.log(amp[i]) + t * (math.log(amp[i + 1]) - math.log(amp[i]))))
-        i_near = i if t < 0.5 else i + 1
-        om = float(where[i_near])
-        cycles.append(
-            LimitCycle(a_star, om / (2.0 * math.pi), bool(g1 < g0), float(force[i_near]) * a_star)
-        )
     return HarmonicBalance(
         amplitude_m=amp,
         omega_rad_s=w,
-        loop=lam_near,
+        loop=_nearest_locus(rows),
         crossover_gain=gain,
         crossover_rad_s=where,
-        limit_cycles=tuple(cycles),
+        limit_cycles=_limit_cycles(amp, gain, where, lambda i, om: float(force[i])),
     )

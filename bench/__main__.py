@@ -62,7 +62,9 @@ def run(quick: bool, rt_priority: int | None = None) -> dict[str, object]:
     scenario = with_overrides(load_scenario("pulsed"), duration_s=duration)
     rates = {
         "a_direct_calls": loop.direct(scenario),
-        "b_one_process_virtual": loop.one_process_rate(scenario, traced=True),
+        "b_one_process_one_thread": loop.one_thread_rate(scenario, traced=True),
+        "b_one_process_one_thread_untraced": loop.one_thread_rate(scenario, traced=False),
+        "b_one_process_two_threads_virtual": loop.one_process_rate(scenario, traced=True),
     }
     ok, why = sections.cross_process_available()
     rates["c_two_processes_udp_multicast"] = loop.two_processes(duration) if ok else None

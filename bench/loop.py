@@ -1,7 +1,9 @@
 """Closed-loop throughput in lockstep, excavator stick cylinder, in one run:
 
 (a) the direct function-call loop (FMU + law, no CAN, no processes): the baseline;
-(b) bridge and controller in one process (two threads) over python-can's ``virtual`` bus;
+(b) bridge and controller in one process, as ``hilcan run`` runs them: in one thread over the
+    in-process lockstep bus (:mod:`can_bridge.inproc`), and, for comparison, in two threads
+    over python-can's ``virtual`` bus (as before the in-process bus, and as a run with faults);
 (c) bridge and controller as two processes over ``udp_multicast`` inside a private
     network namespace (the cross-process bus these machines have; see DESIGN).
 
@@ -84,6 +86,30 @@ def one_process_rates(scenario, traced: bool, tmp: Path) -> dict[str, float]:
     return {"loop": stats.cycles / stats.wall_s, "end_to_end": end_to_end}
 
 
+def one_thread_rates(scenario, traced: bool, tmp: Path) -> dict[str, float]:
+    """(b) as ``hilcan run`` runs it (one thread, the in-process bus): the loop's rate
+    (``"loop"``: the bridge's cycles over its loop's wall time) and the whole run's
+    (``"end_to_end"``: set-up, teardown and the trace's merge included)."""
+    from hilcan import launcher
+
+    assert launcher.one_thread(scenario), scenario.name
+    t0 = time.perf_counter()
+    result = launcher.run(
+        scenario, out=tmp / "one.mcap", show_progress=False, say=lambda *_: None, record=traced
+    )
+    cycles = result.bridge["cycles"]
+    return {
+        "loop": cycles / result.bridge["wall_s"],
+        "end_to_end": cycles / (time.perf_counter() - t0),
+    }
+
+
+def one_thread_rate(scenario, traced: bool) -> float:
+    """Cycles per second of (b) in one thread, in a temporary folder."""
+    with tempfile.TemporaryDirectory() as tmp:
+        return one_thread_rates(scenario, traced, Path(tmp))["loop"]
+
+
 def one_process_rate(scenario, traced: bool) -> float:
     """Cycles per second of (b), in a temporary folder."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -131,12 +157,18 @@ def main(argv: list[str] | None = None) -> int:
     duration = 2.0 if args.quick else 10.0
     scenario = with_overrides(load_scenario("pulsed"), duration_s=duration)
     with tempfile.TemporaryDirectory() as tmp:
-        traced = one_process_rates(scenario, True, Path(tmp))
+        threads = one_process_rates(scenario, True, Path(tmp))
+        one = one_thread_rates(scenario, True, Path(tmp))
         rows = {
             "a_direct_calls": direct(scenario),
-            "b_one_process_virtual_traced": traced["loop"],
-            "b_one_process_virtual_traced_end_to_end": traced["end_to_end"],
-            "b_one_process_virtual_untraced": one_process(scenario, False, Path(tmp)),
+            "b_one_process_one_thread_traced": one["loop"],
+            "b_one_process_one_thread_traced_end_to_end": one["end_to_end"],
+            "b_one_process_one_thread_untraced": one_thread_rates(scenario, False, Path(tmp))[
+                "loop"
+            ],
+            "b_one_process_two_threads_virtual_traced": threads["loop"],
+            "b_one_process_two_threads_virtual_traced_end_to_end": threads["end_to_end"],
+            "b_one_process_two_threads_virtual_untraced": one_process(scenario, False, Path(tmp)),
             "c_two_processes_udp_multicast_traced": two_processes(duration, Path(tmp)),
         }
     base = rows["a_direct_calls"]

@@ -490,9 +490,29 @@ class ControllerNode:
                         self._send_command(self._last_cycle, None)
                         self._last_neutral_wall = now
         finally:
-            if self.trace is not None:
-                self._unknown.flush(self._t_ns())
+            self.finish()
         return self.stats
+
+    def serve(self) -> None:
+        """Lockstep in the bridge's thread: handle every frame received so far, at once.
+
+        The in-process bus (:mod:`can_bridge.inproc`) calls this when the bridge waits for
+        a command: each frame is read and acted on as :meth:`run` would, and the command
+        goes out before this returns. After :meth:`stop` (or ``max_cycles`` cycles) it
+        reads nothing, as a stopped node would not. Call :meth:`finish` at the end.
+        """
+        while not self._stop.is_set():
+            if self.max_cycles is not None and self.stats.cycles >= self.max_cycles:
+                return
+            msg = self.bus.recv(timeout=0.0)
+            if msg is None:
+                return
+            self._on_frame(msg)
+
+    def finish(self) -> None:
+        """End of the run: report the unknown frames not yet reported (once)."""
+        if self.trace is not None:
+            self._unknown.flush(self._t_ns())
 
     def _on_batch(self, first: can.Message) -> None:
         """Realtime: ``first`` and every frame already pending behind it, in order;

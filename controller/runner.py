@@ -8,7 +8,8 @@ embedded runs) or the controller's own reading of one
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Literal
 
@@ -23,10 +24,11 @@ from controller.app import make_app
 from controller.node import ControllerNode, ControllerStats
 from hilcan import __version__
 
-__all__ = ["SensorCycleClock", "run_controller"]
+__all__ = ["SensorCycleClock", "controller_session", "run_controller"]
 
 
-def run_controller(
+@contextmanager
+def controller_session(
     scenario: Any,
     bus: can.BusABC | BusConfig,
     trace_path: Path | None,
@@ -34,11 +36,12 @@ def run_controller(
     max_cycles: int | None = None,
     sensor_timeout_s: float = 0.05,
     idle_exit_s: float | None = None,
-    on_ready: Callable[[ControllerNode], None] | None = None,
     rt_priority: int | None = None,
     trace_writer: Literal["thread", "process"] = "process",
-) -> ControllerStats:
-    """Serve the loop until ``max_cycles`` cycles, a stop, or ``idle_exit_s`` of silence.
+) -> Iterator[ControllerNode]:
+    """The controller node on its bus and trace, for one run: yields the node (run it with
+    :meth:`~ControllerNode.run`, or serve it from the bridge's thread with
+    :meth:`~ControllerNode.serve`), then records its summary and closes it all.
 
     ``scenario`` is a :class:`~controller.config.ControllerConfig` or a whole
     scenario. A realtime scenario runs the node's overload policy and real-time
@@ -72,8 +75,36 @@ def run_controller(
             realtime=scenario.run.mode.value == "realtime",
             rt_priority=rt_priority,
         )
+        yield node
+        node.finish()
+        io.summary("controller_summary", node.stats.as_dict())
+
+
+def run_controller(
+    scenario: Any,
+    bus: can.BusABC | BusConfig,
+    trace_path: Path | None,
+    *,
+    max_cycles: int | None = None,
+    sensor_timeout_s: float = 0.05,
+    idle_exit_s: float | None = None,
+    on_ready: Callable[[ControllerNode], None] | None = None,
+    rt_priority: int | None = None,
+    trace_writer: Literal["thread", "process"] = "process",
+) -> ControllerStats:
+    """Serve the loop until ``max_cycles`` cycles, a stop, or ``idle_exit_s`` of silence
+    (the arguments as :func:`controller_session`'s; ``on_ready`` is called with the node
+    before it runs)."""
+    with controller_session(
+        scenario,
+        bus,
+        trace_path,
+        max_cycles=max_cycles,
+        sensor_timeout_s=sensor_timeout_s,
+        idle_exit_s=idle_exit_s,
+        rt_priority=rt_priority,
+        trace_writer=trace_writer,
+    ) as node:
         if on_ready is not None:
             on_ready(node)
-        stats = node.run()
-        io.summary("controller_summary", stats.as_dict())
-        return stats
+        return node.run()

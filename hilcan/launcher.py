@@ -4,7 +4,10 @@ them cleanly, merge their traces into one MCAP per run, summarise.
 - On a real bus (SocketCAN vcan0/can0, udp_multicast, ...) the two nodes are
   separate OS processes (``python -m can_bridge``, ``python -m controller``).
 - With no bus configured and no vcan0, the same bridge and controller code runs
-  in one process, in two threads, over python-can's ``virtual`` bus.
+  in one process. A lockstep run without faults or the bus's timing runs both nodes
+  in one thread over the in-process bus (:mod:`can_bridge.inproc`: the bridge's wait
+  for a command is the controller's turn); any other runs them in two threads over
+  python-can's ``virtual`` bus (a rogue node as a third thread).
 """
 
 from __future__ import annotations
@@ -30,12 +33,14 @@ from typing import TYPE_CHECKING, Literal
 import can
 
 from can_bridge.bus import EMBEDDED, BusConfig, default_config, open_bus
+from can_bridge.faultspec import FaultSpec
+from can_bridge.inproc import lockstep_pair
 from can_bridge.progress import Progress
 from can_bridge.rogue import RogueThread, needs_rogue
 from can_bridge.runner import prepare, run_bridge
 from can_bridge.scenario import Scenario
 from can_bridge.trace import MergeReport, merge
-from controller.runner import run_controller
+from controller.runner import controller_session, run_controller
 from hilcan import __version__
 from hilcan.errors import ConfigError, HilcanError
 
@@ -130,10 +135,12 @@ def run(
     t0 = time.monotonic()
     try:
         if embedded:
-            say(
-                "no SocketCAN vcan0 here: running bridge and controller in one process "
-                "on python-can's virtual bus"
+            how = (
+                "in one thread on the in-process lockstep bus"
+                if one_thread(scenario)
+                else "on python-can's virtual bus"
             )
+            say(f"no SocketCAN vcan0 here: running bridge and controller in one process {how}")
         result = (_run_embedded if embedded else _run_processes)(
             scenario,
             config,
@@ -172,6 +179,17 @@ def run(
 # ---- one process ------------------------------------------------------------
 
 
+def one_thread(scenario: Scenario) -> bool:
+    """Whether an embedded run of ``scenario`` runs its two nodes in one thread (see
+    :func:`_run_one_thread`): lockstep, with no faults (their timeouts are wall-clock
+    waits of one node for the other) and no model of the bus's timing."""
+    return (
+        scenario.run.mode.value == "lockstep"
+        and scenario.faults == FaultSpec()
+        and not scenario.bus.enabled
+    )
+
+
 def _run_embedded(
     scenario: Scenario,
     config: BusConfig,
@@ -185,6 +203,11 @@ def _run_embedded(
     trace_writer: Literal["thread", "process"] = "process",
 ) -> RunResult:
     channel = f"{config.channel or EMBEDDED['channel']}-{os.getpid()}-{time.monotonic_ns()}"
+    if one_thread(scenario):
+        return _run_one_thread(
+            scenario, channel, bridge_trace, controller_trace, lockstep_wait_s,
+            show_progress, open_plant, trace_writer,
+        )  # fmt: skip
     bridge_bus = can.Bus(interface="virtual", channel=channel)
     controller_bus = can.Bus(interface="virtual", channel=channel)
     result = RunResult(Path(), True, f"virtual:{channel}", 0.0)
@@ -260,6 +283,49 @@ def _run_embedded(
         controller_bus.shutdown()
     if errors:
         raise errors[0]
+    return result
+
+
+def _run_one_thread(
+    scenario: Scenario,
+    channel: str,
+    bridge_trace: Path | None,
+    controller_trace: Path | None,
+    lockstep_wait_s: float,
+    show_progress: bool,
+    open_plant: Callable[..., AbstractContextManager[PlantInstance]] | None,
+    trace_writer: Literal["thread", "process"],
+) -> RunResult:
+    """Lockstep in one thread: the bridge runs its loop; each time it waits for a command,
+    the in-process bus hands the turn to the controller node, which reads the sensor set
+    and answers it before the wait returns. No thread wake-up and no copy per frame; the
+    frames, checks and traces are those of any bus (a test compares the traces)."""
+    bridge_bus, controller_bus = lockstep_pair(channel)
+    result = RunResult(Path(), True, f"inproc:{channel}", 0.0)
+    try:
+        with controller_session(
+            scenario,
+            controller_bus,
+            controller_trace,
+            max_cycles=scenario.n_ticks,
+            sensor_timeout_s=_sensor_timeout(scenario, lockstep_wait_s),
+            trace_writer=trace_writer,
+        ) as controller:
+            bridge_bus.server = controller.serve
+            stats = run_bridge(
+                scenario,
+                bridge_bus,
+                bridge_trace,
+                lockstep_wait_s=lockstep_wait_s,
+                progress=Progress("run", scenario.dt_s) if show_progress else None,
+                open_plant=open_plant,
+                trace_writer=trace_writer,
+            )
+        result.bridge = stats.as_dict()
+        result.controller = controller.stats.as_dict()
+    finally:
+        bridge_bus.shutdown()
+        controller_bus.shutdown()
     return result
 
 

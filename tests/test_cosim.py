@@ -333,7 +333,8 @@ def cli(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
 def test_hilcan_run_embedded_default_says_so_and_summarises(tmp_path: Path) -> None:
     proc = cli("run", "--duration", "1", "--no-progress", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    assert "virtual bus" in proc.stderr  # a notice: stderr, so that stdout is the summary
+    # a notice: stderr, so that stdout is the summary
+    assert "in one process in one thread on the in-process lockstep bus" in proc.stderr
     for word in ("cycles: 300", "deadline misses", "peak contact force", "time in contact"):
         assert word in proc.stdout
     traces = list((tmp_path / "runs").glob("pulsed-*.mcap"))

@@ -243,8 +243,13 @@ class Bridge:
         self._applied_pos = [(sig, inputs.index(var)) for sig, var in mapping.applied]
         self._last_valid_tick: int | None = None
         self._last_reject: RxStatus | None = None
-        self._sensor_pos = [
-            [plant.output_names.index(var) for _, var in s.signals] for s in mapping.sensors
+        # per sensor message: (signal, the plant output's position, its DBC range)
+        self._sensor_fields = [
+            [
+                (sig, plant.output_names.index(var), *sender.spec.signal_range(sig)[:2])
+                for sig, var in binding.signals
+            ]
+            for binding, sender in self._senders
         ]
         self._t0_wall = 0
         self._sent_ns = 0  # realtime: when this cycle's sensor set went out, ns
@@ -292,13 +297,13 @@ class Bridge:
         t_ns = self._log_ns(tick)
         sent: dict[str, bytes] = {}
         frames: list[tuple[int, bytes]] = []
-        for (binding, sender), positions in zip(self._senders, self._sensor_pos, strict=True):
+        isfinite = math.isfinite
+        for (binding, sender), fields in zip(self._senders, self._sensor_fields, strict=True):
             values: dict[str, float | int] = {"SensorStatus": SENSORS_VALID, "Cycle": cycle}
-            for (sig, _), pos in zip(binding.signals, positions, strict=True):
-                lo, hi, _ = sender.spec.signal_range(sig)
+            for sig, pos, lo, hi in fields:
                 # A sensor saturates at its range; it never sends a non-finite value.
                 x = outputs[pos]
-                values[sig] = min(max(x, lo), hi) if math.isfinite(x) else lo
+                values[sig] = (lo if x < lo else hi if x > hi else x) if isfinite(x) else lo
             frame = sender.encode(values)
             frames.append(frame)
             sent[binding.message] = frame[1]

@@ -2,8 +2,9 @@
 
 ``hilcan bench --only profile`` (or ``python -m bench.profile_ops``) measures, in one run:
 
-1. **The one-process lockstep loop, per operation**: bridge and controller in one process
-   over python-can's ``virtual`` bus (the embedded default of ``hilcan run``), the pulsed
+1. **The one-process lockstep loop, per operation**: bridge and controller in one process,
+   each on its own thread, over python-can's ``virtual`` bus (the embedded run with faults;
+   the default ``hilcan run`` now runs both in one thread, ``bench/loop.py``), the pulsed
    scenario, untraced and traced (the writer processes the nodes use). Each operation of a
    cycle is timed where it runs, on its node's thread, wall time and thread CPU time:
    encode, decode + E2E check, the protocol's identifier lookup, ``can.Message``

@@ -26,8 +26,9 @@ it (:func:`scenario_text`: the key's line replaced, or the key added under its s
 checked by :func:`can_bridge.scenario.scenario_from_text` exactly as a user's scenario file,
 so a value the scenario does not accept (a negative gain) is that run's error row, and the
 trace's attached scenario file is the run's own. One run (:func:`run_one`) is what ``hilcan
-run`` does on python-can's ``virtual`` bus: bridge and controller in one process, the same
-codec, E2E checks, bridge and controller code, then the summary of its trace.
+run`` does with no bus configured: bridge and controller in one process (one thread on the
+in-process lockstep bus, or two on python-can's ``virtual`` bus for a run with faults), the
+same codec, E2E checks, bridge and controller code, then the summary of its trace.
 
 Engines (:data:`ENGINES`, imported only when chosen): a local process pool (spawn start
 method, workers recycled after a number of runs), dask.distributed, Ray. Each worker process
@@ -726,8 +727,8 @@ def run_task_scenario(task: RunTask) -> Scenario:
 def run_one(task: RunTask) -> dict[str, Any]:
     """One lockstep run as ``hilcan run`` makes it, as one row of the results table.
 
-    The run's scenario (:func:`run_task_scenario`) runs in this process on python-can's
-    ``virtual`` bus (:func:`hilcan.launcher.run`), on this process's FMU instance reset
+    The run's scenario (:func:`run_task_scenario`) runs in this process as an embedded run
+    (:func:`hilcan.launcher.run`), on this process's FMU instance reset
     (:data:`WORKER_PLANTS`, unless the task says otherwise) and with the nodes' traces
     written from a thread (no writer process to start per run), its trace is summarised
     (:func:`hilcan.summary.summarise`, plus :data:`TRACE_METRICS` when asked for), and the

@@ -152,14 +152,21 @@ def run(
             rogue_trace=rogue_trace,
             **({"open_plant": open_plant, "trace_writer": trace_writer} if embedded else {}),
         )
-    except HilcanError:  # a node failed mid-run (e.g. the FMU): keep the trace up to there
+    except (HilcanError, KeyboardInterrupt) as exc:
+        # a node failed mid-run (e.g. the FMU), or Ctrl-C: keep the trace up to there
         inputs = [p for p in (bridge_trace, controller_trace, rogue_trace) if p and p.exists()]
         meta = _run_metadata(scenario, config.describe(), embedded)
+        why = "the interrupt" if isinstance(exc, KeyboardInterrupt) else "the failure"
+        merged = False
         with contextlib.suppress(HilcanError):  # the run's own error is the one to report
             if inputs:
                 merge(inputs, out, extra_metadata=meta)
-                say(f"trace up to the failure: {out}")
-        shutil.rmtree(parts, ignore_errors=True)
+                merged = True
+                say(f"trace up to {why}: {out}")
+        if merged or not inputs:
+            shutil.rmtree(parts, ignore_errors=True)
+        else:  # nothing is lost: the nodes' own files stay
+            say(f"the nodes' traces are kept in {parts} (`hilcan trace recover` salvages one)")
         raise
     result.trace = out
     result.wall_s = time.monotonic() - t0

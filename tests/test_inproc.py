@@ -1,10 +1,13 @@
 """Lockstep in one thread over the in-process bus (:mod:`can_bridge.inproc`): the bus's own
 contract, and the same trace as the two-thread run on python-can's ``virtual`` bus for every
-shipped scenario it runs."""
+shipped scenario it runs; and Ctrl-C on either engine keeps the trace up to the interrupt."""
 
 from __future__ import annotations
 
 import dataclasses
+import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -114,3 +117,36 @@ def test_one_thread_records_the_two_thread_runs_trace(
     assert sorted(a) == sorted(b)
     for topic in a:
         assert a[topic] == b[topic], topic
+
+
+def _interrupt_run(tmp_path: Path, *flags: str) -> subprocess.CompletedProcess[str]:
+    """``hilcan run`` (long) with Ctrl-C once its run has begun (the notice line is out)."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hilcan", "run", "--duration", "600", "--no-progress", *flags],
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+    assert proc.stderr is not None
+    first = proc.stderr.readline()  # the embedded run's notice: the run has started
+    time.sleep(1.5)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, first + err)
+
+
+@pytest.mark.parametrize("flags", [(), ("--fault", "kill_controller_at_s = 500")])
+def test_ctrl_c_keeps_the_trace_up_to_the_interrupt(tmp_path: Path, flags: tuple[str, ...]) -> None:
+    done = _interrupt_run(tmp_path, *flags)
+    assert done.returncode == 130, done.stderr
+    assert "interrupted" in done.stderr
+    engine = "in one thread" if not flags else "python-can's virtual bus"
+    assert engine in done.stderr
+    traces = list((tmp_path / "runs").glob("pulsed-*.mcap"))
+    assert len(traces) == 1, done.stderr
+    assert f"trace up to the interrupt: {traces[0].relative_to(tmp_path)}" in done.stderr
+    assert [p.name for p in (tmp_path / "runs").iterdir()] == [traces[0].name]  # no parts left
+    truth = TraceReader(traces[0]).topics()["/plant/truth"]
+    assert 0 < truth < 600 * 300

@@ -168,11 +168,11 @@ class ControllerNode:
             for sender in self._commands
         ]
         self._command_signals = [s for part in self._command_parts for s in part]
-        self._command_ranges = {
-            s: sender.spec.signal_range(s)
+        # per command frame: its sender and (signal, DBC minimum, maximum) of its signals
+        self._command_fields = [
+            (sender, [(s, *sender.spec.signal_range(s)[:2]) for s in part])
             for sender, part in zip(self._commands, self._command_parts, strict=True)
-            for s in part
-        }
+        ]
         self._status_sender = protocol.sender(app.status_message)
         self._pending: dict[int, dict[str, dict[str, float]]] = {}
         self._bad_since_set = False
@@ -225,22 +225,26 @@ class ControllerNode:
         """The command answering ``cycle`` (every frame of the command set): the app's
         values clamped to their DBC ranges, or NEUTRAL (zeros) when there are none or
         one is not finite."""
-        neutral = command is None or not all(
-            math.isfinite(command[s]) for s in self._command_signals
-        )
+        neutral = command is None
+        if command is not None:
+            isfinite = math.isfinite
+            for s in self._command_signals:
+                if not isfinite(command[s]):
+                    neutral = True
+                    break
         if neutral:
             self.stats.neutral_commands += 1
-        for sender, part in zip(self._commands, self._command_parts, strict=True):
+        for sender, fields in self._command_fields:
             values: dict[str, float | int | str]
             if neutral:
                 values = {"Mode": "NEUTRAL", "CycleEcho": cycle}
-                values.update({s: 0.0 for s in part})
+                values.update({s: 0.0 for s, _, _ in fields})
             else:
                 assert command is not None
                 values = {"Mode": "ACTIVE", "CycleEcho": cycle}
-                for s in part:
-                    lo, hi, _ = self._command_ranges[s]
-                    values[s] = min(max(command[s], lo), hi)
+                for s, lo, hi in fields:
+                    x = command[s]
+                    values[s] = lo if x < lo else hi if x > hi else x
             self._send(*sender.encode(values))
 
     def _send_status(self) -> None:
@@ -319,7 +323,7 @@ class ControllerNode:
         )
         parts = self._pending.setdefault(cycle, {})
         parts[result.message] = dict(result.signals) if status_ok else {}
-        if all(m in parts for m in self._sensor_messages):
+        if len(parts) == len(self._sensor_messages):  # its keys are sensor messages: all in
             del self._pending[cycle]
             if self._bad_since_set or not all(parts.values()):
                 self._bad_since_set = False
@@ -332,9 +336,10 @@ class ControllerNode:
             self._bad_since_set = False
             self._complete(cycle, None)
         # cycles older than this one that never completed are lost
-        for old in [c for c in self._pending if 0 < (cycle - c) % 256 < 128]:
-            del self._pending[old]
-            self.stats.lost_cycles += 1
+        if self._pending:
+            for old in [c for c in self._pending if 0 < (cycle - c) % 256 < 128]:
+                del self._pending[old]
+                self.stats.lost_cycles += 1
 
     def _trace_rx(self, kind: str, a: object, b: object) -> None:
         """Record a received frame (``"frame"``: id, data) or its decoded signals

@@ -57,7 +57,7 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any
+from typing import Any, NamedTuple
 
 import cantools
 import e2e.p01
@@ -225,14 +225,17 @@ class RxStatus(enum.StrEnum):
     AUTH_FAILED = "auth_failed"
 
 
+#: A rejected frame's signals: none (shared, read-only).
+_NO_SIGNALS: Mapping[str, Any] = MappingProxyType({})
+
 #: ``RxStatus.OK`` as a module constant: an enum member looked up on its class costs
 #: about as much as the rest of an accepted frame's bookkeeping.
 _OK = RxStatus.OK
 
 
-@dataclass(frozen=True, slots=True)
-class RxResult:
-    """What a receiver made of one frame.
+class RxResult(NamedTuple):
+    """What a receiver made of one frame (immutable; a named tuple, built for every frame
+    received: about a fifth of a frozen dataclass's construction time).
 
     Attributes
     ----------
@@ -254,7 +257,7 @@ class RxResult:
 
     status: RxStatus
     message: str | None
-    signals: Mapping[str, SignalValue] = field(default_factory=lambda: MappingProxyType({}))
+    signals: Mapping[str, SignalValue] = _NO_SIGNALS
     counter: int | None = None
     lost: int = 0
     detail: str = ""

@@ -35,7 +35,8 @@ class InProcessBus(can.BusABC):
     Frames sent here are queued for the other end, not for this one (no own echo), and
     are not copied: the nodes build a new :class:`can.Message` per frame and never change
     one once sent. A receive with nothing queued first runs this end's server (once),
-    then, still with nothing, waits out its timeout: nobody else can send.
+    then, still with nothing, waits out its timeout (nobody else can send; with no timeout,
+    ``None``, it returns ``None`` at once rather than block for ever).
     """
 
     def __init__(self, channel: str = "inproc", **kwargs: object) -> None:

@@ -206,3 +206,64 @@ def test_the_seal_friction_per_cylinder_is_the_rods() -> None:
         rod = Rod(1e7, 1.0, f_c, 0.005, c_v)
         assert c[:, i] == pytest.approx(rod.friction_damping(v[:, i]), rel=1e-3)
     assert c[0, 0] == pytest.approx(5600.0 + 1100.0 / 0.005, rel=1e-3)  # at rest
+
+
+def test_the_missed_relaxation_is_the_chain_driven_by_content_near_the_nyquist_frequency(
+    tmp_path: Path,
+) -> None:
+    # light-1.5-1e6 (docs/stability.md, "still missed"): the chain of the analysis, fed the
+    # co-simulated errors, is the controller's command and the rod's mean velocity; the
+    # rod extends against an error that says retract only with the error's content above
+    # 90 Hz, which no describing function of a sinusoid (and its bias) carries
+    from bench.stability import DURATION_S
+    from can_bridge.bus import BusConfig
+    from can_bridge.trace import INTERNALS_TOPIC, TraceReader
+    from controller.describing import analyse_nonlinear
+    from hilcan import launcher
+    from hilcan.commands.analyze import _plant_defaults, loop_parameters
+    from hilcan.scenario import load_scenario
+
+    ps = next(s for s in SETS if s.name == "light-1.5-1e6")
+    path = tmp_path / "light.toml"
+    path.write_text(ps.scenario_text(DURATION_S))
+    scenario = load_scenario(path)
+    trace = tmp_path / "light.mcap"
+    launcher.run(
+        scenario, BusConfig(interface="virtual"), trace, show_progress=False, say=lambda *a: None
+    )
+    reader = TraceReader(trace)
+    t, l_d = reader.series(INTERNALS_TOPIC, "l_d_m")
+    _, l = reader.series(INTERNALS_TOPIC, "l_m")
+    _, u = reader.series(INTERNALS_TOPIC, "u_v")
+    p = loop_parameters(scenario)
+    plant = _plant_defaults("stick_cylinder") | {
+        k: float(v) for k, v in scenario.plant_parameters.items()
+    }
+    c = analyse_nonlinear(p, plant, law_z(p)).chain
+    e = l_d - l
+    de = np.diff(e, prepend=e[:1]) / c.dt_s
+    u_chain = np.clip(
+        c.kp_v_per_m * e + c.kv_v_s_per_m * de + np.where(e >= 0.0, c.us_extend_v, c.us_retract_v),
+        -c.u_limit_v,
+        c.u_limit_v,
+    )
+    assert np.allclose(u_chain[1:], u[1:], atol=1e-6)
+    w, _ = chain_response(c, e)
+    rate = np.diff(l, append=l[-1]) / c.dt_s
+    against = 0
+    for start in np.arange(1.0, DURATION_S - 0.2, 0.25):
+        s = (t >= start) & (t < start + 0.25)
+        assert w[s].mean() == pytest.approx(rate[s].mean(), abs=2.5e-3)  # m/s
+        if e[s].mean() > -0.04 or rate[s].mean() < 5e-3:
+            continue
+        against += 1  # extending at > 5 mm/s with the error's mean below −40 mm
+        es = e[s]
+        spectrum = np.fft.rfft(es - es.mean())
+        hz = np.fft.rfftfreq(len(es), c.dt_s)
+
+        def flow(keep: np.ndarray, es: np.ndarray = es, spectrum: np.ndarray = spectrum) -> float:
+            wave = es.mean() + np.fft.irfft(np.where(keep, spectrum, 0.0), len(es))
+            return float(chain_response(c, np.tile(wave, 3))[0][len(es) :].mean())
+
+        assert flow(hz < 90.0) < 0.0 < flow(hz >= 0.0)  # restoring without, driving with
+    assert against >= 2

@@ -46,7 +46,8 @@ that is reported).
 
 Several cylinders in task space (eq 30): :func:`task_harmonic_balance_per_cylinder` breaks
 the multivariable loop at the valves, gives each cylinder's chain its own amplitude (the
-eigenvector of the critical characteristic locus, iterated to a fixed point) and each seal's
+eigenvector of the critical characteristic locus, iterated to a fixed point, and continued from
+the neighbouring amplitudes' fixed points: the map has more than one) and each seal's
 friction its describing function at its own cylinder's velocity amplitude
 (:class:`SealFriction`); :func:`task_harmonic_balance` is the cruder form with one amplitude
 on every cylinder and the friction linearised at rest.
@@ -823,6 +824,7 @@ def task_harmonic_balance_per_cylinder(
     amplitude_m: NDArray[np.float64] | None = None,
     omega_rad_s: NDArray[np.float64] | None = None,
     iterations: int = 6,
+    continuation: int = 2,
 ) -> HarmonicBalance:
     """The harmonic balance of eq 30's loop with each cylinder at its own amplitude.
 
@@ -862,6 +864,9 @@ def task_harmonic_balance_per_cylinder(
         Frequencies, rad/s (default 56 from 1 Hz to the Nyquist frequency).
     iterations : int, optional
         Fixed-point iterations of the relative amplitudes.
+    continuation : int, optional
+        Further searches of each locus's fixed point, each amplitude started from the best
+        one found at the next larger, then the next smaller amplitude, alternately.
 
     Returns
     -------
@@ -931,12 +936,22 @@ def task_harmonic_balance_per_cylinder(
     where = np.full(len(amp), math.nan)
     force = np.zeros(len(amp))
     rows = []
-    for q in range(n):
-        lam_q = loci[..., q]
-        rel, damping_now = np.ones(shape, dtype=complex), rest
+
+    def settle(
+        lam_q: NDArray, rel: NDArray | None, l_per: NDArray | None
+    ) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+        """One locus iterated to its fixed point, from the uniform start (``rel`` None) or
+        from the relative amplitudes ``rel`` (with ``l_per``, the rod's motion per e there):
+        its value, relative amplitudes, and force and rod motion per e."""
+        if rel is None:
+            rel, damping_now = np.ones(shape, dtype=complex), rest
+        else:
+            l_amp = np.abs(np.einsum("awij,awj->awi", l_per, rel)) * amp[:, None, None]
+            damping_now = friction.damping(w[None, :, None] * l_amp)
+        uniform = l_per is None
         for it in range(iterations + 1):
-            lam, (l_per, f_per) = first if it == 0 else loop(rel, amp, damping_now)
-            e_new, v_new = first_eig if it == 0 else np.linalg.eig(lam)
+            lam, (l_per, f_per) = first if it == 0 and uniform else loop(rel, amp, damping_now)
+            e_new, v_new = first_eig if it == 0 and uniform else np.linalg.eig(lam)
             pick = np.argmin(np.abs(e_new - lam_q[..., None]), axis=-1)
             lam_q = np.take_along_axis(e_new, pick[..., None], axis=-1)[..., 0]
             vec_q = np.take_along_axis(v_new, pick[..., None, None], axis=-1)[..., 0]
@@ -945,6 +960,22 @@ def task_harmonic_balance_per_cylinder(
             rel = vec_q / np.max(np.abs(vec_q), axis=-1, keepdims=True)
             l_amp = np.abs(np.einsum("awij,awj->awi", l_per, rel)) * amp[:, None, None]
             damping_now = friction.damping(w[None, :, None] * l_amp)
+        return lam_q, rel, f_per, l_per
+
+    rows_a = np.arange(len(amp))
+    down = np.r_[np.arange(1, len(amp)), len(amp) - 1]  # seed A_i from A_{i+1}
+    up = np.r_[0, np.arange(len(amp) - 1)]  # and from A_{i-1}
+    for q in range(n):
+        # the uniform start, then continuation: each amplitude seeded from its neighbour's
+        # fixed point (the best so far), which finds the solutions the uniform start misses
+        found = [settle(loci[..., q], None, None)]
+        for k in range(continuation if iterations else 0):
+            best = np.argmax(np.stack([_crossings(w, f[0])[0] for f in found]), axis=0)
+            seed = [np.stack(part)[best, rows_a] for part in zip(*found, strict=True)]
+            shift = down if k % 2 == 0 else up
+            found.append(settle(seed[0][shift], seed[1][shift], seed[3][shift]))
+        best = np.argmax(np.stack([_crossings(w, f[0])[0] for f in found]), axis=0)
+        lam_q, rel, f_per, _ = (np.stack(part)[best, rows_a] for part in zip(*found, strict=True))
         f_unit = np.abs(np.einsum("awij,awj->awi", f_per, rel)).max(axis=-1)  # N per m of A
         gq, om = _crossings(w, lam_q)
         better = gq > gain

@@ -267,3 +267,21 @@ def test_the_missed_relaxation_is_the_chain_driven_by_content_near_the_nyquist_f
 
         assert flow(hz < 90.0) < 0.0 < flow(hz >= 0.0)  # restoring without, driving with
     assert against >= 2
+
+
+def test_the_continued_fixed_points_find_the_backhoes_lightly_damped_oscillation(
+    tmp_path: Path,
+) -> None:
+    # far-bd1500-kn4e6 (a lightly damped target reaching out on stiff ground): from the
+    # uniform start alone the relative amplitudes fall, at 0.5-1.5 mm, onto a fixed point
+    # with two valves inside their overlap (a dead locus), and the balance called it stable
+    # (r max 0.45); continued from the neighbouring amplitudes they keep the three valves
+    # open, r passes 1 there, and the co-simulation does not settle either
+    from bench.stability import BACKHOE_SETS, check_backhoe
+
+    row = check_backhoe(next(s for s in BACKHOE_SETS if s.name == "far-bd1500-kn4e6"), tmp_path)
+    assert row["analysis"] == "limit cycle", row
+    assert row["r max"] > 1.2, row
+    assert row["linear"] == "unstable", row
+    assert row["co-simulation"] == "oscillates", row
+    assert row["agree"], row

@@ -1401,7 +1401,8 @@ def nonlinear_verdict(
     three alike) enters eq 30's loop at its own cylinder's tracking-error amplitude, and each
     seal's friction by its describing function at its cylinder's velocity amplitude
     (:func:`controller.describing.task_harmonic_balance_per_cylinder`: the relative
-    amplitudes are the critical locus's eigenvector, iterated to a fixed point). When the
+    amplitudes are the critical locus's eigenvector, iterated to a fixed point and continued
+    from the neighbouring amplitudes' fixed points, the one that crosses highest kept). When the
     condition M_D > J_R⁻ᵀ D J_R⁻¹ fails, A₁⁻¹ itself is unstable: "unstable", whatever the
     valves do.
 

@@ -161,18 +161,20 @@ class ControllerNode:
         self._receivers = protocol.receivers(list(self._consumed))
         # the command set: the app's command message, or its command_messages (several
         # frames per cycle), each with its own signals
-        names = tuple(getattr(app, "command_messages", None) or (app.command_message,))
-        self._commands = [protocol.sender(name) for name in names]
-        self._command_parts = [
-            [s for s in sender.spec.payload_signals if s not in ("Mode", "CycleEcho")]
-            for sender in self._commands
-        ]
-        self._command_signals = [s for part in self._command_parts for s in part]
         # per command frame: its sender and (signal, DBC minimum, maximum) of its signals
+        names = tuple(getattr(app, "command_messages", None) or (app.command_message,))
         self._command_fields = [
-            (sender, [(s, *sender.spec.signal_range(s)[:2]) for s in part])
-            for sender, part in zip(self._commands, self._command_parts, strict=True)
+            (
+                sender,
+                [
+                    (s, *sender.spec.signal_range(s)[:2])
+                    for s in sender.spec.payload_signals
+                    if s not in ("Mode", "CycleEcho")
+                ],
+            )
+            for sender in (protocol.sender(name) for name in names)
         ]
+        self._command_signals = [s for _, fields in self._command_fields for s, _, _ in fields]
         self._status_sender = protocol.sender(app.status_message)
         self._pending: dict[int, dict[str, dict[str, float]]] = {}
         self._bad_since_set = False

@@ -56,7 +56,7 @@ from can_bridge.rt import (
     tick_at,
     tick_ns,
 )
-from can_bridge.trace import TraceWriter
+from can_bridge.trace import TRUTH_TOPIC, TraceWriter
 from plant_fmu.runtime import PlantInstance
 
 if TYPE_CHECKING:
@@ -251,6 +251,8 @@ class Bridge:
             ]
             for binding, sender in self._senders
         ]
+        #: The ground truth's record schema: every plant output, a number.
+        self._truth = dict.fromkeys(plant.output_names, "number")
         self._t0_wall = 0
         self._sent_ns = 0  # realtime: when this cycle's sensor set went out, ns
         self._stale_in_cycle = 0
@@ -518,11 +520,7 @@ class Bridge:
             self._sent_ns = start
         self._send_sensors(tick, outputs)
         if self.trace is not None:
-            self.trace.record(
-                tick_ns(tick, self.dt_s),
-                "/plant/truth",
-                dict(zip(self.plant.output_names, outputs, strict=True)),
-            )
+            self.trace.row(tick_ns(tick, self.dt_s), TRUTH_TOPIC, tuple(outputs), self._truth)
         if tick % self.status_every == 0:
             self._send_status(tick)
         if self.mode is Mode.LOCKSTEP and self.timed is not None:

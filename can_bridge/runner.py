@@ -170,6 +170,8 @@ def run_bridge(
             )
             clock.attach(bridge)
             bridge.timed = wire.timed
+            if io.trace is not None:
+                io.trace.wait_ready()  # its writer's start-up is set-up, not the loop's time
             if on_ready is not None:
                 on_ready(bridge)
             try:

@@ -75,6 +75,8 @@ def controller_session(
             realtime=scenario.run.mode.value == "realtime",
             rt_priority=rt_priority,
         )
+        if io.trace is not None:
+            io.trace.wait_ready()  # its writer's start-up is set-up, not the loop's time
         yield node
         node.finish()
         io.summary("controller_summary", node.stats.as_dict())

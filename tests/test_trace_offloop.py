@@ -301,3 +301,14 @@ def test_the_writer_process_writes_what_the_thread_writes(tmp_path: Path) -> Non
             ]
         contents.append((reader.topics(), reader.metadata(), raw, reader.attachments()))
     assert contents[0] == contents[1]
+
+
+def test_wait_ready_returns_once_the_writer_process_has_started(tmp_path: Path) -> None:
+    with TraceWriter(tmp_path / "a.mcap", writer="process") as trace:
+        assert trace.wait_ready()
+        assert trace.wait_ready(timeout_s=0.0)  # said once: known from then on
+    with TraceWriter(tmp_path / "b.mcap", writer="process") as trace:
+        trace.flush()  # its reply comes after the start's: the flush reads past it
+        assert trace.wait_ready(timeout_s=0.0)
+    with TraceWriter(tmp_path / "c.mcap", writer="thread") as trace:
+        assert trace.wait_ready(timeout_s=0.0)  # no process to wait for

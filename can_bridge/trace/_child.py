@@ -3,11 +3,12 @@
 Started by :class:`~can_bridge.trace.TraceWriter` (``writer="process"``) with the trace file
 already created (its descriptor passed in) and its settings as one JSON argument. Its input
 is a sequence of frames, each a 4-byte little-endian length and a pickled list of items (see
-:mod:`can_bridge.trace._sink`); it answers each FLUSH item, and at the end, with one JSON
-line on stdout. It finishes the file when its input ends, whether the writer closed it or
-the process that owned the writer died (a killed node leaves a complete trace, less what was
-still in its buffer). It ignores SIGINT and SIGTERM, and runs in a session of its own, so
-that a signal meant for the node does not cut the file short.
+:mod:`can_bridge.trace._sink`); it says when it has started, answers each FLUSH item, and
+says when it ends, each with one JSON line on stdout. It finishes the file when its input
+ends, whether the writer closed it or the process that owned the writer died (a killed node
+leaves a complete trace, less what was still in its buffer). It ignores SIGINT and SIGTERM,
+and runs in a session of its own, so that a signal meant for the node does not cut the file
+short.
 """
 
 from __future__ import annotations
@@ -67,6 +68,7 @@ def main(argv: list[str]) -> int:
         )
     except OSError as exc:
         failure = f"{exc.strerror or exc}"
+    say(status(sink, failure, ready=True))  # started: TraceWriter.wait_ready() waits for this
     interval = cfg["flush_interval_s"]
     pending = bytearray()
     next_flush = time.monotonic() + interval

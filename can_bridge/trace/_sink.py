@@ -6,7 +6,7 @@ An item is a plain tuple (picklable: numbers, bytes, strings, dicts), its first 
 kind:
 
 ``(FRAME, channel_id, t, log_t, arb_id, extended, data, direction, node)``
-``(RECORD, channel_id, t, log_t, values)``
+``(RECORD, channel_id, t, log_t, values)``: values a dict, or a tuple in the fields' order
 ``(EVENT, channel_id, t, log_t, kind, detail)``
 ``(MESSAGE, channel_id, t, log_t, payload)``: JSON bytes encoded by the caller
 ``(REGISTER, topic, channel_id, fields, schema_name, schema_data or None, schema_id)``
@@ -17,6 +17,8 @@ kind:
 
 from __future__ import annotations
 
+import importlib.machinery
+import importlib.util
 import json
 import logging
 import math
@@ -48,8 +50,36 @@ _BYTES = tuple(str(b) for b in range(256))
 _PLAIN = frozenset((float, int, bool, str))
 
 
+def _compiled_json() -> tuple[Callable[..., bytes | None], Callable[..., bytes]] | None:
+    """``json_record`` and ``json_frame`` of the compiled codec (``hc_json.h``), or None
+    when it is not built (the Python path here writes the same bytes, slower).
+
+    Loaded from its file: importing ``can_bridge.protocol`` would import cantools, which
+    the writer process does not otherwise need (its start-up is on every run's wall time).
+    """
+    folder = Path(__file__).resolve().parent.parent / "protocol"
+    for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+        path = folder / f"_ccodec{suffix}"
+        if not path.is_file():
+            continue
+        spec = importlib.util.spec_from_file_location("can_bridge.protocol._ccodec", path)
+        if spec is None or spec.loader is None:
+            return None
+        module = importlib.util.module_from_spec(spec)
+        try:
+            spec.loader.exec_module(module)
+        except ImportError:
+            return None
+        record, frame = getattr(module, "json_record", None), getattr(module, "json_frame", None)
+        return (record, frame) if record is not None and frame is not None else None
+    return None
+
+
+_COMPILED = _compiled_json()
+
+
 class _Channel:
-    __slots__ = ("channel_id", "fields", "format", "shape", "topic")
+    __slots__ = ("channel_id", "compiled", "fields", "format", "in_order", "shape", "topic")
 
     def __init__(self, topic: str, channel_id: int, fields: dict[str, FieldType] | None) -> None:
         self.topic = topic
@@ -60,6 +90,9 @@ class _Channel:
         # formatted by the shape's template.
         self.shape: tuple[tuple[str, ...], tuple[type, ...]] | None = None
         self.format: Callable[[int, int, Mapping[str, Any]], str | None] | None = None
+        # The same shape for the compiled encoder: names, b',"name":' fragments, types.
+        self.compiled: tuple[tuple[str, ...], tuple[bytes, ...], tuple[type, ...]] | None = None
+        self.in_order = False  # the compiled shape's names are the fields, in their order
 
 
 def record_format(
@@ -111,6 +144,26 @@ def record_format(
     return mixed
 
 
+def frame_json(
+    sec: int, nsec: int, arb_id: int, extended: bool, data: bytes, direction: str, node: str
+) -> bytes:
+    """The JSON text of a ``/can/frames`` message (``node``: the name as JSON text)."""
+    return (
+        f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"id":{arb_id},'
+        f'"extended":{"true" if extended else "false"},"dlc":{len(data)},'
+        f'"data":[{",".join([_BYTES[b] for b in data])}],"direction":"{direction}",'
+        f'"node":{node}}}'
+    ).encode()
+
+
+def compiled_shape(
+    names: tuple[str, ...], types: tuple[type, ...]
+) -> tuple[tuple[str, ...], tuple[bytes, ...], tuple[type, ...]]:
+    """A record shape as the compiled ``json_record`` takes it: the names, each field's
+    ``,"name":`` fragment (as :func:`record_format`'s template writes it), the types."""
+    return names, tuple(f",{json.dumps(name)}:".encode() for name in names), types
+
+
 class Sink:
     """Encode buffer items and write them into a chunked, indexed MCAP file.
 
@@ -130,6 +183,9 @@ class Sink:
         The ``hilcan.clock`` metadata record written after the header.
     on_flush
         Called with the token of each FLUSH item once the file is flushed.
+    compiled
+        Encode frames and records of a known shape with the compiled codec's JSON
+        functions when it is built (the same bytes as the Python path: a test compares).
     """
 
     def __init__(
@@ -144,12 +200,14 @@ class Sink:
         clock: _schema.Clock,
         anchor_ns: int,
         on_flush: Callable[[Any], None],
+        compiled: bool = True,
     ) -> None:
         self.path = path
         self.stream = McapStream(stream, path, compression, chunk_size)
         self._file = stream
         self._on_flush = on_flush
         self._channels: dict[int, _Channel] = {}
+        self._compiled = _COMPILED if compiled else None
         self._node_json: dict[str, str] = {}
         self.rejected: dict[str, int] = {}
         self.errors: list[TraceError] = []  # the first unreported one
@@ -173,6 +231,7 @@ class Sink:
         channels = self._channels
         dumps = _schema.encode
         nodes = self._node_json
+        json_record, json_frame = self._compiled or (None, None)
         count = 0
         for item in items:
             count += 1
@@ -183,24 +242,34 @@ class Sink:
                 name = nodes.get(node)
                 if name is None:
                     name = nodes[node] = dumps(str(node)).decode()
-                payload = (
-                    f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"id":{arb_id},'
-                    f'"extended":{"true" if extended else "false"},"dlc":{len(data)},'
-                    f'"data":[{",".join([_BYTES[b] for b in data])}],"direction":"{direction}",'
-                    f'"node":{name}}}'
-                ).encode()
+                if json_frame is not None:
+                    payload = json_frame(sec, nsec, arb_id, extended, data, direction, name)
+                else:
+                    payload = frame_json(sec, nsec, arb_id, extended, data, direction, name)
             elif kind == RECORD:
+                # values: a dict, or a tuple in the topic's field order (TraceWriter.row)
                 _, channel_id, t, log_t, values = item
                 entry = channels[channel_id]
                 sec, nsec = divmod(t, 1_000_000_000)
-                shape = (tuple(values), tuple(map(type, values.values())))
-                payload = b""
-                if shape == entry.shape:
-                    assert entry.format is not None
-                    text = entry.format(sec, nsec, values)
-                    if text is not None:  # else a NaN: the full check below leaves it out
-                        payload = text.encode()
-                if not payload:
+                compiled = entry.compiled
+                payload = None
+                if type(values) is tuple:
+                    if compiled is not None and entry.in_order:
+                        payload = json_record(*compiled, sec, nsec, values)
+                    if payload is None:
+                        assert entry.fields is not None
+                        values = dict(zip(entry.fields, values, strict=True))
+                elif compiled is not None:
+                    payload = json_record(*compiled, sec, nsec, values)
+                # None: another shape, or a NaN (the full check below leaves it out)
+                if payload is None:
+                    shape = (tuple(values), tuple(map(type, values.values())))
+                    if compiled is None and shape == entry.shape:
+                        assert entry.format is not None
+                        text = entry.format(sec, nsec, values)
+                        if text is not None:  # else a NaN: as above
+                            payload = text.encode()
+                if payload is None:
                     assert entry.fields is not None
                     message: dict[str, Any] = {"timestamp": {"sec": sec, "nsec": nsec}}
                     try:
@@ -213,6 +282,9 @@ class Sink:
                     if all(type_ in _PLAIN for type_ in shape[1]):
                         entry.shape = shape
                         entry.format = record_format(*shape)
+                        if json_record is not None:
+                            entry.compiled = compiled_shape(*shape)
+                            entry.in_order = shape[0] == tuple(entry.fields)
                     payload = dumps(message)
             elif kind == EVENT:
                 _, channel_id, t, log_t, event_kind, detail = item

@@ -66,6 +66,7 @@ import logging
 import operator
 import os
 import pickle
+import select
 import struct
 import subprocess
 import sys
@@ -129,6 +130,8 @@ _YIELD_S = 1e-5
 
 #: Frame header of a pickled batch sent to the writer process.
 _LENGTH = struct.Struct("<I")
+#: How long wait_ready() waits for the writer process to start (s).
+_READY_S = 10.0
 #: How long close() waits for the writer process to finish the file (s).
 _PROCESS_EXIT_S = 120.0
 
@@ -225,6 +228,7 @@ class TraceWriter:
         self._receive = clock == "receive"
         self.flush_interval_s = flush_interval_s
         self._process: subprocess.Popen[bytes] | None = None
+        self._ready = False  # the writer process has said it started
         self._sink: Sink | None = None
         self._flushed: set[int] = set()
         self._flush_lock = threading.Lock()
@@ -428,6 +432,26 @@ class TraceWriter:
         if self._failure is not None:
             raise TraceError(f"{self.path}: writing the trace failed: {self._failure}")
 
+    def wait_ready(self, timeout_s: float = _READY_S) -> bool:
+        """Wait until the writer process has started (its interpreter and imports: some
+        100 ms of CPU time), so that a loop started next does not share the machine's cores
+        with that start-up; True when it has (or there is no process). A node calls this at
+        the end of its set-up. After ``timeout_s`` it logs a warning and returns False (the
+        records are buffered meanwhile, nothing is lost).
+        """
+        process = self._process
+        if process is None or self._ready:
+            return True
+        assert process.stdout is not None
+        ready, _, _ = select.select([process.stdout], [], [], timeout_s)
+        if not ready:
+            log.warning(
+                "%s: the trace's writer process has not started in %.0f s", self.path, timeout_s
+            )
+            return False
+        self._ready = self._read_reply(lambda m: bool(m.get("ready"))) is not None
+        return self._ready
+
     def flush(self) -> None:
         """Write everything handed over so far, close the open chunk, flush to the kernel.
 
@@ -604,6 +628,58 @@ class TraceWriter:
                 raise TraceError(f"{where}: schema {dict(schema)} differs from {entry.fields}")
         self._put_record(entry, t_ns, values)
 
+    def row(
+        self,
+        t_ns: int,
+        topic: str,
+        values: tuple[Any, ...],
+        schema: Mapping[str, FieldType],
+        schema_name: str | None = None,
+    ) -> None:
+        """Record a flat record given as a tuple in ``schema``'s field order: what
+        :meth:`record` writes for ``dict(zip(schema, values))``, without the dict (the loop's
+        cheapest call, for a topic whose fields are known at set-up, e.g. ``/plant/truth``).
+
+        Parameters
+        ----------
+        t_ns
+            Plant time in integer nanoseconds.
+        topic
+            The topic; registered with ``schema`` on first use (also by :meth:`record`).
+        values
+            One value per field of ``schema``, in its order (a tuple: not copied).
+        schema
+            Field name to ``"number"``, ``"integer"``, ``"boolean"`` or ``"string"``: the
+            topic's schema, read on the topic's first use only (pass the same mapping every
+            time; it is compared only when a row does not fit).
+        schema_name
+            The schema's name when the topic is registered (default: as :meth:`record`
+            names it; :meth:`signals`' topics are ``hilcan.decoded.<message>``).
+
+        Raises
+        ------
+        TraceError
+            A schema that differs from the topic's, a values tuple of another length, or a
+            topic reserved for frames or events. (A value of the wrong type is rejected on the
+            writer's side: see :attr:`rejected` and :meth:`flush`.)
+        """
+        entry = self._topics.get(topic)
+        if entry is None:
+            where = f"{self.path}: {topic}"
+            if topic in (FRAMES_TOPIC, EVENTS_TOPIC):
+                raise TraceError(f"{where}: topic is reserved; use frame() or event()")
+            fields = _schema.check_fields(schema, where)
+            _schema.conform(dict(zip(fields, values, strict=False)), fields, where)
+            name = schema_name or "hilcan.record" + topic.replace("/", ".")
+            entry = self._new_record_topic(topic, fields, name)
+        fields = entry.fields
+        if fields is None or type(values) is not tuple or len(values) != len(fields):
+            self._bad_row(entry, values, schema)
+        if type(t_ns) is not int or not 0 <= t_ns < _T_MAX:
+            t_ns = _check_time(t_ns, f"{self.path}: {topic}")
+        log_t = time.time_ns() if self._receive else t_ns + self._offset
+        self._put(entry, (RECORD, entry.channel_id, t_ns, log_t, values))
+
     def event(self, t_ns: int, kind: str, detail: Mapping[str, Any] | None = None) -> None:
         """Record a discrete event on ``/events`` (fault, safe-state entry, deadline miss).
 
@@ -746,6 +822,18 @@ class TraceWriter:
                 return False
             time.sleep(_BLOCK_POLL_S)
         return True
+
+    def _bad_row(self, entry: _Topic, values: object, schema: Mapping[str, FieldType]) -> None:
+        where = f"{self.path}: {entry.topic}"
+        if entry.fields is None:
+            raise TraceError(f"{where}: the topic holds fixed-schema messages, not records")
+        if dict(schema) != entry.fields:
+            raise TraceError(f"{where}: schema {dict(schema)} differs from {entry.fields}")
+        if type(values) is not tuple:
+            raise TraceError(f"{where}: a row's values must be a tuple: {type(values).__name__}")
+        raise TraceError(
+            f"{where}: a row of {len(values)} values; the topic has {len(entry.fields)} fields"
+        )
 
     def _bad_frame(self, arb_id: object, data: bytes, limit: int) -> None:
         where = f"{self.path}: {FRAMES_TOPIC}"
@@ -935,6 +1023,7 @@ class TraceWriter:
         assert process.stdout is not None
         for line in process.stdout:
             message = json.loads(line)
+            self._ready = self._ready or bool(message.get("ready"))
             self._rejected = dict(message.get("rejected") or {})
             if message.get("failure"):
                 self._failure = self._failure or str(message["failure"])

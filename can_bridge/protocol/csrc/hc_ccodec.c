@@ -19,6 +19,7 @@
 
 #include "hc_codec.h"
 #include "hc_e2e.h"
+#include "hc_json.h"
 
 #define HC_MAX_EXTENDED_ID 0x1FFFFFFFu
 #define HC_PDU2_THRESHOLD 240u
@@ -538,6 +539,9 @@ static PyMethodDef module_methods[] = {
     {"crc8_j1850", (PyCFunction)hc_crc8, METH_VARARGS, crc8_doc},
     {"p01_protect", (PyCFunction)hc_p01_protect_py, METH_VARARGS, p01_protect_doc},
     {"p01_check", (PyCFunction)hc_p01_check_py, METH_VARARGS, p01_check_doc},
+    {"json_record", (PyCFunction)(void (*)(void))hc_json_record, METH_FASTCALL,
+     hc_json_record_doc},
+    {"json_frame", (PyCFunction)(void (*)(void))hc_json_frame, METH_FASTCALL, hc_json_frame_doc},
     {NULL, NULL, 0, NULL},
 };
 
@@ -545,7 +549,8 @@ static struct PyModuleDef module_def = {
     PyModuleDef_HEAD_INIT,
     .m_name = "_ccodec",
     .m_doc = "hilcan's compiled codec: pack/unpack generated from the DBC files by "
-             "cantools, with E2E Profile 1 (can_bridge/protocol/cgen.py).",
+             "cantools, with E2E Profile 1 (can_bridge/protocol/cgen.py); and the JSON text "
+             "of the trace's hot messages (hc_json.h).",
     .m_size = -1,
     .m_methods = module_methods,
 };

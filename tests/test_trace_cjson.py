@@ -1,0 +1,202 @@
+"""The trace's compiled JSON (``hc_json.h``) against its Python path, and the loop's row call.
+
+The writer process encodes frames and records of a known shape with the compiled codec's
+``json_record`` and ``json_frame``; they must give the bytes the Python path gives, or None
+where they are not certain to (the Python path then decides).
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import struct
+from pathlib import Path
+
+import pytest
+
+from can_bridge.trace import TRUTH_TOPIC, TraceReader, TraceWriter, _sink
+from can_bridge.trace._sink import FRAME, RECORD, REGISTER, Sink, compiled_shape, record_format
+from hilcan.errors import TraceError
+
+COMPILED = _sink._COMPILED
+
+
+def test_the_installed_build_has_the_compiled_encoder() -> None:
+    # the install always builds the codec (plant_fmu/backend.py): no silent fallback there
+    assert COMPILED is not None
+
+
+def _float(rng: random.Random) -> float:
+    pick = rng.random()
+    if pick < 0.3:  # any bit pattern: subnormals, huge, NaN, inf
+        return struct.unpack("<d", rng.getrandbits(64).to_bytes(8, "little"))[0]
+    if pick < 0.5:
+        return rng.choice(
+            [0.0, -0.0, 1.0, -1.0, 0.1, 1e16, 1e-320, 5e-324, 1.7976931348623157e308,
+             123456789.0, float("nan"), float("inf"), -float("inf")]
+        )  # fmt: skip
+    return rng.uniform(-1e6, 1e6)
+
+
+def _text(rng: random.Random) -> str:
+    """Strings over every plane: controls, quotes, backslashes, BMP, astral, lone surrogates."""
+    ranges = [(0, 0x80), (0x80, 0x800), (0x800, 0x10000), (0x10000, 0x110000)]
+    return "".join(chr(rng.randrange(*rng.choice(ranges))) for _ in range(rng.randrange(8)))
+
+
+def _value(rng: random.Random, kind: type) -> object:
+    if kind is float:
+        return _float(rng)
+    if kind is int:
+        return rng.choice([0, -1, 2**70, -(2**63), rng.randrange(-(10**6), 10**6)])
+    if kind is bool:
+        return rng.random() < 0.5
+    return _text(rng)
+
+
+@pytest.mark.skipif(COMPILED is None, reason="the compiled codec is not built")
+def test_compiled_records_are_the_python_paths_bytes() -> None:
+    assert COMPILED is not None
+    json_record, _ = COMPILED
+    rng = random.Random(20261224)
+    checked = nones = 0
+    for _ in range(5000):
+        n = rng.randrange(7)
+        names = tuple(dict.fromkeys(_text(rng) or f"k{i}" for i in range(n)))
+        types = tuple(rng.choice([float, int, bool, str]) for _ in names)
+        values = {name: _value(rng, kind) for name, kind in zip(names, types, strict=True)}
+        sec, nsec = rng.randrange(2**33), rng.randrange(10**9)
+        text = record_format(names, types)(sec, nsec, values)
+        want = None if text is None else text.encode()
+        shape = compiled_shape(names, types)
+        assert json_record(*shape, sec, nsec, values) == want, values
+        assert json_record(*shape, sec, nsec, tuple(values.values())) == want, values
+        if want is None:
+            nones += 1
+        else:
+            assert json.loads(want)["timestamp"] == {"sec": sec, "nsec": nsec}
+        checked += 1
+    assert nones > 100  # both outcomes were exercised
+    assert checked - nones > 1000
+
+
+@pytest.mark.skipif(COMPILED is None, reason="the compiled codec is not built")
+def test_compiled_records_answer_none_where_the_shape_differs() -> None:
+    assert COMPILED is not None
+    json_record, _ = COMPILED
+    shape = compiled_shape(("a", "b"), (float, int))
+    assert (
+        json_record(*shape, 1, 2, {"a": 1.5, "b": 2})
+        == b'{"timestamp":{"sec":1,"nsec":2},"a":1.5,"b":2}'
+    )
+    assert json_record(*shape, 1, 2, {"a": 1, "b": 2}) is None  # an int where a float was
+    assert json_record(*shape, 1, 2, {"a": 1.5, "b": True}) is None  # a bool is no int here
+    assert json_record(*shape, 1, 2, {"b": 2, "a": 1.5}) is None  # another key order
+    assert json_record(*shape, 1, 2, {"a": 1.5, "c": 2}) is None  # another key
+    assert json_record(*shape, 1, 2, {"a": 1.5}) is None  # a key missing
+    assert json_record(*shape, 1, 2, (1.5, 2, 3)) is None  # a value too many
+    assert json_record(*shape, 1, 2, {"a": float("nan"), "b": 2}) is None
+    with pytest.raises(TypeError):
+        json_record(*shape, 1.0, 2, {"a": 1.5, "b": 2})  # time stamps are integers
+
+
+@pytest.mark.skipif(COMPILED is None, reason="the compiled codec is not built")
+def test_compiled_frames_are_the_python_paths_bytes() -> None:
+    assert COMPILED is not None
+    _, json_frame = COMPILED
+    rng = random.Random(7)
+    for _ in range(3000):
+        args = (
+            rng.randrange(2**33),
+            rng.randrange(10**9),
+            rng.randrange(2**29),
+            rng.random() < 0.5,
+            rng.randbytes(rng.randrange(65)),
+            rng.choice(["rx", "tx"]),
+            json.dumps(_text(rng)),
+        )
+        assert json_frame(*args) == _sink.frame_json(*args)
+
+
+def _items() -> list[tuple[object, ...]]:
+    """A batch as the writer's buffer holds it: frames, dict records and rows, a record with
+    a NaN, one whose shape changes, one that the schema rejects."""
+    rng = random.Random(3)
+    fields = {"x": "number", "n": "integer", "ok": "boolean", "s": "string"}
+    items: list[tuple[object, ...]] = [
+        (REGISTER, "/can/frames", 1, None, "hilcan.CanFrame", b"{}", 1),
+        (REGISTER, TRUTH_TOPIC, 2, fields, "hilcan.record.plant.truth", b'{"a":1}', 2),
+    ]
+    for k in range(400):
+        t = k * 3_333_333
+        items.append((FRAME, 1, t, t, 0x18FF0102, True, rng.randbytes(8), "tx", "bridge"))
+        x = float("nan") if k == 50 else rng.uniform(-10, 10)
+        if k % 3:
+            items.append((RECORD, 2, t, t, (x, k, k % 2 == 0, _text(rng))))
+        else:
+            items.append((RECORD, 2, t, t, {"x": x, "n": k, "ok": k % 2 == 0, "s": "é"}))
+    items.append((RECORD, 2, 10**9, 10**9, {"x": 1, "n": 2, "ok": True, "s": "int x"}))
+    items.append((RECORD, 2, 10**9, 10**9, {"s": "reordered", "x": 1.0, "n": 2, "ok": True}))
+    items.append((RECORD, 2, 10**9, 10**9, {"x": 1.0, "n": 2, "ok": "no", "s": "rejected"}))
+    return items
+
+
+def test_a_sink_writes_the_same_file_with_and_without_the_compiled_encoder(
+    tmp_path: Path,
+) -> None:
+    files = []
+    for compiled in (True, False):
+        path = tmp_path / f"{compiled}.mcap"
+        with open(path, "wb") as f:
+            sink = Sink(
+                f, path, "zstd", 64 * 1024, profile="p", library="l", clock="plant",
+                anchor_ns=0, on_flush=lambda _: None, compiled=compiled,
+            )  # fmt: skip
+            sink.write(_items())
+            sink.finish()
+            assert sink.rejected == {TRUTH_TOPIC: 1}
+        files.append(path.read_bytes())
+    assert files[0] == files[1]
+
+
+def test_a_row_is_the_record_of_its_dict(tmp_path: Path) -> None:
+    schema = {"x": "number", "n": "integer", "ok": "boolean"}
+    for name, call in (
+        ("row", lambda w, k, v: w.row(k, TRUTH_TOPIC, v, schema)),
+        (
+            "record",
+            lambda w, k, v: w.record(k, TRUTH_TOPIC, dict(zip(schema, v, strict=True)), schema),
+        ),
+    ):
+        with TraceWriter(tmp_path / f"{name}.mcap", writer="process", anchor_ns=0) as trace:
+            for k in range(100):
+                call(trace, k, (0.5 * k, k, k % 2 == 1))
+            call(trace, 100, (float("inf"), 100, True))  # left out, as a record's is
+    rows, records = (
+        list(TraceReader(tmp_path / f"{name}.mcap").messages([TRUTH_TOPIC]))
+        for name in ("row", "record")
+    )
+    assert rows == records
+    assert rows[3][2] == {"timestamp": {"sec": 0, "nsec": 3}, "x": 1.5, "n": 3, "ok": True}
+    assert "x" not in rows[-1][2]
+
+
+def test_a_row_that_does_not_fit_is_a_trace_error_naming_the_topic(tmp_path: Path) -> None:
+    schema = {"x": "number", "y": "number"}
+    with TraceWriter(tmp_path / "t.mcap") as trace:
+        trace.row(0, TRUTH_TOPIC, (1.0, 2.0), schema, schema_name="my.Truth")
+        with pytest.raises(TraceError, match=r"/plant/truth: a row of 3 values; .* 2 fields"):
+            trace.row(1, TRUTH_TOPIC, (1.0, 2.0, 3.0), schema)
+        with pytest.raises(TraceError, match="must be a tuple: list"):
+            trace.row(1, TRUTH_TOPIC, [1.0, 2.0], schema)  # type: ignore[arg-type]
+        with pytest.raises(TraceError, match="differs from"):
+            trace.row(1, TRUTH_TOPIC, (1.0,), {"x": "number"})
+        with pytest.raises(TraceError, match="reserved"):
+            trace.row(1, "/can/frames", (1.0,), {"x": "number"})
+        trace.row(2, TRUTH_TOPIC, (3.0, "four"), schema)  # a wrong type: the writer's to reject
+        with pytest.raises(TraceError, match="y"):
+            trace.flush()
+    reader = TraceReader(tmp_path / "t.mcap")
+    assert [m for _, _, m in reader.messages()] == [
+        {"timestamp": {"sec": 0, "nsec": 0}, "x": 1.0, "y": 2.0}
+    ]

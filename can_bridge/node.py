@@ -372,7 +372,7 @@ class Bridge:
                 )
             return None
         if self.trace is not None:
-            self.trace.signals(t_ns, result.message, _numeric(result.signals))
+            self.trace.decoded(t_ns, result.message, result.signals)
         name = match.spec.name
         values = {sig: float(result.signals[sig]) for sig in self._command_parts[name]}
         active = self._command_modes[name].get(int(result.signals.get("Mode", -1))) == "ACTIVE"
@@ -679,14 +679,3 @@ _VALVE_SCHEMA = {
     "sensor_sent_ns": "integer",
     "command_rx_ns": "integer",
 }
-
-
-def _numeric(signals: object) -> dict[str, float]:
-    out: dict[str, float] = {}
-    for k, v in dict(signals).items():  # type: ignore[call-overload]
-        raw = getattr(v, "value", v)  # cantools NamedSignalValue carries its number
-        try:
-            out[k] = float(raw)
-        except (TypeError, ValueError):
-            out[k] = math.nan
-    return out

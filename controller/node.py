@@ -46,7 +46,7 @@ from can_bridge.protocol.frames import (
 )
 from can_bridge.protocol.secoc import signed_sets
 from can_bridge.rt import CycleCost, UnknownFrames, realtime_section, tick_ns
-from can_bridge.trace import DECODED_PREFIX, INTERNALS_TOPIC, TraceWriter
+from can_bridge.trace import INTERNALS_TOPIC, TraceWriter
 from controller.app import ControlApp
 
 log = logging.getLogger(__name__)
@@ -198,8 +198,6 @@ class ControllerNode:
         self._set_rx_ns = 0  # realtime: when the frame completing the set acted on was read
         # realtime: the received frames' trace records, written after the batch's command
         self._t_tick, self._t_val = -1, 0  # _t_ns's last tick and its time
-        #: per decoded message: its signal names, topic, record schema and schema name
-        self._signal_rows: dict[str, tuple[tuple[str, ...], str, dict[str, str], str]] = {}
         self._rx_log: list[tuple[str, int, object, object]] | None = (
             [] if realtime and trace is not None else None
         )
@@ -365,24 +363,7 @@ class ControllerNode:
         if kind == "frame":
             self.trace.frame(t_ns, a, b, "rx", self.node)  # type: ignore[arg-type]
         else:
-            # a row in the order of the topic's first record (the codec's signal order);
-            # a dict if a decode ever gave another order
-            row = self._signal_rows.get(a)  # type: ignore[call-overload]
-            if row is None:
-                names = tuple(b)  # type: ignore[call-overload]
-                row = self._signal_rows[a] = (  # type: ignore[index]
-                    names,
-                    f"{DECODED_PREFIX}{a}",
-                    dict.fromkeys(names, "number"),
-                    f"hilcan.decoded.{a}",
-                )
-            names, topic, schema, schema_name = row
-            values = b.values()  # type: ignore[attr-defined]
-            if tuple(b) == names:  # type: ignore[call-overload]
-                self.trace.row(t_ns, topic, tuple(map(float, values)), schema, schema_name)
-            else:
-                signals = {k: float(v) for k, v in b.items()}  # type: ignore[attr-defined]
-                self.trace.signals(t_ns, a, signals)  # type: ignore[arg-type]
+            self.trace.decoded(t_ns, a, b)  # type: ignore[arg-type]
 
     def _flush_rx_trace(self) -> None:
         if self._rx_log:

@@ -200,3 +200,20 @@ def test_a_row_that_does_not_fit_is_a_trace_error_naming_the_topic(tmp_path: Pat
     assert [m for _, _, m in reader.messages()] == [
         {"timestamp": {"sec": 0, "nsec": 0}, "x": 1.0, "y": 2.0}
     ]
+
+
+def test_decoded_signals_are_floats_in_any_order(tmp_path: Path) -> None:
+    from cantools.database.namedsignalvalue import NamedSignalValue
+
+    with TraceWriter(tmp_path / "d.mcap", writer="process", anchor_ns=0) as trace:
+        trace.decoded(0, "Status", {"Mode": NamedSignalValue(2, "ACTIVE"), "Cycle": 7, "x": 0.5})
+        trace.decoded(1, "Status", {"Cycle": 8, "Mode": 1, "x": 1.5})  # another order
+        trace.decoded(2, "Status", {"Mode": "?", "Cycle": 9, "x": 2.5})  # no number: NaN
+    messages = [m for _, _, m in TraceReader(tmp_path / "d.mcap").messages()]
+    stamp = [{"timestamp": {"sec": 0, "nsec": k}} for k in range(3)]
+    assert messages == [
+        {**stamp[0], "Mode": 2.0, "Cycle": 7.0, "x": 0.5},
+        {**stamp[1], "Mode": 1.0, "Cycle": 8.0, "x": 1.5},
+        {**stamp[2], "Cycle": 9.0, "x": 2.5},
+    ]
+    assert all(type(v) is float for m in messages for k, v in m.items() if k != "timestamp")

@@ -63,6 +63,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import operator
 import os
 import pickle
@@ -241,6 +242,8 @@ class TraceWriter:
         self._schemas: dict[bytes, int] = {}
         self._register_lock = threading.Lock()
         self._frames: _Topic | None = None
+        # decoded(): per message, its signal names, topic and record schema
+        self._decoded: dict[str, tuple[tuple[str, ...], str, dict[str, FieldType]]] = {}
         self._events: _Topic | None = None
         self._queue: deque[tuple[Any, ...]] = deque()
         self._capacity = buffer_records
@@ -576,6 +579,39 @@ class TraceWriter:
                 topic, dict.fromkeys(values, "number"), f"hilcan.decoded.{message_name}"
             )
         self._put_record(entry, t_ns, values)
+
+    def decoded(self, t_ns: int, message_name: str, signals: Mapping[str, Any]) -> None:
+        """Record a received message's decoded signals on ``/can/decoded/<message_name>``,
+        every value as a float: what :meth:`signals` writes for ``{name: float(value)}``
+        (a cantools ``NamedSignalValue`` by its number, a value without one as NaN, which
+        the message leaves out). The nodes' call: one tuple, no dict (:meth:`row`).
+
+        Parameters
+        ----------
+        t_ns
+            Plant time in integer nanoseconds.
+        message_name
+            DBC message name.
+        signals
+            Signal name to decoded value, in the message's signal order (a decode that gives
+            another order is recorded all the same, through :meth:`signals`).
+        """
+        row = self._decoded.get(message_name)
+        if row is None:
+            topic = f"{DECODED_PREFIX}{message_name}"
+            known = self._topics.get(topic)
+            names = tuple(known.fields or ()) if known is not None else tuple(signals)
+            schema: dict[str, FieldType] = dict.fromkeys(names, "number")
+            row = self._decoded[message_name] = (names, topic, schema)
+        names, topic, schema = row
+        if tuple(signals) != names:
+            self.signals(t_ns, message_name, {k: _number(v) for k, v in signals.items()})
+            return
+        try:
+            values = tuple(map(float, signals.values()))
+        except (TypeError, ValueError):
+            values = tuple(map(_number, signals.values()))
+        self.row(t_ns, topic, values, schema, f"hilcan.decoded.{message_name}")
 
     def record(
         self,
@@ -1048,6 +1084,15 @@ class TraceWriter:
 
 def _pause() -> None:
     time.sleep(_YIELD_S)  # let a waking loop thread take the GIL
+
+
+def _number(value: Any) -> float:
+    """A decoded signal as a float: a cantools ``NamedSignalValue`` by its number, anything
+    without one NaN."""
+    try:
+        return float(getattr(value, "value", value))
+    except (TypeError, ValueError):
+        return math.nan
 
 
 def _check_time(t_ns: int, where: str) -> int:

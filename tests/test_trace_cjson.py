@@ -13,6 +13,7 @@ import struct
 from pathlib import Path
 
 import pytest
+from mcap.reader import make_reader
 
 from can_bridge.trace import TRUTH_TOPIC, TraceReader, TraceWriter, _sink
 from can_bridge.trace._sink import FRAME, RECORD, REGISTER, Sink, compiled_shape, record_format
@@ -217,3 +218,83 @@ def test_decoded_signals_are_floats_in_any_order(tmp_path: Path) -> None:
         {**stamp[2], "Cycle": 9.0, "x": 2.5},
     ]
     assert all(type(v) is float for m in messages for k, v in m.items() if k != "timestamp")
+
+
+def _calls(trace: TraceWriter) -> None:
+    """Frames, rows, decoded signals, records and events, interleaved, with everything the
+    compiled buffer leaves to the Python path: a new node mid-way, a standard identifier by
+    keyword, a non-float row, a NaN, a named signal value, a flush."""
+    from cantools.database.namedsignalvalue import NamedSignalValue
+
+    schema = {"x": "number", "y": "number"}
+    for k in range(300):
+        trace.frame(k, 0x18FF0102, bytes([k % 256, 1, 2]), "tx", "bridge")
+        trace.frame(k, 0x123, bytes([k % 7]), "rx", "controller", extended=False)
+        if k >= 100:
+            trace.frame(k, 0x18FF0203, b"", "rx", "late")
+        trace.row(k, TRUTH_TOPIC, (0.5 * k, float("nan") if k == 7 else -1.0 * k), schema)
+        if k % 50 == 0:
+            trace.row(k, TRUTH_TOPIC, (k, 2.0), schema)  # an int: the Python path
+        mode = NamedSignalValue(2, "ACTIVE") if k % 3 == 0 else 1
+        trace.decoded(k, "ValveCommand", {"Mode": mode, "Cycle": k % 256, "u": 0.25 * k})
+        trace.record(k, "/controller/internals", {"e": 1.0 / (k + 1), "fault": k % 2 == 0})
+        if k % 100 == 0:
+            trace.event(k, "marker", {"k": k})
+            trace.flush()
+
+
+def _messages(path: Path) -> list[tuple[int, int, int, bytes]]:
+    with open(path, "rb") as f:
+        return [
+            (c.id, m.log_time, m.publish_time, bytes(m.data))
+            for _, c, m in make_reader(f).iter_messages(log_time_order=False)
+        ]
+
+
+@pytest.mark.skipif(COMPILED is None, reason="the compiled codec is not built")
+@pytest.mark.parametrize("writer", ["thread", "process"])
+def test_the_compiled_buffer_writes_what_the_python_path_writes(
+    tmp_path: Path, writer: str
+) -> None:
+    files = {}
+    for compiled in (True, False):
+        path = tmp_path / f"{compiled}.mcap"
+        with TraceWriter(path, writer=writer, anchor_ns=10**18, compiled=compiled) as trace:  # type: ignore[arg-type]
+            assert (type(trace.frame).__name__ == "builtin_function_or_method") is compiled
+            _calls(trace)
+        files[compiled] = _messages(path)
+    assert len(files[True]) == 300 * 2 + 200 + 300 + 6 + 300 + 300 + 3
+    assert files[True] == files[False]  # the same messages, in the same order
+
+
+def test_the_compiled_buffer_keeps_the_order_of_calls_across_threads(tmp_path: Path) -> None:
+    """Two threads append frames and records to one writer while its writer thread drains:
+    each thread's own messages keep their order (the blocks and the Python items interleave
+    only as the calls did)."""
+    import threading
+
+    path = tmp_path / "t.mcap"
+    with TraceWriter(path, writer="process", anchor_ns=0) as trace:
+
+        def work(node: str) -> None:
+            for k in range(3000):
+                trace.frame(k, 0x100, k.to_bytes(2, "little"), "tx", node)
+                if k % 10 == 0:
+                    trace.record(k, f"/{node}", {"k": k})
+
+        threads = [threading.Thread(target=work, args=(n,)) for n in ("a", "b")]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    seen: dict[str, list[int]] = {"a": [], "b": []}
+    with open(path, "rb") as f:  # in the file's order, not sorted by time
+        for _, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            if channel.topic == "/can/frames":
+                seen[json.loads(message.data)["node"]].append(message.publish_time)
+            else:
+                seen[channel.topic[1:]].append(message.publish_time)
+    for node in ("a", "b"):
+        times = seen[node]
+        assert len(times) == 3000 + 300
+        assert times == sorted(times)  # a record of cycle k follows its frame, precedes k + 1's

@@ -13,6 +13,9 @@ kind:
 ``(METADATA, name, data)``, ``(ATTACH, name, media_type, data, t)``
 ``(FLUSH, token)``: close the chunk, flush the file, then ``on_flush(token)``
 ``(NOTES, dropped, capacity, overflow)``: what :meth:`Sink.finish` records as metadata
+``(BINARY, frames_channel_id, t, log_t, block, count, nodes)``: ``count`` frames and float
+rows as the loop's compiled buffer appended them (``hc_trace.h``; ``t``, ``log_t``: the
+last one's), expanded here into FRAME and RECORD items (``nodes``: the node names by index)
 """
 
 from __future__ import annotations
@@ -22,7 +25,8 @@ import importlib.util
 import json
 import logging
 import math
-from collections.abc import Callable, Iterable, Mapping
+import struct
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, BinaryIO
 
@@ -39,7 +43,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("can_bridge.trace.writer")
 
-FRAME, RECORD, EVENT, REGISTER, METADATA, ATTACH, FLUSH, NOTES, MESSAGE = range(9)
+FRAME, RECORD, EVENT, REGISTER, METADATA, ATTACH, FLUSH, NOTES, MESSAGE, BINARY = range(10)
 
 TRACE_METADATA = "hilcan.trace"
 """Name of the metadata record with the records a writer dropped or rejected (when any)."""
@@ -50,9 +54,10 @@ _BYTES = tuple(str(b) for b in range(256))
 _PLAIN = frozenset((float, int, bool, str))
 
 
-def _compiled_json() -> tuple[Callable[..., bytes | None], Callable[..., bytes]] | None:
-    """``json_record`` and ``json_frame`` of the compiled codec (``hc_json.h``), or None
-    when it is not built (the Python path here writes the same bytes, slower).
+def _compiled_module() -> Any:
+    """The compiled codec's module (``can_bridge.protocol._ccodec``: ``hc_json.h``'s JSON
+    encoders and ``hc_trace.h``'s loop-side buffer), or None when it is not built (the Python
+    paths give the same bytes, slower).
 
     Loaded from its file: importing ``can_bridge.protocol`` would import cantools, which
     the writer process does not otherwise need (its start-up is on every run's wall time).
@@ -70,12 +75,19 @@ def _compiled_json() -> tuple[Callable[..., bytes | None], Callable[..., bytes]]
             spec.loader.exec_module(module)
         except ImportError:
             return None
-        record, frame = getattr(module, "json_record", None), getattr(module, "json_frame", None)
-        return (record, frame) if record is not None and frame is not None else None
+        return module
     return None
 
 
-_COMPILED = _compiled_json()
+_MODULE = _compiled_module()
+#: ``json_record`` and ``json_frame``, or None.
+_COMPILED: tuple[Callable[..., bytes | None], Callable[..., bytes]] | None = (
+    (_MODULE.json_record, _MODULE.json_frame)
+    if _MODULE is not None and hasattr(_MODULE, "json_record") and hasattr(_MODULE, "json_frame")
+    else None
+)
+#: The loop-side buffer type (``hc_trace.h``), or None.
+TRACE_BUFFER: Any = getattr(_MODULE, "TraceBuffer", None)
 
 
 class _Channel:
@@ -142,6 +154,60 @@ def record_format(
         return template % (sec, nsec, *v)
 
     return mixed
+
+
+#: A binary block's frame and row headers (``hc_trace.h``).
+_FRAME_HEAD = struct.Struct("<BBBBIQQ")
+_ROW_HEAD = struct.Struct("<BBHIQQ")
+_BINARY_FRAME, _BINARY_ROW = 1, 2
+_DOUBLES = [struct.Struct(f"<{n}d") for n in range(256)]
+
+
+def expand(items: Iterable[tuple[Any, ...]]) -> Iterator[tuple[Any, ...]]:
+    """``items`` with every BINARY block replaced by the FRAME and RECORD items it holds
+    (a row's values as a tuple of floats, in its topic's field order).
+
+    Raises
+    ------
+    ValueError
+        A block that is not a sequence of whole records.
+    """
+    frame_head, row_head, doubles = _FRAME_HEAD, _ROW_HEAD, _DOUBLES
+    for item in items:
+        if item[0] != BINARY:
+            yield item
+            continue
+        _, frames, _, _, block, count, nodes = item
+        offset, end, n_records = 0, len(block), 0
+        while offset < end:
+            kind = block[offset]
+            if kind == _BINARY_FRAME and offset + frame_head.size <= end:
+                _, dlc, flags, node, arb_id, t, log_t = frame_head.unpack_from(block, offset)
+                offset += frame_head.size
+                data = block[offset : offset + dlc]
+                offset += dlc
+                direction = "tx" if flags & 2 else "rx"
+                yield (
+                    FRAME,
+                    frames,
+                    t,
+                    log_t,
+                    arb_id,
+                    bool(flags & 1),
+                    data,
+                    direction,
+                    nodes[node],
+                )
+            elif kind == _BINARY_ROW and offset + row_head.size <= end:
+                _, n, channel_id, _, t, log_t = row_head.unpack_from(block, offset)
+                offset += row_head.size
+                yield (RECORD, channel_id, t, log_t, doubles[n].unpack_from(block, offset))
+                offset += 8 * n
+            else:
+                raise ValueError(f"trace block: no record of kind {kind} fits at byte {offset}")
+            n_records += 1
+        if offset != end or n_records != count:
+            raise ValueError(f"trace block: {n_records} records in {end} bytes, {count} expected")
 
 
 def frame_json(
@@ -233,7 +299,7 @@ class Sink:
         nodes = self._node_json
         json_record, json_frame = self._compiled or (None, None)
         count = 0
-        for item in items:
+        for item in expand(items):
             count += 1
             kind = item[0]
             if kind == FRAME:

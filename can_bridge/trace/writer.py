@@ -73,6 +73,7 @@ import subprocess
 import sys
 import threading
 import time
+import types
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -90,6 +91,7 @@ from ._mcapfile import Compression, compression_type
 from ._schema import Clock, FieldType
 from ._sink import (
     ATTACH,
+    BINARY,
     EVENT,
     FLUSH,
     FRAME,
@@ -98,6 +100,7 @@ from ._sink import (
     NOTES,
     RECORD,
     REGISTER,
+    TRACE_BUFFER,
     Sink,
 )
 
@@ -182,6 +185,11 @@ class TraceWriter:
         loop's process spends ~1 µs a record instead of ~20 (JSON's float formatting is most
         of a record's cost, and a thread would take it from the loop under the GIL). The
         process finishes the file when its input ends, even when this process is killed.
+    compiled
+        With a writer thread: :meth:`frame` and :meth:`row` append plain frames and float
+        rows to the compiled codec's loop-side buffer (``hc_trace.h``: one C call, no Python
+        object per record), whose blocks the writer expands into the same messages; the
+        rest takes the Python path. False: every call takes the Python path (the same file).
 
     Raises
     ------
@@ -209,6 +217,7 @@ class TraceWriter:
         buffer_records: int = DEFAULT_BUFFER_RECORDS,
         overflow: Overflow = "block",
         writer: Literal["thread", "process"] = "thread",
+        compiled: bool = True,
     ) -> None:
         self.path = Path(path)
         if writer not in ("thread", "process"):
@@ -265,6 +274,29 @@ class TraceWriter:
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        # The compiled loop-side buffer (with a writer thread): the nodes it knows by index,
+        # the row topics it takes (channel id, fields), both filled by the Python path.
+        self._node_ids: dict[str, int] = {}
+        self._row_topics: dict[str, tuple[int, int]] = {}
+        self._decoded_ids: dict[str, tuple[int, tuple[str, ...]]] = {}  # message: channel, names
+        self._cbuf: Any = None
+        if flush_interval_s > 0 and compiled and TRACE_BUFFER is not None:
+            self._cbuf = TRACE_BUFFER(
+                self._queue,
+                buffer_records,
+                types.MethodType(TraceWriter.frame, self),
+                types.MethodType(TraceWriter.row, self),
+                types.MethodType(TraceWriter.decoded, self),
+                self._node_ids,
+                self._row_topics,
+                self._decoded_ids,
+                self._offset,
+                self._receive,
+                BINARY,
+            )
+            self.frame = self._cbuf.frame  # type: ignore[method-assign]
+            self.row = self._cbuf.row  # type: ignore[method-assign]
+            self.decoded = self._cbuf.decoded  # type: ignore[method-assign]
         if flush_interval_s > 0:
             self._thread = threading.Thread(
                 target=self._run, name=f"trace-writer {self.path.name}", daemon=True
@@ -401,7 +433,7 @@ class TraceWriter:
     @property
     def backlog(self) -> int:
         """Records in the buffer, not yet written."""
-        return len(self._queue)
+        return self._backlog()
 
     def close(self) -> None:
         """Write what is buffered, finish the file (summary, indexes, footer), close it.
@@ -418,6 +450,8 @@ class TraceWriter:
             if self._closed:
                 return
             self._closed = True
+            if self._cbuf is not None:
+                self._cbuf.close()  # every later call takes the Python path, which refuses it
         if self._thread is not None:
             self._stop.set()
             self._wake.set()
@@ -470,14 +504,14 @@ class TraceWriter:
             with self._flush_lock:
                 token = len(self._flushed) + 1
                 self._flushed.add(token)
-                self._queue.append((FLUSH, token))
+                self._append((FLUSH, token))
                 self._wake.set()
                 reply = self._read_reply(lambda m: m.get("flush") == token)
                 if reply is not None:
                     error = reply.get("error")
         elif self._thread is not None:
             done = threading.Event()
-            self._queue.append((FLUSH, done))
+            self._append((FLUSH, done))
             self._wake.set()
             while not done.wait(0.1):
                 if self._thread is None or not self._thread.is_alive():
@@ -548,6 +582,9 @@ class TraceWriter:
             entry,
             (FRAME, entry.channel_id, t_ns, log_t, arb_id, bool(extended), data, direction, node),
         )
+        ids = self._node_ids
+        if self._cbuf is not None and node not in ids and type(node) is str and len(ids) < 256:
+            ids[node] = len(ids)  # the compiled buffer takes this node's frames from now on
 
     def signals(
         self,
@@ -612,6 +649,10 @@ class TraceWriter:
         except (TypeError, ValueError):
             values = tuple(map(_number, signals.values()))
         self.row(t_ns, topic, values, schema, f"hilcan.decoded.{message_name}")
+        if self._cbuf is not None and message_name not in self._decoded_ids:
+            entry = self._topics.get(topic)
+            if entry is not None and tuple(entry.fields or ()) == names:
+                self._decoded_ids[message_name] = (entry.channel_id, names)  # the compiled's
 
     def record(
         self,
@@ -715,6 +756,12 @@ class TraceWriter:
             t_ns = _check_time(t_ns, f"{self.path}: {topic}")
         log_t = time.time_ns() if self._receive else t_ns + self._offset
         self._put(entry, (RECORD, entry.channel_id, t_ns, log_t, values))
+        if (
+            self._cbuf is not None
+            and topic not in self._row_topics
+            and all(kind == "number" for kind in fields.values())
+        ):
+            self._row_topics[topic] = (entry.channel_id, len(fields))  # the compiled buffer's
 
     def event(self, t_ns: int, kind: str, detail: Mapping[str, Any] | None = None) -> None:
         """Record a discrete event on ``/events`` (fault, safe-state entry, deadline miss).
@@ -817,15 +864,25 @@ class TraceWriter:
     # -- internals: the caller's side -------------------------------------------------------
 
     def _put(self, entry: _Topic, item: tuple[Any, ...]) -> None:
-        queue = self._queue
-        if len(queue) >= self._capacity and (self._drop or not self._wait_for_room()):
+        if self._backlog() >= self._capacity and (self._drop or not self._wait_for_room()):
             self._dropped[entry.topic] = self._dropped.get(entry.topic, 0) + 1
             return
         if self._closed:
             raise TraceError(f"{self.path}: trace writer is closed")
-        queue.append(item)
+        self._append(item)
         if self._thread is None:
             self._write_sync()
+
+    def _append(self, item: tuple[Any, ...]) -> None:
+        """Queue ``item`` after the records the compiled buffer holds (in one step)."""
+        if self._cbuf is not None:
+            self._cbuf.put(item)
+        else:
+            self._queue.append(item)
+
+    def _backlog(self) -> int:
+        """Records waiting for the writer (a compiled block counted by its records)."""
+        return len(self._queue) if self._cbuf is None else self._cbuf.backlog
 
     def _put_record(self, entry: _Topic, t_ns: int, values: Mapping[str, Any]) -> None:
         if type(t_ns) is not int or not 0 <= t_ns < _T_MAX:
@@ -845,14 +902,14 @@ class TraceWriter:
     def _put_always(self, item: tuple[Any, ...]) -> None:
         """File-level and registration records: never dropped, never blocked."""
         self._check_open()
-        self._queue.append(item)
+        self._append(item)
         if self._thread is None:
             self._write_sync()
 
     def _wait_for_room(self) -> bool:
         """Block until the buffer has room; False when the writer has stopped (failed or
         closing), so nothing will make room: the record is then dropped and counted."""
-        while len(self._queue) >= self._capacity:
+        while self._backlog() >= self._capacity:
             thread = self._thread
             if thread is None or not thread.is_alive() or self._failure is not None:
                 return False
@@ -887,6 +944,8 @@ class TraceWriter:
         entry = self._register(topic, name, schema, None, check=check)
         if topic == FRAMES_TOPIC:
             self._frames = entry
+            if self._cbuf is not None:
+                self._cbuf.set_frames_channel(entry.channel_id)
         else:
             self._events = entry
         return entry
@@ -921,7 +980,7 @@ class TraceWriter:
             if schema_id is None:
                 schema_id = self._schemas[data] = len(self._schemas) + 1
             entry = _Topic(topic, len(self._topics) + 1, fields)
-            self._queue.append(
+            self._append(
                 (
                     REGISTER,
                     topic,
@@ -954,7 +1013,7 @@ class TraceWriter:
                 self._write(batch)
             if self._failure is not None:
                 return
-            if self._dropped != self._reported_drops and not self._queue:
+            if self._dropped != self._reported_drops and not self._backlog():
                 self._report_drops()  # caught up after an overflow: say so
             now = time.monotonic()
             if now >= next_flush:
@@ -965,13 +1024,15 @@ class TraceWriter:
                         self._fail(exc)
                         return
                 next_flush = now + interval
-            if stopping and not self._queue:
+            if stopping and not self._backlog():
                 return
             if not batch:
                 self._wake.wait(min(self._poll_s, max(next_flush - now, 0.0)))
                 self._wake.clear()
 
     def _take(self) -> list[tuple[Any, ...]]:
+        if self._cbuf is not None:
+            return self._cbuf.drain()  # the queue, then the compiled buffer's records
         queue = self._queue
         popleft = queue.popleft
         return [popleft() for _ in range(len(queue))]
@@ -981,7 +1042,7 @@ class TraceWriter:
         if self._failure is not None or not batch:
             return
         last = batch[-1]
-        if last[0] in (FRAME, RECORD, EVENT, MESSAGE):
+        if last[0] in (FRAME, RECORD, EVENT, MESSAGE, BINARY):
             self._last_times = (last[2], last[3])
         try:
             if self._process is not None:
@@ -1015,7 +1076,7 @@ class TraceWriter:
         """At close: what is still buffered, a last overflow report, the notes."""
         self._write(self._take())
         self._report_drops()
-        self._queue.append((NOTES, dict(self._dropped), self._capacity, self.overflow))
+        self._append((NOTES, dict(self._dropped), self._capacity, self.overflow))
         self._write(self._take())
 
     def _close_sink(self) -> None:
@@ -1078,7 +1139,7 @@ class TraceWriter:
         entry = self._events or self._fixed(EVENTS_TOPIC, check=False)
         t, log_t = self._last_times
         detail = {"dropped": new, "dropped_total": sum(dropped.values())}
-        self._queue.append((EVENT, entry.channel_id, t, log_t, "trace_overflow", detail))
+        self._append((EVENT, entry.channel_id, t, log_t, "trace_overflow", detail))
         log.warning("%s: trace buffer overflowed: dropped %s", self.path, new)
 
 

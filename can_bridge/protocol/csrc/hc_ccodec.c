@@ -20,6 +20,7 @@
 #include "hc_codec.h"
 #include "hc_e2e.h"
 #include "hc_json.h"
+#include "hc_trace.h"
 
 #define HC_MAX_EXTENDED_ID 0x1FFFFFFFu
 #define HC_PDU2_THRESHOLD 240u
@@ -567,6 +568,11 @@ PyMODINIT_FUNC PyInit__ccodec(void)
     Py_INCREF(&CodecType);
     if (PyModule_AddObject(module, "Codec", (PyObject *)&CodecType) < 0) {
         Py_DECREF(&CodecType);
+        Py_DECREF(module);
+        return NULL;
+    }
+    if (PyType_Ready(&TraceBufferType) < 0 ||
+        PyModule_AddObjectRef(module, "TraceBuffer", (PyObject *)&TraceBufferType) < 0) {
         Py_DECREF(module);
         return NULL;
     }

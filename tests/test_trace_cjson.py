@@ -237,7 +237,13 @@ def _calls(trace: TraceWriter) -> None:
             trace.row(k, TRUTH_TOPIC, (k, 2.0), schema)  # an int: the Python path
         mode = NamedSignalValue(2, "ACTIVE") if k % 3 == 0 else 1
         trace.decoded(k, "ValveCommand", {"Mode": mode, "Cycle": k % 256, "u": 0.25 * k})
-        trace.record(k, "/controller/internals", {"e": 1.0 / (k + 1), "fault": k % 2 == 0})
+        e = float("nan") if k == 9 else 1.0 / (k + 1)
+        trace.record(k, "/controller/internals", {"e": e, "fault": k % 2 == 0, "n": k - 150})
+        trace.record(
+            k, "/valve", {"cycle": k, "state": "ACTIVE"}, {"cycle": "integer", "state": "string"}
+        )
+        if k % 60 == 0:
+            trace.record(k, "/controller/internals", {"e": 2**70, "fault": True, "n": 0})
         if k % 100 == 0:
             trace.event(k, "marker", {"k": k})
             trace.flush()
@@ -263,7 +269,7 @@ def test_the_compiled_buffer_writes_what_the_python_path_writes(
             assert (type(trace.frame).__name__ == "builtin_function_or_method") is compiled
             _calls(trace)
         files[compiled] = _messages(path)
-    assert len(files[True]) == 300 * 2 + 200 + 300 + 6 + 300 + 300 + 3
+    assert len(files[True]) == 300 * 2 + 200 + 300 + 6 + 300 + 300 + 5 + 300 + 3
     assert files[True] == files[False]  # the same messages, in the same order
 
 

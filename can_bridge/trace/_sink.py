@@ -159,8 +159,25 @@ def record_format(
 #: A binary block's frame and row headers (``hc_trace.h``).
 _FRAME_HEAD = struct.Struct("<BBBBIQQ")
 _ROW_HEAD = struct.Struct("<BBHIQQ")
-_BINARY_FRAME, _BINARY_ROW = 1, 2
+_BINARY_FRAME, _BINARY_ROW, _BINARY_RECORD = 1, 2, 3
+_TAGGED = struct.Struct("<Bq")
 _DOUBLES = [struct.Struct(f"<{n}d") for n in range(256)]
+
+
+def _tagged(block: bytes, offset: int, n: int) -> tuple[float | int | bool, ...]:
+    """A binary record's ``n`` tagged values: ``d`` a double, ``q`` an int64, ``b`` a bool."""
+    values: list[float | int | bool] = []
+    for k in range(offset, offset + 9 * n, 9):
+        tag, bits = _TAGGED.unpack_from(block, k)
+        if tag == 0x64:  # "d"
+            values.append(_DOUBLES[1].unpack_from(block, k + 1)[0])
+        elif tag == 0x71:  # "q"
+            values.append(bits)
+        elif tag == 0x62:  # "b"
+            values.append(bool(bits))
+        else:
+            raise ValueError(f"trace block: no value tag {tag} at byte {k}")
+    return tuple(values)
 
 
 def expand(items: Iterable[tuple[Any, ...]]) -> Iterator[tuple[Any, ...]]:
@@ -203,6 +220,11 @@ def expand(items: Iterable[tuple[Any, ...]]) -> Iterator[tuple[Any, ...]]:
                 offset += row_head.size
                 yield (RECORD, channel_id, t, log_t, doubles[n].unpack_from(block, offset))
                 offset += 8 * n
+            elif kind == _BINARY_RECORD and offset + row_head.size <= end:
+                _, n, channel_id, _, t, log_t = row_head.unpack_from(block, offset)
+                offset += row_head.size
+                yield (RECORD, channel_id, t, log_t, _tagged(block, offset, n))
+                offset += 9 * n
             else:
                 raise ValueError(f"trace block: no record of kind {kind} fits at byte {offset}")
             n_records += 1

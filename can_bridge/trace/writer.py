@@ -132,6 +132,8 @@ _BLOCK_POLL_S = 0.0002
 _YIELD_EVERY = 8
 _YIELD_S = 1e-5
 
+#: A record field's kind as the compiled buffer takes it (strings it leaves to Python).
+_KIND_CODES = {"number": ord("n"), "integer": ord("i"), "boolean": ord("b")}
 #: Frame header of a pickled batch sent to the writer process.
 _LENGTH = struct.Struct("<I")
 #: How long wait_ready() waits for the writer process to start (s).
@@ -279,6 +281,8 @@ class TraceWriter:
         self._node_ids: dict[str, int] = {}
         self._row_topics: dict[str, tuple[int, int]] = {}
         self._decoded_ids: dict[str, tuple[int, tuple[str, ...]]] = {}  # message: channel, names
+        # record(): topic -> channel, field names, kinds (b"n", b"i", b"b"), the schema passed
+        self._record_topics: dict[str, tuple[int, tuple[str, ...], bytes, object]] = {}
         self._cbuf: Any = None
         if flush_interval_s > 0 and compiled and TRACE_BUFFER is not None:
             self._cbuf = TRACE_BUFFER(
@@ -287,9 +291,11 @@ class TraceWriter:
                 types.MethodType(TraceWriter.frame, self),
                 types.MethodType(TraceWriter.row, self),
                 types.MethodType(TraceWriter.decoded, self),
+                types.MethodType(TraceWriter.record, self),
                 self._node_ids,
                 self._row_topics,
                 self._decoded_ids,
+                self._record_topics,
                 self._offset,
                 self._receive,
                 BINARY,
@@ -297,6 +303,7 @@ class TraceWriter:
             self.frame = self._cbuf.frame  # type: ignore[method-assign]
             self.row = self._cbuf.row  # type: ignore[method-assign]
             self.decoded = self._cbuf.decoded  # type: ignore[method-assign]
+            self.record = self._cbuf.record  # type: ignore[method-assign]
         if flush_interval_s > 0:
             self._thread = threading.Thread(
                 target=self._run, name=f"trace-writer {self.path.name}", daemon=True
@@ -704,6 +711,11 @@ class TraceWriter:
             elif dict(schema) != entry.fields:
                 raise TraceError(f"{where}: schema {dict(schema)} differs from {entry.fields}")
         self._put_record(entry, t_ns, values)
+        if self._cbuf is not None and topic not in self._record_topics:
+            kinds = bytes(_KIND_CODES.get(kind, 0) for kind in (entry.fields or {}).values())
+            if entry.fields and 0 not in kinds:  # no strings: the compiled buffer's from now
+                names = tuple(entry.fields)
+                self._record_topics[topic] = (entry.channel_id, names, kinds, schema)
 
     def row(
         self,

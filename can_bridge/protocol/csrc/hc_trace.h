@@ -8,6 +8,8 @@
  *   frame: u8 kind=1, u8 dlc, u8 flags (bit 0 extended, bit 1 tx), u8 node, u32 id,
  *          u64 t, u64 log_t, dlc data bytes
  *   row:   u8 kind=2, u8 n, u16 channel, u32 0, u64 t, u64 log_t, n doubles
+ *   record: u8 kind=3, u8 n, u16 channel, u32 0, u64 t, u64 log_t, n times (u8 tag, 8 bytes):
+ *          'd' a double, 'q' an int64, 'b' a bool (its first byte)
  *
  * (can_bridge/trace/_sink.py reads them back). Everything not certain to be a plain record of
  * a known topic goes to the Python method the buffer was made with (``slow``), called with
@@ -31,6 +33,7 @@
 
 #define HC_TRACE_FRAME 1
 #define HC_TRACE_ROW 2
+#define HC_TRACE_RECORD 3
 #define HC_TRACE_FRAME_HEAD 24
 #define HC_TRACE_ROW_HEAD 24
 #define HC_TRACE_MAX_EXTENDED 0x1FFFFFFFull
@@ -49,6 +52,8 @@ typedef struct {
     PyObject *rows;          /* dict: topic -> (channel id, number of fields) */
     PyObject *decoded;       /* dict: message name -> (channel id, signal names) */
     PyObject *slow_decoded;  /* TraceWriter.decoded, bound */
+    PyObject *records;       /* dict: topic -> (channel id, names, kinds, schema or None) */
+    PyObject *slow_record;   /* TraceWriter.record, bound */
     long long offset;        /* log time = t + offset ("plant", "absolute") */
     int receive;             /* log time = the wall clock now ("receive") */
     int closed;
@@ -369,6 +374,95 @@ static PyObject *tb_decoded(TraceBufferObject *self, PyObject *const *args, size
     return tb_append_row(self, channel, t, values, n);
 }
 
+PyDoc_STRVAR(tb_record_doc, "record(t_ns, topic, values, schema=None)\n\n"
+                            "TraceWriter.record, appended as a binary record when the topic is "
+                            "known here and every value has its field's type (no strings).");
+
+static PyObject *tb_record(TraceBufferObject *self, PyObject *const *args, size_t nargsf,
+                           PyObject *kwnames)
+{
+    Py_ssize_t nargs = PyVectorcall_NARGS(nargsf);
+    if (self->closed || kwnames != NULL || nargs < 3 || nargs > 4) {
+        return tb_slow(self->slow_record, args, nargsf, kwnames);
+    }
+    unsigned long long t;
+    PyObject *values = args[2];
+    if (tb_time(args[0], &t) || !PyUnicode_CheckExact(args[1]) || !PyDict_CheckExact(values)) {
+        return tb_slow(self->slow_record, args, nargsf, kwnames);
+    }
+    PyObject *known = PyDict_GetItemWithError(self->records, args[1]);
+    if (known == NULL) {
+        if (PyErr_Occurred()) {
+            PyErr_Clear();
+        }
+        return tb_slow(self->slow_record, args, nargsf, kwnames);
+    }
+    long channel = PyLong_AsLong(PyTuple_GET_ITEM(known, 0));
+    PyObject *names = PyTuple_GET_ITEM(known, 1);
+    const char *kinds = PyBytes_AS_STRING(PyTuple_GET_ITEM(known, 2));
+    /* a schema passed must be the very object the topic was taken with (else: compare it) */
+    if (nargs == 4 && args[3] != Py_None && args[3] != PyTuple_GET_ITEM(known, 3)) {
+        return tb_slow(self->slow_record, args, nargsf, kwnames);
+    }
+    Py_ssize_t n = PyTuple_GET_SIZE(names);
+    if (PyDict_GET_SIZE(values) != n || n > 255 || channel < 0 || channel > 0xFFFF) {
+        return tb_slow(self->slow_record, args, nargsf, kwnames);
+    }
+    int room = tb_room(self);
+    if (room < 0) {
+        return NULL;
+    }
+    if (!room || tb_reserve(self, HC_TRACE_ROW_HEAD + 9 * (size_t)n) < 0) {
+        return room ? NULL : tb_slow(self->slow_record, args, nargsf, kwnames);
+    }
+    unsigned char *p = self->buf + self->len;
+    unsigned char *q = p + HC_TRACE_ROW_HEAD;
+    Py_ssize_t pos = 0;
+    PyObject *key, *value;
+    for (Py_ssize_t i = 0; PyDict_Next(values, &pos, &key, &value); i++, q += 9) {
+        PyObject *want = PyTuple_GET_ITEM(names, i);
+        if (key != want && !(PyUnicode_CheckExact(key) && PyUnicode_Compare(key, want) == 0)) {
+            PyErr_Clear();
+            return tb_slow(self->slow_record, args, nargsf, kwnames);
+        }
+        char kind = kinds[i];
+        uint64_t bits;
+        if (kind == 'n' && PyFloat_CheckExact(value)) {
+            double x = PyFloat_AS_DOUBLE(value);
+            memcpy(&bits, &x, 8);
+            q[0] = 'd';
+        } else if ((kind == 'n' || kind == 'i') && PyLong_CheckExact(value)) {
+            int overflow = 0;
+            long long x = PyLong_AsLongLongAndOverflow(value, &overflow);
+            if (overflow || (x == -1 && PyErr_Occurred())) {
+                PyErr_Clear();
+                return tb_slow(self->slow_record, args, nargsf, kwnames);
+            }
+            bits = (uint64_t)x;
+            q[0] = 'q';
+        } else if (kind == 'b' && PyBool_Check(value)) {
+            bits = value == Py_True;
+            q[0] = 'b';
+        } else {
+            return tb_slow(self->slow_record, args, nargsf, kwnames);
+        }
+        tb_put_u64(q + 1, bits);
+    }
+    unsigned long long log_t = tb_log_time(self, t);
+    p[0] = HC_TRACE_RECORD;
+    p[1] = (unsigned char)n;
+    p[2] = (unsigned char)(channel & 0xFF);
+    p[3] = (unsigned char)(channel >> 8);
+    tb_put_u32(p + 4, 0);
+    tb_put_u64(p + 8, t);
+    tb_put_u64(p + 16, log_t);
+    self->len += HC_TRACE_ROW_HEAD + 9 * (size_t)n;
+    self->count++;
+    self->last_t = t;
+    self->last_log_t = log_t;
+    Py_RETURN_NONE;
+}
+
 PyDoc_STRVAR(tb_put_doc, "put(item): queue the pending records as one block, then item (one "
                          "step: no other thread's records come between).");
 
@@ -467,17 +561,19 @@ static PyObject *tb_get_backlog(TraceBufferObject *self, void *closure)
 
 static int tb_init(TraceBufferObject *self, PyObject *args, PyObject *kwds)
 {
-    static char *names[] = {"queue",       "capacity", "slow_frame",   "slow_row",
-                            "slow_decoded", "nodes",   "rows",         "decoded",
-                            "offset",      "receive",  "binary_kind", NULL};
-    PyObject *queue, *slow_frame, *slow_row, *slow_decoded, *nodes, *rows, *decoded;
+    static char *names[] = {"queue",   "capacity", "slow_frame", "slow_row", "slow_decoded",
+                            "slow_record", "nodes", "rows",       "decoded",  "records",
+                            "offset",  "receive",  "binary_kind", NULL};
+    PyObject *queue, *slow_frame, *slow_row, *slow_decoded, *slow_record, *nodes, *rows,
+        *decoded, *records;
     Py_ssize_t capacity;
     long long offset;
     int receive;
     long binary_kind;
-    if (!PyArg_ParseTupleAndKeywords(args, kwds, "OnOOOO!O!O!Lpl", names, &queue, &capacity,
-                                     &slow_frame, &slow_row, &slow_decoded, &PyDict_Type, &nodes,
-                                     &PyDict_Type, &rows, &PyDict_Type, &decoded, &offset,
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "OnOOOOO!O!O!O!Lpl", names, &queue,
+                                     &capacity, &slow_frame, &slow_row, &slow_decoded,
+                                     &slow_record, &PyDict_Type, &nodes, &PyDict_Type, &rows,
+                                     &PyDict_Type, &decoded, &PyDict_Type, &records, &offset,
                                      &receive, &binary_kind)) {
         return -1;
     }
@@ -489,6 +585,8 @@ static int tb_init(TraceBufferObject *self, PyObject *args, PyObject *kwds)
     Py_XSETREF(self->rows, Py_NewRef(rows));
     Py_XSETREF(self->slow_decoded, Py_NewRef(slow_decoded));
     Py_XSETREF(self->decoded, Py_NewRef(decoded));
+    Py_XSETREF(self->slow_record, Py_NewRef(slow_record));
+    Py_XSETREF(self->records, Py_NewRef(records));
     self->capacity = capacity;
     self->offset = offset;
     self->receive = receive;
@@ -504,6 +602,8 @@ static int tb_traverse(TraceBufferObject *self, visitproc visit, void *arg)
     Py_VISIT(self->rows);
     Py_VISIT(self->slow_decoded);
     Py_VISIT(self->decoded);
+    Py_VISIT(self->slow_record);
+    Py_VISIT(self->records);
     return 0;
 }
 
@@ -516,6 +616,8 @@ static int tb_clear(TraceBufferObject *self)
     Py_CLEAR(self->rows);
     Py_CLEAR(self->slow_decoded);
     Py_CLEAR(self->decoded);
+    Py_CLEAR(self->slow_record);
+    Py_CLEAR(self->records);
     return 0;
 }
 
@@ -532,6 +634,8 @@ static PyMethodDef tb_methods[] = {
     {"row", (PyCFunction)(void (*)(void))tb_row, METH_FASTCALL | METH_KEYWORDS, tb_row_doc},
     {"decoded", (PyCFunction)(void (*)(void))tb_decoded, METH_FASTCALL | METH_KEYWORDS,
      tb_decoded_doc},
+    {"record", (PyCFunction)(void (*)(void))tb_record, METH_FASTCALL | METH_KEYWORDS,
+     tb_record_doc},
     {"put", (PyCFunction)tb_put, METH_O, tb_put_doc},
     {"drain", (PyCFunction)tb_drain, METH_NOARGS, tb_drain_doc},
     {"set_frames_channel", (PyCFunction)tb_set_frames_channel, METH_O, tb_frames_doc},
@@ -551,9 +655,9 @@ static PyTypeObject TraceBufferType = {
     .tp_basicsize = sizeof(TraceBufferObject),
     .tp_dealloc = (destructor)tb_dealloc,
     .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_HAVE_GC,
-    .tp_doc = "TraceBuffer(queue, capacity, slow_frame, slow_row, slow_decoded, nodes, rows, "
-              "decoded, offset, receive, binary_kind): a TraceWriter's loop-side record "
-              "buffer (hc_trace.h).",
+    .tp_doc = "TraceBuffer(queue, capacity, slow_frame, slow_row, slow_decoded, slow_record, "
+              "nodes, rows, decoded, records, offset, receive, binary_kind): a TraceWriter's "
+              "loop-side record buffer (hc_trace.h).",
     .tp_traverse = (traverseproc)tb_traverse,
     .tp_clear = (inquiry)tb_clear,
     .tp_methods = tb_methods,

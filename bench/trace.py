@@ -3,8 +3,9 @@
 ``hilcan bench --only trace`` (or ``python -m bench.trace``) measures, in one run:
 
 1. **Per-record cost on the loop**: µs per :meth:`TraceWriter.frame` and per 16-field
-   :meth:`TraceWriter.record` call, for (a) the writer as the nodes use it (the call hands a
-   tuple to the buffer; the writer thread, running at the same time, encodes and writes),
+   :meth:`TraceWriter.record` call, for (a) the writer as the nodes use it (the call appends
+   to the compiled loop-side buffer; the writer thread, running at the same time, hands the
+   blocks on), and the same writer with every call on the Python path (``compiled=False``),
    (b) the same writer without its thread (``flush_interval_s=0``: the call encodes and
    writes itself, i.e. the whole CPU cost of a record) and (c) the synchronous writer this
    work replaced, loaded from commit :data:`BASELINE_COMMIT` with ``git show`` (skipped when
@@ -115,6 +116,14 @@ def loop_cost(calls: int, repeats: int) -> dict[str, Any]:
         ),
         "writer thread": _costs(
             lambda p: TraceWriter(p, buffer_records=2 * calls * repeats + 16), calls, repeats
+        ),
+        # the same writer with every call on the Python path (no compiled loop-side buffer)
+        "writer process, Python path": _costs(
+            lambda p: TraceWriter(
+                p, writer="process", buffer_records=2 * calls * repeats + 16, compiled=False
+            ),
+            calls,
+            repeats,
         ),
         "no thread (call encodes + writes)": _costs(
             lambda p: TraceWriter(p, flush_interval_s=0), calls, repeats

@@ -249,11 +249,21 @@ def _calls(trace: TraceWriter) -> None:
             trace.flush()
 
 
-def _messages(path: Path) -> list[tuple[int, int, int, bytes]]:
+def _messages(path: Path) -> list[object]:
+    """Every message in the file's order, and the summary's counts."""
     with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        assert summary.statistics is not None
+        stats = summary.statistics
+        counts = (stats.message_count, stats.channel_message_counts, len(summary.chunk_indexes))
         return [
-            (c.id, m.log_time, m.publish_time, bytes(m.data))
-            for _, c, m in make_reader(f).iter_messages(log_time_order=False)
+            counts,
+            *(
+                (c.id, m.log_time, m.publish_time, bytes(m.data))
+                for _, c, m in reader.iter_messages(log_time_order=False)
+            ),
         ]
 
 
@@ -269,7 +279,7 @@ def test_the_compiled_buffer_writes_what_the_python_path_writes(
             assert (type(trace.frame).__name__ == "builtin_function_or_method") is compiled
             _calls(trace)
         files[compiled] = _messages(path)
-    assert len(files[True]) == 300 * 2 + 200 + 300 + 6 + 300 + 300 + 5 + 300 + 3
+    assert len(files[True]) == 1 + 300 * 2 + 200 + 300 + 6 + 300 + 300 + 5 + 300 + 3
     assert files[True] == files[False]  # the same messages, in the same order
 
 

@@ -22,7 +22,7 @@ from __future__ import annotations
 import struct
 import tempfile
 import zlib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, BinaryIO
 
@@ -152,6 +152,43 @@ class McapStream:
         self._counts[channel_id] += 1
         if len(chunk) >= self._chunk_size:
             self.close_chunk()
+
+    def append_block(
+        self,
+        append: Callable[..., tuple[int, int, int, int, int, int, int]],
+        block: bytes,
+        offset: int,
+        frames_channel: int,
+        nodes_json: tuple[bytes, ...],
+        shapes: dict[int, tuple[tuple[bytes, ...], tuple[type, ...]]],
+        max_messages: int,
+    ) -> tuple[int, int, int, int, int]:
+        """Append a binary block's records from ``offset`` as Message records, with the
+        compiled ``append`` (``hc_mcapblock.h``: the bytes :meth:`message` would append), closing
+        the chunk when it is full; returns ``(offset, messages, last_t, last_log_t, why)``
+        (``why`` 2: the record at ``offset`` is the caller's to write)."""
+        offset, n, lo, hi, last_t, last_log_t, why = append(
+            block,
+            offset,
+            frames_channel,
+            nodes_json,
+            shapes,
+            self._chunk,
+            self._chunk_index,
+            self._counts,
+            self._chunk_size,
+            max_messages,
+        )
+        if n:
+            if self._chunk_messages == 0:
+                self._chunk_start, self._chunk_end = lo, hi
+            else:
+                self._chunk_start = min(self._chunk_start, lo)
+                self._chunk_end = max(self._chunk_end, hi)
+            self._chunk_messages += n
+        if why == 1:  # the chunk is full
+            self.close_chunk()
+        return offset, n, last_t, last_log_t, why
 
     def metadata(self, name: str, data: Mapping[str, str]) -> None:
         """Write a Metadata record."""

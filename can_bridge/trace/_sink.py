@@ -160,6 +160,8 @@ def record_format(
 _FRAME_HEAD = struct.Struct("<BBBBIQQ")
 _ROW_HEAD = struct.Struct("<BBHIQQ")
 _BINARY_FRAME, _BINARY_ROW, _BINARY_RECORD = 1, 2, 3
+#: append_block's answer: the record at its offset needs the Python path.
+_BLOCK_PYTHON = 2
 _TAGGED = struct.Struct("<Bq")
 _DOUBLES = [struct.Struct(f"<{n}d") for n in range(256)]
 
@@ -180,6 +182,41 @@ def _tagged(block: bytes, offset: int, n: int) -> tuple[float | int | bool, ...]
     return tuple(values)
 
 
+def record_at(
+    block: bytes, offset: int, frames: int, nodes: tuple[str, ...]
+) -> tuple[tuple[Any, ...], int]:
+    """The FRAME or RECORD item of the block's record at ``offset`` (``frames``: the frames'
+    channel id; ``nodes``: the node names by index), and where the next record starts.
+
+    Raises
+    ------
+    ValueError
+        No whole record there.
+    """
+    end = len(block)
+    kind = block[offset] if offset < end else -1
+    if kind == _BINARY_FRAME and offset + _FRAME_HEAD.size <= end:
+        _, dlc, flags, node, arb_id, t, log_t = _FRAME_HEAD.unpack_from(block, offset)
+        start = offset + _FRAME_HEAD.size
+        if start + dlc <= end:
+            direction = "tx" if flags & 2 else "rx"
+            data = block[start : start + dlc]
+            item = (FRAME, frames, t, log_t, arb_id, bool(flags & 1), data, direction, nodes[node])
+            return item, start + dlc
+    elif kind in (_BINARY_ROW, _BINARY_RECORD) and offset + _ROW_HEAD.size <= end:
+        _, n, channel_id, _, t, log_t = _ROW_HEAD.unpack_from(block, offset)
+        start = offset + _ROW_HEAD.size
+        size = (8 if kind == _BINARY_ROW else 9) * n
+        if start + size <= end:
+            values = (
+                _DOUBLES[n].unpack_from(block, start)
+                if kind == _BINARY_ROW
+                else _tagged(block, start, n)
+            )
+            return (RECORD, channel_id, t, log_t, values), start + size
+    raise ValueError(f"trace block: no whole record at byte {offset} (kind {kind})")
+
+
 def expand(items: Iterable[tuple[Any, ...]]) -> Iterator[tuple[Any, ...]]:
     """``items`` with every BINARY block replaced by the FRAME and RECORD items it holds
     (a row's values as a tuple of floats, in its topic's field order).
@@ -189,47 +226,18 @@ def expand(items: Iterable[tuple[Any, ...]]) -> Iterator[tuple[Any, ...]]:
     ValueError
         A block that is not a sequence of whole records.
     """
-    frame_head, row_head, doubles = _FRAME_HEAD, _ROW_HEAD, _DOUBLES
     for item in items:
         if item[0] != BINARY:
             yield item
             continue
         _, frames, _, _, block, count, nodes = item
-        offset, end, n_records = 0, len(block), 0
-        while offset < end:
-            kind = block[offset]
-            if kind == _BINARY_FRAME and offset + frame_head.size <= end:
-                _, dlc, flags, node, arb_id, t, log_t = frame_head.unpack_from(block, offset)
-                offset += frame_head.size
-                data = block[offset : offset + dlc]
-                offset += dlc
-                direction = "tx" if flags & 2 else "rx"
-                yield (
-                    FRAME,
-                    frames,
-                    t,
-                    log_t,
-                    arb_id,
-                    bool(flags & 1),
-                    data,
-                    direction,
-                    nodes[node],
-                )
-            elif kind == _BINARY_ROW and offset + row_head.size <= end:
-                _, n, channel_id, _, t, log_t = row_head.unpack_from(block, offset)
-                offset += row_head.size
-                yield (RECORD, channel_id, t, log_t, doubles[n].unpack_from(block, offset))
-                offset += 8 * n
-            elif kind == _BINARY_RECORD and offset + row_head.size <= end:
-                _, n, channel_id, _, t, log_t = row_head.unpack_from(block, offset)
-                offset += row_head.size
-                yield (RECORD, channel_id, t, log_t, _tagged(block, offset, n))
-                offset += 9 * n
-            else:
-                raise ValueError(f"trace block: no record of kind {kind} fits at byte {offset}")
+        offset, n_records = 0, 0
+        while offset < len(block):
+            record, offset = record_at(block, offset, frames, nodes)
+            yield record
             n_records += 1
-        if offset != end or n_records != count:
-            raise ValueError(f"trace block: {n_records} records in {end} bytes, {count} expected")
+        if n_records != count:
+            raise ValueError(f"trace block: {n_records} records, {count} expected")
 
 
 def frame_json(
@@ -296,6 +304,12 @@ class Sink:
         self._on_flush = on_flush
         self._channels: dict[int, _Channel] = {}
         self._compiled = _COMPILED if compiled else None
+        # append_block (hc_mcapblock.h): blocks straight into the chunk, with the shapes of
+        # the channels it may write (channel -> fragments, types) and the node names' JSON
+        self._append_block = getattr(_MODULE, "append_block", None) if self._compiled else None
+        self._shapes: dict[int, tuple[tuple[bytes, ...], tuple[type, ...]]] = {}
+        self._nodes_json: dict[tuple[str, ...], tuple[bytes, ...]] = {}
+        self._written_in_blocks = 0
         self._node_json: dict[str, str] = {}
         self.rejected: dict[str, int] = {}
         self.errors: list[TraceError] = []  # the first unreported one
@@ -321,7 +335,7 @@ class Sink:
         nodes = self._node_json
         json_record, json_frame = self._compiled or (None, None)
         count = 0
-        for item in expand(items):
+        for item in self._blocks_written(items, pause) if self._append_block else expand(items):
             count += 1
             kind = item[0]
             if kind == FRAME:
@@ -373,6 +387,7 @@ class Sink:
                         if json_record is not None:
                             entry.compiled = compiled_shape(*shape)
                             entry.in_order = shape[0] == tuple(entry.fields)
+                            self._shape_changed(entry)
                     payload = dumps(message)
             elif kind == EVENT:
                 _, channel_id, t, log_t, event_kind, detail = item
@@ -390,7 +405,51 @@ class Sink:
             self.dirty = True
             if pause is not None and count % 8 == 0:
                 pause()
+        count += self._written_in_blocks
+        self._written_in_blocks = 0
         return count
+
+    def _blocks_written(
+        self, items: Iterable[tuple[Any, ...]], pause: Callable[[], None] | None
+    ) -> Iterator[tuple[Any, ...]]:
+        """``items``, each BINARY block appended to the chunk by the compiled
+        ``append_block`` instead; what it leaves to the Python path (a record of a shape it
+        does not know, a NaN) is yielded, in its place, for :meth:`write` to write."""
+        append = self._append_block
+        for item in items:
+            if item[0] != BINARY:
+                yield item
+                continue
+            _, frames, _, _, block, count, nodes = item
+            names = self._nodes_json.get(nodes)
+            if names is None:
+                names = self._nodes_json[nodes] = tuple(_schema.encode(str(n)) for n in nodes)
+            offset, end, seen = 0, len(block), 0
+            most = 8 if pause is not None else 1 << 30
+            while offset < end:
+                offset, n, last_t, last_log_t, why = self.stream.append_block(
+                    append, block, offset, frames, names, self._shapes, most
+                )
+                seen += n
+                self._written_in_blocks += n
+                if n:
+                    self.last_times = (last_t, last_log_t)
+                    self.dirty = True
+                if why == _BLOCK_PYTHON:
+                    record, offset = record_at(block, offset, frames, nodes)
+                    seen += 1
+                    yield record
+                if pause is not None:
+                    pause()
+            if seen != count:
+                raise ValueError(f"trace block: {seen} records, {count} expected")
+
+    def _shape_changed(self, entry: _Channel) -> None:
+        """Keep ``append_block``'s shapes: a channel whose compiled shape is its fields' order."""
+        if entry.in_order and entry.compiled is not None:
+            self._shapes[entry.channel_id] = (entry.compiled[1], entry.compiled[2])
+        else:
+            self._shapes.pop(entry.channel_id, None)
 
     def flush(self) -> None:
         """Close the open chunk and flush the file (when anything was written since)."""

@@ -21,6 +21,7 @@
 #include "hc_e2e.h"
 #include "hc_json.h"
 #include "hc_trace.h"
+#include "hc_mcapblock.h"
 
 #define HC_MAX_EXTENDED_ID 0x1FFFFFFFu
 #define HC_PDU2_THRESHOLD 240u
@@ -543,6 +544,8 @@ static PyMethodDef module_methods[] = {
     {"json_record", (PyCFunction)(void (*)(void))hc_json_record, METH_FASTCALL,
      hc_json_record_doc},
     {"json_frame", (PyCFunction)(void (*)(void))hc_json_frame, METH_FASTCALL, hc_json_frame_doc},
+    {"append_block", (PyCFunction)(void (*)(void))hc_append_block, METH_FASTCALL,
+     hc_append_block_doc},
     {NULL, NULL, 0, NULL},
 };
 

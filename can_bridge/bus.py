@@ -117,13 +117,34 @@ def default_config() -> BusConfig:
     return BusConfig(**EMBEDDED)
 
 
+#: Environment switch: ``0`` keeps python-can's own SocketCAN bus on the hot path.
+RAW_SOCKETCAN_ENV = "HILCAN_RAW_SOCKETCAN"
+
+
+def raw_socketcan_wanted(raw_socketcan: bool | None = None) -> bool:
+    """Whether ``open_bus`` wraps a SocketCAN bus in :class:`~can_bridge.rawcan.RawSocketcanBus`:
+    ``raw_socketcan`` when given, else unless ``HILCAN_RAW_SOCKETCAN`` is ``0``/``no``/``off``."""
+    if raw_socketcan is not None:
+        return raw_socketcan
+    return os.environ.get(RAW_SOCKETCAN_ENV, "1").strip().lower() not in ("0", "no", "off", "false")
+
+
 def open_bus(
-    config: BusConfig, *, receive_own_messages: bool = False, fd: bool = False
+    config: BusConfig,
+    *,
+    receive_own_messages: bool = False,
+    fd: bool = False,
+    raw_socketcan: bool | None = None,
 ) -> can.BusABC:
     """Open a bus; any failure is a BusError that says which bus and what to try.
 
     ``fd=True`` (a CAN FD protocol) opens ``socketcan`` and ``udp_multicast`` with CAN FD
     frames enabled (python-can's ``fd``); python-can's ``virtual`` bus carries them anyway.
+
+    python-can opens and configures every bus. A ``socketcan`` bus then comes back wrapped
+    in :class:`~can_bridge.rawcan.RawSocketcanBus`, which sends and receives on python-can's
+    socket directly (non-blocking, batched receive, no select per send), unless
+    ``raw_socketcan=False`` or ``HILCAN_RAW_SOCKETCAN=0`` (see :func:`raw_socketcan_wanted`).
     """
     cfg = config.resolved()
     if not cfg.get("interface"):
@@ -146,9 +167,19 @@ def open_bus(
         raise BusError(
             f"cannot open CAN bus {kwargs.get('interface')}:{kwargs.get('channel')}: {exc}{hint}"
         ) from exc
+    raw = False
     if kwargs.get("interface") == "socketcan":
         _size_receive_buffer(bus)
-    log.info("opened CAN bus %s:%s", kwargs.get("interface"), kwargs.get("channel"))
+        if raw_socketcan_wanted(raw_socketcan) and hasattr(bus, "socket"):
+            from can_bridge.rawcan import RawSocketcanBus
+
+            bus, raw = RawSocketcanBus(bus), True
+    log.info(
+        "opened CAN bus %s:%s%s",
+        kwargs.get("interface"),
+        kwargs.get("channel"),
+        " (raw socket on the hot path)" if raw else "",
+    )
     return bus
 
 

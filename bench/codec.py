@@ -10,7 +10,11 @@ autosar-e2e) and once with the compiled codec, in the same run.
 ``transport_floor``: a bare python-can ping-pong, no codec and no node, on the
 buses the loop sections use: the virtual bus in one process, and udp_multicast
 between two processes in a private network namespace. The loop's command
-latency is then reported as a ratio to it (``bench/__main__.py``).
+latency is then reported as a ratio to it (``bench/__main__.py``). Where a
+SocketCAN interface ``vcan0`` exists, also two processes on it, once with
+python-can's ``SocketcanBus`` at both ends and once with the raw hot path
+(``can_bridge.rawcan``) at both ends, and the ratio of the two; elsewhere the
+result says why it was skipped (this host has no CAN; the VM test runs it).
 
 ``python -m bench.codec [--quick]`` runs both alone.
 """
@@ -30,7 +34,7 @@ from pathlib import Path
 import can
 
 from bench.common import netns_prefix, per_call_us, write
-from can_bridge.bus import BusConfig, open_bus
+from can_bridge.bus import BusConfig, open_bus, socketcan_interface_exists
 from can_bridge.protocol import MessageSpec, Receiver, Sender, available_protocols, load_protocol
 from can_bridge.protocol import compiled as compiled_codec
 
@@ -240,11 +244,92 @@ def udp_multicast_ping_pong(pings: int, timeout_s: float = 120.0) -> dict[str, o
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+#: The two ends of the SocketCAN ping-pong: python-can's own bus, or the raw hot path.
+SOCKETCAN_KINDS = {"python_can": False, "raw": True}
+
+
+def _socketcan_bus(channel: str, kind: str, receive: int) -> can.BusABC:
+    """``open_bus`` on SocketCAN ``channel`` (raw or not), the kernel passing only ``receive``."""
+    bus = open_bus(
+        BusConfig(interface="socketcan", channel=channel), raw_socketcan=SOCKETCAN_KINDS[kind]
+    )
+    bus.set_filters([{"can_id": receive, "can_mask": 0x1FFFFFFF, "extended": True}])
+    return bus
+
+
+def _socketcan_echo(channel: str, kind: str, stop_after_s: float) -> None:
+    """The far end on SocketCAN: answer every ping with a pong of its data."""
+    bus = _socketcan_bus(channel, kind, _PING_ID)
+    try:
+        print(type(bus).__name__, flush=True)  # "ready", and which bus it is
+        while (msg := bus.recv(stop_after_s)) is not None:
+            bus.send(can.Message(arbitration_id=_PONG_ID, data=msg.data, is_extended_id=True))
+    finally:
+        bus.shutdown()
+
+
+def _socketcan_pings(channel: str, kind: str, pings: int, warm_up: int = 20) -> dict[str, object]:
+    """Ping an echo process on ``channel``, both ends of one ``kind``; a ping not
+    answered in 1 s is lost."""
+    echo = subprocess.Popen(
+        [sys.executable, "-m", "bench.codec", "--echo-socketcan", channel, kind],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    bus = _socketcan_bus(channel, kind, _PONG_ID)
+    rtts, lost, stray = [], 0, 0
+    try:
+        assert echo.stdout is not None
+        far = echo.stdout.readline().strip()
+        for k in range(pings + warm_up):
+            data = k.to_bytes(8, "little")
+            ping = can.Message(arbitration_id=_PING_ID, data=data, is_extended_id=True)
+            t0 = time.perf_counter()
+            bus.send(ping)
+            while (msg := bus.recv(1.0)) is not None and bytes(msg.data) != data:
+                stray += 1  # a late pong of an earlier ping
+            if msg is None:
+                lost += 1
+            elif k >= warm_up:
+                rtts.append(time.perf_counter() - t0)
+        near = type(bus).__name__
+    finally:
+        bus.shutdown()
+        echo.wait(30)
+    if not rtts:
+        return {"error": f"no round trip on {channel} ({lost} pings lost)"}
+    return {**_summary(rtts), "lost": lost, "stray": stray, "buses": f"{near} <-> {far}"}
+
+
+def socketcan_ping_pong(pings: int, channel: str = "vcan0") -> dict[str, object]:
+    """Two processes on SocketCAN ``channel``: python-can's bus at both ends, then the raw
+    hot path at both ends, and the raw p50/p99 over python-can's; ``{"skipped": why}``
+    where the interface does not exist."""
+    if not socketcan_interface_exists(channel):
+        return {
+            "skipped": f"no SocketCAN interface {channel} on this host (a kernel without "
+            "CAN_VCAN, or vcan_setup/setup_vcan.sh not run); tests/test_vm_socketcan.py "
+            "measures it in a VM"
+        }
+    out: dict[str, object] = {
+        kind: _socketcan_pings(channel, kind, pings) for kind in SOCKETCAN_KINDS
+    }
+    base, raw = out["python_can"], out["raw"]
+    measured = [r for r in (base, raw) if isinstance(r, dict) and "round_trip_p50_us" in r]
+    if len(measured) == 2:
+        for q in ("p50", "p99"):
+            key = f"round_trip_{q}_us"
+            out[f"raw_over_python_can_{q}"] = float(raw[key]) / float(base[key])
+    return out
+
+
 def transport_floor(pings: int, cross_process: bool) -> dict[str, object]:
-    """The bare python-can round trip on each bus the loop sections use."""
+    """The bare python-can round trip on each bus the loop sections use (and SocketCAN's,
+    python-can's and the raw hot path's, where a vcan0 exists)."""
     out: dict[str, object] = {"virtual_one_process": virtual_ping_pong(pings)}
     if cross_process:
         out["udp_multicast_two_processes"] = udp_multicast_ping_pong(pings)
+    out["socketcan_two_processes"] = socketcan_ping_pong(pings)
     return out
 
 
@@ -258,6 +343,9 @@ def latency_ratios(
         where = str(rt.get("where", ""))
         key = "udp_multicast_two_processes" if "udp" in where else "virtual_one_process"
         base = floor.get(key)
+        if "socketcan" in where or "vcan" in where:
+            key = "socketcan_two_processes"
+            base = dict(floor.get(key) or {}).get("raw")
         latency = rt.get("latency_p50")
         rate = rt.get("rate_hz")
         if not isinstance(base, Mapping) or "round_trip_p50_us" not in base:
@@ -297,9 +385,33 @@ def print_report(codec: Mapping[str, object], floor: Mapping[str, object] | None
             )
         elif isinstance(r, Mapping) and "error" in r:
             print(f"  {name:34} failed: {str(r['error']).strip().splitlines()[-1:]}")
+        elif isinstance(r, Mapping) and "skipped" in r:
+            print(f"  {name:34} skipped: {r['skipped']}")
+        elif name == "socketcan_two_processes" and isinstance(r, Mapping):
+            print_socketcan(r)
         elif name == "loop_latency_over_floor":
             for k, v in dict(r).items():
                 print(f"  command latency p50 / floor p50, {k}: {v:.1f}×")
+
+
+def print_socketcan(r: Mapping[str, object], name: str = "socketcan_two_processes") -> None:
+    """The SocketCAN ping-pong's lines: each end's kind, then the raw/python-can ratios."""
+    for kind in SOCKETCAN_KINDS:
+        k = r.get(kind)
+        label = f"{name} {kind}"
+        if isinstance(k, Mapping) and "round_trip_p50_us" in k:
+            print(
+                f"  {label:34} p50 {k['round_trip_p50_us']:8.1f}  p99 "
+                f"{k['round_trip_p99_us']:8.1f}  max {k['round_trip_max_us']:8.1f}"
+                f"  lost {k['lost']}  ({k['buses']})"
+            )
+        elif isinstance(k, Mapping):
+            print(f"  {label:34} failed: {k.get('error')}")
+    if "raw_over_python_can_p50" in r:
+        print(
+            f"  {'raw / python-can':34} p50 ×{r['raw_over_python_can_p50']:.2f}"
+            f"  p99 ×{r['raw_over_python_can_p99']:.2f}"
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -308,9 +420,26 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, help="folder for codec.json (default bench/results)")
     parser.add_argument("--ping", type=int, metavar="N", help=argparse.SUPPRESS)
     parser.add_argument("--echo", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--echo-socketcan", nargs=2, metavar=("CHANNEL", "KIND"), help=argparse.SUPPRESS
+    )
+    parser.add_argument(
+        "--socketcan",
+        metavar="CHANNEL",
+        help="only the SocketCAN ping-pong on CHANNEL (python-can vs raw), printed as JSON",
+    )
+    parser.add_argument("--pings", type=int, default=2000, help="round trips for --socketcan")
     args = parser.parse_args(argv)
     if args.echo:
         _echo(2.0)
+        return 0
+    if args.echo_socketcan:
+        _socketcan_echo(*args.echo_socketcan, stop_after_s=3.0)
+        return 0
+    if args.socketcan:
+        result = socketcan_ping_pong(args.pings, args.socketcan)
+        print_socketcan(result, args.socketcan)
+        print(json.dumps(result))
         return 0
     if args.ping:
         print(json.dumps(_ping(args.ping)))

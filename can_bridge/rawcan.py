@@ -132,16 +132,20 @@ def unpack_frame(
     72: CAN FD), with python-can's ``SocketcanBus`` conventions for every field."""
     can_id, length, flags, _, len8_dlc = FRAME_HEADER.unpack_from(frame)
     is_fd = size == CANFD_MTU
-    if length > CANFD_MAX_DLEN:
-        length = CANFD_MAX_DLEN
-    length = _WIRE_LENGTH[length]
+    length = _WIRE_LENGTH[length] if length <= CANFD_MAX_DLEN else CANFD_MAX_DLEN
     dlc = length
     if not is_fd:
         flags = 0
         if length == CAN_MAX_DLEN and CAN_MAX_DLEN < len8_dlc <= 15:
             dlc = len8_dlc
-    extended = bool(can_id & CAN_EFF_FLAG)
-    remote = bool(can_id & CAN_RTR_FLAG)
+    extended = can_id & CAN_EFF_FLAG != 0
+    remote = can_id & CAN_RTR_FLAG != 0
+    if remote:
+        data = bytearray()  # can.Message keeps no payload for a remote frame
+    else:
+        data = frame[8 : 8 + length if 8 + length < size else size]
+        if type(data) is not bytearray:
+            data = bytearray(data)
     msg = _new_message(can.Message)
     # Every slot of can.Message, set directly (its __init__ checks and converts: the cost
     # this module avoids). tests/test_rawcan.py holds this list against can.Message.__slots__.
@@ -149,14 +153,14 @@ def unpack_frame(
     msg.arbitration_id = can_id & (CAN_EFF_MASK if extended else CAN_SFF_MASK)
     msg.is_extended_id = extended
     msg.is_remote_frame = remote
-    msg.is_error_frame = bool(can_id & CAN_ERR_FLAG)
+    msg.is_error_frame = can_id & CAN_ERR_FLAG != 0
     msg.channel = channel
     msg.dlc = dlc
-    msg.data = bytearray() if remote else bytearray(frame[8 : min(8 + length, size)])
+    msg.data = data
     msg.is_fd = is_fd
     msg.is_rx = is_rx
-    msg.bitrate_switch = bool(flags & CANFD_BRS)
-    msg.error_state_indicator = bool(flags & CANFD_ESI)
+    msg.bitrate_switch = flags & CANFD_BRS != 0
+    msg.error_state_indicator = flags & CANFD_ESI != 0
     return msg
 
 

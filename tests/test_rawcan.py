@@ -152,7 +152,8 @@ def test_packed_frames_read_back_as_python_can_reads_its_own(msg: can.Message) -
     # Same identifier word, length and payload; only the reserved bytes may differ
     # (python-can writes dlc into __res1 / the flags into __pad of a classic frame).
     assert pycan_socketcan.dissect_can_frame(ours) == pycan_socketcan.dissect_can_frame(theirs)
-    assert ours[:5] == theirs[:5] and ours[8:] == theirs[8:]
+    assert ours[:5] == theirs[:5]
+    assert ours[8:] == theirs[8:]
     # And our reading of either frame is python-can's reading of it.
     for frame in (ours, theirs):
         can_id, dlc, flags, data = pycan_socketcan.dissect_can_frame(frame)
@@ -190,15 +191,16 @@ def test_send_writes_one_frame_per_message(pair) -> None:
     bus.send(message(data=b"\xaa\xbb\xcc"))
     bus.send(message(is_fd=True, bitrate_switch=True, data=bytes(range(20))))
     first, second = far.recv(128), far.recv(128)
-    assert len(first) == CAN_MTU and len(second) == CANFD_MTU
+    assert len(first) == CAN_MTU
+    assert len(second) == CANFD_MTU
     assert pycan_socketcan.dissect_can_frame(first) == (0x98FF1021, 3, 0, b"\xaa\xbb\xcc")
-    can_id, dlc, flags, data = pycan_socketcan.dissect_can_frame(second)
+    _can_id, dlc, flags, data = pycan_socketcan.dissect_can_frame(second)
     assert (dlc, data) == (20, bytes(range(20)))
     assert flags == rawcan.CANFD_FDF | rawcan.CANFD_BRS
 
 
 def test_received_frames_carry_python_can_fields_and_the_kernel_time_stamp(pair) -> None:
-    bus, far, near = pair
+    bus, far, _near = pair
     before = time.time()
     far.send(pack_frame(message(data=b"\x01\x02\x03\x04")))
     got = bus.recv(1.0)
@@ -208,7 +210,9 @@ def test_received_frames_carry_python_can_fields_and_the_kernel_time_stamp(pair)
         True,
         b"\x01\x02\x03\x04",
     )
-    assert got.channel == "vcan0" and got.is_rx and not got.is_fd
+    assert got.channel == "vcan0"
+    assert got.is_rx
+    assert not got.is_fd
     assert before - 0.001 <= got.timestamp <= time.time() + 0.001
 
 
@@ -231,7 +235,8 @@ def test_receive_is_python_cans_reading_of_the_same_stream(pair) -> None:
                 ref_far.send(pack_frame(msg))
                 ours = bus.recv(1.0)
                 theirs = pycan_socketcan.capture_message(ref_near)
-                assert ours is not None and theirs is not None
+                assert ours is not None
+                assert theirs is not None
                 theirs.channel = "vcan0"  # SocketcanBus sets its channel on each frame
                 ours.timestamp = theirs.timestamp = 0.0  # each stand-in stamps its own
                 assert fields(ours) == fields(theirs)
@@ -250,20 +255,22 @@ def test_own_messages_come_back_as_python_can_marks_them(pair) -> None:
     bus.send(sent)
     far.send(far.recv(128))  # the kernel's echo of it
     echo = bus.recv(1.0)
-    assert echo is not None and not echo.is_rx
+    assert echo is not None
+    assert not echo.is_rx
     sent.channel, sent.is_rx = "vcan0", False
     assert echo.equals(sent, timestamp_delta=None)
 
 
 def test_receive_drains_what_is_there_in_one_batch(pair, monkeypatch) -> None:
-    bus, far, near = pair
+    bus, far, _near = pair
     for k in range(rawcan.BATCH + 10):
         far.send(pack_frame(message(data=k.to_bytes(2, "big"))))
     waits = []
     real_select = rawcan.select.select
     monkeypatch.setattr(rawcan.select, "select", lambda *a: waits.append(a) or real_select(*a))
     first = bus.recv(1.0)
-    assert first is not None and bytes(first.data) == b"\x00\x00"
+    assert first is not None
+    assert bytes(first.data) == b"\x00\x00"
     assert len(bus._queue) == rawcan.BATCH - 1  # one batch read, the rest still in the socket
     got = [first] + [bus.recv(1.0) for _ in range(rawcan.BATCH + 9)]
     assert [int.from_bytes(m.data, "big") for m in got] == list(range(rawcan.BATCH + 10))
@@ -285,7 +292,8 @@ def test_recv_times_out_with_none_and_wakes_for_a_late_frame(pair) -> None:
     timer.start()
     got = bus.recv(5.0)
     timer.join()
-    assert got is not None and bytes(got.data) == b"\x07"
+    assert got is not None
+    assert bytes(got.data) == b"\x07"
 
 
 def test_a_full_queue_is_waited_on_for_the_timeout_then_raises(pair) -> None:
@@ -308,6 +316,16 @@ def test_a_full_queue_is_waited_on_for_the_timeout_then_raises(pair) -> None:
     assert info.value.error_code == errno.ENETDOWN
 
 
+def send_until_full(bus: can.BusABC) -> tuple[int, can.CanOperationError]:
+    """Send frames without a timeout until one fails: (how many went, the error)."""
+    for sent in range(1_000_000):
+        try:
+            bus.send(message(data=sent.to_bytes(4, "big")))
+        except can.CanOperationError as error:
+            return sent, error
+    raise AssertionError("the send buffer never filled")
+
+
 def test_a_full_socket_buffer_is_waited_on_with_select() -> None:
     """EAGAIN from a socket whose send buffer is full: the send waits until the far end
     reads, then goes through; without a timeout it raises at once."""
@@ -315,12 +333,10 @@ def test_a_full_socket_buffer_is_waited_on_with_select() -> None:
     near.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)
     bus = RawSocketcanBus(StubSocketcan(near))
     try:
-        sent = 0
-        with pytest.raises(can.CanOperationError, match="Transmit buffer full") as info:
-            while True:
-                bus.send(message(data=sent.to_bytes(4, "big")))
-                sent += 1
-        assert info.value.error_code == errno.EAGAIN and sent > 0
+        sent, error = send_until_full(bus)
+        assert error.error_code == errno.EAGAIN
+        assert "Transmit buffer full" in str(error)
+        assert sent > 0
         import threading
 
         reader = threading.Timer(0.05, lambda: [far.recv(128) for _ in range(sent)])
@@ -356,7 +372,8 @@ def test_filters_are_the_wrapped_bus_s_and_apply_in_software_where_the_kernel_ca
 
 def test_shutdown_shuts_the_wrapped_bus_once(pair) -> None:
     bus, _, near = pair
-    assert bus.fileno() == near.fileno() and bus.state == can.BusState.ACTIVE
+    assert bus.fileno() == near.fileno()
+    assert bus.state == can.BusState.ACTIVE
     bus.shutdown()
     bus.shutdown()
     assert near.fileno() == -1
@@ -367,10 +384,12 @@ def test_shutdown_shuts_the_wrapped_bus_once(pair) -> None:
 
 def test_open_bus_wraps_socketcan_unless_told_not_to(monkeypatch) -> None:
     monkeypatch.delenv("HILCAN_RAW_SOCKETCAN", raising=False)
-    assert raw_socketcan_wanted() and not raw_socketcan_wanted(False)
+    assert raw_socketcan_wanted()
+    assert not raw_socketcan_wanted(False)
     for off in ("0", "no", "off"):
         monkeypatch.setenv("HILCAN_RAW_SOCKETCAN", off)
-        assert not raw_socketcan_wanted() and raw_socketcan_wanted(True)
+        assert not raw_socketcan_wanted()
+        assert raw_socketcan_wanted(True)
     monkeypatch.delenv("HILCAN_RAW_SOCKETCAN")
     virtual = open_bus(BusConfig(interface="virtual", channel="rawcan-test"))
     try:  # not socketcan: python-can's own bus
@@ -388,7 +407,8 @@ def test_open_bus_wraps_socketcan_unless_told_not_to(monkeypatch) -> None:
     raw = open_bus(BusConfig(interface="socketcan", channel="vcan0"))
     plain = open_bus(BusConfig(interface="socketcan", channel="vcan0"), raw_socketcan=False)
     try:
-        assert isinstance(raw, RawSocketcanBus) and isinstance(raw.inner, StubSocketcan)
+        assert isinstance(raw, RawSocketcanBus)
+        assert isinstance(raw.inner, StubSocketcan)
         assert isinstance(plain, StubSocketcan)
     finally:
         raw.shutdown()

@@ -171,3 +171,22 @@ def test_paced_frames_on_vcan0_arrive_at_the_wire_models_times(guest: VmResult) 
         for key in spacings:
             assert abs(found[f"{key}_us"] - found[f"{key}_model_us"]) <= tolerance, key
     assert contested >= 1, "no two of the paced node's frames were ever pending at once"
+
+
+# ---- the raw SocketCAN hot path (can_bridge/rawcan.py; issue 12 item 2) ----------------------
+
+
+@needs_vm
+def test_the_raw_socketcan_bus_is_not_slower_than_python_cans_and_loses_nothing(
+    guest: VmResult,
+) -> None:
+    """tests/vm/rawcan_probe.py pingpong: 2,000 round trips between two processes on the
+    guest's vcan0, python-can's SocketcanBus at both ends, then the raw bus at both ends."""
+    found = metrics(step_output(guest.output, "raw-socket-ping-pong"))
+    for kind in ("python_can", "raw"):
+        assert found[f"pingpong_{kind}_lost"] == 0, found
+        assert found[f"pingpong_{kind}_p50_us"] > 0, found
+    assert found["pingpong_raw_over_python_can_p50"] <= 1.0, found
+    assert "hilcan run did not open the raw bus" not in step_output(
+        guest.output, "raw-socket-lockstep"
+    )

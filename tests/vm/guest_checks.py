@@ -195,6 +195,34 @@ def controller_canplayer(original: str, replayed: str) -> None:
     check(summary["neutral_commands"] > 0, f"neutral commands after: {summary['neutral_commands']}")
 
 
+def same_run(raw_path: str, pycan_path: str) -> None:
+    """The same lockstep run through the raw SocketCAN bus and through python-can's: every
+    cycle answered in both, and the plant, the law and the decoded frames equal to the bit."""
+    import json
+
+    raw, pycan = TraceReader(raw_path), TraceReader(pycan_path)
+    for name, trace in (("raw", raw), ("python-can", pycan)):
+        bridge = json.loads(trace.metadata()["bridge_summary"]["json"])
+        cycles = bridge["cycles"]
+        check(
+            bridge["commands_accepted"] == cycles > 0 and bridge["commands_late"] == 0,
+            f"{name}: every one of {cycles} cycles answered in lockstep",
+        )
+    for topic, field in (
+        (TRUTH_TOPIC, "extension_m"),
+        (TRUTH_TOPIC, "spool_position"),
+        (INTERNALS_TOPIC, "u_v"),
+        ("/can/decoded/StickSensors", "Extension"),
+        ("/can/decoded/ValveCommand", "SpoolCommand"),
+    ):
+        t_a, a = raw.series(topic, field)
+        t_b, b = pycan.series(topic, field)
+        check(
+            len(a) > 0 and bool(np.array_equal(a, b)) and bool(np.array_equal(t_a, t_b)),
+            f"{topic} {field}: {len(a)} values, raw = python-can to the bit",
+        )
+
+
 VERBS = {
     "pulsed": pulsed,
     "kill": kill,
@@ -204,6 +232,7 @@ VERBS = {
     "controller-alone": controller_alone,
     "record": record,
     "controller-canplayer": controller_canplayer,
+    "same-run": same_run,
 }
 
 if __name__ == "__main__":

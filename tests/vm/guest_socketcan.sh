@@ -159,6 +159,23 @@ controller_alone_replay() { # hilcan-controller against a recorded machine from 
     "${checks[@]}" controller-alone /tmp/pulsed.mcap /tmp/ctl.mcap
 }
 
+# ---- the raw SocketCAN hot path (can_bridge/rawcan.py), which every socketcan step above and
+# below goes through; HILCAN_RAW_SOCKETCAN=0 gives python-can's own bus ----------------------
+cosim_raw_lockstep() { # the pulsed scenario in lockstep through the raw bus (the default: the
+    # launcher says so) and through python-can's: the same run to the bit
+    cd /tmp || return 1
+    local out
+    out=$(hilcan run -v --interface socketcan --channel vcan0 --scenario pulsed --duration 2 \
+        --no-progress --out /tmp/raw_lockstep.mcap 2>&1) || { echo "$out"; return 1; }
+    grep "opened CAN bus" <<<"$out"
+    grep -q "vcan0 (raw socket on the hot path)" <<<"$out" || {
+        echo "$out"; echo "hilcan run did not open the raw bus"; return 1
+    }
+    HILCAN_RAW_SOCKETCAN=0 hilcan run --interface socketcan --channel vcan0 --scenario pulsed \
+        --duration 2 --no-progress --out /tmp/pycan_lockstep.mcap || return 1
+    "${checks[@]}" same-run /tmp/raw_lockstep.mcap /tmp/pycan_lockstep.mcap
+}
+
 echo "kernel $(uname -r); python $(command -v python); $(python -c 'import can; print("python-can", can.__version__)')"
 step modprobe-vcan modprobe vcan
 step setup-vcan "$repo/vcan_setup/setup_vcan.sh" vcan0
@@ -179,6 +196,9 @@ step cosim-kill-controller cosim_kill_controller
 step bridge-alone-cansend bridge_alone_cansend
 step controller-alone-replay controller_alone_replay
 step controller-alone-canplayer controller_alone_canplayer
+step raw-socket-bus python "$here/rawcan_probe.py" which vcan0
+step raw-socket-lockstep cosim_raw_lockstep
+step raw-socket-ping-pong python "$here/rawcan_probe.py" pingpong vcan0 --count 2000
 
 # ---- CAN FD: the payload arm on vcan0 at MTU 72 (one self-contained block) -------------------
 cosim_payload_fd() { # payload_static_hold (short) as two processes on vcan0 made CAN FD (MTU

@@ -11,9 +11,9 @@ the hot path on the same socket, made non-blocking:
   waited on for the ``timeout`` given and then raised as ``can.CanOperationError``, as
   python-can's ``SocketcanBus.send`` does when its transmit buffer stays full.
 - :meth:`~RawSocketcanBus.recv` hands out frames from a small local queue. When the queue is
-  empty it reads every frame the socket holds (up to :data:`BATCH` at a time) with
-  ``recvmsg_into`` a preallocated buffer until ``EAGAIN``, and waits with one ``select``
-  only when nothing at all is there.
+  empty it waits for the socket with one ``select`` (a ``poll`` when ``timeout`` is 0), then
+  reads every frame the socket holds (up to :data:`BATCH` at a time) with ``recvmsg_into`` a
+  preallocated buffer, a ``poll`` after each saying whether another is there.
 
 Each received :class:`can.Message` carries what python-can's ``SocketcanBus`` gives: the
 identifier and its flags, CAN FD flags, ``dlc`` (``len8_dlc`` of a classic frame too),
@@ -181,6 +181,9 @@ class RawSocketcanBus(can.BusABC):
         self.socket = sock if sock is not None else bus.socket  # type: ignore[attr-defined]
         self.socket.setblocking(False)
         self._fd = self.socket.fileno()
+        poller = select.poll()
+        poller.register(self._fd, select.POLLIN)
+        self._poll = poller.poll
         self._queue: collections.deque[can.Message] = collections.deque()
         self._buffer = bytearray(CANFD_MTU)
         self._buffers = [memoryview(self._buffer)]
@@ -246,29 +249,36 @@ class RawSocketcanBus(can.BusABC):
                 error = again
 
     def _fill(self, timeout: float | None) -> bool:
-        """Read what the socket holds into the queue, waiting up to ``timeout`` for a
-        first frame; whether the queue has one."""
+        """Wait up to ``timeout`` for the socket to hold a frame, then read what it holds
+        into the queue; whether the queue has a frame."""
         deadline = None if timeout is None else time.monotonic() + timeout
+        left = timeout
         while True:
-            self._drain()
-            if self._queue:
-                return True
-            left = None if deadline is None else deadline - time.monotonic()
-            if left is not None and left <= 0:
-                return False
-            try:
-                ready, _, _ = select.select([self._fd], [], [], left)
+            try:  # poll for "now" (cheaper); select for a wait (µs, poll rounds up to ms)
+                if left is not None and left <= 0:
+                    ready = self._poll(0)
+                else:
+                    ready = select.select([self._fd], [], [], left)[0]
             except OSError as error:
                 raise can.CanOperationError(
                     f"Failed to receive: {error.strerror}", error.errno
                 ) from error
-            if not ready:
+            if ready:
+                self._drain()
+                if self._queue:
+                    return True
+            if deadline is None:
+                continue
+            left = deadline - time.monotonic()
+            if left <= 0:
                 return False
 
     def _drain(self) -> None:
-        """Move up to :data:`BATCH` frames from the socket to the queue, without waiting."""
+        """Move the frames the socket holds, up to :data:`BATCH`, to the queue, without
+        waiting. After each frame a ``poll`` says whether another is there: cheaper than
+        the ``EAGAIN`` exception for the one to three frames a cycle brings."""
         recvmsg_into, buffers, buffer = self.socket.recvmsg_into, self._buffers, self._buffer
-        append, channel = self._queue.append, self.channel
+        append, channel, poll = self._queue.append, self.channel, self._poll
         software_filter = self._filters is not None and not getattr(
             self.inner, "_is_filtered", False
         )
@@ -281,19 +291,19 @@ class RawSocketcanBus(can.BusABC):
                 raise can.CanOperationError(
                     f"Error receiving: {error.strerror}", error.errno
                 ) from error
-            if size != CAN_MTU and size != CANFD_MTU:
-                continue  # not a CAN frame (cannot come from a CAN_RAW socket)
-            stamp = 0.0
-            for level, kind, data in ancillary:
-                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS:
-                    seconds, nanoseconds = TIMESPEC.unpack_from(data)
-                    stamp = seconds + nanoseconds * 1e-9
-            if self._any_channel:
-                channel = address[0] if isinstance(address, tuple) else address
-            msg = unpack_frame(buffer, size, stamp, not flags & socket.MSG_DONTROUTE, channel)
-            if software_filter and not self._matches_filters(msg):
-                continue
-            append(msg)
+            if size in (CAN_MTU, CANFD_MTU):  # a CAN_RAW socket gives nothing else
+                stamp = 0.0
+                for level, kind, data in ancillary:
+                    if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS:
+                        seconds, nanoseconds = TIMESPEC.unpack_from(data)
+                        stamp = seconds + nanoseconds * 1e-9
+                if self._any_channel:
+                    channel = address[0] if isinstance(address, tuple) else address
+                msg = unpack_frame(buffer, size, stamp, not flags & socket.MSG_DONTROUTE, channel)
+                if not software_filter or self._matches_filters(msg):
+                    append(msg)
+            if not poll(0):
+                return
 
     # ---- everything else is the wrapped bus's
 

@@ -274,7 +274,7 @@ def test_receive_drains_what_is_there_in_one_batch(pair, monkeypatch) -> None:
     assert len(bus._queue) == rawcan.BATCH - 1  # one batch read, the rest still in the socket
     got = [first] + [bus.recv(1.0) for _ in range(rawcan.BATCH + 9)]
     assert [int.from_bytes(m.data, "big") for m in got] == list(range(rawcan.BATCH + 10))
-    assert waits == []  # frames were always there: no select
+    assert len(waits) == 2  # one select per batch, none per frame
     assert bus.recv(0.0) is None
 
 

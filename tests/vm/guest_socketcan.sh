@@ -165,14 +165,18 @@ cosim_raw_lockstep() { # the pulsed scenario in lockstep through the raw bus (th
     # launcher says so) and through python-can's: the same run to the bit
     cd /tmp || return 1
     local out
-    out=$(hilcan run -v --interface socketcan --channel vcan0 --scenario pulsed --duration 2 \
+    out=$(hilcan run -v --interface socketcan --channel vcan0 --scenario pulsed --duration 1.5 \
         --no-progress --out /tmp/raw_lockstep.mcap 2>&1) || { echo "$out"; return 1; }
     grep "opened CAN bus" <<<"$out"
     grep -q "vcan0 (raw socket on the hot path)" <<<"$out" || {
         echo "$out"; echo "hilcan run did not open the raw bus"; return 1
     }
-    HILCAN_RAW_SOCKETCAN=0 hilcan run --interface socketcan --channel vcan0 --scenario pulsed \
-        --duration 2 --no-progress --out /tmp/pycan_lockstep.mcap || return 1
+    echo "raw bus: $(grep 'wall time' <<<"$out")"
+    out=$(HILCAN_RAW_SOCKETCAN=0 hilcan run -v --interface socketcan --channel vcan0 \
+        --scenario pulsed --duration 1.5 --no-progress --out /tmp/pycan_lockstep.mcap 2>&1) ||
+        { echo "$out"; return 1; }
+    grep "opened CAN bus" <<<"$out"
+    echo "python-can's bus: $(grep 'wall time' <<<"$out")"
     "${checks[@]}" same-run /tmp/raw_lockstep.mcap /tmp/pycan_lockstep.mcap
 }
 

@@ -171,14 +171,13 @@ class RawSocketcanBus(can.BusABC):
     ----------
     bus : can.BusABC
         The bus python-can opened (``can.Bus(interface="socketcan", ...)``); it keeps its
-        socket, filters, periodic tasks and state, and is shut down with this one.
-    sock : socket.socket, optional
-        The socket to use instead of ``bus.socket`` (tests give a stand-in).
+        socket (``bus.socket``, made non-blocking here), filters, periodic tasks and state,
+        and is shut down with this one.
     """
 
-    def __init__(self, bus: can.BusABC, *, sock: socket.socket | None = None) -> None:
+    def __init__(self, bus: can.BusABC) -> None:
         self.inner = bus
-        self.socket = sock if sock is not None else bus.socket  # type: ignore[attr-defined]
+        self.socket: socket.socket = bus.socket  # type: ignore[attr-defined]
         self.socket.setblocking(False)
         self._fd = self.socket.fileno()
         poller = select.poll()

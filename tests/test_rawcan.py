@@ -415,3 +415,40 @@ def test_open_bus_wraps_socketcan_unless_told_not_to(monkeypatch) -> None:
         plain.shutdown()
         for far in opened:
             far.close()
+
+
+# ---- the bench's SocketCAN ping-pong ---------------------------------------------------
+
+
+def test_the_socketcan_ping_pong_says_why_it_is_skipped_and_prints_both_ends(capsys) -> None:
+    from bench import codec
+
+    skipped = codec.socketcan_ping_pong(10, "vcan-none")
+    assert "no SocketCAN interface vcan-none" in str(skipped["skipped"])
+    end = {"round_trip_p50_us": 100.0, "round_trip_p99_us": 300.0, "round_trip_max_us": 900.0}
+    result = {
+        "python_can": {**end, "lost": 0, "buses": "SocketcanBus <-> SocketcanBus"},
+        "raw": {**end, "round_trip_p50_us": 60.0, "lost": 0, "buses": "raw <-> raw"},
+        "raw_over_python_can_p50": 0.6,
+        "raw_over_python_can_p99": 1.0,
+    }
+    codec.print_report(
+        {"messages": {}, "median": _median_row()},
+        {"socketcan_two_processes": result, "none": skipped},
+    )
+    out = capsys.readouterr().out
+    assert "socketcan_two_processes python_can p50    100.0" in out
+    assert "socketcan_two_processes raw        p50     60.0" in out
+    assert "raw / python-can                   p50 ×0.60  p99 ×1.00" in out
+    assert "none" in out
+    assert "skipped: no SocketCAN interface vcan-none" in out
+    ratios = codec.latency_ratios(
+        [{"where": "two processes, socketcan vcan0", "latency_p50": 0.03, "rate_hz": 300.0}],
+        {"socketcan_two_processes": result},
+    )
+    assert ratios == {"300 Hz (socketcan_two_processes)": pytest.approx(1e6 * 0.03 / 300 / 60)}
+
+
+def _median_row() -> dict[str, float]:
+    keys = ("encode_cantools_us", "encode_compiled_us", "check_cantools_us", "check_compiled_us")
+    return {**dict.fromkeys(keys, 1.0), "encode_speedup": 1.0, "check_speedup": 1.0}

@@ -12,7 +12,8 @@
    the checkout has no git history).
 2. **Lockstep slowdown**: cycles per second of bridge + controller in one process over the
    ``virtual`` bus (``bench/loop.py``'s (b)), untraced, traced (writer process), traced with
-   the writer on a thread, and traced with the baseline writer, alternated ``repeats``
+   the writer on a thread, and traced with every call on the Python path (``compiled=False``:
+   the baseline of the compiled loop-side buffer), alternated ``repeats``
    times (the order rotated each time); the median of each, the best run of each, and the
    CPU time of this process per cycle (the writer process's is not in it: on a machine with
    a free core it runs there), which other load disturbs less.
@@ -138,80 +139,73 @@ def loop_cost(calls: int, repeats: int) -> dict[str, Any]:
 
 
 @contextmanager
-def _runners_use(writer: type | None) -> Iterator[None]:
-    """Make the runners open their traces with ``writer`` (the baseline has no for_mode), or,
-    for None, with today's writer on a thread instead of a process."""
-    import can_bridge.runner
-    import controller.runner
+def _runners_use(**options: Any) -> Iterator[None]:
+    """Make the nodes open their traces with today's writer and ``options`` (e.g. a writer
+    thread instead of a process, or every call on the Python path)."""
+    import can_bridge.skeleton  # where every node opens its trace
 
     class Adapter:
         @classmethod
         def for_mode(cls, path: Path, mode: str, **kwargs: Any) -> Any:
-            if writer is None:
-                return TraceWriter.for_mode(path, mode, writer="thread", **kwargs)
-            trace = writer(path, **kwargs)
-            trace.dropped = {}  # the runners' summary reads it; the baseline never dropped
-            return trace
+            return TraceWriter.for_mode(path, mode, **{**kwargs, **options})
 
-    saved = can_bridge.runner.TraceWriter, controller.runner.TraceWriter
-    can_bridge.runner.TraceWriter = controller.runner.TraceWriter = Adapter  # type: ignore[misc,assignment]
+    saved = can_bridge.skeleton.TraceWriter
+    can_bridge.skeleton.TraceWriter = Adapter  # type: ignore[misc,assignment]
     try:
         yield
     finally:
-        can_bridge.runner.TraceWriter, controller.runner.TraceWriter = saved  # type: ignore[misc]
+        can_bridge.skeleton.TraceWriter = saved  # type: ignore[misc]
+
+
+#: The lockstep run's writers beside the untraced loop: as the nodes use it, on a thread,
+#: and with every call on the Python path (no compiled loop-side buffer: the baseline).
+_LOCKSTEP_KINDS: dict[str, dict[str, Any]] = {
+    "traced": {},
+    "traced_thread": {"writer": "thread"},
+    "traced_python": {"compiled": False},
+}
 
 
 def lockstep_slowdown(duration_s: float, repeats: int) -> dict[str, Any]:
-    """One-process lockstep cycles/s: untraced, traced, traced with the baseline writer."""
+    """Two-thread lockstep cycles/s (the nodes' threads over the ``virtual`` bus, as
+    :func:`bench.loop.one_process_rate`): untraced, traced, traced on a writer thread, traced
+    on the Python path only; alternated ``repeats`` times, the order rotated each time."""
     from bench.loop import one_process_rate
     from hilcan.scenario import load_scenario, with_overrides
 
     scenario = with_overrides(load_scenario("pulsed"), duration_s=duration_s)
-    old = baseline_writer()
-    rates: dict[str, list[float]] = {
-        "untraced": [],
-        "traced": [],
-        "traced_thread": [],
-        "traced_baseline": [],
-    }
-    cpu: dict[str, list[float]] = {k: [] for k in rates}
-    kinds = ["untraced", "traced", "traced_thread"]
-    kinds += ["traced_baseline"] if old is not None else []
+    kinds = ["untraced", *_LOCKSTEP_KINDS]
+    rates: dict[str, list[float]] = {k: [] for k in kinds}
+    cpu: dict[str, list[float]] = {k: [] for k in kinds}
     for i in range(repeats):
         for kind in kinds[i % len(kinds) :] + kinds[: i % len(kinds)]:  # rotate: no position bias
             c0 = time.process_time()
-            if kind in ("traced_baseline", "traced_thread"):
-                with _runners_use(old if kind == "traced_baseline" else None):
-                    rates[kind].append(one_process_rate(scenario, traced=True))
+            if kind == "untraced":
+                rates[kind].append(one_process_rate(scenario, traced=False))
             else:
-                rates[kind].append(one_process_rate(scenario, traced=kind == "traced"))
+                with _runners_use(**_LOCKSTEP_KINDS[kind]):
+                    rates[kind].append(one_process_rate(scenario, traced=True))
             cpu[kind].append(1e6 * (time.process_time() - c0) / scenario.n_ticks)
-    median = {k: statistics.median(v) for k, v in rates.items() if v}
-    best = {k: max(v) for k, v in rates.items() if v}
-    cpu_median = {k: statistics.median(v) for k, v in cpu.items() if v}
+    median = {k: statistics.median(v) for k, v in rates.items()}
+    best = {k: max(v) for k, v in rates.items()}
+    cpu_median = {k: statistics.median(v) for k, v in cpu.items()}
     out: dict[str, Any] = {
         "cycles": scenario.n_ticks,
         "repeats": repeats,
         "cycles_per_s": median,
         "samples": rates,
-        "slowdown_traced": median["untraced"] / median["traced"] - 1.0,
         # the best run of each: the least disturbed by other load on a shared machine
         "best_cycles_per_s": best,
-        "slowdown_traced_best": best["untraced"] / best["traced"] - 1.0,
-        "trace_cost_us_per_cycle_best": 1e6 / best["traced"] - 1e6 / best["untraced"],
         # CPU time of this process (both nodes' threads, the trace's thread; not the writer
         # process) per cycle: what the trace costs the loop's process whatever else runs
         "process_cpu_us_per_cycle": cpu_median,
-        "cpu_slowdown_traced": cpu_median["traced"] / cpu_median["untraced"] - 1.0,
-        "slowdown_traced_thread": median["untraced"] / median["traced_thread"] - 1.0,
-        "cpu_slowdown_traced_thread": cpu_median["traced_thread"] / cpu_median["untraced"] - 1.0,
     }
-    if "traced_baseline" in median:
-        out["slowdown_traced_baseline"] = median["untraced"] / median["traced_baseline"] - 1.0
-        out["slowdown_traced_baseline_best"] = best["untraced"] / best["traced_baseline"] - 1.0
-        out["cpu_slowdown_traced_baseline"] = (
-            cpu_median["traced_baseline"] / cpu_median["untraced"] - 1.0
-        )
+    for kind in _LOCKSTEP_KINDS:
+        suffix = kind.removeprefix("traced")
+        out[f"slowdown_traced{suffix}"] = median["untraced"] / median[kind] - 1.0
+        out[f"slowdown_traced{suffix}_best"] = best["untraced"] / best[kind] - 1.0
+        out[f"cpu_slowdown_traced{suffix}"] = cpu_median[kind] / cpu_median["untraced"] - 1.0
+    out["trace_cost_us_per_cycle_best"] = 1e6 / best["traced"] - 1e6 / best["untraced"]
     return out
 
 
@@ -314,31 +308,21 @@ def print_trace(r: dict[str, Any]) -> None:
         print(f"  {name:<42} frame {f:7.2f}   16-field record {rec:7.2f}")
     ls = r["lockstep"]
     rates = ls["cycles_per_s"]
-    print(f"lockstep, one process, {ls['cycles']} cycles, median of {ls['repeats']}:")
+    print(f"lockstep, one process, two threads, {ls['cycles']} cycles, median of {ls['repeats']}:")
     for name, rate in rates.items():
         print(f"  {name:<16} {rate:8.0f} cycles/s")
-    print(f"  slowdown with the writer on a thread: {100 * ls['slowdown_traced_thread']:.1f} %")
-    print(
-        f"  slowdown with trace: {100 * ls['slowdown_traced']:.1f} % of medians, "
-        f"{100 * ls['slowdown_traced_best']:.1f} % of best runs "
-        f"({ls['trace_cost_us_per_cycle_best']:.0f} µs a cycle; target <= 10 %)"
-    )
-    if "slowdown_traced_baseline" in ls:
+    labels = {"": "trace", "_thread": "the writer on a thread", "_python": "the Python path only"}
+    for suffix, label in labels.items():
         print(
-            f"  slowdown with the baseline writer: {100 * ls['slowdown_traced_baseline']:.1f} % "
-            f"of medians, {100 * ls['slowdown_traced_baseline_best']:.1f} % of best runs"
+            f"  slowdown with {label}: {100 * ls[f'slowdown_traced{suffix}']:.1f} % of medians, "
+            f"{100 * ls[f'slowdown_traced{suffix}_best']:.1f} % of best runs, CPU of the "
+            f"loop's process +{100 * ls[f'cpu_slowdown_traced{suffix}']:.1f} %"
         )
+    print(f"  the trace's cost (best runs): {ls['trace_cost_us_per_cycle_best']:.0f} µs a cycle")
     cpu = ls["process_cpu_us_per_cycle"]
     print(
         "  CPU of the loop's process per cycle: "
         + ", ".join(f"{k} {v:.0f} µs" for k, v in cpu.items())
-        + f"; with trace +{100 * ls['cpu_slowdown_traced']:.1f} %"
-        + f", thread writer +{100 * ls['cpu_slowdown_traced_thread']:.1f} %"
-        + (
-            f", baseline +{100 * ls['cpu_slowdown_traced_baseline']:.1f} %"
-            if "cpu_slowdown_traced_baseline" in ls
-            else ""
-        )
     )
 
 

@@ -241,6 +241,27 @@ static PyObject *tb_frame(TraceBufferObject *self, PyObject *const *args, size_t
     Py_RETURN_NONE;
 }
 
+/* The checks row(), decoded() and record() share: not closed, no keywords, ``lo`` to ``hi``
+ * arguments, an int time stamp first (into *t), then a str found in ``table`` and values of
+ * ``values_type``, and room for a record. Returns the table's entry (borrowed), or NULL with
+ * no error set: the Python path's call. */
+static PyObject *tb_known(TraceBufferObject *self, PyObject *const *args, size_t nargsf,
+                          PyObject *kwnames, Py_ssize_t lo, Py_ssize_t hi, PyObject *table,
+                          PyTypeObject *values_type, unsigned long long *t)
+{
+    Py_ssize_t nargs = PyVectorcall_NARGS(nargsf);
+    if (self->closed || kwnames != NULL || nargs < lo || nargs > hi || tb_time(args[0], t) ||
+        !PyUnicode_CheckExact(args[1]) || Py_TYPE(args[2]) != values_type) {
+        return NULL;
+    }
+    PyObject *known = PyDict_GetItemWithError(table, args[1]);
+    if (known == NULL || tb_room(self) <= 0) {  /* unknown, or full: the Python path decides */
+        PyErr_Clear();
+        return NULL;
+    }
+    return known;
+}
+
 /* Append a row record of n doubles taken from a sequence of exact floats/ints. */
 static PyObject *tb_append_row(TraceBufferObject *self, long channel, unsigned long long t,
                                PyObject *const *items, Py_ssize_t n)
@@ -281,22 +302,13 @@ PyDoc_STRVAR(tb_row_doc, "row(t_ns, topic, values, schema, schema_name=None)\n\n
 static PyObject *tb_row(TraceBufferObject *self, PyObject *const *args, size_t nargsf,
                         PyObject *kwnames)
 {
-    Py_ssize_t nargs = PyVectorcall_NARGS(nargsf);
-    if (self->closed || kwnames != NULL || nargs < 4 || nargs > 5) {
-        return tb_slow(self->slow_row, args, nargsf, kwnames);
-    }
     unsigned long long t;
-    PyObject *values = args[2];
-    if (tb_time(args[0], &t) || !PyUnicode_CheckExact(args[1]) || !PyTuple_CheckExact(values)) {
-        return tb_slow(self->slow_row, args, nargsf, kwnames);
-    }
-    PyObject *known = PyDict_GetItemWithError(self->rows, args[1]);
+    PyObject *known =
+        tb_known(self, args, nargsf, kwnames, 4, 5, self->rows, &PyTuple_Type, &t);
     if (known == NULL) {
-        if (PyErr_Occurred()) {
-            PyErr_Clear();
-        }
         return tb_slow(self->slow_row, args, nargsf, kwnames);
     }
+    PyObject *values = args[2];
     long channel = PyLong_AsLong(PyTuple_GET_ITEM(known, 0));
     Py_ssize_t n = PyLong_AsSsize_t(PyTuple_GET_ITEM(known, 1));
     if (PyTuple_GET_SIZE(values) != n || n > 255 || channel < 0 || channel > 0xFFFF) {
@@ -306,13 +318,6 @@ static PyObject *tb_row(TraceBufferObject *self, PyObject *const *args, size_t n
         if (!PyFloat_CheckExact(PyTuple_GET_ITEM(values, i))) {
             return tb_slow(self->slow_row, args, nargsf, kwnames);
         }
-    }
-    int room = tb_room(self);
-    if (room < 0) {
-        return NULL;
-    }
-    if (!room) {
-        return tb_slow(self->slow_row, args, nargsf, kwnames);
     }
     return tb_append_row(self, channel, t, &PyTuple_GET_ITEM(values, 0), n);
 }
@@ -324,22 +329,13 @@ PyDoc_STRVAR(tb_decoded_doc, "decoded(t_ns, message_name, signals)\n\n"
 static PyObject *tb_decoded(TraceBufferObject *self, PyObject *const *args, size_t nargsf,
                             PyObject *kwnames)
 {
-    Py_ssize_t nargs = PyVectorcall_NARGS(nargsf);
-    if (self->closed || kwnames != NULL || nargs != 3) {
-        return tb_slow(self->slow_decoded, args, nargsf, kwnames);
-    }
     unsigned long long t;
-    PyObject *signals = args[2];
-    if (tb_time(args[0], &t) || !PyUnicode_CheckExact(args[1]) || !PyDict_CheckExact(signals)) {
-        return tb_slow(self->slow_decoded, args, nargsf, kwnames);
-    }
-    PyObject *known = PyDict_GetItemWithError(self->decoded, args[1]);
+    PyObject *known =
+        tb_known(self, args, nargsf, kwnames, 3, 3, self->decoded, &PyDict_Type, &t);
     if (known == NULL) {
-        if (PyErr_Occurred()) {
-            PyErr_Clear();
-        }
         return tb_slow(self->slow_decoded, args, nargsf, kwnames);
     }
+    PyObject *signals = args[2];
     long channel = PyLong_AsLong(PyTuple_GET_ITEM(known, 0));
     PyObject *names = PyTuple_GET_ITEM(known, 1);
     Py_ssize_t n = PyTuple_GET_SIZE(names);
@@ -364,13 +360,6 @@ static PyObject *tb_decoded(TraceBufferObject *self, PyObject *const *args, size
         }
         values[i] = value;
     }
-    int room = tb_room(self);
-    if (room < 0) {
-        return NULL;
-    }
-    if (!room) {
-        return tb_slow(self->slow_decoded, args, nargsf, kwnames);
-    }
     return tb_append_row(self, channel, t, values, n);
 }
 
@@ -381,22 +370,14 @@ PyDoc_STRVAR(tb_record_doc, "record(t_ns, topic, values, schema=None)\n\n"
 static PyObject *tb_record(TraceBufferObject *self, PyObject *const *args, size_t nargsf,
                            PyObject *kwnames)
 {
-    Py_ssize_t nargs = PyVectorcall_NARGS(nargsf);
-    if (self->closed || kwnames != NULL || nargs < 3 || nargs > 4) {
-        return tb_slow(self->slow_record, args, nargsf, kwnames);
-    }
     unsigned long long t;
-    PyObject *values = args[2];
-    if (tb_time(args[0], &t) || !PyUnicode_CheckExact(args[1]) || !PyDict_CheckExact(values)) {
-        return tb_slow(self->slow_record, args, nargsf, kwnames);
-    }
-    PyObject *known = PyDict_GetItemWithError(self->records, args[1]);
+    PyObject *known =
+        tb_known(self, args, nargsf, kwnames, 3, 4, self->records, &PyDict_Type, &t);
     if (known == NULL) {
-        if (PyErr_Occurred()) {
-            PyErr_Clear();
-        }
         return tb_slow(self->slow_record, args, nargsf, kwnames);
     }
+    PyObject *values = args[2];
+    Py_ssize_t nargs = PyVectorcall_NARGS(nargsf);
     long channel = PyLong_AsLong(PyTuple_GET_ITEM(known, 0));
     PyObject *names = PyTuple_GET_ITEM(known, 1);
     const char *kinds = PyBytes_AS_STRING(PyTuple_GET_ITEM(known, 2));
@@ -408,12 +389,8 @@ static PyObject *tb_record(TraceBufferObject *self, PyObject *const *args, size_
     if (PyDict_GET_SIZE(values) != n || n > 255 || channel < 0 || channel > 0xFFFF) {
         return tb_slow(self->slow_record, args, nargsf, kwnames);
     }
-    int room = tb_room(self);
-    if (room < 0) {
+    if (tb_reserve(self, HC_TRACE_ROW_HEAD + 9 * (size_t)n) < 0) {
         return NULL;
-    }
-    if (!room || tb_reserve(self, HC_TRACE_ROW_HEAD + 9 * (size_t)n) < 0) {
-        return room ? NULL : tb_slow(self->slow_record, args, nargsf, kwnames);
     }
     unsigned char *p = self->buf + self->len;
     unsigned char *q = p + HC_TRACE_ROW_HEAD;

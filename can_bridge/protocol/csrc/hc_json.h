@@ -194,6 +194,33 @@ static int hc_text_stamp(hc_text *t, unsigned long long sec, unsigned long long 
     return 0;
 }
 
+/* A /can/frames message: timestamp, id, extended, dlc, data (byte values), direction (as
+ * given: "rx" or "tx"), node (already JSON text). Also hc_mcapblock.h's. */
+static int hc_text_frame(hc_text *t, unsigned long long sec, unsigned long long nsec,
+                         unsigned long long arb_id, int extended, const unsigned char *data,
+                         Py_ssize_t dlc, const char *direction, size_t dir_n, const char *node,
+                         size_t node_n)
+{
+    int rc = hc_text_stamp(t, sec, nsec);
+    rc = rc < 0 ? rc : hc_text_add(t, ",\"id\":", 6);
+    rc = rc < 0 ? rc : hc_text_ull(t, arb_id);
+    rc = rc < 0              ? rc
+         : extended ? hc_text_add(t, ",\"extended\":true,\"dlc\":", 23)
+                    : hc_text_add(t, ",\"extended\":false,\"dlc\":", 24);
+    rc = rc < 0 ? rc : hc_text_ll(t, (long long)dlc);
+    rc = rc < 0 ? rc : hc_text_add(t, ",\"data\":[", 9);
+    for (Py_ssize_t i = 0; rc == 0 && i < dlc; i++) {
+        char s[5];
+        int k = snprintf(s, sizeof s, i ? ",%u" : "%u", (unsigned)data[i]);
+        rc = hc_text_add(t, s, (size_t)k);
+    }
+    rc = rc < 0 ? rc : hc_text_add(t, "],\"direction\":\"", 15);
+    rc = rc < 0 ? rc : hc_text_add(t, direction, dir_n);
+    rc = rc < 0 ? rc : hc_text_add(t, "\",\"node\":", 9);
+    rc = rc < 0 ? rc : hc_text_add(t, node, node_n);
+    return rc < 0 ? rc : hc_text_add(t, "}", 1);
+}
+
 static PyObject *hc_text_result(hc_text *t)
 {
     PyObject *out = PyBytes_FromStringAndSize(t->buf, (Py_ssize_t)t->len);
@@ -365,25 +392,8 @@ static PyObject *hc_json_frame(PyObject *self, PyObject *const *args, Py_ssize_t
     Py_ssize_t dlc = PyBytes_GET_SIZE(args[4]);
     hc_text t;
     hc_text_init(&t);
-    int rc = hc_text_stamp(&t, sec, nsec);
-    rc = rc < 0 ? rc : hc_text_add(&t, ",\"id\":", 6);
-    rc = rc < 0 ? rc : hc_text_ull(&t, arb_id);
-    rc = rc < 0              ? rc
-         : extended ? hc_text_add(&t, ",\"extended\":true,\"dlc\":", 23)
-                    : hc_text_add(&t, ",\"extended\":false,\"dlc\":", 24);
-    rc = rc < 0 ? rc : hc_text_ll(&t, (long long)dlc);
-    rc = rc < 0 ? rc : hc_text_add(&t, ",\"data\":[", 9);
-    for (Py_ssize_t i = 0; rc == 0 && i < dlc; i++) {
-        char s[5];
-        int k = snprintf(s, sizeof s, i ? ",%u" : "%u", (unsigned)data[i]);
-        rc = hc_text_add(&t, s, (size_t)k);
-    }
-    rc = rc < 0 ? rc : hc_text_add(&t, "],\"direction\":\"", 15);
-    rc = rc < 0 ? rc : hc_text_add(&t, direction, (size_t)dir_n);
-    rc = rc < 0 ? rc : hc_text_add(&t, "\",\"node\":", 9);
-    rc = rc < 0 ? rc : hc_text_add(&t, node, (size_t)node_n);
-    rc = rc < 0 ? rc : hc_text_add(&t, "}", 1);
-    if (rc < 0) {
+    if (hc_text_frame(&t, sec, nsec, arb_id, extended, data, dlc, direction, (size_t)dir_n,
+                      node, (size_t)node_n) < 0) {
         hc_text_free(&t);
         return NULL;
     }

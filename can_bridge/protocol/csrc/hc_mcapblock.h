@@ -51,25 +51,10 @@ static int hc_bytearray_add(PyObject *array, const void *data, size_t n)
 static int hc_block_frame(hc_text *t, const unsigned char *p, PyObject *node_json)
 {
     unsigned long long ts = hc_get_u64(p + 8);
-    int dlc = p[1], extended = p[2] & 1, tx = (p[2] >> 1) & 1;
-    const unsigned char *data = p + HC_TRACE_FRAME_HEAD;
-    int rc = hc_text_stamp(t, ts / 1000000000ull, ts % 1000000000ull);
-    rc = rc < 0 ? rc : hc_text_add(t, ",\"id\":", 6);
-    rc = rc < 0 ? rc : hc_text_ull(t, hc_get_u32(p + 4));
-    rc = rc < 0              ? rc
-         : extended ? hc_text_add(t, ",\"extended\":true,\"dlc\":", 23)
-                    : hc_text_add(t, ",\"extended\":false,\"dlc\":", 24);
-    rc = rc < 0 ? rc : hc_text_ll(t, dlc);
-    rc = rc < 0 ? rc : hc_text_add(t, ",\"data\":[", 9);
-    for (int i = 0; rc == 0 && i < dlc; i++) {
-        char s[5];
-        int k = snprintf(s, sizeof s, i ? ",%u" : "%u", (unsigned)data[i]);
-        rc = hc_text_add(t, s, (size_t)k);
-    }
-    rc = rc < 0 ? rc : hc_text_add(t, tx ? "],\"direction\":\"tx" : "],\"direction\":\"rx", 17);
-    rc = rc < 0 ? rc : hc_text_add(t, "\",\"node\":", 9);
-    rc = rc < 0 ? rc : hc_text_bytes(t, node_json);
-    return rc < 0 ? rc : hc_text_add(t, "}", 1);
+    int tx = (p[2] >> 1) & 1;
+    return hc_text_frame(t, ts / 1000000000ull, ts % 1000000000ull, hc_get_u32(p + 4), p[2] & 1,
+                         p + HC_TRACE_FRAME_HEAD, p[1], tx ? "tx" : "rx", 2,
+                         PyBytes_AS_STRING(node_json), (size_t)PyBytes_GET_SIZE(node_json));
 }
 
 /* The JSON of a row (kind 2) or tagged record (kind 3) at p with the channel's shape

@@ -26,6 +26,8 @@ from collections.abc import Callable
 
 import can
 
+from can_bridge.protocol.frames import Frame
+
 __all__ = ["InProcessBus", "lockstep_pair"]
 
 
@@ -33,16 +35,18 @@ class InProcessBus(can.BusABC):
     """One end of an in-process bus (made by :func:`lockstep_pair`).
 
     Frames sent here are queued for the other end, not for this one (no own echo), and
-    are not copied: the nodes build a new :class:`can.Message` per frame and never change
-    one once sent. A receive with nothing queued first runs this end's server (once),
-    then, still with nothing, waits out its timeout (nobody else can send; with no timeout,
-    ``None``, it returns ``None`` at once rather than block for ever).
+    are not copied: a message given to :meth:`send` is never changed once sent, and the
+    nodes' own frames come through :meth:`send_frame` as light
+    :class:`~can_bridge.protocol.frames.Frame` objects. A receive with nothing queued first
+    runs this end's server (once), then, still with nothing, waits out its timeout (nobody
+    else can send; with no timeout, ``None``, it returns ``None`` at once rather than block
+    for ever).
     """
 
     def __init__(self, channel: str = "inproc", **kwargs: object) -> None:
         super().__init__(channel=channel, **kwargs)
         self.channel_info = f"in-process lockstep bus {channel}"
-        self.queue: deque[can.Message] = deque()
+        self.queue: deque[can.Message | Frame] = deque()
         self.peer: InProcessBus | None = None
         #: Run when a receive finds nothing queued: the other node's turn (None: no server).
         self.server: Callable[[], None] | None = None
@@ -55,7 +59,16 @@ class InProcessBus(can.BusABC):
             msg.timestamp = time.time()
             self.peer.queue.append(msg)
 
-    def recv(self, timeout: float | None = None) -> can.Message | None:
+    def send_frame(self, arbitration_id: int, data: bytes) -> None:
+        """:meth:`send` of a node's frame, as a :class:`~can_bridge.protocol.frames.Frame`
+        (the node's encoder made it: no :class:`can.Message` to build and check)."""
+        if not self._open:
+            raise can.CanOperationError("the in-process bus is shut down")
+        peer = self.peer
+        if peer is not None and peer._open:
+            peer.queue.append(Frame(arbitration_id, data, time.time()))
+
+    def recv(self, timeout: float | None = None) -> can.Message | Frame | None:  # type: ignore[override]
         # python-can's BusABC.recv loops over _recv_internal with filters and clock reads;
         # this bus has no filters, and a frame is either queued now or after the server ran
         if self.queue:

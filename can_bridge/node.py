@@ -46,7 +46,7 @@ import can
 
 from can_bridge.mapping import Mapping
 from can_bridge.protocol import Protocol, RxStatus
-from can_bridge.protocol.frames import SENSORS_VALID, from_can_message, to_can_message
+from can_bridge.protocol.frames import SENSORS_VALID, frame_sender, from_can_message
 from can_bridge.protocol.secoc import set_senders
 from can_bridge.rt import (
     CycleCost,
@@ -208,6 +208,7 @@ class Bridge:
         self.protocol = protocol
         self.mapping = mapping
         self.bus = bus
+        self._send_frame = frame_sender(bus)
         self.mode = Mode(mode)
         self.dt_s = dt_s
         self.timeout_ticks = max(1, math.ceil(command_timeout_s / dt_s - 1e-9))
@@ -287,7 +288,7 @@ class Bridge:
         return time.monotonic_ns() - self._t0_wall
 
     def _send(self, arb_id: int, data: bytes, t_ns: int) -> None:
-        self.bus.send(to_can_message(arb_id, data))
+        self._send_frame(arb_id, data)
         if self.trace is not None:
             self.trace.frame(t_ns, arb_id, data, "tx", self.node)
 
@@ -312,9 +313,10 @@ class Bridge:
         for set_sender in self._set_senders:
             frames.append(set_sender.encode(cycle, sent))
         sent_n = 0
+        send_frame = self._send_frame
         try:
             for arb_id, data in frames:
-                self.bus.send(to_can_message(arb_id, data))
+                send_frame(arb_id, data)
                 sent_n += 1
         finally:  # what went out is recorded, even if a send failed
             if self.trace is not None:

@@ -41,8 +41,8 @@ from can_bridge.protocol import Protocol, RxStatus
 from can_bridge.protocol.frames import (
     SENSORS_VALID,
     CycleUnwrap,
+    frame_sender,
     from_can_message,
-    to_can_message,
 )
 from can_bridge.protocol.secoc import signed_sets
 from can_bridge.rt import CycleCost, UnknownFrames, realtime_section, tick_ns
@@ -140,6 +140,7 @@ class ControllerNode:
     ) -> None:
         self.protocol = protocol
         self.bus = bus
+        self._send_frame = frame_sender(bus)
         self.app = app
         self._app_messages = tuple(app.sensor_messages)
         # SecOC profile: a set is complete only with its authenticator (none when plain)
@@ -222,9 +223,8 @@ class ControllerNode:
     # ---- write --------------------------------------------------------------
 
     def _send(self, arb_id: int, data: bytes) -> None:
-        message = to_can_message(arb_id, data)
         self._sent_ns = time.monotonic_ns()  # handed to the bus: before the peer can read it
-        self.bus.send(message)
+        self._send_frame(arb_id, data)
         if self.trace is not None:
             self.trace.frame(self._t_ns(), arb_id, data, "tx", self.node)
 

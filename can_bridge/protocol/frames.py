@@ -6,6 +6,8 @@ this is the one place that knows both.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import can
 
 from can_bridge.protocol.j1939 import MAX_EXTENDED_ID
@@ -73,6 +75,57 @@ FD_MAX_DLC = 64
 FD_LENGTHS = frozenset((*range(CLASSIC_MAX_DLC + 1), 12, 16, 20, 24, 32, 48, 64))
 
 
+class Frame:
+    """A 29-bit data frame as a node sends it, for a bus of ours that carries it as it is.
+
+    It has the attributes of a :class:`can.Message` that a receiving node, a fault wrapper
+    or a trace reads (``arbitration_id``, ``data``, ``is_extended_id``, ``is_fd`` …), and
+    not python-can's construction with its checks: the frame comes from a node's encoder,
+    so its identifier is a 29-bit one and its length one :func:`to_can_message` takes.
+    :func:`from_can_message` takes it back without the checks. Only a bus with a
+    ``send_frame(arbitration_id, data)`` (:func:`frame_sender`) makes these; every other
+    bus gets a :class:`can.Message` from :func:`to_can_message`.
+    """
+
+    __slots__ = ("arbitration_id", "bitrate_switch", "data", "is_fd", "timestamp")
+
+    is_extended_id = True
+    is_remote_frame = False
+    is_error_frame = False
+    error_state_indicator = False
+    is_rx = True
+    channel = None
+
+    def __init__(self, arbitration_id: int, data: bytes, timestamp: float = 0.0) -> None:
+        self.arbitration_id = arbitration_id
+        self.data = data
+        self.is_fd = self.bitrate_switch = len(data) > CLASSIC_MAX_DLC
+        self.timestamp = timestamp
+
+    @property
+    def dlc(self) -> int:
+        """The data length in bytes (python-can's ``dlc``, CAN FD included)."""
+        return len(self.data)
+
+    def __repr__(self) -> str:
+        return f"Frame({self.arbitration_id:#010x}, {self.data.hex()})"
+
+
+def frame_sender(bus: can.BusABC) -> Callable[[int, bytes], None]:
+    """How a node puts ``(arbitration_id, data)`` on ``bus``: the bus's own
+    ``send_frame`` where it has one (a bus of ours that takes a :class:`Frame`), else
+    ``bus.send`` of :func:`to_can_message`'s message."""
+    send_frame = getattr(bus, "send_frame", None)
+    if send_frame is not None:
+        return send_frame  # type: ignore[no-any-return]
+    send = bus.send
+
+    def send_message(arbitration_id: int, data: bytes) -> None:
+        send(to_can_message(arbitration_id, data))
+
+    return send_message
+
+
 def to_can_message(arbitration_id: int, data: bytes, timestamp: float = 0.0) -> can.Message:
     """A 29-bit data frame for ``(arbitration_id, data)`` as returned by ``Sender.encode``.
 
@@ -112,6 +165,8 @@ def from_can_message(message: can.Message) -> tuple[int, bytes] | None:
     protocols send those as classic frames, see :func:`to_can_message`); the caller counts
     them.
     """
+    if type(message) is Frame:  # built from a node's encoder (see Frame)
+        return message.arbitration_id, message.data
     n = len(message.data)
     if (
         not message.is_extended_id

@@ -129,12 +129,26 @@ def raw_socketcan_wanted(raw_socketcan: bool | None = None) -> bool:
     return os.environ.get(RAW_SOCKETCAN_ENV, "1").strip().lower() not in ("0", "no", "off", "false")
 
 
+#: Environment switch: ``0`` keeps python-can's own udp_multicast bus on the hot path.
+RAW_UDP_ENV = "HILCAN_RAW_UDP"
+
+
+def raw_udp_wanted(raw_udp: bool | None = None) -> bool:
+    """Whether ``open_bus`` wraps a udp_multicast bus in
+    :class:`~can_bridge.rawudp.RawUdpMulticastBus`: ``raw_udp`` when given, else unless
+    ``HILCAN_RAW_UDP`` is ``0``/``no``/``off``."""
+    if raw_udp is not None:
+        return raw_udp
+    return os.environ.get(RAW_UDP_ENV, "1").strip().lower() not in ("0", "no", "off", "false")
+
+
 def open_bus(
     config: BusConfig,
     *,
     receive_own_messages: bool = False,
     fd: bool = False,
     raw_socketcan: bool | None = None,
+    raw_udp: bool | None = None,
 ) -> can.BusABC:
     """Open a bus; any failure is a BusError that says which bus and what to try.
 
@@ -145,6 +159,9 @@ def open_bus(
     in :class:`~can_bridge.rawcan.RawSocketcanBus`, which sends and receives on python-can's
     socket directly (non-blocking, batched receive, no select per send), unless
     ``raw_socketcan=False`` or ``HILCAN_RAW_SOCKETCAN=0`` (see :func:`raw_socketcan_wanted`).
+    A ``udp_multicast`` bus likewise comes back in
+    :class:`~can_bridge.rawudp.RawUdpMulticastBus` (python-can's wire format on its socket,
+    a short poll before each wait), unless ``raw_udp=False`` or ``HILCAN_RAW_UDP=0``.
     """
     cfg = config.resolved()
     if not cfg.get("interface"):
@@ -174,11 +191,16 @@ def open_bus(
             from can_bridge.rawcan import RawSocketcanBus
 
             bus, raw = RawSocketcanBus(bus), True
+    wrap_udp = kwargs.get("interface") == "udp_multicast" and raw_udp_wanted(raw_udp)
+    if wrap_udp and hasattr(bus, "_multicast"):
+        from can_bridge.rawudp import RawUdpMulticastBus
+
+        bus, raw = RawUdpMulticastBus(bus), True
     log.info(
         "opened CAN bus %s:%s%s",
         kwargs.get("interface"),
         kwargs.get("channel"),
-        " (raw socket on the hot path)" if raw else "",
+        " (its socket on the hot path)" if raw else "",
     )
     return bus
 

@@ -46,8 +46,8 @@ __all__ = [
 DT_300HZ_S: float = 1.0 / 300.0
 
 
-def _finite(*values: float) -> bool:
-    return all(math.isfinite(v) for v in values)
+def _finite(a: float, b: float) -> bool:
+    return math.isfinite(a) and math.isfinite(b)
 
 
 def _check(problems: list[str], owner: str) -> None:
@@ -231,7 +231,9 @@ class ImpedanceFilter:
         inv = np.linalg.inv(np.eye(2) - dt_s * a)
         self._phi: NDArray[np.float64] = inv
         self._gamma: NDArray[np.float64] = inv @ (dt_s * b)
-        self._x: NDArray[np.float64] = np.zeros(2)
+        # the same products and sums on floats, per cycle (numpy costs µs per 2-vector)
+        self._coefficients = (*(float(v) for v in inv.ravel()), *(float(v) for v in self._gamma))
+        self._x: tuple[float, float] = (0.0, 0.0)
 
     @property
     def discrete_poles(self) -> NDArray[np.complex128]:
@@ -252,7 +254,7 @@ class ImpedanceFilter:
             Force assumed to have acted forever, N; the output becomes
             ``force_n / K_D`` and its rate 0. Default 0 (at rest, no contact).
         """
-        self._x = np.array([force_n / self.k_d_n_per_m, 0.0])  # dc gain of eq 39 is 1/K_D
+        self._x = (force_n / self.k_d_n_per_m, 0.0)  # dc gain of eq 39 is 1/K_D
 
     def update(self, force_n: float) -> float:
         """Advance one sample with the force measured this cycle.
@@ -267,8 +269,11 @@ class ImpedanceFilter:
         float
             ``H(s) f`` at this sample, m.
         """
-        self._x = self._phi @ self._x + self._gamma * force_n
-        return float(self._x[0])
+        p00, p01, p10, p11, g0, g1 = self._coefficients
+        x0, x1 = self._x
+        y0 = p00 * x0 + p01 * x1 + g0 * force_n  # x_k = Φ x_{k-1} + Γ f_k
+        self._x = (y0, p10 * x0 + p11 * x1 + g1 * force_n)
+        return y0
 
 
 class InversePlant:

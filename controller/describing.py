@@ -44,6 +44,14 @@ oscillation: it grows until contact is lost) → "unstable"; else "stable" (a di
 any size up to the largest analysed decays, or grows only beyond an unstable limit cycle
 that is reported).
 
+Where the linear verdict and the harmonic balance disagree, a third stage checks them on the
+same reduced model in the time domain (:func:`sampled_orbits`): the sampled loop with every
+nonlinearity kept as it is (the chain, the oil column, the piston's mass, the seal's tanh
+friction and the unilateral rope, :func:`sampled_loop`) run from its rest with the rod
+displaced, both ways and by three amplitudes; the orbits that do not decay are the loop's
+sustained oscillations, whatever their waveform (a relaxation driven by saturated chatter,
+which no sinusoid balances, among them).
+
 Several cylinders in task space (eq 30): :func:`task_harmonic_balance_per_cylinder` breaks
 the multivariable loop at the valves, gives each cylinder's chain its own amplitude (the
 eigenvector of the critical characteristic locus, iterated to a fixed point, and continued from
@@ -76,7 +84,9 @@ __all__ = [
     "HarmonicBalance",
     "LimitCycle",
     "NonlinearResult",
+    "OrbitCheck",
     "Rod",
+    "SampledRun",
     "SealFriction",
     "ValveChain",
     "analyse_nonlinear",
@@ -85,6 +95,8 @@ __all__ = [
     "harmonic_balance",
     "oil_stiffness",
     "relative_describing_function",
+    "sampled_loop",
+    "sampled_orbits",
     "task_harmonic_balance",
     "task_harmonic_balance_per_cylinder",
     "valve_velocity_gains",
@@ -565,6 +577,9 @@ class NonlinearResult:
         The harmonic balance behind it.
     chain : ValveChain
     rod : Rod
+    orbits : OrbitCheck or None
+        The third stage, run where the linear verdict and the harmonic balance disagree
+        (:func:`sampled_orbits`); None where they agree.
     """
 
     verdict: str
@@ -572,6 +587,15 @@ class NonlinearResult:
     balance: HarmonicBalance
     chain: ValveChain
     rod: Rod
+    orbits: OrbitCheck | None = None
+
+    @property
+    def final_verdict(self) -> str:
+        """``"stable"`` or not: the orbits' where they were checked, else :attr:`verdict`
+        (``"oscillates"``: a sustained orbit of the sampled loop)."""
+        if self.orbits is None:
+            return self.verdict
+        return "stable" if self.orbits.settles else "oscillates"
 
     @property
     def text(self) -> str:
@@ -591,7 +615,11 @@ class NonlinearResult:
 
 
 def analyse_nonlinear(
-    p: LoopParameters, plant: Mapping[str, float], controller_z: tuple[NDArray, NDArray]
+    p: LoopParameters,
+    plant: Mapping[str, float],
+    controller_z: tuple[NDArray, NDArray],
+    linear_stable: bool | None = None,
+    rest_l0_m: float | None = None,
 ) -> NonlinearResult:
     """The describing-function analysis of the stick cylinder's loop (see the module).
 
@@ -604,6 +632,13 @@ def analyse_nonlinear(
         supply, valve rating, overlap, saturation, friction, piston mass, rope contact).
     controller_z : tuple of numpy.ndarray
         The law ``K(z) = P̂⁻¹(z) H(z)`` (:func:`controller.stability.law_z`).
+    linear_stable : bool, optional
+        The linear verdict (:func:`controller.stability.analyse`): where the harmonic
+        balance disagrees with it, the orbits of the sampled loop are checked
+        (:func:`sampled_orbits`) and decide.
+    rest_l0_m : float, optional
+        The nominal extension ``l₀`` the loop rests at, m (default the rope's contact): the
+        rest stretches the rope by ``(l₀ − contact)/(1 + K_e/K_D)`` (eq 12), ≥ 0.
 
     Returns
     -------
@@ -651,7 +686,253 @@ def analyse_nonlinear(
     )
     hb = harmonic_balance(chain, controller_z, p.k_e_n_per_m, p.b_e_n_s_per_m, rod=rod)
     v, cycle = verdict(hb)
-    return NonlinearResult(verdict=v, cycle=cycle, balance=hb, chain=chain, rod=rod)
+    orbits = None
+    if linear_stable is not None and linear_stable != (v == "stable"):
+        l0 = l_m if rest_l0_m is None else rest_l0_m
+        stretch = max(l0 - l_m, 0.0) / (1.0 + p.k_e_n_per_m / p.k_d_n_per_m)  # eq 12
+        orbits = sampled_orbits(chain, rod, controller_z, p.k_e_n_per_m, p.b_e_n_s_per_m, stretch)
+    return NonlinearResult(verdict=v, cycle=cycle, balance=hb, chain=chain, rod=rod, orbits=orbits)
+
+
+#: The fraction of its first half second's force peak-to-peak below which an orbit of
+#: :func:`sampled_orbits` counts as having returned to rest over its last half second.
+ORBIT_DECAY = 0.1
+
+
+@dataclass(frozen=True)
+class SampledRun:
+    """Runs of the sampled nonlinear loop (:func:`sampled_loop`), one column per start.
+
+    Attributes
+    ----------
+    t_s : numpy.ndarray
+        The control instants ``kT``, s.
+    force_n, error_m, command_v : numpy.ndarray
+        At each instant (rows) and per start (columns): the load-pin force (the rope's), the
+        tracking error ``l_d − l`` and the command ``u`` sent, N, m, V.
+    """
+
+    t_s: NDArray[np.float64]
+    force_n: NDArray[np.float64]
+    error_m: NDArray[np.float64]
+    command_v: NDArray[np.float64]
+
+
+def sampled_loop(
+    chain: ValveChain,
+    rod: Rod,
+    controller_z: tuple[NDArray[np.float64], NDArray[np.float64]],
+    k_e_n_per_m: float,
+    b_e_n_s_per_m: float,
+    rest_stretch_m: float,
+    displacement_m: NDArray[np.float64],
+    duration_s: float,
+    substeps: int = 16,
+) -> SampledRun:
+    """The stick cylinder's contact loop as it runs, on the analysis's reduced model.
+
+    At each instant ``kT`` the rope's force ``f`` and the rod's ``l`` are sampled; the law
+    returns ``l_d − l_rest = −K(z)(f − f_0)`` (``K = P̂⁻¹H``, eq 38, as the controller runs
+    it); the chain's PD with its backward difference, ``u_s``, the saturation give the
+    command, held over the period; within it the spool follows its lag exactly, the flow
+    beyond the overlap (:class:`ValveChain`'s gains) displaces ``x_v``, and the rod
+    (:class:`Rod`: the oil column ``k_h``, the mass, the friction ``F_c tanh(v/v_ε) +
+    c_v v`` itself, not its describing function) meets the rope, which pulls back only while
+    taut: ``f = max(K_e s + B_e l̇, 0)`` for a stretch ``s > 0``, else 0. The rod's motion is
+    integrated by ``substeps`` linearly implicit Euler steps per period (the friction at rest
+    is stiff: ``m/(F_c/v_ε)`` ≈ 0.2 ms).
+
+    Parameters
+    ----------
+    chain, rod : ValveChain, Rod
+        As :func:`harmonic_balance` takes them.
+    controller_z : tuple of numpy.ndarray
+        The law ``K(z)``, m/N (:func:`controller.stability.law_z`).
+    k_e_n_per_m, b_e_n_s_per_m : float
+        The rope, N/m and N·s/m.
+    rest_stretch_m : float
+        The rope's stretch at the loop's rest, m (the rest force is ``K_e`` times it).
+    displacement_m : numpy.ndarray
+        The starts: the rod displaced by these from its rest (the oil column as at rest, the
+        controller and the spool at rest), m, one run each.
+    duration_s : float
+        The horizon, s.
+    substeps : int, optional
+        Integration steps per period.
+
+    Returns
+    -------
+    SampledRun
+    """
+    c = chain
+    T, h = c.dt_s, c.dt_s / substeps
+    num, den = (np.asarray(a, dtype=float) for a in controller_z)
+    num, den = np.r_[np.zeros(len(den) - len(num)), num] / den[0], den / den[0]
+    state = np.zeros((len(displacement_m), len(den) - 1))  # K(z), transposed direct form II
+    y = np.asarray(displacement_m, dtype=float).copy()  # rod from its rest, m
+    x_v = y.copy()  # flow displacement: the oil column as at rest
+    v = np.zeros_like(y)
+    e_last = np.zeros_like(y)
+    x_s = np.full_like(y, np.clip(c.us_extend_v, -c.u_limit_v, c.u_limit_v))  # at e = 0
+    f_0 = k_e_n_per_m * rest_stretch_m
+    m, k_h = rod.mass_kg, rod.oil_stiffness_n_per_m
+    f_c, v_eps = rod.friction_coulomb_n, rod.friction_v_eps_m_s
+    c_v = rod.friction_viscous_n_s_per_m
+    lag_full, lag_half = math.exp(-h / c.spool_lag_s), math.exp(-0.5 * h / c.spool_lag_s)
+    n = round(duration_s / T)
+    out = np.zeros((3, n, len(y)))
+
+    def rope(y: NDArray, v: NDArray) -> tuple[NDArray, NDArray]:
+        """The rope's pull and whether it acts (taut and pulling)."""
+        pull = np.where(y + rest_stretch_m > 0.0, k_e_n_per_m * (y + rest_stretch_m), 0.0)
+        pull = np.where(pull > 0.0, pull + b_e_n_s_per_m * v, 0.0)
+        return np.maximum(pull, 0.0), pull > 0.0
+
+    for k in range(n):
+        f, _ = rope(y, v)
+        df = f - f_0
+        kf = num[0] * df + state[:, 0]
+        for i in range(state.shape[1] - 1):
+            state[:, i] = num[i + 1] * df - den[i + 1] * kf + state[:, i + 1]
+        state[:, -1] = num[-1] * df - den[-1] * kf
+        e = -kf - y  # l_d − l, both from the rest (eq 38)
+        u = c.kp_v_per_m * e + c.kv_v_s_per_m * (e - e_last) / T  # eq 33, backward difference
+        u = np.clip(
+            u + np.where(e >= 0.0, c.us_extend_v, c.us_retract_v), -c.u_limit_v, c.u_limit_v
+        )
+        e_last = e
+        out[:, k] = f, e, u
+        for _ in range(substeps):
+            mid = u + (x_s - u) * lag_half
+            x_s = u + (x_s - u) * lag_full
+            x_v = x_v + h * np.where(
+                mid > c.overlap_pos_v,
+                c.velocity_gain_m_per_s_per_v * (mid - c.overlap_pos_v),
+                np.where(mid < -c.overlap_neg_v, c.retract_gain * (mid + c.overlap_neg_v), 0.0),
+            )
+            pull, taut = rope(y, v)
+            th = np.tanh(v / v_eps)
+            force = k_h * (x_v - y) + f_0 - f_c * th - c_v * v - pull
+            d_y = -k_h - np.where(taut, k_e_n_per_m, 0.0)
+            d_v = -f_c / v_eps * (1.0 - th * th) - c_v - np.where(taut, b_e_n_s_per_m, 0.0)
+            v = v + (h / m) * (force + d_y * h * v) / (1.0 - (h / m) * (d_y * h + d_v))
+            y = y + h * v
+    return SampledRun(np.arange(n) * T, *out)
+
+
+@dataclass(frozen=True)
+class OrbitCheck:
+    """The sampled loop's orbits from its rest displaced (:func:`sampled_orbits`).
+
+    Attributes
+    ----------
+    displacement_m : numpy.ndarray
+        The starts, m.
+    decay : numpy.ndarray
+        Per start, the force's peak-to-peak over the last half second over that of the
+        first.
+    late_force_ptp_n : numpy.ndarray
+        Per start, the force's peak-to-peak over the last half second, N.
+    horizon_s : float
+    force_hz, command_hz : float
+        Of the orbit that decays least, the strongest frequency of the force and of the
+        command over the horizon's second half, Hz.
+    saturated, slack : float
+        Of that orbit over the second half, the fraction of periods whose command is
+        saturated and in which the rope is slack.
+    """
+
+    displacement_m: NDArray[np.float64]
+    decay: NDArray[np.float64]
+    late_force_ptp_n: NDArray[np.float64]
+    horizon_s: float
+    force_hz: float
+    command_hz: float
+    saturated: float
+    slack: float
+
+    @property
+    def settles(self) -> bool:
+        """Every orbit returns to rest (its decay below :data:`ORBIT_DECAY`)."""
+        return bool(np.all(self.decay < ORBIT_DECAY))
+
+    @property
+    def text(self) -> str:
+        """One line: the verdict with the sustained orbit's character."""
+        mm = ", ".join(f"{1e3 * d:+.3g}" for d in self.displacement_m)
+        if self.settles:
+            return (
+                f"settles from every start (rod displaced {mm} mm; in {self.horizon_s:g} s the "
+                f"force's peak-to-peak falls to {float(self.decay.max()):.2g} of its first "
+                "half second's or less)"
+            )
+        held = int(np.sum(self.decay >= ORBIT_DECAY))
+        return (
+            f"sustained oscillation from {held} of {len(self.decay)} starts (rod displaced "
+            f"{mm} mm): force {float(self.late_force_ptp_n.max()):.0f} N peak-to-peak at "
+            f"~{self.force_hz:.2g} Hz, command at ~{self.command_hz:.0f} Hz, saturated in "
+            f"{100 * self.saturated:.0f} % of the periods, rope slack in {100 * self.slack:.0f} %"
+        )
+
+
+def _strongest_hz(x: NDArray[np.float64], dt_s: float) -> float:
+    """The strongest frequency of ``x`` (Hann window, mean removed), Hz."""
+    spectrum = np.abs(np.fft.rfft((x - x.mean()) * np.hanning(len(x))))
+    return float(np.fft.rfftfreq(len(x), dt_s)[np.argmax(spectrum)])
+
+
+def sampled_orbits(
+    chain: ValveChain,
+    rod: Rod,
+    controller_z: tuple[NDArray[np.float64], NDArray[np.float64]],
+    k_e_n_per_m: float,
+    b_e_n_s_per_m: float,
+    rest_stretch_m: float,
+    displacement_m: NDArray[np.float64] | None = None,
+    horizon_s: float = 3.0,
+) -> OrbitCheck:
+    """Whether the sampled nonlinear loop returns to rest when its rod is displaced.
+
+    A bounded-horizon check of the orbits of :func:`sampled_loop`: from each start the
+    force's peak-to-peak over the horizon's last half second against that over its first;
+    every one below :data:`ORBIT_DECAY` → the loop settles, else the orbit that does not
+    decay is a sustained oscillation of the reduced model, of whatever waveform.
+
+    Parameters
+    ----------
+    chain, rod, controller_z, k_e_n_per_m, b_e_n_s_per_m, rest_stretch_m
+        As :func:`sampled_loop`.
+    displacement_m : numpy.ndarray, optional
+        The starts, m (default ±0.3, ±3, ±30 mm: the amplitudes of the harmonic balance).
+    horizon_s : float, optional
+        The horizon, s.
+
+    Returns
+    -------
+    OrbitCheck
+    """
+    amp = np.array([3e-4, 3e-3, 3e-2])
+    starts = np.r_[amp, -amp] if displacement_m is None else np.asarray(displacement_m)
+    run = sampled_loop(
+        chain, rod, controller_z, k_e_n_per_m, b_e_n_s_per_m, rest_stretch_m, starts, horizon_s
+    )
+    t = run.t_s
+    early, late = t < 0.5, t >= horizon_s - 0.5
+    first = np.ptp(run.force_n[early], axis=0)
+    last = np.ptp(run.force_n[late], axis=0)
+    decay = last / np.maximum(first, 1e-12)
+    worst = int(np.argmax(decay))
+    half = t >= 0.5 * horizon_s
+    return OrbitCheck(
+        displacement_m=starts,
+        decay=decay,
+        late_force_ptp_n=last,
+        horizon_s=horizon_s,
+        force_hz=_strongest_hz(run.force_n[half, worst], chain.dt_s),
+        command_hz=_strongest_hz(run.command_v[half, worst], chain.dt_s),
+        saturated=float(np.mean(np.abs(run.command_v[half, worst]) >= chain.u_limit_v)),
+        slack=float(np.mean(run.force_n[half, worst] <= 0.0)),
+    )
 
 
 def relative_describing_function(

@@ -191,9 +191,9 @@ def check(ps: ParameterSet, work: Path, duration_s: float = DURATION_S) -> dict[
         frequency, margins), the describing-function analysis (verdict, limit cycle), the
         co-simulation (force ratio, class, frequency) and whether they agree.
     """
-    from controller.describing import analyse_nonlinear
+    from controller.describing import rest_stretch, sampled_orbits
     from controller.stability import law_z
-    from hilcan.commands.analyze import _plant_defaults
+    from hilcan.commands.analyze import nonlinear
 
     runs = []
     for sign, label in ((1.0, "up"), (-1.0, "down")):
@@ -213,10 +213,21 @@ def check(ps: ParameterSet, work: Path, duration_s: float = DURATION_S) -> dict[
     verdict, ratio, t, f = max(runs, key=lambda r: r[1])  # the run farthest from settling
     p = loop_parameters(scenario)
     result = analyse(p)
-    plant = _plant_defaults("stick_cylinder") | {
-        k: float(v) for k, v in scenario.plant_parameters.items()
-    }
-    df = analyse_nonlinear(p, plant, law_z(p))
+    df = nonlinear(scenario, p, result.stable)
+    # the third stage's check on every set, for the table (the verdict takes it only where
+    # the linear verdict and the harmonic balance disagree)
+    orbits = df.orbits or sampled_orbits(
+        df.chain,
+        df.rod,
+        law_z(p),
+        p.k_e_n_per_m,
+        p.b_e_n_s_per_m,
+        rest_stretch(
+            p,
+            float(scenario.plant_parameters["rope_contact_m"]),
+            scenario.make_trajectory().value_m(0),
+        ),
+    )
     settles = verdict == "settles"
     late = max(
         ((STEP_S, DOWN_S), (DOWN_S, duration_s)),
@@ -238,12 +249,19 @@ def check(ps: ParameterSet, work: Path, duration_s: float = DURATION_S) -> dict[
         "cycle Hz": round(cycle.hz, 1) if cycle is not None else math.nan,
         "cycle e mm": round(1e3 * cycle.amplitude_m, 2) if cycle is not None else math.nan,
         "cycle f N": round(cycle.force_amplitude_n) if cycle is not None else math.nan,
+        "orbits": "settle" if orbits.settles else "sustained",
+        "orbit decay max": round(float(orbits.decay.max()), 3),
+        "orbit f Hz": math.nan if orbits.settles else round(orbits.force_hz, 2),
+        "orbit u Hz": math.nan if orbits.settles else round(orbits.command_hz),
+        "third stage": df.orbits is not None,
+        "extended": df.final_verdict,
         "force ptp ratio late/early": round(ratio, 3),
         "co-simulation": verdict,
         "co-sim Hz": round(dominant_hz(t, f, (late[1] - 0.9, late[1])), 1)
         if not settles
         else math.nan,
-        "agree": settles == (df.verdict == "stable"),
+        "agree": settles == (df.final_verdict == "stable"),
+        "orbits agree": settles == orbits.settles,
         "linear agrees": settles == result.stable,
     }
 
@@ -516,11 +534,13 @@ def main(argv: list[str] | None = None) -> int:
         print(markdown(rows))
         agree = sum(bool(r["agree"]) for r in rows)
         agree_lin = sum(bool(r["linear agrees"]) for r in rows)
+        agree_orbits = sum(bool(r["orbits agree"]) for r in rows)
         print(
-            f"\nthe describing-function analysis and the co-simulation agree on {agree} of "
-            f"{len(rows)} sets"
+            f"\nthe extended verdict (the harmonic balance; the sampled loop's orbits where it "
+            f"and eq 10 disagree) and the co-simulation agree on {agree} of {len(rows)} sets"
         )
         print(f"the linear eq 10 (pd model) alone: {agree_lin} of {len(rows)}")
+        print(f"the sampled loop's orbits alone: {agree_orbits} of {len(rows)}")
         ok &= agree == len(rows)
     if args.plant in ("backhoe", "all"):
         rows = out["backhoe"] = backhoe_table(duration_s=args.duration)

@@ -95,6 +95,7 @@ __all__ = [
     "harmonic_balance",
     "oil_stiffness",
     "relative_describing_function",
+    "rest_stretch",
     "sampled_loop",
     "sampled_orbits",
     "task_harmonic_balance",
@@ -688,10 +689,15 @@ def analyse_nonlinear(
     v, cycle = verdict(hb)
     orbits = None
     if linear_stable is not None and linear_stable != (v == "stable"):
-        l0 = l_m if rest_l0_m is None else rest_l0_m
-        stretch = max(l0 - l_m, 0.0) / (1.0 + p.k_e_n_per_m / p.k_d_n_per_m)  # eq 12
+        stretch = rest_stretch(p, l_m, l_m if rest_l0_m is None else rest_l0_m)
         orbits = sampled_orbits(chain, rod, controller_z, p.k_e_n_per_m, p.b_e_n_s_per_m, stretch)
     return NonlinearResult(verdict=v, cycle=cycle, balance=hb, chain=chain, rod=rod, orbits=orbits)
+
+
+def rest_stretch(p: LoopParameters, contact_m: float, l0_m: float) -> float:
+    """The rope's stretch at the loop's rest for a nominal extension ``l0_m``, m: eq 12's
+    ``(l₀ − contact)/(1 + K_e/K_D)``, 0 where ``l₀`` leaves the rope slack."""
+    return max(l0_m - contact_m, 0.0) / (1.0 + p.k_e_n_per_m / p.k_d_n_per_m)
 
 
 #: The fraction of its first half second's force peak-to-peak below which an orbit of

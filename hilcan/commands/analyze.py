@@ -188,22 +188,41 @@ def loop_parameters(
     )
 
 
-def _nonlinear(scenario: Scenario, p: LoopParameters) -> NonlinearResult:
-    """The describing-function analysis of the scenario's loop (controller.describing)."""
+def nonlinear(scenario: Scenario, p: LoopParameters, linear_stable: bool) -> NonlinearResult:
+    """The extended verdict on the scenario's loop (controller.describing): the harmonic
+    balance, and where it disagrees with the linear verdict ``linear_stable`` the orbits of
+    the sampled loop, resting at the trajectory's first l0."""
     from controller.describing import analyse_nonlinear
     from controller.stability import law_z
 
     plant = _plant_defaults(scenario.run.plant) | {
         k: float(v) for k, v in scenario.plant_parameters.items()
     }
-    return analyse_nonlinear(p, plant, law_z(p))
+    rest_l0 = float(scenario.make_trajectory().value_m(0))
+    return analyse_nonlinear(p, plant, law_z(p), linear_stable, rest_l0)
 
 
 def _nonlinear_dict(result: NonlinearResult) -> dict[str, Any]:
     c = result.cycle
+    o = result.orbits
     return {
         "verdict": result.verdict,
+        "final_verdict": result.final_verdict,
         "text": result.text,
+        "orbits": None
+        if o is None
+        else {
+            "settles": o.settles,
+            "text": o.text,
+            "displacement_m": o.displacement_m.tolist(),
+            "decay": o.decay.tolist(),
+            "late_force_ptp_N": o.late_force_ptp_n.tolist(),
+            "horizon_s": o.horizon_s,
+            "force_Hz": o.force_hz,
+            "command_Hz": o.command_hz,
+            "saturated": o.saturated,
+            "slack": o.slack,
+        },
         "limit_cycle": None
         if c is None
         else {
@@ -328,7 +347,7 @@ def run(args: argparse.Namespace) -> int:
     )
     p = loop_parameters(scenario, pole, args.valve_lag, args.model)
     sampled = analyse(p)
-    nonlinear = _nonlinear(scenario, p)
+    extended = nonlinear(scenario, p, sampled.stable)
     continuous = analyse(p, discrete=False)
     other = "eq35" if p.position_model == "pd" else "pd"
     alternative = analyse(dataclasses.replace(p, position_model=other))
@@ -355,7 +374,7 @@ def run(args: argparse.Namespace) -> int:
                     f"sampled_{other}": result_dict(
                         dataclasses.replace(p, position_model=other), alternative
                     ),
-                    "describing_function": _nonlinear_dict(nonlinear),
+                    "describing_function": _nonlinear_dict(extended),
                     "png": str(args.png) if args.png else None,
                 },
                 indent=2,
@@ -394,13 +413,21 @@ def run(args: argparse.Namespace) -> int:
     a = "stable" if alternative.stable else "unstable"
     n_alt = alternative.encirclements
     print(f"sampled with the {other} model of the position loop: {a}, N = {n_alt}")
-    hb = nonlinear.balance
+    hb = extended.balance
     print(
         f"with the valve's nonlinearities (describing function of u_s, saturation, spool lag "
-        f"and overlap; oil column {nonlinear.rod.oil_stiffness_n_per_m:.3g} N/m, seal "
-        f"friction): {nonlinear.text} (largest loop gain at a phase crossover "
+        f"and overlap; oil column {extended.rod.oil_stiffness_n_per_m:.3g} N/m, seal "
+        f"friction): {extended.text} (largest loop gain at a phase crossover "
         f"{float(hb.crossover_gain.max()):.3g}; > 1 grows)"
     )
+    if extended.orbits is None:
+        print("orbits of the sampled loop: not checked (the two verdicts above agree)")
+    else:
+        print(
+            "orbits of the sampled loop (the verdicts above disagree; the reduced model run "
+            f"from its rest, the rod displaced): {extended.orbits.text}"
+        )
+    print(f"extended verdict: {extended.final_verdict.upper()}")
     if args.png is not None:
         print(f"plot: {args.png}")
     return 0

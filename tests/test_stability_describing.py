@@ -121,39 +121,83 @@ def test_analyze_stability_prints_the_extended_verdict(
     out = capsys.readouterr().out
     assert "verdict: STABLE" in out  # the linear eq 10
     assert "limit cycle predicted: ~" in out  # and what the valve makes of it
+    assert "orbits of the sampled loop (the verdicts above disagree" in out
+    assert "extended verdict: OSCILLATES" in out
     assert main(["analyze", "stability", str(path), "--json"]) == 0
     df = json.loads(capsys.readouterr().out)["describing_function"]
     assert df["verdict"] == "limit cycle"
     assert df["limit_cycle"]["stable"] is True
     assert 10.0 < df["limit_cycle"]["Hz"] < 30.0
+    assert df["final_verdict"] == "oscillates"
+    assert 10.0 < df["orbits"]["force_Hz"] < 30.0  # the sampled loop's, too
 
 
 # ---- against the co-simulation ------------------------------------------------------------
 
 
 @pytest.mark.parametrize(
-    ("name", "analysis", "linear"),
+    ("name", "analysis", "linear", "extended"),
     [
-        ("paper", "stable", "stable"),
-        ("stiff-3.1e6", "limit cycle", "stable"),  # r ≈ 1.03: at the boundary
-        ("md-130", "limit cycle", "stable"),
-        ("light-1.0", "stable", "unstable"),  # the 150 Hz mode inside the overlap
+        ("paper", "stable", "stable", "stable"),
+        ("stiff-3.1e6", "limit cycle", "stable", "oscillates"),  # r ≈ 1.03: at the boundary
+        ("md-130", "limit cycle", "stable", "oscillates"),
+        ("light-1.0", "stable", "unstable", "stable"),  # the 150 Hz mode inside the overlap
+        # the relaxation the harmonic balance misses, the sampled loop's orbits find
+        ("light-1.5-1e6", "stable", "unstable", "oscillates"),
     ],
 )
 def test_the_extended_verdict_agrees_with_the_lockstep_cosimulation(
-    tmp_path: Path, name: str, analysis: str, linear: str
+    tmp_path: Path, name: str, analysis: str, linear: str, extended: str
 ) -> None:
     ps = next(s for s in SETS if s.name == name)
     row = check(ps, tmp_path)
-    assert row["analysis"] == analysis, row
+    assert row["analysis"] == analysis, row  # the harmonic balance
     assert row["linear"] == linear, row  # where eq 10 alone is right and where it is not
-    settles = analysis == "stable"
+    assert row["third stage"] == ((analysis == "stable") != (linear == "stable")), row
+    assert row["extended"] == extended, row
+    settles = extended == "stable"
     assert row["co-simulation"] == ("settles" if settles else "oscillates"), row
-    assert row["agree"]
+    assert row["agree"], row
+    assert row["orbits agree"], row
     ratio = row["force ptp ratio late/early"]
     assert ratio < 0.05 if settles else ratio > 0.5  # clear of the classifier's 0.3
-    if not settles:  # the predicted frequency is the co-simulation's
+    if math.isfinite(row["cycle Hz"]):  # the predicted frequency is the co-simulation's
         assert row["cycle Hz"] == pytest.approx(row["co-sim Hz"], rel=0.2)
+
+
+@pytest.mark.parametrize("name", ["light-1.5-1e6", "light-1.0", "light-1.7", "paper"])
+def test_the_orbits_of_the_sampled_loop_decide_where_the_two_verdicts_disagree(
+    tmp_path: Path, name: str
+) -> None:
+    # light-1.0, light-1.7 and light-1.5-1e6: eq 10 unstable (a pole at z = -2.1, -1.4,
+    # -6.3), the harmonic balance stable; the reduced model run from its rest settles for
+    # the first two and, for the third, holds the relaxation of the co-simulation: a slow
+    # swing of the force (< 2 Hz) under saturated chatter of the command (> 40 Hz)
+    from hilcan.commands.analyze import loop_parameters, nonlinear
+    from hilcan.scenario import load_scenario
+
+    ps = next(s for s in SETS if s.name == name)
+    path = tmp_path / f"{name}.toml"
+    path.write_text(ps.scenario_text(5.0))
+    scenario = load_scenario(path)
+    p = loop_parameters(scenario)
+    result = nonlinear(scenario, p, analyse(p).stable)
+    assert result.verdict == "stable"  # the harmonic balance
+    if name == "paper":  # the two verdicts agree: no third stage
+        assert result.orbits is None
+        assert result.final_verdict == "stable"
+        return
+    o = result.orbits
+    assert o is not None
+    if name == "light-1.5-1e6":
+        assert result.final_verdict == "oscillates"
+        assert o.decay.min() > 0.3  # from every start
+        assert o.force_hz < 2.0 < 40.0 < o.command_hz
+        assert o.saturated > 0.5
+        assert o.late_force_ptp_n.max() > 3000.0
+    else:
+        assert result.final_verdict == "stable"
+        assert o.decay.max() < 0.02  # clear of ORBIT_DECAY, 0.1
 
 
 # ---- the backhoe's per-cylinder harmonic balance (eq 30) ------------------------------------
@@ -211,7 +255,7 @@ def test_the_seal_friction_per_cylinder_is_the_rods() -> None:
 def test_the_missed_relaxation_is_the_chain_driven_by_content_near_the_nyquist_frequency(
     tmp_path: Path,
 ) -> None:
-    # light-1.5-1e6 (docs/stability.md, "still missed"): the chain of the analysis, fed the
+    # light-1.5-1e6 (docs/stability.md, the harmonic balance's miss): the chain, fed the
     # co-simulated errors, is the controller's command and the rod's mean velocity; the
     # rod extends against an error that says retract only with the error's content above
     # 90 Hz, which no describing function of a sinusoid (and its bias) carries

@@ -882,9 +882,11 @@ class OrbitCheck:
 
 
 def _strongest_hz(x: NDArray[np.float64], dt_s: float) -> float:
-    """The strongest frequency of ``x`` (Hann window, mean removed), Hz."""
-    spectrum = np.abs(np.fft.rfft((x - x.mean()) * np.hanning(len(x))))
-    return float(np.fft.rfftfreq(len(x), dt_s)[np.argmax(spectrum)])
+    """The strongest frequency of ``x`` (Hann window, mean removed, zero-padded eightfold:
+    the peak of a window that holds few slow cycles interpolated), Hz."""
+    n = 8 * len(x)
+    spectrum = np.abs(np.fft.rfft((x - x.mean()) * np.hanning(len(x)), n))
+    return float(np.fft.rfftfreq(n, dt_s)[np.argmax(spectrum)])
 
 
 def sampled_orbits(

@@ -18,7 +18,9 @@ The linear verdict is followed by the extended one (controller/describing.py): h
 balance with the describing function of the valve's nonlinearities (the deadband
 compensation u_s of eq 34, the command's saturation, the spool lag and overlap), the oil
 column and the seal friction: "stable", "unstable" or "limit cycle predicted: ~X Hz,
-amplitude Y".
+amplitude Y". Where it and the linear verdict disagree, the orbits of the sampled loop on the
+same reduced model (the rod displaced from its rest at the trajectory's first l0, 3 s) decide,
+on a line of their own; the last line is the extended verdict.
 
 A plant whose control program provides ``stability(scenario, plant_parameters, pose)``
 (e.g. the multivariable criterion of eq 30 at a pose, --pose X,Z,PHI) is analysed

@@ -189,11 +189,13 @@ def check(ps: ParameterSet, work: Path, duration_s: float = DURATION_S) -> dict[
     dict
         The set, the linear analysis (verdict, largest closed-loop pole modulus, its
         frequency, margins), the describing-function analysis (verdict, limit cycle), the
-        co-simulation (force ratio, class, frequency) and whether they agree.
+        orbits of the sampled loop (checked on every set; the extended verdict takes them
+        where the other two disagree), the co-simulation (force ratio, class, frequency) and
+        whether they agree.
     """
     from controller.describing import rest_stretch, sampled_orbits
     from controller.stability import law_z
-    from hilcan.commands.analyze import nonlinear
+    from hilcan.commands.analyze import _plant_defaults, nonlinear
 
     runs = []
     for sign, label in ((1.0, "up"), (-1.0, "down")):
@@ -224,7 +226,11 @@ def check(ps: ParameterSet, work: Path, duration_s: float = DURATION_S) -> dict[
         p.b_e_n_s_per_m,
         rest_stretch(
             p,
-            float(scenario.plant_parameters["rope_contact_m"]),
+            float(
+                scenario.plant_parameters.get(
+                    "rope_contact_m", _plant_defaults("stick_cylinder")["rope_contact_m"]
+                )
+            ),
             scenario.make_trajectory().value_m(0),
         ),
     )

@@ -69,6 +69,11 @@ log = logging.getLogger(__name__)
 STATUS_EVERY_S = 0.1
 #: Realtime: at most this many frames are read in one cycle (a flood cannot hold a cycle).
 MAX_DRAIN = 1024
+#: Realtime: how long the bridge's wait for a command polls the bus before it sleeps, s,
+#: where the bus can (:class:`~can_bridge.rawudp.RawUdpMulticastBus`'s ``spin_s``): the
+#: command comes a few hundred µs after the sensor set, and a core woken from idle costs a
+#: virtual machine 50–150 µs of it.
+COMMAND_SPIN_S = 0.0003
 #: Realtime: the valve record of each cycle run (which command was applied).
 VALVE_TOPIC = "/bridge/valve"
 
@@ -463,6 +468,8 @@ class Bridge:
     def run(self, n_cycles: int, progress: Callable[[int, int], None] | None = None) -> BridgeStats:
         """Run ``n_cycles`` cycles (or until :meth:`stop`); returns the statistics."""
         if self.mode is Mode.REALTIME:
+            if hasattr(self.bus, "spin_s"):
+                self.bus.spin_s = COMMAND_SPIN_S
             with realtime_section(
                 "bridge", self.rt_priority, [self.trace.thread_id] if self.trace is not None else []
             ) as rt:

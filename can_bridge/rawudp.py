@@ -11,9 +11,9 @@ it), so a plain python-can peer on the same group reads and writes the same fram
   own frame (:meth:`~RawUdpMulticastBus.send_frame`) is packed from its identifier and data,
   with no :class:`can.Message` built.
 - :meth:`~RawUdpMulticastBus.recv` reads a datagram without waiting; when there is none it
-  polls the socket for up to ``spin_s`` (the peer's answer in lockstep, a few tens of µs on
-  the other core, is then read without a wake-up from sleep, which costs a virtual machine
-  100 µs or more), then waits for the rest of ``timeout`` in one ``select``. A 29-bit data
+  polls the socket for up to ``spin_s`` (0 unless set: the realtime bridge polls for its
+  command, which then is read without a wake-up from idle, 50–150 µs on a virtual machine),
+  then waits for the rest of ``timeout`` in one ``select``. A 29-bit data
   frame comes back as a light :class:`~can_bridge.protocol.frames.Frame`; anything else
   (standard identifiers, remote and error frames, malformed fields) as python-can's own
   ``unpack_message`` makes it, with its checks and its error. CAN FD frames on a bus opened
@@ -37,8 +37,8 @@ from can.interfaces.udp_multicast.utils import pack_message, unpack_message
 from can_bridge.protocol.frames import Frame
 from can_bridge.protocol.j1939 import MAX_EXTENDED_ID
 
-#: Longest a receive polls the socket before it sleeps in ``select``, s (lockstep: the
-#: peer's answer; realtime: the last part of a wait).
+#: Longest a receive polls the socket before it sleeps in ``select``, s, by default (the
+#: realtime bridge sets its bus's ``spin_s`` for its wait for the command).
 SPIN_S = 0.0
 #: Largest datagram read (python-can's ``max_buffer``: a CAN FD frame's map fits).
 MAX_DATAGRAM = 4096
@@ -132,7 +132,7 @@ class RawUdpMulticastBus(can.BusABC):
         The bus python-can opened (``can.Bus(interface="udp_multicast", ...)``); it keeps
         its socket and is shut down with this one.
     spin_s : float
-        Longest a receive polls before it sleeps (0: never polls).
+        Longest a receive polls before it sleeps (0: never polls); may be changed.
     """
 
     def __init__(self, bus: can.BusABC, spin_s: float = SPIN_S) -> None:

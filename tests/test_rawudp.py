@@ -191,3 +191,20 @@ def test_the_switch(monkeypatch) -> None:
     monkeypatch.setenv("HILCAN_RAW_UDP", "0")
     assert raw_udp_wanted() is False
     assert raw_udp_wanted(True) is True
+
+
+def test_a_frame_within_the_poll_is_read_without_sleeping_in_select(pair, monkeypatch) -> None:
+    bus, far = pair
+    bus.spin_s = 0.5
+    timer = threading.Timer(0.02, far.sendto, (pack_frame(0x0CFF2027, b"\x09"), bus.far_address))
+
+    def no_select(*args: object) -> None:
+        raise AssertionError("select called within the poll")
+
+    monkeypatch.setattr("can_bridge.rawudp.select.select", no_select)
+    timer.start()
+    assert from_can_message(bus.recv(2.0)) == (0x0CFF2027, b"\x09")
+    timer.join()
+    bus.spin_s = 0.0
+    with pytest.raises(AssertionError, match="select"):
+        bus.recv(0.05)  # no poll: it waits in select

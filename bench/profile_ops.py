@@ -129,7 +129,7 @@ def _timed_loop(timer: OpTimer) -> Iterator[None]:
 
     import can_bridge.node
     import controller.node
-    from can_bridge.protocol import codec
+    from can_bridge.protocol import codec, frames
     from can_bridge.trace import TraceWriter
     from plant_fmu.runtime import PlantInstance
 
@@ -138,9 +138,10 @@ def _timed_loop(timer: OpTimer) -> Iterator[None]:
         (codec.Receiver, "check", "decode + E2E check"),
         (codec.ReceiverSet, "check", "decode + E2E check"),
         (codec.Protocol, "lookup", "identifier lookup"),
-        (can_bridge.node, "to_can_message", "can.Message build / parse"),
+        # the nodes' sends build their message in frame_sender's closure, which looks
+        # to_can_message up in its module at each call
+        (frames, "to_can_message", "can.Message build / parse"),
         (can_bridge.node, "from_can_message", "can.Message build / parse"),
-        (controller.node, "to_can_message", "can.Message build / parse"),
         (controller.node, "from_can_message", "can.Message build / parse"),
         (VirtualBus, "send", "bus send"),
         (can.BusABC, "recv", "bus recv (incl. waiting)"),

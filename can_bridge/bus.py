@@ -200,7 +200,7 @@ def open_bus(
         "opened CAN bus %s:%s%s",
         kwargs.get("interface"),
         kwargs.get("channel"),
-        " (its socket on the hot path)" if raw else "",
+        " (raw socket on the hot path)" if raw else "",
     )
     return bus
 

@@ -80,11 +80,12 @@ class Frame:
 
     It has the attributes of a :class:`can.Message` that a receiving node, a fault wrapper
     or a trace reads (``arbitration_id``, ``data``, ``is_extended_id``, ``is_fd`` …), and
-    not python-can's construction with its checks: the frame comes from a node's encoder,
-    so its identifier is a 29-bit one and its length one :func:`to_can_message` takes.
-    :func:`from_can_message` takes it back without the checks. Only a bus with a
-    ``send_frame(arbitration_id, data)`` (:func:`frame_sender`) makes these; every other
-    bus gets a :class:`can.Message` from :func:`to_can_message`.
+    not python-can's construction with its checks. Only buses of ours make these: from a
+    node's encoder (``send_frame(arbitration_id, data)``, see :func:`frame_sender`; every
+    other bus gets a :class:`can.Message` from :func:`to_can_message`), or from a received
+    frame already checked to be a 29-bit data frame of a length :func:`to_can_message`
+    takes (:mod:`can_bridge.rawudp`). :func:`from_can_message` takes it back without the
+    checks.
     """
 
     __slots__ = ("arbitration_id", "bitrate_switch", "data", "is_fd", "timestamp")

@@ -11,12 +11,21 @@ import json
 import random
 import struct
 from pathlib import Path
+from types import MappingProxyType
 
 import pytest
 from mcap.reader import make_reader
 
 from can_bridge.trace import TRUTH_TOPIC, TraceReader, TraceWriter, _sink
-from can_bridge.trace._sink import FRAME, RECORD, REGISTER, Sink, compiled_shape, record_format
+from can_bridge.trace._sink import (
+    BINARY,
+    FRAME,
+    RECORD,
+    REGISTER,
+    Sink,
+    compiled_shape,
+    record_format,
+)
 from hilcan.errors import TraceError
 
 COMPILED = _sink._COMPILED
@@ -220,6 +229,17 @@ def test_decoded_signals_are_floats_in_any_order(tmp_path: Path) -> None:
     assert all(type(v) is float for m in messages for k, v in m.items() if k != "timestamp")
 
 
+#: Strings a record's field takes in :func:`_calls`.
+TEXTS = (
+    "ACTIVE",
+    "",
+    'quote " backslash \\ newline \n tab \t bell \x07',
+    "café 日本 🙂",
+    "\ud800 lone surrogate",
+    "x" * 70_000,
+)
+
+
 def _calls(trace: TraceWriter) -> None:
     """Frames, rows, decoded signals, records and events, interleaved, with everything the
     compiled buffer leaves to the Python path: a new node mid-way, a standard identifier by
@@ -244,6 +264,16 @@ def _calls(trace: TraceWriter) -> None:
         )
         if k % 60 == 0:
             trace.record(k, "/controller/internals", {"e": 2**70, "fault": True, "n": 0})
+        # strings in the compiled records: escapes, non-ASCII, astral, empty, two in one
+        # record; a lone surrogate (no UTF-8) and a long text take the Python path
+        text = TEXTS[k % len(TEXTS)]
+        trace.record(k, "/text", {"a": text, "k": k, "b": text[::-1]})
+        # a receiver's signals are a read-only view of a dict (RxResult), sometimes with a
+        # named value (the Python path)
+        signals = {"Cycle": k % 256, "Extension": 0.001 * k}
+        if k % 7 == 0:
+            signals["Cycle"] = NamedSignalValue(k % 256, "C")
+        trace.decoded(k, "StickSensors", MappingProxyType(signals))
         if k % 100 == 0:
             trace.event(k, "marker", {"k": k})
             trace.flush()
@@ -279,8 +309,30 @@ def test_the_compiled_buffer_writes_what_the_python_path_writes(
             assert (type(trace.frame).__name__ == "builtin_function_or_method") is compiled
             _calls(trace)
         files[compiled] = _messages(path)
-    assert len(files[True]) == 1 + 300 * 2 + 200 + 300 + 6 + 300 + 300 + 5 + 300 + 3
+    assert len(files[True]) == 1 + 300 * 2 + 200 + 300 + 6 + 300 + 300 + 5 + 300 + 3 + 600
     assert files[True] == files[False]  # the same messages, in the same order
+
+
+@pytest.mark.skipif(COMPILED is None, reason="the compiled codec is not built")
+def test_the_compiled_buffer_takes_records_with_strings_and_read_only_signals(
+    tmp_path: Path,
+) -> None:
+    """The controller's calls (its internals carry the law's mode as a string, a receiver's
+    signals are a mappingproxy) stay in the compiled buffer after a topic's first call: one
+    block item for the run, not one Python item per call."""
+    handed: list[tuple[object, ...]] = []
+    with TraceWriter(tmp_path / "s.mcap", writer="process", anchor_ns=0) as trace:
+        write = trace._write  # what the writer thread sends to the writer process
+        trace._write = lambda batch: (handed.extend(batch), write(batch))[1]  # type: ignore[method-assign]
+        for k in range(50):
+            trace.record(k, "/controller/internals", {"u": 0.5 * k, "mode": "IMPEDANCE"})
+            trace.decoded(k, "StickSensors", MappingProxyType({"Cycle": k, "Extension": 0.1}))
+    kinds = [item[0] for item in handed]
+    assert kinds.count(RECORD) == 2  # each topic's first call, which registers it
+    assert sum(item[5] for item in handed if item[0] == BINARY) == 98  # the rest: blocks
+    messages = [m for _, _, m in TraceReader(tmp_path / "s.mcap").messages()]
+    assert [m["mode"] for m in messages if "mode" in m] == ["IMPEDANCE"] * 50
+    assert [m["Cycle"] for m in messages if "Cycle" in m] == [float(k) for k in range(50)]
 
 
 def test_the_compiled_buffer_keeps_the_order_of_calls_across_threads(tmp_path: Path) -> None:

@@ -166,10 +166,12 @@ _TAGGED = struct.Struct("<Bq")
 _DOUBLES = [struct.Struct(f"<{n}d") for n in range(256)]
 
 
-def _tagged(block: bytes, offset: int, n: int) -> tuple[float | int | bool, ...]:
-    """A binary record's ``n`` tagged values: ``d`` a double, ``q`` an int64, ``b`` a bool."""
-    values: list[float | int | bool] = []
-    for k in range(offset, offset + 9 * n, 9):
+def _tagged(block: bytes, offset: int, n: int) -> tuple[float | int | bool | str, ...]:
+    """A binary record's ``n`` tagged values: ``d`` a double, ``q`` an int64, ``b`` a bool,
+    ``s`` a string (its length; its UTF-8 follows the tagged values, in their order)."""
+    values: list[float | int | bool | str] = []
+    text = offset + 9 * n
+    for k in range(offset, text, 9):
         tag, bits = _TAGGED.unpack_from(block, k)
         if tag == 0x64:  # "d"
             values.append(_DOUBLES[1].unpack_from(block, k + 1)[0])
@@ -177,6 +179,9 @@ def _tagged(block: bytes, offset: int, n: int) -> tuple[float | int | bool, ...]
             values.append(bits)
         elif tag == 0x62:  # "b"
             values.append(bool(bits))
+        elif tag == 0x73:  # "s"
+            values.append(block[text : text + bits].decode())
+            text += bits
         else:
             raise ValueError(f"trace block: no value tag {tag} at byte {k}")
     return tuple(values)
@@ -204,9 +209,9 @@ def record_at(
             item = (FRAME, frames, t, log_t, arb_id, bool(flags & 1), data, direction, nodes[node])
             return item, start + dlc
     elif kind in (_BINARY_ROW, _BINARY_RECORD) and offset + _ROW_HEAD.size <= end:
-        _, n, channel_id, _, t, log_t = _ROW_HEAD.unpack_from(block, offset)
+        _, n, channel_id, text, t, log_t = _ROW_HEAD.unpack_from(block, offset)
         start = offset + _ROW_HEAD.size
-        size = (8 if kind == _BINARY_ROW else 9) * n
+        size = 8 * n if kind == _BINARY_ROW else 9 * n + text
         if start + size <= end:
             values = (
                 _DOUBLES[n].unpack_from(block, start)

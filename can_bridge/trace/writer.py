@@ -132,8 +132,8 @@ _BLOCK_POLL_S = 0.0002
 _YIELD_EVERY = 8
 _YIELD_S = 1e-5
 
-#: A record field's kind as the compiled buffer takes it (strings it leaves to Python).
-_KIND_CODES = {"number": ord("n"), "integer": ord("i"), "boolean": ord("b")}
+#: A record field's kind as the compiled buffer takes it.
+_KIND_CODES = {"number": ord("n"), "integer": ord("i"), "boolean": ord("b"), "string": ord("s")}
 #: Frame header of a pickled batch sent to the writer process.
 _LENGTH = struct.Struct("<I")
 #: How long wait_ready() waits for the writer process to start (s).
@@ -713,7 +713,7 @@ class TraceWriter:
         self._put_record(entry, t_ns, values)
         if self._cbuf is not None and topic not in self._record_topics:
             kinds = bytes(_KIND_CODES.get(kind, 0) for kind in (entry.fields or {}).values())
-            if entry.fields and 0 not in kinds:  # no strings: the compiled buffer's from now
+            if entry.fields and 0 not in kinds:  # every kind known: the compiled buffer's from now
                 names = tuple(entry.fields)
                 self._record_topics[topic] = (entry.channel_id, names, kinds, schema)
 

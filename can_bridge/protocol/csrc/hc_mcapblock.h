@@ -71,6 +71,9 @@ static int hc_block_record(hc_text *t, const unsigned char *p, PyObject *shape)
         return -1;
     }
     const unsigned char *v = p + HC_TRACE_ROW_HEAD;
+    /* a record's strings: after its tagged values, text bytes in all */
+    const unsigned char *text = v + 9 * (size_t)n;
+    size_t text_left = kind == HC_TRACE_RECORD ? hc_get_u32(p + 4) : 0;
     for (int i = 0; i < n; i++) {
         PyObject *type = PyTuple_GET_ITEM(types, i);
         char tag = 'd';
@@ -92,6 +95,19 @@ static int hc_block_record(hc_text *t, const unsigned char *p, PyObject *shape)
             rc = hc_text_ll(t, (long long)bits);
         } else if (tag == 'b' && type == (PyObject *)&PyBool_Type) {
             rc = bits ? hc_text_add(t, "true", 4) : hc_text_add(t, "false", 5);
+        } else if (tag == 's' && type == (PyObject *)&PyUnicode_Type) {
+            if (bits > text_left) {
+                PyErr_SetString(PyExc_ValueError, "trace block: a record's text cut short");
+                return -1;
+            }
+            PyObject *str = PyUnicode_DecodeUTF8((const char *)text, (Py_ssize_t)bits, "strict");
+            if (str == NULL) {
+                return -1;
+            }
+            rc = hc_text_string(t, str);
+            Py_DECREF(str);
+            text += bits;
+            text_left -= (size_t)bits;
         } else {
             rc = 1;
         }
@@ -153,7 +169,8 @@ static PyObject *hc_append_block(PyObject *self, PyObject *const *args, Py_ssize
             size = HC_TRACE_FRAME_HEAD + p[1];
             channel = frames_channel;
         } else if (kind == HC_TRACE_ROW || kind == HC_TRACE_RECORD) {
-            size = HC_TRACE_ROW_HEAD + (kind == HC_TRACE_ROW ? 8 : 9) * (Py_ssize_t)p[1];
+            size = HC_TRACE_ROW_HEAD + (kind == HC_TRACE_ROW ? 8 : 9) * (Py_ssize_t)p[1] +
+                   (kind == HC_TRACE_RECORD ? (Py_ssize_t)hc_get_u32(p + 4) : 0);
             channel = (long)p[2] | ((long)p[3] << 8);
         } else {
             PyErr_Format(PyExc_ValueError, "trace block: no record of kind %d at byte %zd",

@@ -8,8 +8,9 @@
  *   frame: u8 kind=1, u8 dlc, u8 flags (bit 0 extended, bit 1 tx), u8 node, u32 id,
  *          u64 t, u64 log_t, dlc data bytes
  *   row:   u8 kind=2, u8 n, u16 channel, u32 0, u64 t, u64 log_t, n doubles
- *   record: u8 kind=3, u8 n, u16 channel, u32 0, u64 t, u64 log_t, n times (u8 tag, 8 bytes):
- *          'd' a double, 'q' an int64, 'b' a bool (its first byte)
+ *   record: u8 kind=3, u8 n, u16 channel, u32 text, u64 t, u64 log_t, n times (u8 tag, 8 bytes):
+ *          'd' a double, 'q' an int64, 'b' a bool (its first byte), 's' a string (its length
+ *          in bytes), then the strings' UTF-8, one after the other (text bytes in all)
  *
  * (can_bridge/trace/_sink.py reads them back). Everything not certain to be a plain record of
  * a known topic goes to the Python method the buffer was made with (``slow``), called with
@@ -38,6 +39,7 @@
 #define HC_TRACE_ROW_HEAD 24
 #define HC_TRACE_MAX_EXTENDED 0x1FFFFFFFull
 #define HC_TRACE_MAX_STANDARD 0x7FFull
+#define HC_TRACE_MAX_STRING 65535 /* a record's strings, in UTF-8 bytes, at most */
 
 typedef struct {
     PyObject_HEAD
@@ -243,15 +245,18 @@ static PyObject *tb_frame(TraceBufferObject *self, PyObject *const *args, size_t
 
 /* The checks row(), decoded() and record() share: not closed, no keywords, ``lo`` to ``hi``
  * arguments, an int time stamp first (into *t), then a str found in ``table`` and values of
- * ``values_type``, and room for a record. Returns the table's entry (borrowed), or NULL with
- * no error set: the Python path's call. */
+ * ``values_type`` (NULL: a dict or a read-only view of one), and room for a record. Returns
+ * the table's entry (borrowed), or NULL with no error set: the Python path's call. */
 static PyObject *tb_known(TraceBufferObject *self, PyObject *const *args, size_t nargsf,
                           PyObject *kwnames, Py_ssize_t lo, Py_ssize_t hi, PyObject *table,
                           PyTypeObject *values_type, unsigned long long *t)
 {
     Py_ssize_t nargs = PyVectorcall_NARGS(nargsf);
     if (self->closed || kwnames != NULL || nargs < lo || nargs > hi || tb_time(args[0], t) ||
-        !PyUnicode_CheckExact(args[1]) || Py_TYPE(args[2]) != values_type) {
+        !PyUnicode_CheckExact(args[1]) ||
+        (Py_TYPE(args[2]) != values_type &&
+         !(values_type == NULL &&
+           (PyDict_CheckExact(args[2]) || Py_IS_TYPE(args[2], &PyDictProxy_Type))))) {
         return NULL;
     }
     PyObject *known = PyDict_GetItemWithError(table, args[1]);
@@ -322,16 +327,68 @@ static PyObject *tb_row(TraceBufferObject *self, PyObject *const *args, size_t n
     return tb_append_row(self, channel, t, &PyTuple_GET_ITEM(values, 0), n);
 }
 
+/* tb_decoded for signals in a read-only view of a dict (a mappingproxy: what a receiver's
+ * RxResult holds): the same checks, the keys in the view's order, its values by key. */
+static PyObject *tb_decoded_proxy(TraceBufferObject *self, PyObject *const *args,
+                                  size_t nargsf, PyObject *kwnames, long channel,
+                                  PyObject *names, unsigned long long t)
+{
+    PyObject *signals = args[2];
+    Py_ssize_t n = PyTuple_GET_SIZE(names);
+    Py_ssize_t size = PyObject_Size(signals);
+    if (size != n) {
+        PyErr_Clear();
+        return tb_slow(self->slow_decoded, args, nargsf, kwnames);
+    }
+    PyObject *values[64];
+    Py_ssize_t taken = 0;
+    PyObject *it = PyObject_GetIter(signals);
+    int ok = it != NULL;
+    while (ok && taken < n) {
+        PyObject *key = PyIter_Next(it);
+        if (key == NULL) {
+            ok = 0;
+            break;
+        }
+        PyObject *want = PyTuple_GET_ITEM(names, taken);
+        int same = key == want || (PyUnicode_CheckExact(key) && PyUnicode_Compare(key, want) == 0);
+        PyObject *value = same && !PyErr_Occurred() ? PyObject_GetItem(signals, key) : NULL;
+        Py_DECREF(key);
+        if (value == NULL) {
+            ok = 0;
+            break;
+        }
+        values[taken++] = value;
+        /* a bool or a huge int, a NamedSignalValue...: the Python path */
+        ok = PyFloat_CheckExact(value) ||
+             (PyLong_CheckExact(value) && _PyLong_NumBits(value) <= 53);
+    }
+    Py_XDECREF(it);
+    PyObject *rc = NULL;
+    if (ok && taken == n) {
+        rc = tb_append_row(self, channel, t, values, n);
+    }
+    for (Py_ssize_t i = 0; i < taken; i++) {
+        Py_DECREF(values[i]);
+    }
+    if (rc != NULL) {
+        return rc;
+    }
+    PyErr_Clear();
+    return tb_slow(self->slow_decoded, args, nargsf, kwnames);
+}
+
 PyDoc_STRVAR(tb_decoded_doc, "decoded(t_ns, message_name, signals)\n\n"
                              "TraceWriter.decoded, appended as a binary row when the signals "
-                             "are floats or ints in the topic's order.");
+                             "(a dict, or a read-only view of one) are floats or ints in "
+                             "the topic's order.");
 
 static PyObject *tb_decoded(TraceBufferObject *self, PyObject *const *args, size_t nargsf,
                             PyObject *kwnames)
 {
     unsigned long long t;
     PyObject *known =
-        tb_known(self, args, nargsf, kwnames, 3, 3, self->decoded, &PyDict_Type, &t);
+        tb_known(self, args, nargsf, kwnames, 3, 3, self->decoded, NULL, &t);
     if (known == NULL) {
         return tb_slow(self->slow_decoded, args, nargsf, kwnames);
     }
@@ -339,7 +396,13 @@ static PyObject *tb_decoded(TraceBufferObject *self, PyObject *const *args, size
     long channel = PyLong_AsLong(PyTuple_GET_ITEM(known, 0));
     PyObject *names = PyTuple_GET_ITEM(known, 1);
     Py_ssize_t n = PyTuple_GET_SIZE(names);
-    if (PyDict_GET_SIZE(signals) != n || n > 64 || channel < 0 || channel > 0xFFFF) {
+    if (n > 64 || channel < 0 || channel > 0xFFFF) {
+        return tb_slow(self->slow_decoded, args, nargsf, kwnames);
+    }
+    if (!PyDict_CheckExact(signals)) {
+        return tb_decoded_proxy(self, args, nargsf, kwnames, channel, names, t);
+    }
+    if (PyDict_GET_SIZE(signals) != n) {
         return tb_slow(self->slow_decoded, args, nargsf, kwnames);
     }
     PyObject *values[64];
@@ -365,7 +428,7 @@ static PyObject *tb_decoded(TraceBufferObject *self, PyObject *const *args, size
 
 PyDoc_STRVAR(tb_record_doc, "record(t_ns, topic, values, schema=None)\n\n"
                             "TraceWriter.record, appended as a binary record when the topic is "
-                            "known here and every value has its field's type (no strings).");
+                            "known here and every value has its field's type.");
 
 static PyObject *tb_record(TraceBufferObject *self, PyObject *const *args, size_t nargsf,
                            PyObject *kwnames)
@@ -389,13 +452,30 @@ static PyObject *tb_record(TraceBufferObject *self, PyObject *const *args, size_
     if (PyDict_GET_SIZE(values) != n || n > 255 || channel < 0 || channel > 0xFFFF) {
         return tb_slow(self->slow_record, args, nargsf, kwnames);
     }
-    if (tb_reserve(self, HC_TRACE_ROW_HEAD + 9 * (size_t)n) < 0) {
+    /* the strings' UTF-8 goes after the tagged values: sized first */
+    size_t extra = 0;
+    Py_ssize_t pos = 0;
+    PyObject *key, *value;
+    for (Py_ssize_t i = 0; PyDict_Next(values, &pos, &key, &value); i++) {
+        if (kinds[i] == 's' && PyUnicode_CheckExact(value)) {
+            Py_ssize_t size;
+            if (PyUnicode_AsUTF8AndSize(value, &size) == NULL || size > HC_TRACE_MAX_STRING) {
+                PyErr_Clear(); /* a lone surrogate, a long text: the Python path */
+                return tb_slow(self->slow_record, args, nargsf, kwnames);
+            }
+            extra += (size_t)size;
+        }
+    }
+    if (extra > HC_TRACE_MAX_STRING) {
+        return tb_slow(self->slow_record, args, nargsf, kwnames);
+    }
+    if (tb_reserve(self, HC_TRACE_ROW_HEAD + 9 * (size_t)n + extra) < 0) {
         return NULL;
     }
     unsigned char *p = self->buf + self->len;
     unsigned char *q = p + HC_TRACE_ROW_HEAD;
-    Py_ssize_t pos = 0;
-    PyObject *key, *value;
+    unsigned char *text = q + 9 * (size_t)n;
+    pos = 0;
     for (Py_ssize_t i = 0; PyDict_Next(values, &pos, &key, &value); i++, q += 9) {
         PyObject *want = PyTuple_GET_ITEM(names, i);
         if (key != want && !(PyUnicode_CheckExact(key) && PyUnicode_Compare(key, want) == 0)) {
@@ -420,6 +500,13 @@ static PyObject *tb_record(TraceBufferObject *self, PyObject *const *args, size_
         } else if (kind == 'b' && PyBool_Check(value)) {
             bits = value == Py_True;
             q[0] = 'b';
+        } else if (kind == 's' && PyUnicode_CheckExact(value)) {
+            Py_ssize_t size;
+            const char *utf8 = PyUnicode_AsUTF8AndSize(value, &size); /* cached: sized above */
+            memcpy(text, utf8, (size_t)size);
+            text += size;
+            bits = (uint64_t)size;
+            q[0] = 's';
         } else {
             return tb_slow(self->slow_record, args, nargsf, kwnames);
         }
@@ -430,10 +517,10 @@ static PyObject *tb_record(TraceBufferObject *self, PyObject *const *args, size_
     p[1] = (unsigned char)n;
     p[2] = (unsigned char)(channel & 0xFF);
     p[3] = (unsigned char)(channel >> 8);
-    tb_put_u32(p + 4, 0);
+    tb_put_u32(p + 4, (uint32_t)extra);
     tb_put_u64(p + 8, t);
     tb_put_u64(p + 16, log_t);
-    self->len += HC_TRACE_ROW_HEAD + 9 * (size_t)n;
+    self->len += HC_TRACE_ROW_HEAD + 9 * (size_t)n + extra;
     self->count++;
     self->last_t = t;
     self->last_log_t = log_t;

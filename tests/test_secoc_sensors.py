@@ -449,7 +449,7 @@ def test_signed_sensors_and_sessions_across_processes(tmp_path: Path) -> None:
     # session 3, with the replayer started beside it in the same namespace
     inner = (
         f"{sys.executable} {replayer} {frames_file} & R=$!; "
-        f"{sys.executable} -m hilcan run --scenario {scenario} --duration 1.5 --no-progress "
+        f"{sys.executable} -m hilcan run --scenario {scenario} --duration 3 --no-progress "
         "--out s3.mcap --interface udp_multicast; rc=$?; kill $R; wait; exit $rc"
     )
     proc = subprocess.run(
@@ -466,8 +466,10 @@ def test_signed_sensors_and_sessions_across_processes(tmp_path: Path) -> None:
     ]
     assert {d["reason"] for d in dropped} == {"auth_failed"}
     by_message = collections.Counter(d["message"] for d in dropped)
-    # how many replays land inside the run follows the machine's load (a loaded CI machine
-    # gave 76 and 32): that some reached each node, and all were refused, is the property
+    # how many replays land inside the run follows the machine's load and the loop's speed
+    # (a lockstep run of 1.5 s lasted a fraction of a second of wall time: a loaded CI
+    # machine gave 76 and 32, later 29 and 8 at 100 replays/s): that some reached each
+    # node, and all were refused, is the property; 500 replays/s over 3 s make it robust
     assert by_message[AUTH] >= 10, by_message  # at the controller
     assert by_message["ValveCommand"] >= 10, by_message  # at the valve ECU
     assert (state / f"stick_cylinder.{AUTH}.rx").read_text() == "3\n"
@@ -484,7 +486,7 @@ t0 = time.monotonic()
 while time.monotonic() - t0 < 120:
     for arb_id, data in frames:
         bus.send(can.Message(arbitration_id=arb_id, data=bytes.fromhex(data), is_extended_id=True))
-        time.sleep(0.01)
+        time.sleep(0.002)
 """
 
 

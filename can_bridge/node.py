@@ -242,6 +242,8 @@ class Bridge:
         }
         # the frames of this cycle's command set taken so far: message -> (values, ACTIVE)
         self._set_parts: dict[str, tuple[dict[str, float], bool]] = {}
+        self._plant_tick, self._plant_val = -1, 0  # _plant_ns's last tick and its time
+        self._one_command = len(self._command_rx) == 1  # a set of one frame: complete at once
         self._cmd_index = {sig: n for n, (sig, _) in enumerate(mapping.command_signals)}
         self._neutral = [mapping.neutral[var] for _, var in mapping.command_signals]
         self._applied = list(self._neutral)
@@ -289,8 +291,14 @@ class Bridge:
         """Trace time of an event in cycle ``tick``: plant time in lockstep (so
         traces are deterministic), wall time since start in realtime."""
         if self.mode is Mode.LOCKSTEP:
-            return tick_ns(tick, self.dt_s)
+            return self._plant_ns(tick)
         return time.monotonic_ns() - self._t0_wall
+
+    def _plant_ns(self, tick: int) -> int:
+        """Plant time of cycle ``tick`` in ns (computed once per tick: every frame asks)."""
+        if tick != self._plant_tick:
+            self._plant_tick, self._plant_val = tick, tick_ns(tick, self.dt_s)
+        return self._plant_val
 
     def _send(self, arb_id: int, data: bytes, t_ns: int) -> None:
         self._send_frame(arb_id, data)
@@ -302,7 +310,6 @@ class Bridge:
         recorded, so the set leaves as one burst (the controller wakes once for it, and no
         trace call sits between the sample and the last frame on the bus)."""
         cycle = tick % 256
-        t_ns = self._log_ns(tick)
         sent: dict[str, bytes] = {}
         frames: list[tuple[int, bytes]] = []
         isfinite = math.isfinite
@@ -325,6 +332,7 @@ class Bridge:
                 sent_n += 1
         finally:  # what went out is recorded, even if a send failed
             if self.trace is not None:
+                t_ns = self._log_ns(tick)
                 for arb_id, data in frames[:sent_n]:
                     self.trace.frame(t_ns, arb_id, data, "tx", self.node)
 
@@ -347,10 +355,11 @@ class Bridge:
         returns (message, its command values, Mode ACTIVE, echoed cycle) for a valid frame
         of the command set, else None (counted)."""
         frame = from_can_message(msg)
-        t_ns = self._log_ns(tick) if t_ns is None else t_ns
         if frame is None:
             self.stats.drops["not_a_29bit_data_frame"] += 1
             return None
+        if t_ns is None:  # (cached per tick in lockstep; read once per frame in realtime)
+            t_ns = self._log_ns(tick)
         arb_id, data = frame
         if self.trace is not None:
             self.trace.frame(t_ns, arb_id, data, "rx", self.node)
@@ -391,16 +400,21 @@ class Bridge:
         """One valid frame of the command set answering this cycle; returns the whole
         command once every frame of the set is in (neutral unless every frame says
         ACTIVE), else None."""
+        if self._one_command:
+            return values if active else self._neutral_command()
         self._set_parts[name] = (values, active)
         if len(self._set_parts) < len(self._command_rx):
             return None
         parts, self._set_parts = self._set_parts, {}
         if not all(active for _, active in parts.values()):
-            return {sig: self._neutral[n] for sig, n in self._cmd_index.items()}
+            return self._neutral_command()
         command: dict[str, float] = {}
         for part, _ in parts.values():
             command.update(part)
         return command
+
+    def _neutral_command(self) -> dict[str, float]:
+        return {sig: self._neutral[n] for sig, n in self._cmd_index.items()}
 
     def _drop_partial_set(self, tick: int) -> None:
         """The cycle ends with only part of its command set: dropped, counted, recorded."""
@@ -481,9 +495,10 @@ class Bridge:
     def _run(self, n_cycles: int, progress: Callable[[int, int], None] | None) -> BridgeStats:
         self._t0_wall = time.monotonic_ns()  # after the set-up: tick 0 is now
         tick = 0
+        stopped, realtime = self._stop.is_set, self.mode is Mode.REALTIME
         try:
-            while tick < n_cycles and not self._stop.is_set():
-                if self.mode is Mode.REALTIME:
+            while tick < n_cycles and not stopped():
+                if realtime:
                     due = tick_at(time.monotonic_ns() - self._t0_wall, self.dt_s)
                     if due > tick:  # over a period late: skip to the cycle due now
                         tick = self._skip(tick, min(due, n_cycles))
@@ -529,7 +544,7 @@ class Bridge:
             self._sent_ns = start
         self._send_sensors(tick, outputs)
         if self.trace is not None:
-            self.trace.row(tick_ns(tick, self.dt_s), TRUTH_TOPIC, tuple(outputs), self._truth)
+            self.trace.row(self._plant_ns(tick), TRUTH_TOPIC, tuple(outputs), self._truth)
         if tick % self.status_every == 0:
             self._send_status(tick)
         if self.mode is Mode.LOCKSTEP and self.timed is not None:

@@ -185,6 +185,7 @@ class ControllerNode:
         self._status_every = max(1, round(STATUS_EVERY_S / dt_s))
         self.realtime = realtime
         self.rt_priority = rt_priority
+        self._timeline = realtime and trace is not None  # the per-cycle timeline is recorded
         self._sensor_ids = {protocol.message(m).arbitration_id for m in self._sensor_messages}
         self._later: Counter[int] = Counter()  # sensor frames still waiting in this batch
         # a complete set held back to the end of its batch: (cycle, parts, read at ns)
@@ -197,8 +198,10 @@ class ControllerNode:
         self._sent_ns = 0  # when the last frame sent was handed to the bus (monotonic)
         self._frame_rx_ns = 0  # realtime: when the frame being handled was read (monotonic)
         self._set_rx_ns = 0  # realtime: when the frame completing the set acted on was read
-        # realtime: the received frames' trace records, written after the batch's command
-        self._t_tick, self._t_val = -1, 0  # _t_ns's last tick and its time
+        self._t_ns = 0  # trace time: the controller's tick's (set where the tick advances)
+        # realtime: the received frames' trace records (a frame's id and data, or a set's
+        # decoded signals), held until the batch's command is out (_flush_rx_trace), so the
+        # trace calls are not in the command's latency; None: written at once (lockstep)
         self._rx_log: list[tuple[str, int, object, object]] | None = (
             [] if realtime and trace is not None else None
         )
@@ -213,20 +216,13 @@ class ControllerNode:
     def stop(self) -> None:
         self._stop.set()
 
-    def _t_ns(self) -> int:
-        """Trace time: the controller's tick's (computed once per tick)."""
-        tick = self.tick
-        if tick != self._t_tick:
-            self._t_tick, self._t_val = tick, tick_ns(max(tick, 0), self.dt_s)
-        return self._t_val
-
     # ---- write --------------------------------------------------------------
 
     def _send(self, arb_id: int, data: bytes) -> None:
         self._sent_ns = time.monotonic_ns()  # handed to the bus: before the peer can read it
         self._send_frame(arb_id, data)
         if self.trace is not None:
-            self.trace.frame(self._t_ns(), arb_id, data, "tx", self.node)
+            self.trace.frame(self._t_ns, arb_id, data, "tx", self.node)
 
     def _send_command(self, cycle: int, command: dict[str, float] | None) -> None:
         """The command answering ``cycle`` (every frame of the command set): the app's
@@ -274,7 +270,7 @@ class ControllerNode:
         self.status, self.fault_reason = status, reason
         if self.trace is not None:
             self.trace.event(
-                self._t_ns(),
+                self._t_ns,
                 "controller_fault" if status is Status.FAULT else "controller_recovered",
                 {"reason": reason, "tick": self.tick},
             )
@@ -292,10 +288,13 @@ class ControllerNode:
         if match.spec is not None and match.spec.sender == "CONTROLLER" and match.source_ok:
             return  # our own frames echoed back (receive_own_messages buses)
         if self.trace is not None:
-            self._trace_rx("frame", arb_id, data)
+            if self._rx_log is None:
+                self.trace.frame(self._t_ns, arb_id, data, "rx", self.node)
+            else:
+                self._rx_log.append(("frame", self._t_ns, arb_id, data))
         if match.spec is None:  # counted per identifier; a flood is no event per frame
             self.stats.drops[RxStatus.UNKNOWN_ID.value] += 1
-            self._unknown.count(arb_id, self._t_ns())
+            self._unknown.count(arb_id, self._t_ns)
             return
         if match.spec.name not in self._consumed:
             return  # another node's frame we do not consume
@@ -306,7 +305,7 @@ class ControllerNode:
                 self._on_bad_sensor_frame()
             if self.trace is not None:
                 self.trace.event(
-                    self._t_ns(),
+                    self._t_ns,
                     "frame_dropped",
                     {
                         "message": result.message,
@@ -317,7 +316,10 @@ class ControllerNode:
                 )
             return
         if self.trace is not None:
-            self._trace_rx("signals", result.message, result.signals)
+            if self._rx_log is None:
+                self.trace.decoded(self._t_ns, result.message, result.signals)
+            else:
+                self._rx_log.append(("signals", self._t_ns, result.message, result.signals))
         if result.message not in self._sensor_messages:
             return  # the actuator's status: recorded above, not acted on
         cycle = int(result.signals["Cycle"])
@@ -329,7 +331,8 @@ class ControllerNode:
             or int(result.signals["SensorStatus"]) & SENSORS_VALID == SENSORS_VALID
         )
         parts = self._pending.setdefault(cycle, {})
-        parts[result.message] = dict(result.signals) if status_ok else {}
+        # a copy of the read-only view, for the app (the view's own copy: a dict's, fast)
+        parts[result.message] = result.signals.copy() if status_ok else {}
         if len(parts) == len(self._sensor_messages):  # its keys are sensor messages: all in
             del self._pending[cycle]
             if self._bad_since_set or not all(parts.values()):
@@ -343,20 +346,10 @@ class ControllerNode:
             self._bad_since_set = False
             self._complete(cycle, None)
         # cycles older than this one that never completed are lost
-        if self._pending:
+        if self._pending and (len(self._pending) > 1 or cycle not in self._pending):
             for old in [c for c in self._pending if 0 < (cycle - c) % 256 < 128]:
                 del self._pending[old]
                 self.stats.lost_cycles += 1
-
-    def _trace_rx(self, kind: str, a: object, b: object) -> None:
-        """Record a received frame (``"frame"``: id, data) or its decoded signals
-        (``"signals"``: message, signals) at the current trace time; in realtime held
-        until the batch's command is out (:meth:`_flush_rx_trace`), so the trace calls are
-        not in the command's latency."""
-        if self._rx_log is not None:
-            self._rx_log.append((kind, self._t_ns(), a, b))
-            return
-        self._write_rx(kind, self._t_ns(), a, b)
 
     def _write_rx(self, kind: str, t_ns: int, a: object, b: object) -> None:
         assert self.trace is not None
@@ -411,6 +404,7 @@ class ControllerNode:
     def _advance_tick(self, cycle: int) -> None:
         self._cycles.update(cycle)  # one cycle acted on per set: the same value again is a wrap
         self.tick = self._cycles.tick or 0
+        self._t_ns = tick_ns(self.tick, self.dt_s)
         self._last_cycle = cycle
 
     def _step(self, cycle: int, parts: dict[str, dict[str, float]]) -> None:
@@ -420,15 +414,17 @@ class ControllerNode:
             parts = {m: parts[m] for m in self._app_messages}
         out = self.app.step(self.tick, parts)
         law_done_ns = time.monotonic_ns()
-        self._send_command(cycle, out.command if out.ok else None)
-        self._record_timeline(cycle, law_done_ns)
-        self._set_status(
-            Status.OK if out.ok else Status.FAULT, "NONE" if out.ok else "SENSOR_INVALID"
-        )
+        ok = out.ok
+        self._send_command(cycle, out.command if ok else None)
+        if self._timeline:
+            self._record_timeline(cycle, law_done_ns)
+        status, reason = (Status.OK, "NONE") if ok else (Status.FAULT, "SENSOR_INVALID")
+        if status is not self.status or reason != self.fault_reason:  # (_set_status's own test)
+            self._set_status(status, reason)
         self.stats.cycles += 1
         if self.trace is not None:
             self.trace.record(
-                self._t_ns(),
+                self._t_ns,
                 INTERNALS_TOPIC,
                 {**out.internals, "fault": self.status is Status.FAULT, "cycle": cycle},
             )
@@ -447,9 +443,10 @@ class ControllerNode:
 
     def _record_timeline(self, cycle: int, law_done_ns: int) -> None:
         """Realtime: this cycle's controller side of the timeline (see :data:`TIMELINE_TOPIC`)."""
-        if self.realtime and self.trace is not None:
+        if self._timeline:
+            assert self.trace is not None
             self.trace.record(
-                self._t_ns(),
+                self._t_ns,
                 TIMELINE_TOPIC,
                 {
                     "cycle": cycle,
@@ -523,7 +520,7 @@ class ControllerNode:
     def finish(self) -> None:
         """End of the run: report the unknown frames not yet reported (once)."""
         if self.trace is not None:
-            self._unknown.flush(self._t_ns())
+            self._unknown.flush(self._t_ns)
 
     def _on_batch(self, first: can.Message) -> None:
         """Realtime: ``first`` and every frame already pending behind it, in order;

@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import logging
+import operator
 import shutil
 import zipfile
 from collections.abc import Mapping, Sequence
@@ -361,6 +362,11 @@ class PlantInstance:
         )
         self._bool_val = (ctypes.c_int * len(bool_out))()
         self._only_real = not bool_out and self._real_pos == list(range(len(real_out)))
+        # outputs() reads the reals, then the Booleans, and puts them in outputs order
+        order = [0] * len(self.output_names)
+        for k, pos in enumerate(self._real_pos + self._bool_pos):
+            order[pos] = k
+        self._gather = operator.itemgetter(*order) if len(order) > 1 else None
 
     @property
     def time_s(self) -> float:
@@ -417,18 +423,15 @@ class PlantInstance:
         status = self._get_real(self._comp, self._out_vr, len(self._out_val), self._out_val)
         if status > _WARNING:
             raise self._fail("fmi2GetReal", status)
+        values = self._out_val[:]
         if self._only_real:
-            return self._out_val[:]
-        result = [0.0] * len(self.output_names)
-        for k, pos in enumerate(self._real_pos):
-            result[pos] = self._out_val[k]
+            return values
         if self._bool_pos:
             status = self._get_bool(self._comp, self._bool_vr, len(self._bool_val), self._bool_val)
             if status > _WARNING:
                 raise self._fail("fmi2GetBoolean", status)
-            for k, pos in enumerate(self._bool_pos):
-                result[pos] = 1.0 if self._bool_val[k] != fmi2False else 0.0
-        return result
+            values += [0.0 if b == fmi2False else 1.0 for b in self._bool_val[:]]
+        return values if self._gather is None else list(self._gather(values))
 
     # ---- life cycle -------------------------------------------------------
 

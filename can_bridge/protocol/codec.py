@@ -231,6 +231,7 @@ _NO_SIGNALS: Mapping[str, Any] = MappingProxyType({})
 #: ``RxStatus.OK`` as a module constant: an enum member looked up on its class costs
 #: about as much as the rest of an accepted frame's bookkeeping.
 _OK = RxStatus.OK
+_new_result = tuple.__new__
 
 
 class RxResult(NamedTuple):
@@ -611,6 +612,8 @@ class Receiver:
         #: The allowance after an accepted frame or a re-sync.
         self._delta_init = max_delta_counter_init + (0 if spec.e2e.widens else 1)
         self._max_delta = self._delta_init
+        #: A subclass that verifies something between the CRC and the counter (a MAC).
+        self._authenticates = type(self)._authenticate is not Receiver._authenticate
 
     def reset(self) -> None:
         """Forget the counter reference and the statistics."""
@@ -636,9 +639,10 @@ class Receiver:
             ``OK`` with the decoded signals, or the reason for rejection.
         """
         result = self._check(arbitration_id, data)
-        if result.ok:
+        if result.status is _OK:
             self.accepted += 1
-            self.lost += result.lost
+            if result.lost:
+                self.lost += result.lost
         else:
             self.drops[result.status] += 1
         return result
@@ -699,9 +703,10 @@ class Receiver:
         """After the stateless checks: authentication, the counter rule, the ranges
         (``in_range`` already known, or ``None`` to check them here)."""
         spec = self.spec
-        rejected = self._authenticate(data if type(data) is bytes else bytes(data), signals)
-        if rejected is not None:
-            return rejected
+        if self._authenticates:
+            rejected = self._authenticate(data if type(data) is bytes else bytes(data), signals)
+            if rejected is not None:
+                return rejected
         lost = 0
         if self._last_counter is not None:
             delta = (counter - self._last_counter) % spec.e2e.counter_modulus
@@ -724,7 +729,8 @@ class Receiver:
             status, detail = _check_ranges(spec, signals)
             if status is not _OK:
                 return RxResult(status, spec.name, counter=counter, detail=detail)
-        return RxResult(_OK, spec.name, MappingProxyType(signals), counter, lost)
+        # (tuple.__new__: the result every accepted frame gets, without NamedTuple's __new__)
+        return _new_result(RxResult, (_OK, spec.name, MappingProxyType(signals), counter, lost, ""))
 
 
 class ReceiverSet:

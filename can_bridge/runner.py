@@ -108,6 +108,9 @@ def run_bridge(
             lockstep_wait_s, progress, on_ready, trace_writer,
         )  # fmt: skip
     outputs = _variables(scenario, fmu_file, "output")
+    if trace_path is None:  # no ground truth recorded: the FMU is asked for the sensors' only
+        sampled = set(mapping.fmu_sensor_outputs)
+        outputs = [name for name in outputs if name in sampled]
     clock = LateClock(scenario.dt_s)  # the bridge, once built: the fault clock and time stamps
     _report_fit(scenario, protocol, mapping)
     wire = _BusTiming(scenario, protocol, mapping, clock)

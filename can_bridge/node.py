@@ -575,6 +575,8 @@ class Bridge:
         self.plant.set_inputs(self._applied)
         self.plant.step()
         self.stats.cost.add(time.thread_time_ns() - cpu_start)
+        if self.trace is not None:
+            self.trace.cycle_done()  # the writer's turn: until the next deadline we sleep
 
     def _wait_command(self, tick: int) -> dict[str, float] | None:
         """Lockstep: wait for the command answering ``tick`` (or the wait limit)."""

@@ -552,6 +552,8 @@ class ControllerNode:
             self._act(cycle, parts, rx_ns)
             self._charge(time.thread_time_ns() - cpu)
         self._flush_rx_trace()
+        if self.trace is not None:
+            self.trace.cycle_done()  # the writer's turn: until the next sensor set we wait
 
     def _charge(self, cpu_ns: int) -> None:
         """Add CPU time to the cycle of the frame just handled; close an acted cycle's cost."""

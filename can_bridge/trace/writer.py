@@ -125,6 +125,9 @@ _T_MAX = 2**64
 
 #: The writer thread sleeps this long when the buffer is empty (s).
 _POLL_S = 0.005
+#: Realtime, once a loop says when its cycles end (:meth:`TraceWriter.cycle_done`): the
+#: writer thread's longest sleep without such a call (s); those calls wake it otherwise.
+_CYCLE_BACKSTOP_S = 0.05
 #: A blocked caller re-checks for room this often (s).
 _BLOCK_POLL_S = 0.0002
 #: In "drop" mode the writer thread lets go of the GIL after this many records, so that the
@@ -274,6 +277,8 @@ class TraceWriter:
         self._poll_s = _POLL_S if self._drop else max(flush_interval_s, _POLL_S)
         self._sync_lock = threading.Lock()  # the synchronous path's writer (no thread)
         self._wake = threading.Event()
+        self._next_kick = 0.0  # cycle_done(): when it may wake the writer thread next
+        self._kicked = False  # a loop calls cycle_done(): the writer waits for it
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         # The compiled loop-side buffer (with a writer thread): the nodes it knows by index,
@@ -797,6 +802,23 @@ class TraceWriter:
             entry, (EVENT, entry.channel_id, t_ns, log_t, kind, _schema.jsonable(detail or {}))
         )
 
+    def cycle_done(self) -> None:
+        """Say that the caller's cycle is over: a realtime node calls this once it has
+        nothing to do until its next deadline or frame.
+
+        With ``overflow="drop"`` (realtime) the writer thread then takes what is buffered, at
+        most once per poll interval (5 ms), so that it holds the GIL while the loop waits,
+        not at a moment of its own: a loop waking at its deadline while the writer holds the
+        GIL waits for it, up to the interpreter's switch interval. A writer this is never
+        called on wakes on its own every poll interval. Otherwise a no-op; never blocks.
+        """
+        if self._drop and self._thread is not None:
+            now = time.monotonic()
+            if now >= self._next_kick:
+                self._next_kick = now + self._poll_s
+                self._kicked = True
+                self._wake.set()
+
     def message(
         self, t_ns: int, topic: str, schema: Mapping[str, Any], message: Mapping[str, Any]
     ) -> None:
@@ -1039,7 +1061,8 @@ class TraceWriter:
             if stopping and not self._backlog():
                 return
             if not batch:
-                self._wake.wait(min(self._poll_s, max(next_flush - now, 0.0)))
+                poll = _CYCLE_BACKSTOP_S if self._kicked else self._poll_s
+                self._wake.wait(min(poll, max(next_flush - now, 0.0)))
                 self._wake.clear()
 
     def _take(self) -> list[tuple[Any, ...]]:

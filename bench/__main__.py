@@ -87,10 +87,33 @@ def run(quick: bool, rt_priority: int | None = None) -> dict[str, object]:
     transport = codec.transport_floor(500 if quick else 5000, ok)
     transport["loop_latency_over_floor"] = codec.latency_ratios(results["realtime"], transport)
     results["transport_floor"] = transport
+    results["two_processes_over_transport"] = over_transport(rates, transport)
     results["wall_s"] = time.monotonic() - t0
     if not ok:
         results["cross_process_skipped"] = why
     return results
+
+
+def over_transport(
+    rates: dict[str, float | None], transport: dict[str, object]
+) -> dict[str, float] | None:
+    """Lockstep in two processes beside its transport's floor: a cycle waits for one round
+    trip over the bus (sensor set out, command back), so the direct loop's cycle plus a bare
+    python-can ping-pong's round trip (p50) is the fastest two processes could be. ``None``
+    where either was not measured."""
+    two, direct = rates.get("c_two_processes_udp_multicast"), rates.get("a_direct_calls")
+    ping = transport.get("udp_multicast_two_processes")
+    rtt = ping.get("round_trip_p50_us") if isinstance(ping, dict) else None
+    if not two or not direct or not isinstance(rtt, float):
+        return None
+    cycle_us, direct_us = 1e6 / two, 1e6 / direct
+    return {
+        "cycle_us": cycle_us,
+        "direct_cycle_us": direct_us,
+        "transport_round_trip_p50_us": rtt,
+        "floor_ratio_to_direct": (direct_us + rtt) / direct_us,
+        "ratio_to_floor": cycle_us / (direct_us + rtt),
+    }
 
 
 #: The realtime sections' loop rates, Hz.
@@ -141,6 +164,15 @@ def print_table(r: dict) -> None:
         ratio = r["loop_ratios_to_direct"][k]
         shown = "n/a" if v is None else f"{v:9.0f}"
         print(f"  {k:34} {shown:>9}  {'' if ratio is None else f'{ratio:6.2f}×'}")
+    o = r.get("two_processes_over_transport")
+    if o:
+        print(
+            f"  two processes: {o['cycle_us']:.0f} µs a cycle; the direct cycle "
+            f"({o['direct_cycle_us']:.0f} µs) + the transport's round trip (p50 "
+            f"{o['transport_round_trip_p50_us']:.0f} µs) is {o['floor_ratio_to_direct']:.2f}× "
+            f"the direct loop, the fastest two processes can be here; the loop is "
+            f"{o['ratio_to_floor']:.2f}× that"
+        )
     print("\n== where a cycle's time goes (µs per operation, median)")
     for k, v in r["hot_path_us"].items():
         print(f"  {k:40} {v['median_us']:8.2f}")

@@ -37,6 +37,20 @@ def test_bench_quick_runs_and_writes_json(tmp_path: Path) -> None:
     assert "== lockstep closed loop" in proc.stdout
 
 
+def test_two_processes_are_set_beside_the_direct_cycle_plus_a_round_trip() -> None:
+    from bench.__main__ import over_transport
+
+    rates = {"a_direct_calls": 50_000.0, "c_two_processes_udp_multicast": 5_000.0}
+    ping = {"udp_multicast_two_processes": {"round_trip_p50_us": 80.0}}
+    o = over_transport(rates, ping)
+    assert o is not None
+    # 20 µs of work + 80 µs of transport: 5× the direct loop at best; 200 µs is twice that
+    assert math.isclose(o["floor_ratio_to_direct"], 5.0)
+    assert math.isclose(o["ratio_to_floor"], 2.0)
+    assert over_transport(rates, {"udp_multicast_two_processes": {"error": "no netns"}}) is None
+    assert over_transport({**rates, "c_two_processes_udp_multicast": None}, ping) is None
+
+
 def test_bench_only_fuzz_counts_every_injected_bad_frame(tmp_path: Path) -> None:
     """`hilcan bench --only fuzz`: 10^4 random frames into a running loop, no crash, and each
     node's counted drops equal the bad frames injected, reason by reason."""

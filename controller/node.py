@@ -64,6 +64,14 @@ _TIMELINE_SCHEMA = {
 }
 #: Realtime: at most this many frames are drained at once (a flood cannot hold a cycle).
 MAX_DRAIN = 1024
+#: Realtime, where the bus can poll (:class:`~can_bridge.rawudp.RawUdpMulticastBus`'s
+#: ``spin_s``): the controller sleeps until this long before its next sensor set is due (the
+#: last set's arrival + one period), then polls the bus for it, so that the set is read by a
+#: core already awake: a core woken from idle costs a virtual machine 50–150 µs, and more
+#: after the longer idle of a slower rate.
+SET_SPIN_BEFORE_S = 0.0002
+#: ... polling until this long after the set was due; then it sleeps again.
+SET_SPIN_AFTER_S = 0.0003
 
 
 class Status(enum.StrEnum):
@@ -186,6 +194,9 @@ class ControllerNode:
         self.realtime = realtime
         self.rt_priority = rt_priority
         self._timeline = realtime and trace is not None  # the per-cycle timeline is recorded
+        self._polls = realtime and hasattr(bus, "spin_s")  # polls for its sets (_recv_set)
+        self._period_ns = round(dt_s * 1e9)
+        self._next_set_ns = 0  # realtime: when the next sensor set is due (monotonic; 0: unknown)
         self._sensor_ids = {protocol.message(m).arbitration_id for m in self._sensor_messages}
         self._later: Counter[int] = Counter()  # sensor frames still waiting in this batch
         # a complete set held back to the end of its batch: (cycle, parts, read at ns)
@@ -386,6 +397,8 @@ class ControllerNode:
 
     def _act(self, cycle: int, parts: dict[str, dict[str, float]] | None, rx_ns: int = 0) -> None:
         self._set_rx_ns = rx_ns
+        if rx_ns:
+            self._next_set_ns = rx_ns + self._period_ns
         if parts is None:
             self._step_invalid(cycle)
         else:
@@ -475,7 +488,8 @@ class ControllerNode:
             while not self._stop.is_set():
                 if self.max_cycles is not None and self.stats.cycles >= self.max_cycles:
                     break
-                msg = self.bus.recv(timeout=min(self.sensor_timeout_s, 0.05))
+                timeout = min(self.sensor_timeout_s, 0.05)
+                msg = self._recv_set(timeout) if self._polls else self.bus.recv(timeout=timeout)
                 now = time.monotonic()
                 if msg is not None:
                     if self.realtime:
@@ -500,6 +514,30 @@ class ControllerNode:
         finally:
             self.finish()
         return self.stats
+
+    def _recv_set(self, timeout: float) -> can.Message | None:
+        """Realtime, on a bus that can poll: the next frame, slept for until
+        :data:`SET_SPIN_BEFORE_S` before the next sensor set is due and polled for from then
+        (until :data:`SET_SPIN_AFTER_S` after); a frame that comes earlier is read at once,
+        and with no set due (none yet, or overdue) it is waited for as on any bus."""
+        bus = self.bus
+        due, now = self._next_set_ns, time.monotonic_ns()
+        until = due + round(SET_SPIN_AFTER_S * 1e9)
+        if due == 0 or now >= until:
+            bus.spin_s = 0.0  # type: ignore[attr-defined]
+            return bus.recv(timeout=timeout)
+        asleep_ns = due - round(SET_SPIN_BEFORE_S * 1e9) - now
+        if asleep_ns > 0:
+            bus.spin_s = 0.0  # type: ignore[attr-defined]
+            if asleep_ns >= timeout * 1e9:  # the loop's own checks first; back here after
+                return bus.recv(timeout=timeout)
+            msg = bus.recv(timeout=asleep_ns / 1e9)
+            if msg is not None:
+                return msg
+            now = time.monotonic_ns()
+        window = SET_SPIN_BEFORE_S + SET_SPIN_AFTER_S  # (a receive that woke early polls no longer)
+        bus.spin_s = min(max(until - now, 0) / 1e9, window)  # type: ignore[attr-defined]
+        return bus.recv(timeout=timeout)
 
     def serve(self) -> None:
         """Lockstep in the bridge's thread: handle every frame received so far, at once.

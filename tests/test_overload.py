@@ -15,6 +15,7 @@ import shutil
 import subprocess
 import sys
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -287,3 +288,53 @@ def test_a_controller_behind_acts_once_on_the_newest_set() -> None:
         assert not stats.drops  # every frame checked and accepted: E2E counters in step
         if realtime_mode:
             assert len(stats.cost.samples_ns) == 1
+
+
+class _PollingBus(can.BusABC):
+    """A bus that can poll (``spin_s``, as RawUdpMulticastBus) and records each receive's
+    poll window and timeout; nothing ever arrives."""
+
+    def __init__(self) -> None:
+        super().__init__(channel="polling")
+        self.spin_s = 0.0
+        self.calls: list[tuple[float, float | None]] = []
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        pass
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:  # type: ignore[override]
+        self.calls.append((self.spin_s, timeout))
+        return None
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return self.recv(timeout), False
+
+
+def test_a_realtime_controller_polls_for_its_next_set_from_just_before_it_is_due() -> None:
+    """Sleeps until SET_SPIN_BEFORE_S before the set is due (the last set's arrival + a
+    period), then polls until SET_SPIN_AFTER_S after it; with no set due (none yet, or
+    overdue) it waits as on any bus, without polling."""
+    from controller import node as cnode
+
+    scenario = realtime(300.0, 1.0)
+    bus = _PollingBus()
+    node = ControllerNode(
+        load_protocol("stick_cylinder"), bus, make_app(scenario), dt_s=scenario.dt_s,
+        realtime=True,
+    )  # fmt: skip
+    node._act(0, None, rx_ns=time.monotonic_ns())  # a set read now: the next in one period
+    window = cnode.SET_SPIN_BEFORE_S + cnode.SET_SPIN_AFTER_S
+    bus.calls.clear()
+    assert node._recv_set(0.05) is None
+    (spin0, asleep), (spin1, timeout) = bus.calls
+    assert spin0 == 0.0
+    assert asleep is not None
+    assert scenario.dt_s - cnode.SET_SPIN_BEFORE_S - 0.002 < asleep <= scenario.dt_s
+    assert 0.0 < spin1 <= window
+    assert timeout == 0.05
+    for due in (0, time.monotonic_ns() - 1_000_000):  # unknown, overdue
+        node._next_set_ns = due
+        bus.calls.clear()
+        node._recv_set(0.05)
+        assert bus.calls == [(0.0, 0.05)]
+    bus.shutdown()

@@ -427,13 +427,11 @@ class ControllerNode:
             parts = {m: parts[m] for m in self._app_messages}
         out = self.app.step(self.tick, parts)
         law_done_ns = time.monotonic_ns()
-        ok = out.ok
-        self._send_command(cycle, out.command if ok else None)
-        if self._timeline:
-            self._record_timeline(cycle, law_done_ns)
-        status, reason = (Status.OK, "NONE") if ok else (Status.FAULT, "SENSOR_INVALID")
-        if status is not self.status or reason != self.fault_reason:  # (_set_status's own test)
-            self._set_status(status, reason)
+        self._send_command(cycle, out.command if out.ok else None)
+        self._record_timeline(cycle, law_done_ns)
+        self._set_status(
+            Status.OK if out.ok else Status.FAULT, "NONE" if out.ok else "SENSOR_INVALID"
+        )
         self.stats.cycles += 1
         if self.trace is not None:
             self.trace.record(

@@ -22,11 +22,13 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 
 from fmpy import calloc, extract, free, read_model_description
 from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import (
     FMU2Slave,
+    fmi2Boolean,
     fmi2CallbackAllocateMemoryTYPE,
     fmi2CallbackFreeMemoryTYPE,
     fmi2CallbackFunctions,
@@ -45,6 +47,23 @@ log = logging.getLogger(__name__)
 
 _WARNING = 1  # fmi2Warning: anything above it is a failure
 _STATUS = {0: "OK", 1: "Warning", 2: "Discard", 3: "Error", 4: "Fatal", 5: "Pending"}
+
+
+#: The per-step FMI calls keep the GIL (``ctypes.PYFUNCTYPE``): they take microseconds, and a
+#: plain ctypes call releases the GIL around each, which hands the loop's thread over to any
+#: other thread waiting for it (a trace's writer thread) several times a cycle.
+#: ``fmi2DoStep(c, t, h, noSetFMUStatePriorCommunicationPoint)``, its arguments converted:
+_DO_STEP = ctypes.PYFUNCTYPE(
+    ctypes.c_int, ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int
+)
+#: ``fmi2SetReal``/``fmi2GetReal``/``fmi2GetBoolean(c, vr[], nvr, value[])``: called with
+#: ctypes objects made once (the instance, the arrays, their lengths), so unconverted.
+_ARRAY_CALL = ctypes.PYFUNCTYPE(ctypes.c_int)
+
+
+def _holding_gil(function: Any, prototype: Any) -> Any:
+    """``function`` (a symbol of a loaded library) as ``prototype``, which keeps the GIL."""
+    return prototype(ctypes.cast(function, ctypes.c_void_p).value)
 
 
 def read_description(fmu: str | Path) -> ModelDescription:
@@ -332,12 +351,11 @@ class PlantInstance:
     def _prepare_fast_path(self) -> None:
         lib = self._slave.dll
         self._comp = self._slave.component
-        self._set_real = lib.fmi2SetReal
-        self._do_step = lib.fmi2DoStep
-        self._get_real = lib.fmi2GetReal
-        self._get_bool = lib.fmi2GetBoolean
-        self._do_step.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int]
-        self._do_step.restype = ctypes.c_int
+        self._c_comp = ctypes.c_void_p(self._comp)
+        self._set_real = _holding_gil(lib.fmi2SetReal, _ARRAY_CALL)
+        self._do_step = _holding_gil(lib.fmi2DoStep, _DO_STEP)
+        self._get_real = _holding_gil(lib.fmi2GetReal, _ARRAY_CALL)
+        self._get_bool = _holding_gil(lib.fmi2GetBoolean, _ARRAY_CALL)
         for name in self.input_names:
             if self._vars[name].type != "Real":
                 raise ConfigError(f"{self.fmu}: input {name} must be Real")
@@ -346,6 +364,7 @@ class PlantInstance:
             *[self._vars[n].valueReference for n in self.input_names]
         )
         self._in_val = (fmi2Real * n_in)()
+        self._n_in = ctypes.c_size_t(n_in)
         real_out = [n for n in self.output_names if self._vars[n].type == "Real"]
         bool_out = [n for n in self.output_names if self._vars[n].type == "Boolean"]
         other = set(self.output_names) - set(real_out) - set(bool_out)
@@ -357,16 +376,18 @@ class PlantInstance:
             *[self._vars[n].valueReference for n in real_out]
         )
         self._out_val = (fmi2Real * len(real_out))()
+        self._n_real = ctypes.c_size_t(len(real_out))
         self._bool_vr = (fmi2ValueReference * len(bool_out))(
             *[self._vars[n].valueReference for n in bool_out]
         )
-        self._bool_val = (ctypes.c_int * len(bool_out))()
+        self._bool_val = (fmi2Boolean * len(bool_out))()
+        self._n_bool = ctypes.c_size_t(len(bool_out))
         self._only_real = not bool_out and self._real_pos == list(range(len(real_out)))
         # outputs() reads the reals, then the Booleans, and puts them in outputs order
         order = [0] * len(self.output_names)
         for k, pos in enumerate(self._real_pos + self._bool_pos):
             order[pos] = k
-        self._gather = operator.itemgetter(*order) if len(order) > 1 else None
+        self._gather = operator.itemgetter(*order) if order != list(range(len(order))) else None
 
     @property
     def time_s(self) -> float:
@@ -379,7 +400,7 @@ class PlantInstance:
         buf = self._in_val
         for n, value in enumerate(values):
             buf[n] = value
-        status = self._set_real(self._comp, self._in_vr, len(buf), buf)
+        status = self._set_real(self._c_comp, self._in_vr, self._n_in, buf)
         if status > _WARNING:
             raise self._fail("fmi2SetReal", status)
 
@@ -420,17 +441,18 @@ class PlantInstance:
 
     def outputs(self) -> list[float]:
         """Every output (in ``outputs`` order) as floats; Booleans as 0.0/1.0."""
-        status = self._get_real(self._comp, self._out_vr, len(self._out_val), self._out_val)
+        status = self._get_real(self._c_comp, self._out_vr, self._n_real, self._out_val)
         if status > _WARNING:
             raise self._fail("fmi2GetReal", status)
         values = self._out_val[:]
         if self._only_real:
             return values
         if self._bool_pos:
-            status = self._get_bool(self._comp, self._bool_vr, len(self._bool_val), self._bool_val)
+            status = self._get_bool(self._c_comp, self._bool_vr, self._n_bool, self._bool_val)
             if status > _WARNING:
                 raise self._fail("fmi2GetBoolean", status)
-            values += [0.0 if b == fmi2False else 1.0 for b in self._bool_val[:]]
+            for b in self._bool_val:
+                values.append(0.0 if b == fmi2False else 1.0)
         return values if self._gather is None else list(self._gather(values))
 
     # ---- life cycle -------------------------------------------------------

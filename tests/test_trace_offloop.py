@@ -312,3 +312,31 @@ def test_wait_ready_returns_once_the_writer_process_has_started(tmp_path: Path) 
         assert trace.wait_ready(timeout_s=0.0)
     with TraceWriter(tmp_path / "c.mcap", writer="thread") as trace:
         assert trace.wait_ready(timeout_s=0.0)  # no process to wait for
+
+
+def test_a_batch_larger_than_the_pipe_reaches_the_writer_process_whole() -> None:
+    """The batch to the writer process goes in one writev; one larger than the pipe holds
+    (here the default 64 KiB, the reader slow to start) still arrives whole and in order."""
+    import os
+    import threading
+
+    from can_bridge.trace.writer import _write_all
+
+    read_fd, write_fd = os.pipe()
+    head, data = b"HEAD", bytes(range(256)) * 1024  # 256 KiB behind a 4-byte head
+    got = bytearray()
+
+    def reader() -> None:
+        time.sleep(0.05)  # the writer fills the pipe and waits
+        while chunk := os.read(read_fd, 1 << 16):
+            got.extend(chunk)
+
+    t = threading.Thread(target=reader)
+    t.start()
+    try:
+        _write_all(write_fd, head, data)
+    finally:
+        os.close(write_fd)
+        t.join(10)
+        os.close(read_fd)
+    assert bytes(got) == head + data

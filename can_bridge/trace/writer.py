@@ -61,6 +61,7 @@ Memory does not grow with the recording: see :mod:`can_bridge.trace._mcapwrite`.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import logging
 import math
@@ -139,10 +140,25 @@ _YIELD_S = 1e-5
 _KIND_CODES = {"number": ord("n"), "integer": ord("i"), "boolean": ord("b"), "string": ord("s")}
 #: Frame header of a pickled batch sent to the writer process.
 _LENGTH = struct.Struct("<I")
+#: The pipe to the writer process, bytes (Linux ``F_SETPIPE_SZ``; 1 MiB is the default
+#: ``/proc/sys/fs/pipe-max-size``): a batch goes in one write that does not wait for the
+#: reader. Each write releases the GIL and must take it back, and in a lockstep loop that
+#: never releases it on its own that costs the loop a hand-over (tens of µs here) each time.
+_PIPE_BYTES = 1 << 20
 #: How long wait_ready() waits for the writer process to start (s).
 _READY_S = 10.0
 #: How long close() waits for the writer process to finish the file (s).
 _PROCESS_EXIT_S = 120.0
+
+
+def _write_all(fd: int, head: bytes, data: bytes) -> None:
+    """Write ``head`` then ``data`` to ``fd`` (a blocking pipe): one ``writev`` while they fit."""
+    sent = os.writev(fd, (head, data))
+    total = len(head) + len(data)
+    if sent < total:
+        rest = memoryview(head + data)[sent:]
+        while rest:
+            rest = rest[os.write(fd, rest) :]
 
 
 @dataclass
@@ -243,6 +259,7 @@ class TraceWriter:
         self._receive = clock == "receive"
         self.flush_interval_s = flush_interval_s
         self._process: subprocess.Popen[bytes] | None = None
+        self._pipe = -1  # the writer process's stdin
         self._ready = False  # the writer process has said it started
         self._sink: Sink | None = None
         self._flushed: set[int] = set()
@@ -370,6 +387,10 @@ class TraceWriter:
             raise TraceError(f"{self.path}: cannot start the trace writer: {exc}") from exc
         finally:
             os.close(fd)
+        assert self._process.stdin is not None
+        self._pipe = self._process.stdin.fileno()
+        with contextlib.suppress(OSError, AttributeError):  # Linux: a batch in one write
+            fcntl.fcntl(self._pipe, fcntl.F_SETPIPE_SZ, _PIPE_BYTES)
 
     @classmethod
     def for_mode(cls, path: str | Path, mode: str, **kwargs: Any) -> TraceWriter:
@@ -1082,9 +1103,7 @@ class TraceWriter:
         try:
             if self._process is not None:
                 data = pickle.dumps(batch, protocol=pickle.HIGHEST_PROTOCOL)
-                assert self._process.stdin is not None
-                self._process.stdin.write(_LENGTH.pack(len(data)) + data)
-                self._process.stdin.flush()
+                _write_all(self._pipe, _LENGTH.pack(len(data)), data)
             else:
                 assert self._sink is not None
                 pause = _pause if self._drop and self._thread is not None else None

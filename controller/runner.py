@@ -38,6 +38,7 @@ def controller_session(
     idle_exit_s: float | None = None,
     rt_priority: int | None = None,
     trace_writer: Literal["thread", "process"] = "process",
+    wait_for_writer: bool = True,
 ) -> Iterator[ControllerNode]:
     """The controller node on its bus and trace, for one run: yields the node (run it with
     :meth:`~ControllerNode.run`, or serve it from the bridge's thread with
@@ -47,6 +48,9 @@ def controller_session(
     scenario. A realtime scenario runs the node's overload policy and real-time
     hygiene (``rt_priority``: the SCHED_FIFO priority to ask for, ``None`` for none).
     ``trace_writer`` is the trace's writer (:class:`TraceWriter`'s ``writer``).
+    ``wait_for_writer=False``: the node is yielded without waiting for its trace's writer
+    process to start; the caller waits (``node.trace.wait_ready()``) before the loop, e.g.
+    once the bridge is set up beside it, so that the two writers start together.
     """
     protocol = secure_protocol(load_protocol(scenario.protocol_source), scenario.security)
     app = make_app(scenario)
@@ -75,7 +79,7 @@ def controller_session(
             realtime=scenario.run.mode.value == "realtime",
             rt_priority=rt_priority,
         )
-        if io.trace is not None:
+        if io.trace is not None and wait_for_writer:
             io.trace.wait_ready()  # its writer's start-up is set-up, not the loop's time
         yield node
         node.finish()

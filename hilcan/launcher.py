@@ -40,6 +40,7 @@ from can_bridge.rogue import RogueThread, needs_rogue
 from can_bridge.runner import prepare, run_bridge
 from can_bridge.scenario import Scenario
 from can_bridge.trace import MergeReport, merge
+from controller.node import ControllerNode
 from controller.runner import controller_session, run_controller
 from hilcan import __version__
 from hilcan.errors import ConfigError, HilcanError
@@ -317,6 +318,7 @@ def _run_one_thread(
             max_cycles=scenario.n_ticks,
             sensor_timeout_s=_sensor_timeout(scenario, lockstep_wait_s),
             trace_writer=trace_writer,
+            wait_for_writer=False,  # its writer process starts while the bridge sets up
         ) as controller:
             bridge_bus.server = controller.serve
             stats = run_bridge(
@@ -327,6 +329,7 @@ def _run_one_thread(
                 progress=Progress("run", scenario.dt_s) if show_progress else None,
                 open_plant=open_plant,
                 trace_writer=trace_writer,
+                on_ready=lambda _bridge: _writer_started(controller),
             )
         result.bridge = stats.as_dict()
         result.controller = controller.stats.as_dict()
@@ -334,6 +337,13 @@ def _run_one_thread(
         bridge_bus.shutdown()
         controller_bus.shutdown()
     return result
+
+
+def _writer_started(controller: ControllerNode) -> None:
+    """Before the one-thread loop: wait for the controller's trace writer to have started
+    (the bridge has waited for its own)."""
+    if controller.trace is not None:
+        controller.trace.wait_ready()
 
 
 def _sensor_timeout(scenario: Scenario, lockstep_wait_s: float) -> float:

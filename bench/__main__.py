@@ -75,7 +75,7 @@ def run(quick: bool, rt_priority: int | None = None) -> dict[str, object]:
     }
     results["hot_path_us"] = sections.hot_path(calls, repeats)
     say("3/7 recording overhead ...")
-    results["recording"] = sections.recording_overhead(duration)
+    results["recording"] = sections.recording_overhead(duration, 2 if quick else 5)
     say("4/7 realtime at 300 Hz and 1 kHz, each beside the machine's floor (cyclictest) ...")
     results["realtime"] = realtime_beside_floor(RT_RATES_HZ, rt_duration, rt_priority)
     say("5/7 bus load ...")
@@ -176,8 +176,7 @@ def print_table(r: dict) -> None:
     print("\n== where a cycle's time goes (µs per operation, median)")
     for k, v in r["hot_path_us"].items():
         print(f"  {k:40} {v['median_us']:8.2f}")
-    print("\n== MCAP recording (two processes)")
-    print("  " + ", ".join(f"{k} {_fmt(v)}" for k, v in r["recording"].items()))
+    sections.print_recording(r["recording"])
     print_realtime(r["realtime"])
     print("\n== bus load (worst-case stuffing)")
     for name, loads in r["bus_load"]["load"].items():

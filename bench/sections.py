@@ -9,10 +9,13 @@ from __future__ import annotations
 import json
 import math
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import can
 import cantools
@@ -181,25 +184,70 @@ def hot_path(calls: int, repeats: int) -> dict[str, dict[str, float]]:
 # ---- 3. what recording costs ---------------------------------------------------------
 
 
-def recording_overhead(duration_s: float) -> dict[str, object]:
-    """Two processes over udp_multicast, with and without the MCAP trace."""
+def recording_overhead(duration_s: float, rounds: int = 3) -> dict[str, object]:
+    """What the MCAP trace costs the lockstep loop: in one thread (as the default ``hilcan
+    run``) and in two processes over udp_multicast (where a private network namespace can be
+    made), each with and without the trace, alternated ``rounds`` times with the order
+    swapped each round (a shared machine's speed drifts; one pair of runs here differed by
+    up to 1.6× from the next). Per setting: every sample, the median and the best (the run
+    least disturbed), and the slowdown of the medians and of the bests."""
+    from bench.loop import one_thread_rate
+
+    scenario = with_overrides(load_scenario("pulsed"), duration_s=duration_s)
     ok, why = cross_process_available()
-    if not ok:
-        return {"skipped": why}
-    rates = {}
-    with tempfile.TemporaryDirectory() as tmp:
-        for traced in (True, False):
+
+    def two_processes(traced: bool) -> float:
+        with tempfile.TemporaryDirectory() as tmp:
             stats = _run_in_netns(
                 Path(tmp) / "r.mcap", f"duration_s={duration_s!r}", f"record={traced}", 600
             )
-            if "error" in stats:
-                return stats
-            rates["traced" if traced else "untraced"] = stats["cycles_per_s"]
-    return {
-        "cycles_per_s_traced": rates["traced"],
-        "cycles_per_s_untraced": rates["untraced"],
-        "trace_slowdown": rates["untraced"] / rates["traced"],
+        if "error" in stats:
+            raise RuntimeError(stats["error"])
+        return float(stats["cycles_per_s"])
+
+    settings: dict[str, Callable[[bool], float]] = {
+        "one_thread": lambda traced: one_thread_rate(scenario, traced),
     }
+    if ok:
+        settings["two_processes_udp_multicast"] = two_processes
+    out: dict[str, object] = {"rounds": rounds, "duration_s": duration_s}
+    for name, rate in settings.items():
+        samples: dict[str, list[float]] = {"traced": [], "untraced": []}
+        try:
+            for i in range(rounds):
+                for traced in (True, False) if i % 2 == 0 else (False, True):
+                    samples["traced" if traced else "untraced"].append(rate(traced))
+        except RuntimeError as exc:
+            out[name] = {"error": str(exc)[-2000:]}
+            continue
+        median = {k: statistics.median(v) for k, v in samples.items()}
+        best = {k: max(v) for k, v in samples.items()}
+        out[name] = {
+            "cycles_per_s": samples,
+            "median_cycles_per_s": median,
+            "best_cycles_per_s": best,
+            "trace_slowdown_median": median["untraced"] / median["traced"],
+            "trace_slowdown_best": best["untraced"] / best["traced"],
+        }
+    if not ok:
+        out["two_processes_udp_multicast"] = {"skipped": why}
+    return out
+
+
+def print_recording(r: dict[str, Any]) -> None:
+    """The lines of :func:`recording_overhead`'s result."""
+    print(f"\n== MCAP recording (lockstep; {r['rounds']} alternated rounds of each)")
+    for name in ("one_thread", "two_processes_udp_multicast"):
+        x = r.get(name, {})
+        if "trace_slowdown_median" not in x:
+            print(f"  {name:28} {x.get('skipped') or x.get('error', 'n/a')}")
+            continue
+        m = x["median_cycles_per_s"]
+        print(
+            f"  {name:28} untraced {m['untraced']:7.0f}  traced {m['traced']:7.0f} cycles/s "
+            f"(median): the trace slows the loop by {x['trace_slowdown_median'] - 1:+.1%} "
+            f"(best runs: {x['trace_slowdown_best'] - 1:+.1%})"
+        )
 
 
 # ---- 4. realtime mode ------------------------------------------------------------------

@@ -34,6 +34,10 @@ def test_bench_quick_runs_and_writes_json(tmp_path: Path) -> None:
     ):
         assert key in data, key
     assert data["loop_cycles_per_s"]["a_direct_calls"] > 0
+    one = data["recording"]["one_thread"]  # each setting alternated, traced and untraced
+    assert len(one["cycles_per_s"]["traced"]) == len(one["cycles_per_s"]["untraced"]) == 2
+    assert 0.5 < one["trace_slowdown_median"] < 5.0
+    assert "== MCAP recording (lockstep; 2 alternated rounds of each)" in proc.stdout
     assert "== lockstep closed loop" in proc.stdout
 
 

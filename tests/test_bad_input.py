@@ -19,6 +19,7 @@ import sys
 import zipfile
 from pathlib import Path
 
+import plain_mcap
 import pytest
 from mcap.reader import make_reader
 
@@ -516,10 +517,8 @@ def test_the_trace_of_a_failed_run_keeps_every_frame_up_to_the_failure(failed_ru
     with open(out, "rb") as f:  # the mcap library itself reads it, summary and all
         reader = make_reader(f)
         assert reader.get_summary() is not None
-        frames = [
-            json.loads(m.data) for _, c, m in reader.iter_messages() if c.topic == FRAMES_TOPIC
-        ]
-        events = [json.loads(m.data) for _, c, m in reader.iter_messages(topics=["/events"])]
+    frames = [d for _, _, _, d in plain_mcap.messages(out, [FRAMES_TOPIC])]
+    events = [d for _, _, _, d in plain_mcap.messages(out, ["/events"])]
     sent = {(f["node"], f["direction"]): 0 for f in frames}
     for f in frames:
         sent[(f["node"], f["direction"])] += 1
@@ -561,8 +560,9 @@ def _damaged_traces(tmp_path: Path) -> dict[str, tuple[Path, str]]:
         "empty": b"",
         "garbage": BINARY,
         "missing": None,
-        # valid MCAP framing, one message's JSON broken: the error names that frame
-        "bad frame": plain.replace(b"171,171", b"171;171", 1),
+        # valid MCAP framing, one protobuf message broken (frame 50's data field, 5, given
+        # wire type 7, which protobuf does not have): the error names that frame
+        "bad frame": plain.replace(b"\x2a\x08" + b"\xab" * 8, b"\x2f\x08" + b"\xab" * 8, 1),
     }
     with open(good, "rb") as f:  # bytes flipped inside the compressed chunk
         chunk = make_reader(f).get_summary().chunk_indexes[0]
@@ -576,7 +576,9 @@ def _damaged_traces(tmp_path: Path) -> dict[str, tuple[Path, str]]:
         "empty": "the MCAP file is truncated",
         "garbage": "not an MCAP file",
         "missing": "no such trace file",
-        "bad frame": f"{FRAMES_TOPIC}: message at 50000000 ns is not JSON",
+        "bad frame": (
+            f"{FRAMES_TOPIC}: message at 50000000 ns is not a hilcan.CanFrame protobuf message"
+        ),
         "damaged chunk": "damaged MCAP file",
     }
     out = {}
@@ -597,7 +599,8 @@ def test_a_corrupt_or_truncated_trace_is_one_error_naming_it(tmp_path, capsys) -
         ):
             err = hilcan(capsys, *argv)
             assert f"{path}: " in err, (case, argv, err)
-            if case != "damaged chunk" or "JSON" not in err:  # a flip may leave valid zstd
+            # a flip may leave valid zstd, and a message that does not parse
+            if case != "damaged chunk" or "protobuf message" not in err:
                 assert expect in err, (case, argv, err)
     truncated = _damaged_traces(tmp_path)["truncated"][0]
     assert "hilcan trace recover" in hilcan(capsys, "trace", "info", truncated)

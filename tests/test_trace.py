@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import plain_mcap
 import pytest
 from mcap.reader import make_reader
 
@@ -159,7 +160,14 @@ def test_round_trip_through_trace_reader(sample: Path) -> None:
     assert attachments["dig.toml"].media_type == "application/toml"
 
 
-def test_plain_mcap_reader_sees_valid_json_with_schemas(sample: Path) -> None:
+def test_plain_mcap_reader_decodes_every_message_by_its_schema(sample: Path) -> None:
+    """The mcap library (with mcap-protobuf-support for the protobuf channels, as Foxglove
+    reads them) decodes every message; each matches the JSON schema of its topic's JSON
+    form (for a protobuf channel: the schema hilcan would write for it in JSON)."""
+    from google.protobuf import descriptor_pb2
+
+    from can_bridge.trace import _proto, _schema
+
     try:
         import jsonschema  # not a dependency; used when present
     except ImportError:
@@ -173,33 +181,51 @@ def test_plain_mcap_reader_sees_valid_json_with_schemas(sample: Path) -> None:
         assert summary.chunk_indexes, "no chunk index"
         assert all(index.message_index_offsets for index in summary.chunk_indexes)
         assert {index.compression for index in summary.chunk_indexes} <= {"zstd", "lz4"}
-        assert {c.message_encoding for c in summary.channels.values()} == {"json"}
-        assert {s.encoding for s in summary.schemas.values()} == {"jsonschema"}
+        encodings = {c.topic: c.message_encoding for c in summary.channels.values()}
+        # the hot channels are protobuf; the events' free-form detail stays JSON
+        assert encodings == {
+            FRAMES_TOPIC: "protobuf",
+            TRUTH_TOPIC: "protobuf",
+            INTERNALS_TOPIC: "protobuf",
+            "/can/decoded/Sensors": "protobuf",
+            EVENTS_TOPIC: "json",
+        }
         assert len(summary.attachment_indexes) == 2
         assert len(summary.metadata_indexes) == 2  # "run" and the clock
         assert reader.get_header().library.startswith("hilcan ")
         (clock,) = (m for m in reader.iter_metadata() if m.name == CLOCK_METADATA)
         anchor = int(clock.metadata["anchor_ns"])
         assert abs(anchor - time.time_ns()) < 600e9, "the anchor is the wall clock at start"
-        count = 0
-        validators: dict[int, Any] = {}
-        for schema, channel, message in reader.iter_messages():
-            assert schema is not None, channel.topic
-            decoded = json.loads(message.data)
-            json_schema = json.loads(schema.data)
-            check_schema(decoded, json_schema, channel.topic)
-            if jsonschema is not None:
-                if schema.id not in validators:
-                    validators[schema.id] = jsonschema.validators.validator_for(json_schema)(
-                        json_schema
-                    )
-                validators[schema.id].validate(decoded)
-            stamp = decoded["timestamp"]
-            # plant time in the payload and the publish time; log time = anchor + plant time
-            assert stamp["sec"] * 1_000_000_000 + stamp["nsec"] == message.publish_time
-            assert message.log_time == anchor + message.publish_time
-            count += 1
-        assert count == 5 * N + 1
+    schemas: dict[int, dict[str, Any]] = {}
+    count = 0
+    for schema, channel, message, decoded in plain_mcap.messages(sample):
+        assert schema is not None, channel.topic
+        if schema.id not in schemas:
+            if schema.encoding == "protobuf":
+                files = descriptor_pb2.FileDescriptorSet.FromString(schema.data)
+                names = [f.name for f in files.file]
+                assert "google/protobuf/timestamp.proto" in names, names
+                fields = _proto.record_fields(schema.name, schema.data)
+                schemas[schema.id] = (
+                    _schema.FRAME_SCHEMA
+                    if schema.name == "hilcan.CanFrame"
+                    else _schema.record_schema(schema.name, fields or {})
+                )
+            else:
+                assert schema.encoding == "jsonschema"
+                schemas[schema.id] = json.loads(schema.data)
+        json_schema = schemas[schema.id]
+        check_schema(decoded, json_schema, channel.topic)
+        if jsonschema is not None:
+            jsonschema.validators.validator_for(json_schema)(json_schema).validate(decoded)
+        stamp = decoded["timestamp"]
+        # plant time in the payload and the publish time; log time = anchor + plant time
+        assert stamp["sec"] * 1_000_000_000 + stamp["nsec"] == message.publish_time
+        assert message.log_time == anchor + message.publish_time
+        count += 1
+    assert count == 5 * N + 1
+    with open(sample, "rb") as f:
+        reader = make_reader(f)
         assert {m.name for m in reader.iter_metadata()} == {"run", CLOCK_METADATA}
         assert {a.name for a in reader.iter_attachments()} == {"excavator.dbc", "dig.toml"}
 

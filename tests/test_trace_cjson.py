@@ -1,8 +1,9 @@
-"""The trace's compiled JSON (``hc_json.h``) against its Python path, and the loop's row call.
+"""The trace's compiled encoders against their Python path, and the loop's row call.
 
-The writer process encodes frames and records of a known shape with the compiled codec's
-``json_record`` and ``json_frame``; they must give the bytes the Python path gives, or None
-where they are not certain to (the Python path then decides).
+The writer process encodes a JSON channel's records of a known shape with the compiled
+codec's ``json_record`` (``hc_json.h``), and the loop's blocks with ``append_block``
+(``hc_mcapblock.h``: protobuf frames and records, ``hc_proto.h``); they must give the bytes
+the Python path gives, or leave the record to it where they are not certain to.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import struct
 from pathlib import Path
 from types import MappingProxyType
 
+import plain_mcap
 import pytest
 from mcap.reader import make_reader
 
@@ -67,7 +69,7 @@ def _value(rng: random.Random, kind: type) -> object:
 @pytest.mark.skipif(COMPILED is None, reason="the compiled codec is not built")
 def test_compiled_records_are_the_python_paths_bytes() -> None:
     assert COMPILED is not None
-    json_record, _ = COMPILED
+    json_record = COMPILED
     rng = random.Random(20261224)
     checked = nones = 0
     for _ in range(5000):
@@ -93,7 +95,7 @@ def test_compiled_records_are_the_python_paths_bytes() -> None:
 @pytest.mark.skipif(COMPILED is None, reason="the compiled codec is not built")
 def test_compiled_records_answer_none_where_the_shape_differs() -> None:
     assert COMPILED is not None
-    json_record, _ = COMPILED
+    json_record = COMPILED
     shape = compiled_shape(("a", "b"), (float, int))
     assert (
         json_record(*shape, 1, 2, {"a": 1.5, "b": 2})
@@ -108,24 +110,6 @@ def test_compiled_records_answer_none_where_the_shape_differs() -> None:
     assert json_record(*shape, 1, 2, {"a": float("nan"), "b": 2}) is None
     with pytest.raises(TypeError):
         json_record(*shape, 1.0, 2, {"a": 1.5, "b": 2})  # time stamps are integers
-
-
-@pytest.mark.skipif(COMPILED is None, reason="the compiled codec is not built")
-def test_compiled_frames_are_the_python_paths_bytes() -> None:
-    assert COMPILED is not None
-    _, json_frame = COMPILED
-    rng = random.Random(7)
-    for _ in range(3000):
-        args = (
-            rng.randrange(2**33),
-            rng.randrange(10**9),
-            rng.randrange(2**29),
-            rng.random() < 0.5,
-            rng.randbytes(rng.randrange(65)),
-            rng.choice(["rx", "tx"]),
-            json.dumps(_text(rng)),
-        )
-        assert json_frame(*args) == _sink.frame_json(*args)
 
 
 def _items() -> list[tuple[object, ...]]:
@@ -356,12 +340,12 @@ def test_the_compiled_buffer_keeps_the_order_of_calls_across_threads(tmp_path: P
         for t in threads:
             t.join()
     seen: dict[str, list[int]] = {"a": [], "b": []}
-    with open(path, "rb") as f:  # in the file's order, not sorted by time
-        for _, channel, message in make_reader(f).iter_messages(log_time_order=False):
-            if channel.topic == "/can/frames":
-                seen[json.loads(message.data)["node"]].append(message.publish_time)
-            else:
-                seen[channel.topic[1:]].append(message.publish_time)
+    # in the file's order, not sorted by time
+    for _, channel, message, decoded in plain_mcap.messages(path, log_time_order=False):
+        if channel.topic == "/can/frames":
+            seen[decoded["node"]].append(message.publish_time)
+        else:
+            seen[channel.topic[1:]].append(message.publish_time)
     for node in ("a", "b"):
         times = seen[node]
         assert len(times) == 3000 + 300

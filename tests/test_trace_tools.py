@@ -11,6 +11,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 
 from can_bridge.bus import BusConfig
 from can_bridge.trace import FRAMES_TOPIC, INTERNALS_TOPIC, TRUTH_TOPIC, TraceReader, plots
@@ -47,9 +48,15 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     other = d / "sinusoid_kp60.toml"
     other.write_text(text.replace("[controller]\n", "[controller]\nkp_v_per_m = 60.0\n", 1))
     out["sinusoid_kp60"] = _run(other, RUNS["sinusoid"][1], d / "sinusoid_kp60.mcap")
+    # the longest run cut in the middle of its last chunk: what a killed writer leaves
     truncated = d / "truncated.mcap"
-    data = out["pulsed"].read_bytes()
-    truncated.write_bytes(data[: len(data) * 2 // 3])
+    with open(out["position"], "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    assert len(summary.chunk_indexes) >= 2
+    last = summary.chunk_indexes[-1]
+    data = out["position"].read_bytes()
+    truncated.write_bytes(data[: last.chunk_start_offset + last.chunk_length // 2])
     out["truncated"] = truncated
     return out
 
@@ -105,7 +112,7 @@ def test_recover_salvages_the_truncated_run(runs, tmp_path, capsys) -> None:
     out = tmp_path / "recovered.mcap"
     assert hilcan("trace", "recover", runs["truncated"], out) == 0
     recovered = TraceReader(out).topics()
-    full = TraceReader(runs["pulsed"]).topics()
+    full = TraceReader(runs["position"]).topics()
     assert 0 < recovered[TRUTH_TOPIC] < full[TRUTH_TOPIC]
     assert hilcan("trace", "info", out) == 0
 

@@ -1,7 +1,8 @@
 """MCAP traces of hilcan runs: write, read, recover after a crash, merge per run.
 
-Topics (JSON messages on JSON-schema channels, every message with a Foxglove
-``timestamp: {sec, nsec}`` equal to its publish time, which is plant time; the log time is a
+Topics (protobuf messages on ``/can/frames`` and the flat records, JSON on JSON-schema
+channels for the others: :mod:`can_bridge.trace._proto`; every message with a Foxglove
+``timestamp`` equal to its publish time, which is plant time; the log time is a
 wall-clock anchor plus plant time in lockstep, the receive time in realtime, as the
 ``hilcan.clock`` metadata record says):
 

@@ -1,4 +1,4 @@
-"""The writing side of a trace: buffer items in, JSON messages into an MCAP file out.
+"""The writing side of a trace: buffer items in, protobuf and JSON messages into an MCAP file out.
 
 :class:`Sink` runs on the trace's writer thread, or in its writer process
 (:mod:`can_bridge.trace._child`); :class:`~can_bridge.trace.TraceWriter` only builds the items.
@@ -16,6 +16,10 @@ kind:
 ``(BINARY, frames_channel_id, t, log_t, block, count, nodes)``: ``count`` frames and float
 rows as the loop's compiled buffer appended them (``hc_trace.h``; ``t``, ``log_t``: the
 last one's), expanded here into FRAME and RECORD items (``nodes``: the node names by index)
+
+``/can/frames`` and every flat record whose names protobuf allows are protobuf channels
+(:mod:`~can_bridge.trace._proto`); events, fixed-schema messages and the other records are
+JSON.
 """
 
 from __future__ import annotations
@@ -41,6 +45,8 @@ from ._schema import CLOCK_METADATA, FieldType, clock_metadata
 if TYPE_CHECKING:
     from mcap.writer import CompressionType
 
+    from . import _proto
+
 log = logging.getLogger("can_bridge.trace.writer")
 
 FRAME, RECORD, EVENT, REGISTER, METADATA, ATTACH, FLUSH, NOTES, MESSAGE, BINARY = range(10)
@@ -48,8 +54,6 @@ FRAME, RECORD, EVENT, REGISTER, METADATA, ATTACH, FLUSH, NOTES, MESSAGE, BINARY 
 TRACE_METADATA = "hilcan.trace"
 """Name of the metadata record with the records a writer dropped or rejected (when any)."""
 
-#: The JSON text of each byte value.
-_BYTES = tuple(str(b) for b in range(256))
 #: Value types a record's fast path accepts as they are (numpy scalars take the full check).
 _PLAIN = frozenset((float, int, bool, str))
 
@@ -80,23 +84,37 @@ def _compiled_module() -> Any:
 
 
 _MODULE = _compiled_module()
-#: ``json_record`` and ``json_frame``, or None.
-_COMPILED: tuple[Callable[..., bytes | None], Callable[..., bytes]] | None = (
-    (_MODULE.json_record, _MODULE.json_frame)
-    if _MODULE is not None and hasattr(_MODULE, "json_record") and hasattr(_MODULE, "json_frame")
-    else None
-)
+#: ``json_record`` (a JSON channel's records), or None.
+_COMPILED: Callable[..., bytes | None] | None = getattr(_MODULE, "json_record", None)
 #: The loop-side buffer type (``hc_trace.h``), or None.
 TRACE_BUFFER: Any = getattr(_MODULE, "TraceBuffer", None)
 
 
-class _Channel:
-    __slots__ = ("channel_id", "compiled", "fields", "format", "in_order", "shape", "topic")
+#: A protobuf record field's value type, as the compiled ``append_block`` checks it.
+_PROTO_TYPES: dict[FieldType, type] = {
+    "number": float,
+    "integer": int,
+    "boolean": bool,
+    "string": str,
+}
 
-    def __init__(self, topic: str, channel_id: int, fields: dict[str, FieldType] | None) -> None:
+
+class _Channel:
+    __slots__ = (
+        "channel_id", "codec", "compiled", "fields", "format", "in_order", "shape", "topic"
+    )  # fmt: skip
+
+    def __init__(
+        self,
+        topic: str,
+        channel_id: int,
+        fields: dict[str, FieldType] | None,
+        codec: _proto.Codec | None = None,
+    ) -> None:
         self.topic = topic
         self.channel_id = channel_id
         self.fields = fields
+        self.codec = codec  # a protobuf channel's
         # Field names and value types of the last record that passed the full check: a
         # record of the same shape needs no per-field check (the fast path), and is
         # formatted by the shape's template.
@@ -245,18 +263,6 @@ def expand(items: Iterable[tuple[Any, ...]]) -> Iterator[tuple[Any, ...]]:
             raise ValueError(f"trace block: {n_records} records, {count} expected")
 
 
-def frame_json(
-    sec: int, nsec: int, arb_id: int, extended: bool, data: bytes, direction: str, node: str
-) -> bytes:
-    """The JSON text of a ``/can/frames`` message (``node``: the name as JSON text)."""
-    return (
-        f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"id":{arb_id},'
-        f'"extended":{"true" if extended else "false"},"dlc":{len(data)},'
-        f'"data":[{",".join([_BYTES[b] for b in data])}],"direction":"{direction}",'
-        f'"node":{node}}}'
-    ).encode()
-
-
 def compiled_shape(
     names: tuple[str, ...], types: tuple[type, ...]
 ) -> tuple[tuple[str, ...], tuple[bytes, ...], tuple[type, ...]]:
@@ -285,8 +291,8 @@ class Sink:
     on_flush
         Called with the token of each FLUSH item once the file is flushed.
     compiled
-        Encode frames and records of a known shape with the compiled codec's JSON
-        functions when it is built (the same bytes as the Python path: a test compares).
+        Encode the loop's blocks, and the records of a JSON channel's known shape, with the
+        compiled codec when it is built (the same bytes as the Python path: a test compares).
     """
 
     def __init__(
@@ -310,12 +316,14 @@ class Sink:
         self._channels: dict[int, _Channel] = {}
         self._compiled = _COMPILED if compiled else None
         # append_block (hc_mcapblock.h): blocks straight into the chunk, with the shapes of
-        # the channels it may write (channel -> fragments, types) and the node names' JSON
+        # the channels it may write (channel -> (fragments, types) of a JSON channel, (types,)
+        # of a protobuf one) and the node names in UTF-8
         self._append_block = getattr(_MODULE, "append_block", None) if self._compiled else None
-        self._shapes: dict[int, tuple[tuple[bytes, ...], tuple[type, ...]]] = {}
-        self._nodes_json: dict[tuple[str, ...], tuple[bytes, ...]] = {}
+        self._shapes: dict[int, tuple[tuple[Any, ...], ...]] = {}
+        self._nodes_utf8: dict[tuple[str, ...], tuple[bytes, ...]] = {}
         self._written_in_blocks = 0
-        self._node_json: dict[str, str] = {}
+        # the protobuf codec of each schema written (a schema's data comes once)
+        self._codecs: dict[int, _proto.Codec] = {}
         self.rejected: dict[str, int] = {}
         self.errors: list[TraceError] = []  # the first unreported one
         self.last_times = (0, 0)
@@ -337,8 +345,7 @@ class Sink:
         stream = self.stream
         channels = self._channels
         dumps = _schema.encode
-        nodes = self._node_json
-        json_record, json_frame = self._compiled or (None, None)
+        json_record = self._compiled
         count = 0
         for item in self._blocks_written(items, pause) if self._append_block else expand(items):
             count += 1
@@ -346,18 +353,24 @@ class Sink:
             if kind == FRAME:
                 _, channel_id, t, log_t, arb_id, extended, data, direction, node = item
                 sec, nsec = divmod(t, 1_000_000_000)
-                name = nodes.get(node)
-                if name is None:
-                    name = nodes[node] = dumps(str(node)).decode()
-                if json_frame is not None:
-                    payload = json_frame(sec, nsec, arb_id, extended, data, direction, name)
-                else:
-                    payload = frame_json(sec, nsec, arb_id, extended, data, direction, name)
+                codec = channels[channel_id].codec
+                assert codec is not None
+                payload = codec.encode_frame(
+                    sec, nsec, arb_id, extended, data, direction, str(node)
+                )
             elif kind == RECORD:
                 # values: a dict, or a tuple in the topic's field order (TraceWriter.row)
                 _, channel_id, t, log_t, values = item
                 entry = channels[channel_id]
                 sec, nsec = divmod(t, 1_000_000_000)
+                if entry.codec is not None:
+                    payload = self._proto_record(entry, sec, nsec, values)
+                    if payload is None:
+                        continue
+                    stream.message(channel_id, log_t, t, payload)
+                    self.last_times = (t, log_t)
+                    self.dirty = True
+                    continue
                 compiled = entry.compiled
                 payload = None
                 if type(values) is tuple:
@@ -426,9 +439,9 @@ class Sink:
                 yield item
                 continue
             _, frames, _, _, block, count, nodes = item
-            names = self._nodes_json.get(nodes)
+            names = self._nodes_utf8.get(nodes)
             if names is None:
-                names = self._nodes_json[nodes] = tuple(_schema.encode(str(n)) for n in nodes)
+                names = self._nodes_utf8[nodes] = tuple(str(n).encode() for n in nodes)
             offset, end, seen = 0, len(block), 0
             most = 8 if pause is not None else 1 << 30
             while offset < end:
@@ -448,6 +461,32 @@ class Sink:
                     pause()
             if seen != count:
                 raise ValueError(f"trace block: {seen} records, {count} expected")
+
+    def _proto_record(
+        self, entry: _Channel, sec: int, nsec: int, values: Mapping[str, Any] | tuple[Any, ...]
+    ) -> bytes | None:
+        """A protobuf channel's record, or None when it is rejected (counted)."""
+        assert entry.fields is not None
+        assert entry.codec is not None
+        where = f"{self.path}: {entry.topic}"
+        if type(values) is tuple:
+            values = dict(zip(entry.fields, values, strict=True))
+        try:
+            conformed = _schema.conform(values, entry.fields, where)
+        except TraceError as exc:
+            self._reject(entry.topic, exc)
+            return None
+        try:
+            try:
+                return entry.codec.encode(sec, nsec, conformed)
+            except UnicodeEncodeError:  # a lone surrogate has no UTF-8: U+FFFD in its place
+                from ._proto import utf8_safe
+
+                safe = {k: utf8_safe(v) if type(v) is str else v for k, v in conformed.items()}
+                return entry.codec.encode(sec, nsec, safe)
+        except (TypeError, ValueError) as exc:  # e.g. an integer beyond int64
+            self._reject(entry.topic, TraceError(f"{where}: record not encodable: {exc}"))
+            return None
 
     def _shape_changed(self, entry: _Channel) -> None:
         """Keep ``append_block``'s shapes: a channel whose compiled shape is its fields' order."""
@@ -505,10 +544,29 @@ class Sink:
         kind = item[0]
         if kind == REGISTER:
             _, topic, channel_id, fields, schema_name, data, schema_id = item
+            # protobuf: imported here, in the writer (not by every process that imports this)
+            from . import _proto
+
+            protobuf = (fields is None and schema_name == _proto.FRAME_NAME) or (
+                fields is not None and _proto.usable(schema_name, fields)
+            )
             if data is not None:
-                self.stream.schema(schema_id, schema_name, SchemaEncoding.JSONSchema, data)
-            self.stream.channel(channel_id, topic, MessageEncoding.JSON, schema_id)
-            self._channels[channel_id] = _Channel(topic, channel_id, fields)
+                if protobuf:
+                    data = (
+                        _proto.frame_schema()
+                        if fields is None
+                        else _proto.record_schema(schema_name, fields)
+                    )
+                    self._codecs[schema_id] = _proto.Codec(schema_name, data)
+                    self.stream.schema(schema_id, schema_name, _proto.ENCODING, data)
+                else:
+                    self.stream.schema(schema_id, schema_name, SchemaEncoding.JSONSchema, data)
+            codec = self._codecs.get(schema_id) if protobuf else None
+            encoding = _proto.ENCODING if codec is not None else MessageEncoding.JSON
+            self.stream.channel(channel_id, topic, encoding, schema_id)
+            self._channels[channel_id] = _Channel(topic, channel_id, fields, codec)
+            if codec is not None and fields is not None:
+                self._shapes[channel_id] = (tuple(_PROTO_TYPES[k] for k in fields.values()),)
         elif kind == METADATA:
             self.stream.metadata(item[1], item[2])
         elif kind == ATTACH:

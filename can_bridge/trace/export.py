@@ -544,7 +544,8 @@ def _write_decoded(trace: TraceWriter, d: Decoded, counts: dict[str, int]) -> No
 
 
 def _record_fields(reader: TraceReader) -> dict[str, Any]:
-    """Field types of each record topic from its JSON schema (so a copy keeps the schema)."""
+    """Field types of each record topic from its schema, JSON or protobuf (so a copy keeps
+    the schema)."""
     from mcap.reader import make_reader
 
     out: dict[str, Any] = {}
@@ -554,6 +555,13 @@ def _record_fields(reader: TraceReader) -> dict[str, Any]:
         return out
     for channel in summary.channels.values():
         schema = summary.schemas.get(channel.schema_id)
+        if schema is not None and schema.encoding == "protobuf":
+            from . import _proto
+
+            found = _proto.record_fields(schema.name, bytes(schema.data))
+            if found is not None:
+                out[channel.topic] = found
+            continue
         if schema is None or schema.encoding != "jsonschema":
             continue
         try:

@@ -1,4 +1,7 @@
-"""Read hilcan MCAP traces (or any MCAP file with JSON messages).
+"""Read hilcan MCAP traces (or any MCAP file with JSON or protobuf messages).
+
+A message reads as a dict either way: a protobuf message as its JSON form would read
+(:meth:`can_bridge.trace._proto.Codec.decode`).
 
 Times: a hilcan trace says in its ``hilcan.clock`` metadata record what its log time is (a
 wall-clock anchor plus plant time, or the receive time); its publish time is plant time. The
@@ -14,7 +17,7 @@ import json
 import json.scanner
 import re
 import struct
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,6 +25,7 @@ from typing import Any
 import numpy as np
 from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
+from mcap.records import Schema
 
 from hilcan.errors import TraceError
 
@@ -112,6 +116,9 @@ class TraceReader:
         # series(): the decoded messages of the topic it read last, when they are few (a
         # summary takes one topic field after field)
         self._series_topic: tuple[str, list[tuple[str, int, dict[str, Any]]]] | None = None
+        # each channel's decode function and what it reads ("JSON", "a hilcan.CanFrame
+        # protobuf message"), made on first read
+        self._decoders: dict[int, tuple[Callable[[bytes], Any], str]] = {}
 
     def topics(self) -> dict[str, int]:
         """Message count per topic, sorted by topic."""
@@ -122,14 +129,14 @@ class TraceReader:
                 count = stats.channel_message_counts.get(channel_id, 0)
                 counts[channel.topic] = counts.get(channel.topic, 0) + count
         else:
-            for topic, _, _ in self._raw_messages(None):
+            for topic, _, _, _ in self._raw_messages(None):
                 counts[topic] = counts.get(topic, 0) + 1
         return dict(sorted(counts.items()))
 
     def messages(
         self, topics: Iterable[str] | None = None
     ) -> Iterator[tuple[str, int, dict[str, Any]]]:
-        """Messages in log-time order, decoded from JSON, with their plant time.
+        """Messages in log-time order, decoded (from JSON or protobuf), with their plant time.
 
         Parameters
         ----------
@@ -142,12 +149,16 @@ class TraceReader:
             ``(topic, t_ns, message)``: ``t_ns`` is plant time (the publish time) in a trace
             with a ``hilcan.clock`` record, else the log time.
         """
-        for topic, log_time, data in self._raw_messages(topics):
+        decoders = self._decoders
+        for topic, log_time, data, channel in self._raw_messages(topics):
+            decoder = decoders.get(channel)
+            if decoder is None:
+                decoder = decoders[channel] = self._decoder(channel, topic)
             try:
-                message = _loads(data)
+                message = decoder[0](data)
             except ValueError as exc:
                 raise TraceError(
-                    f"{self.path}: {topic}: message at {log_time} ns is not JSON: {exc}"
+                    f"{self.path}: {topic}: message at {log_time} ns is not {decoder[1]}: {exc}"
                 ) from exc
             yield topic, log_time, message
 
@@ -238,13 +249,52 @@ class TraceReader:
             return False
         return any(i.name == CLOCK_METADATA for i in self._summary.metadata_indexes)
 
+    def _decoder(self, channel_id: int, topic: str) -> tuple[Callable[[bytes], Any], str]:
+        """The decode function of a summary's channel (JSON when the file has no summary),
+        and what it reads."""
+        summary = self._summary
+        channel = summary.channels.get(channel_id) if summary is not None else None
+        if channel is None or summary is None:
+            return _loads, "JSON"
+        return self._make_decoder(
+            channel.message_encoding, summary.schemas.get(channel.schema_id), topic
+        )
+
+    def _make_decoder(
+        self, encoding: str, schema: Schema | None, topic: str
+    ) -> tuple[Callable[[bytes], Any], str]:
+        """The decode function of messages of ``encoding`` and ``schema``, and what it reads."""
+        if encoding == "json":
+            return _loads, "JSON"
+        if encoding == "protobuf" and schema is not None:
+            from . import _proto  # protobuf: imported when a trace has such a channel
+
+            try:
+                decode = _proto.decoder(schema.name, bytes(schema.data))
+                return decode, f"a {schema.name} protobuf message"
+            except ValueError as exc:
+                raise TraceError(f"{self.path}: {topic}: {exc}") from exc
+        raise TraceError(
+            f"{self.path}: {topic}: message encoding {encoding!r} is not read here "
+            "(JSON and protobuf are)"
+        )
+
     def _declared(self, topic: str, name: str | int) -> bool:
-        """True when a JSON schema of ``topic`` declares the top-level field ``name``."""
+        """True when a schema of ``topic`` declares the top-level field ``name``."""
         if self._summary is None:
             return False
         for channel in self._summary.channels.values():
             schema = self._summary.schemas.get(channel.schema_id)
-            if channel.topic != topic or schema is None or schema.encoding != "jsonschema":
+            if channel.topic != topic or schema is None:
+                continue
+            if schema.encoding == "protobuf":
+                from . import _proto
+
+                fields = _proto.record_fields(schema.name, bytes(schema.data))
+                if fields is not None and (name in fields or name == "timestamp"):
+                    return True
+                continue
+            if schema.encoding != "jsonschema":
                 continue
             try:
                 properties = json.loads(schema.data).get("properties", {})
@@ -254,7 +304,8 @@ class TraceReader:
                 return True
         return False
 
-    def _raw_messages(self, topics: Iterable[str] | None) -> Iterator[tuple[str, int, bytes]]:
+    def _raw_messages(self, topics: Iterable[str] | None) -> Iterator[tuple[str, int, bytes, int]]:
+        """``(topic, time, data, channel id)`` in log-time order."""
         wanted = None if topics is None else list(topics)
         publish = self._publish
         summary = self._summary
@@ -267,16 +318,23 @@ class TraceReader:
                     for log_time, publish_time, channel, _, data in _mcapread.iter_messages(
                         stream, summary, ids, self._chunks
                     ):
-                        yield names[channel], publish_time if publish else log_time, data
+                        yield names[channel], publish_time if publish else log_time, data, channel
                 except _DAMAGED as exc:
                     raise TraceError(
                         f"{self.path}: damaged MCAP file: {type(exc).__name__}: {exc}"
                     ) from exc
             return
         with self._open() as reader:
-            for _, channel, message in reader.iter_messages(topics=wanted, log_time_order=True):
+            decoders = self._decoders
+            for schema, channel, message in reader.iter_messages(
+                topics=wanted, log_time_order=True
+            ):
+                if channel.id not in decoders:
+                    decoders[channel.id] = self._make_decoder(
+                        channel.message_encoding, schema, channel.topic
+                    )
                 t = message.publish_time if publish else message.log_time
-                yield channel.topic, t, message.data
+                yield channel.topic, t, message.data, channel.id
 
     def _open(self) -> contextlib.AbstractContextManager[SeekingReader]:
         return _open(self.path)

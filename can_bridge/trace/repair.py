@@ -9,7 +9,7 @@ import json
 import os
 import struct
 import tempfile
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -415,7 +415,7 @@ def merge(
                 if views:
                     view = views.get(index)
                     if view is not None and known[index][channel_id][0].topic == view.source:
-                        view.derive(copy, publish, data, t)
+                        view.derive(copy, publish, data, t, *known[index][channel_id])
             copy.messages += sum(counts)
             copy.finish()
     return MergeReport(
@@ -475,6 +475,7 @@ class _View:
         self.every = every
         self.channel_id = channel_id
         self.last: int | None = None  # the tick of the last view cycle
+        self._decoders: dict[int, Callable[[bytes], Any] | None] = {}  # by source channel id
 
     @classmethod
     def make(
@@ -504,7 +505,15 @@ class _View:
         channel_id = copy.channel(channel, copy.schema(schema), origin)
         return cls(source, transforms, max(dt_ns, 1), max(every, 1), channel_id)
 
-    def derive(self, copy: _Copy, publish_time: int, data: bytes, log_time: int) -> None:
+    def derive(
+        self,
+        copy: _Copy,
+        publish_time: int,
+        data: bytes,
+        log_time: int,
+        channel: Channel,
+        schema: Schema | None,
+    ) -> None:
         """The transforms of one source record, when its cycle is a view cycle: the first,
         then each ``every`` cycles after the last (k % every == 0 when no cycle is missing;
         a realtime run that skipped one takes the next)."""
@@ -512,14 +521,36 @@ class _View:
         if self.last is not None and tick < self.last + self.every:
             return
         self.last = tick
+        decode = self._decoders.get(channel.id, _UNSET)
+        if decode is _UNSET:
+            decode = self._decoders[channel.id] = _decoder(channel, schema)
+        if decode is None:
+            return
         try:
-            values = json.loads(data)
+            values = decode(data)
         except ValueError:
             return
         if not isinstance(values, dict):
             return
         for payload in self.transforms.messages(log_time, values):
             copy.raw(self.channel_id, log_time, publish_time, payload)
+
+
+_UNSET: Any = object()
+
+
+def _decoder(channel: Channel, schema: Schema | None) -> Callable[[bytes], Any] | None:
+    """The decode function of a JSON or protobuf channel's messages, else None."""
+    if channel.message_encoding == "json":
+        return json.loads
+    if channel.message_encoding == "protobuf" and schema is not None:
+        from . import _proto  # protobuf: imported when a trace has such a channel
+
+        try:
+            return _proto.decoder(schema.name, bytes(schema.data))
+        except ValueError:
+            return None
+    return None
 
 
 def _has_topic(reader: McapReader, topic: str) -> bool:

@@ -4,12 +4,12 @@ The loop and the file
 ---------------------
 A call such as :meth:`TraceWriter.frame` checks its arguments, puts a tuple of the raw values
 (numbers, bytes, strings) on a bounded buffer (a ``collections.deque``: an append is O(1) and
-takes no lock) and returns. A writer thread takes the tuples off the buffer and either builds
-the JSON messages, packs them into chunks, compresses and writes them itself
-(``writer="thread"``), or pickles them to a writer process that does (``writer="process"``,
-what :meth:`TraceWriter.for_mode` gives the nodes: the encoding then takes no CPU time and no
-GIL from the loop's process). The loop never waits on the file, on the compressor or on a
-lock either of them holds.
+takes no lock) and returns. A writer thread takes the tuples off the buffer and either encodes
+the messages (protobuf on the hot channels, JSON on the others), packs them into chunks,
+compresses and writes them itself (``writer="thread"``), or pickles them to a writer process
+that does (``writer="process"``, what :meth:`TraceWriter.for_mode` gives the nodes: the
+encoding then takes no CPU time and no GIL from the loop's process). The loop never waits on
+the file, on the compressor or on a lock either of them holds.
 
 When the buffer is full (``buffer_records`` records), ``overflow`` decides:
 
@@ -169,7 +169,8 @@ class _Topic:
 
 
 class TraceWriter:
-    """Write an MCAP trace from a loop that must not wait: chunked, indexed, JSON messages.
+    """Write an MCAP trace from a loop that must not wait: chunked, indexed, protobuf and JSON
+    messages.
 
     Use it as a context manager (or call :meth:`close`); leaving the block through an
     exception still finishes the file. All methods are thread-safe.
@@ -203,8 +204,8 @@ class TraceWriter:
         ``"thread"``: a writer thread of this process encodes and writes. ``"process"``: the
         writer thread only pickles the buffered tuples and pipes them to a writer process
         (``python -m can_bridge.trace._child``) that encodes, compresses and writes, so the
-        loop's process spends ~1 µs a record instead of ~20 (JSON's float formatting is most
-        of a record's cost, and a thread would take it from the loop under the GIL). The
+        loop's process spends ~1 µs a record, and the encoding does not take the GIL from the
+        loop as a thread's would. The
         process finishes the file when its input ends, even when this process is killed.
     compiled
         With a writer thread: :meth:`frame` and :meth:`row` append plain frames and float
@@ -705,7 +706,7 @@ class TraceWriter:
             (``/controller/internals``).
         values
             Field name to a number, boolean or string. A non-finite number is left out
-            of the message (JSON has no NaN).
+            of the message (as JSON, which has no NaN, must; the field reads as missing).
         schema
             Field name to ``"number"``, ``"integer"``, ``"boolean"`` or ``"string"``.
             By default the first call on a topic infers it from its values (bool → boolean,

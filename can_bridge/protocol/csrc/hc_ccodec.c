@@ -20,6 +20,7 @@
 #include "hc_codec.h"
 #include "hc_e2e.h"
 #include "hc_json.h"
+#include "hc_proto.h"
 #include "hc_trace.h"
 #include "hc_mcapblock.h"
 
@@ -543,7 +544,6 @@ static PyMethodDef module_methods[] = {
     {"p01_check", (PyCFunction)hc_p01_check_py, METH_VARARGS, p01_check_doc},
     {"json_record", (PyCFunction)(void (*)(void))hc_json_record, METH_FASTCALL,
      hc_json_record_doc},
-    {"json_frame", (PyCFunction)(void (*)(void))hc_json_frame, METH_FASTCALL, hc_json_frame_doc},
     {"append_block", (PyCFunction)(void (*)(void))hc_append_block, METH_FASTCALL,
      hc_append_block_doc},
     {NULL, NULL, 0, NULL},
@@ -553,8 +553,8 @@ static struct PyModuleDef module_def = {
     PyModuleDef_HEAD_INIT,
     .m_name = "_ccodec",
     .m_doc = "hilcan's compiled codec: pack/unpack generated from the DBC files by "
-             "cantools, with E2E Profile 1 (can_bridge/protocol/cgen.py); and the JSON text "
-             "of the trace's hot messages (hc_json.h).",
+             "cantools, with E2E Profile 1 (can_bridge/protocol/cgen.py); and the trace's hot "
+             "messages, protobuf (hc_proto.h) or JSON (hc_json.h).",
     .m_size = -1,
     .m_methods = module_methods,
 };

@@ -1,4 +1,4 @@
-/* The JSON text of the trace's hot messages, for the trace's writer process
+/* The JSON text of the trace's flat records on a JSON channel, for the trace's writer process
  * (can_bridge/trace/_sink.py). Included once, by hc_ccodec.c: the build compiles a fixed
  * list of sources (plant_fmu/build.py), and these functions live in the same module.
  *
@@ -194,33 +194,6 @@ static int hc_text_stamp(hc_text *t, unsigned long long sec, unsigned long long 
     return 0;
 }
 
-/* A /can/frames message: timestamp, id, extended, dlc, data (byte values), direction (as
- * given: "rx" or "tx"), node (already JSON text). Also hc_mcapblock.h's. */
-static int hc_text_frame(hc_text *t, unsigned long long sec, unsigned long long nsec,
-                         unsigned long long arb_id, int extended, const unsigned char *data,
-                         Py_ssize_t dlc, const char *direction, size_t dir_n, const char *node,
-                         size_t node_n)
-{
-    int rc = hc_text_stamp(t, sec, nsec);
-    rc = rc < 0 ? rc : hc_text_add(t, ",\"id\":", 6);
-    rc = rc < 0 ? rc : hc_text_ull(t, arb_id);
-    rc = rc < 0              ? rc
-         : extended ? hc_text_add(t, ",\"extended\":true,\"dlc\":", 23)
-                    : hc_text_add(t, ",\"extended\":false,\"dlc\":", 24);
-    rc = rc < 0 ? rc : hc_text_ll(t, (long long)dlc);
-    rc = rc < 0 ? rc : hc_text_add(t, ",\"data\":[", 9);
-    for (Py_ssize_t i = 0; rc == 0 && i < dlc; i++) {
-        char s[5];
-        int k = snprintf(s, sizeof s, i ? ",%u" : "%u", (unsigned)data[i]);
-        rc = hc_text_add(t, s, (size_t)k);
-    }
-    rc = rc < 0 ? rc : hc_text_add(t, "],\"direction\":\"", 15);
-    rc = rc < 0 ? rc : hc_text_add(t, direction, dir_n);
-    rc = rc < 0 ? rc : hc_text_add(t, "\",\"node\":", 9);
-    rc = rc < 0 ? rc : hc_text_add(t, node, node_n);
-    return rc < 0 ? rc : hc_text_add(t, "}", 1);
-}
-
 static PyObject *hc_text_result(hc_text *t)
 {
     PyObject *out = PyBytes_FromStringAndSize(t->buf, (Py_ssize_t)t->len);
@@ -345,55 +318,6 @@ static PyObject *hc_json_record(PyObject *self, PyObject *const *args, Py_ssize_
         }
     }
     if (hc_text_add(&t, "}", 1) < 0) {
-        hc_text_free(&t);
-        return NULL;
-    }
-    return hc_text_result(&t);
-}
-
-PyDoc_STRVAR(hc_json_frame_doc,
-             "json_frame(sec, nsec, arb_id, extended, data, direction, node) -> bytes\n\n"
-             "The JSON text of a /can/frames message: timestamp, id, extended, dlc (the "
-             "length of data), data (a list of byte values), direction, node. direction is "
-             "written as it is ('rx' or 'tx', checked by the caller), node is the node's name "
-             "already as JSON text.");
-
-static PyObject *hc_json_frame(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
-{
-    (void)self;
-    if (nargs != 7) {
-        PyErr_SetString(PyExc_TypeError, "json_frame takes 7 arguments");
-        return NULL;
-    }
-    unsigned long long sec, nsec;
-    if (hc_time_arg(args[0], &sec) < 0 || hc_time_arg(args[1], &nsec) < 0) {
-        return NULL;
-    }
-    if (!PyLong_CheckExact(args[2]) || !PyBytes_CheckExact(args[4]) ||
-        !PyUnicode_CheckExact(args[5]) || !PyUnicode_CheckExact(args[6])) {
-        PyErr_SetString(PyExc_TypeError, "json_frame: int id, bytes data, str direction and node");
-        return NULL;
-    }
-    unsigned long long arb_id = PyLong_AsUnsignedLongLong(args[2]);
-    if (arb_id == (unsigned long long)-1 && PyErr_Occurred()) {
-        return NULL;
-    }
-    int extended = PyObject_IsTrue(args[3]);
-    if (extended < 0) {
-        return NULL;
-    }
-    Py_ssize_t dir_n, node_n;
-    const char *direction = PyUnicode_AsUTF8AndSize(args[5], &dir_n);
-    const char *node = PyUnicode_AsUTF8AndSize(args[6], &node_n);
-    if (direction == NULL || node == NULL) {
-        return NULL;
-    }
-    const unsigned char *data = (const unsigned char *)PyBytes_AS_STRING(args[4]);
-    Py_ssize_t dlc = PyBytes_GET_SIZE(args[4]);
-    hc_text t;
-    hc_text_init(&t);
-    if (hc_text_frame(&t, sec, nsec, arb_id, extended, data, dlc, direction, (size_t)dir_n,
-                      node, (size_t)node_n) < 0) {
         hc_text_free(&t);
         return NULL;
     }

@@ -1,13 +1,14 @@
 /* The trace's writer process: a block of the loop-side buffer's records (hc_trace.h) straight
  * into the open MCAP chunk (can_bridge/trace/_mcapwrite.py: McapStream.append_block).
- * Included once, by hc_ccodec.c, after hc_json.h and hc_trace.h.
+ * Included once, by hc_ccodec.c, after hc_json.h, hc_proto.h and hc_trace.h.
  *
- * Each record becomes a Message record of its channel (the JSON text hc_json.h writes, the
- * Python path's bytes) appended to the chunk, with its message index entry and its count.
- * A record this code is not certain to write as the Python path would (a row of a channel
- * whose shape is not known here, a value of another type than the shape's, a non-finite
- * float) ends the call where it starts: the caller writes it on the Python path and calls
- * again after it. */
+ * Each record becomes a Message record of its channel appended to the chunk, with its message
+ * index entry and its count: a frame a hilcan.CanFrame protobuf message (hc_proto.h), a row or
+ * record the protobuf message of its channel, or on a JSON channel the JSON text hc_json.h
+ * writes (the Python path's bytes). A record this code is not certain to write as the Python
+ * path would (a row of a channel whose shape is not known here, a value of another type than
+ * the shape's, a non-finite float) ends the call where it starts: the caller writes it on the
+ * Python path and calls again after it. */
 #ifndef HC_MCAPBLOCK_H
 #define HC_MCAPBLOCK_H
 
@@ -47,14 +48,75 @@ static int hc_bytearray_add(PyObject *array, const void *data, size_t n)
     return 0;
 }
 
-/* The JSON of a frame record at p (dlc bytes of data follow its head). */
-static int hc_block_frame(hc_text *t, const unsigned char *p, PyObject *node_json)
+/* The protobuf message of a frame record at p (dlc bytes of data follow its head; node: the
+ * node's name in UTF-8). */
+static int hc_block_frame(hc_text *t, const unsigned char *p, PyObject *node)
 {
     unsigned long long ts = hc_get_u64(p + 8);
-    int tx = (p[2] >> 1) & 1;
-    return hc_text_frame(t, ts / 1000000000ull, ts % 1000000000ull, hc_get_u32(p + 4), p[2] & 1,
-                         p + HC_TRACE_FRAME_HEAD, p[1], tx ? "tx" : "rx", 2,
-                         PyBytes_AS_STRING(node_json), (size_t)PyBytes_GET_SIZE(node_json));
+    return hc_pb_frame(t, ts / 1000000000ull, ts % 1000000000ull, hc_get_u32(p + 4), p[2] & 1,
+                       p + HC_TRACE_FRAME_HEAD, p[1], (p[2] >> 1) & 1, PyBytes_AS_STRING(node),
+                       (size_t)PyBytes_GET_SIZE(node));
+}
+
+/* The protobuf message of a row (kind 2) or tagged record (kind 3) at p, with the channel's
+ * value types (field i is number i + 2); 1: not certain to agree (another type than the
+ * field's, a non-finite float: the Python path takes it). */
+static int hc_block_proto(hc_text *t, const unsigned char *p, PyObject *types)
+{
+    int kind = p[0], n = p[1];
+    if (PyTuple_GET_SIZE(types) != n) {
+        return 1;
+    }
+    unsigned long long ts = hc_get_u64(p + 8);
+    if (hc_pb_stamp(t, ts / 1000000000ull, ts % 1000000000ull) < 0) {
+        return -1;
+    }
+    const unsigned char *v = p + HC_TRACE_ROW_HEAD;
+    const unsigned char *text = v + 9 * (size_t)n;
+    size_t text_left = kind == HC_TRACE_RECORD ? hc_get_u32(p + 4) : 0;
+    for (int i = 0; i < n; i++) {
+        PyObject *type = PyTuple_GET_ITEM(types, i);
+        uint32_t field = (uint32_t)i + 2;
+        char tag = 'd';
+        if (kind == HC_TRACE_RECORD) {
+            tag = (char)v[0];
+            v += 1;
+        }
+        uint64_t bits = hc_get_u64(v);
+        v += 8;
+        int rc;
+        if (tag == 'd' && type == (PyObject *)&PyFloat_Type) {
+            double x;
+            memcpy(&x, &bits, 8);
+            rc = isfinite(x) ? hc_pb_double(t, field, bits) : 1;
+        } else if (tag == 'q' && type == (PyObject *)&PyFloat_Type) {
+            /* an int in a number field: its double, rounded to nearest as float() rounds */
+            double x = (double)(int64_t)bits;
+            uint64_t as_bits;
+            memcpy(&as_bits, &x, 8);
+            rc = hc_pb_double(t, field, as_bits);
+        } else if ((tag == 'q' && type == (PyObject *)&PyLong_Type) ||
+                   (tag == 'b' && type == (PyObject *)&PyBool_Type)) {
+            if (tag == 'b') {
+                bits = bits & 0xFF ? 1 : 0;
+            }
+            rc = hc_pb_key(t, field, HC_PB_VARINT) < 0 ? -1 : hc_pb_varint(t, bits);
+        } else if (tag == 's' && type == (PyObject *)&PyUnicode_Type) {
+            if (bits > text_left) {
+                PyErr_SetString(PyExc_ValueError, "trace block: a record's text cut short");
+                return -1;
+            }
+            rc = hc_pb_bytes(t, field, text, (size_t)bits);
+            text += bits;
+            text_left -= (size_t)bits;
+        } else {
+            rc = 1;
+        }
+        if (rc != 0) {
+            return rc;
+        }
+    }
+    return 0;
 }
 
 /* The JSON of a row (kind 2) or tagged record (kind 3) at p with the channel's shape
@@ -127,7 +189,9 @@ PyDoc_STRVAR(
     "index entries in ``indexes[channel]`` and ``counts[channel]`` counted), until the block "
     "ends (why 0), the chunk reaches ``chunk_size`` (1), a record needs the Python path (2: "
     "``offset`` is its start) or ``max_messages`` were written (3). ``shapes``: channel -> "
-    "(fragments, types) of rows and records whose fields are in their topic's order.");
+    "(fragments, types) of a JSON channel's rows and records whose fields are in their topic's "
+    "order, or (types,) of a protobuf channel's (field i is number i + 2). ``nodes_json``: the "
+    "node names in UTF-8, by index.");
 
 static PyObject *hc_append_block(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
@@ -193,7 +257,7 @@ static PyObject *hc_append_block(PyObject *self, PyObject *const *args, Py_ssize
             PyObject *node = PyTuple_GET_ITEM(nodes, p[3]);
             if (!PyBytes_CheckExact(node)) {
                 hc_text_free(&t);
-                PyErr_SetString(PyExc_TypeError, "append_block: node names must be bytes");
+                PyErr_SetString(PyExc_TypeError, "append_block: node names must be UTF-8 bytes");
                 return NULL;
             }
             rc = hc_block_frame(&t, p, node);
@@ -209,9 +273,11 @@ static PyObject *hc_append_block(PyObject *self, PyObject *const *args, Py_ssize
                 hc_text_free(&t);
                 return NULL;
             }
-            rc = shape == NULL || !PyTuple_CheckExact(shape) || PyTuple_GET_SIZE(shape) != 2
-                     ? 1
-                     : hc_block_record(&t, p, shape);
+            /* (fragments, types): a JSON channel; (types,): a protobuf one */
+            Py_ssize_t parts = shape != NULL && PyTuple_CheckExact(shape) ? PyTuple_GET_SIZE(shape) : 0;
+            rc = parts == 2   ? hc_block_record(&t, p, shape)
+                 : parts == 1 ? hc_block_proto(&t, p, PyTuple_GET_ITEM(shape, 0))
+                              : 1;
         }
         if (rc != 0) {
             hc_text_free(&t);

@@ -58,12 +58,55 @@ static int hc_block_frame(hc_text *t, const unsigned char *p, PyObject *node)
                        (size_t)PyBytes_GET_SIZE(node));
 }
 
-/* The protobuf message of a row (kind 2) or tagged record (kind 3) at p, with the channel's
- * value types (field i is number i + 2); 1: not certain to agree (another type than the
- * field's, a non-finite float: the Python path takes it). */
+/* The values of a row (kind 2: doubles) or tagged record (kind 3) at p, one at a time. */
+typedef struct {
+    const unsigned char *v;    /* the next value */
+    const unsigned char *text; /* the next string's UTF-8: after the tagged values */
+    size_t text_left;
+    int tagged;
+} hc_values;
+
+static void hc_values_init(hc_values *it, const unsigned char *p)
+{
+    it->tagged = p[0] == HC_TRACE_RECORD;
+    it->v = p + HC_TRACE_ROW_HEAD;
+    it->text = it->v + 9 * (size_t)p[1];
+    it->text_left = it->tagged ? hc_get_u32(p + 4) : 0;
+}
+
+/* The next value: its tag ('d' a double, 'q' an int64, 'b' a bool as 0 or 1, 's' a string),
+ * its 8 bytes, and a string's UTF-8 (*s, *bits bytes); -1 (an error set) when a string runs
+ * past the record's text. */
+static int hc_values_next(hc_values *it, char *tag, uint64_t *bits, const unsigned char **s)
+{
+    *tag = 'd';
+    if (it->tagged) {
+        *tag = (char)it->v[0];
+        it->v += 1;
+    }
+    *bits = hc_get_u64(it->v);
+    it->v += 8;
+    *s = NULL;
+    if (*tag == 'b') {
+        *bits = *bits & 0xFF ? 1 : 0;
+    } else if (*tag == 's') {
+        if (*bits > it->text_left) {
+            PyErr_SetString(PyExc_ValueError, "trace block: a record's text cut short");
+            return -1;
+        }
+        *s = it->text;
+        it->text += *bits;
+        it->text_left -= (size_t)*bits;
+    }
+    return 0;
+}
+
+/* The protobuf message of a row or tagged record at p, with the channel's value types
+ * (field i is number i + 2); 1: not certain to agree (another type than the field's, a
+ * non-finite float: the Python path takes it). */
 static int hc_block_proto(hc_text *t, const unsigned char *p, PyObject *types)
 {
-    int kind = p[0], n = p[1];
+    int n = p[1];
     if (PyTuple_GET_SIZE(types) != n) {
         return 1;
     }
@@ -71,19 +114,17 @@ static int hc_block_proto(hc_text *t, const unsigned char *p, PyObject *types)
     if (hc_pb_stamp(t, ts / 1000000000ull, ts % 1000000000ull) < 0) {
         return -1;
     }
-    const unsigned char *v = p + HC_TRACE_ROW_HEAD;
-    const unsigned char *text = v + 9 * (size_t)n;
-    size_t text_left = kind == HC_TRACE_RECORD ? hc_get_u32(p + 4) : 0;
+    hc_values it;
+    hc_values_init(&it, p);
     for (int i = 0; i < n; i++) {
         PyObject *type = PyTuple_GET_ITEM(types, i);
         uint32_t field = (uint32_t)i + 2;
-        char tag = 'd';
-        if (kind == HC_TRACE_RECORD) {
-            tag = (char)v[0];
-            v += 1;
+        char tag;
+        uint64_t bits;
+        const unsigned char *s;
+        if (hc_values_next(&it, &tag, &bits, &s) < 0) {
+            return -1;
         }
-        uint64_t bits = hc_get_u64(v);
-        v += 8;
         int rc;
         if (tag == 'd' && type == (PyObject *)&PyFloat_Type) {
             double x;
@@ -97,18 +138,9 @@ static int hc_block_proto(hc_text *t, const unsigned char *p, PyObject *types)
             rc = hc_pb_double(t, field, as_bits);
         } else if ((tag == 'q' && type == (PyObject *)&PyLong_Type) ||
                    (tag == 'b' && type == (PyObject *)&PyBool_Type)) {
-            if (tag == 'b') {
-                bits = bits & 0xFF ? 1 : 0;
-            }
             rc = hc_pb_key(t, field, HC_PB_VARINT) < 0 ? -1 : hc_pb_varint(t, bits);
         } else if (tag == 's' && type == (PyObject *)&PyUnicode_Type) {
-            if (bits > text_left) {
-                PyErr_SetString(PyExc_ValueError, "trace block: a record's text cut short");
-                return -1;
-            }
-            rc = hc_pb_bytes(t, field, text, (size_t)bits);
-            text += bits;
-            text_left -= (size_t)bits;
+            rc = hc_pb_bytes(t, field, s, (size_t)bits);
         } else {
             rc = 1;
         }
@@ -119,11 +151,11 @@ static int hc_block_proto(hc_text *t, const unsigned char *p, PyObject *types)
     return 0;
 }
 
-/* The JSON of a row (kind 2) or tagged record (kind 3) at p with the channel's shape
- * (fragments, types); 1: not certain to agree (the Python path takes it). */
+/* The JSON of a row or tagged record at p with the channel's shape (fragments, types);
+ * 1: not certain to agree (the Python path takes it). */
 static int hc_block_record(hc_text *t, const unsigned char *p, PyObject *shape)
 {
-    int kind = p[0], n = p[1];
+    int n = p[1];
     PyObject *fragments = PyTuple_GET_ITEM(shape, 0), *types = PyTuple_GET_ITEM(shape, 1);
     if (PyTuple_GET_SIZE(fragments) != n || PyTuple_GET_SIZE(types) != n) {
         return 1;
@@ -132,20 +164,15 @@ static int hc_block_record(hc_text *t, const unsigned char *p, PyObject *shape)
     if (hc_text_stamp(t, ts / 1000000000ull, ts % 1000000000ull) < 0) {
         return -1;
     }
-    const unsigned char *v = p + HC_TRACE_ROW_HEAD;
-    /* a record's strings: after its tagged values, text bytes in all */
-    const unsigned char *text = v + 9 * (size_t)n;
-    size_t text_left = kind == HC_TRACE_RECORD ? hc_get_u32(p + 4) : 0;
+    hc_values it;
+    hc_values_init(&it, p);
     for (int i = 0; i < n; i++) {
         PyObject *type = PyTuple_GET_ITEM(types, i);
-        char tag = 'd';
-        if (kind == HC_TRACE_RECORD) {
-            tag = (char)v[0];
-            v += 1;
-        }
-        uint64_t bits = hc_get_u64(v);
-        v += 8;
-        if (hc_text_bytes(t, PyTuple_GET_ITEM(fragments, i)) < 0) {
+        char tag;
+        uint64_t bits;
+        const unsigned char *s;
+        if (hc_values_next(&it, &tag, &bits, &s) < 0 ||
+            hc_text_bytes(t, PyTuple_GET_ITEM(fragments, i)) < 0) {
             return -1;
         }
         int rc;
@@ -158,18 +185,12 @@ static int hc_block_record(hc_text *t, const unsigned char *p, PyObject *shape)
         } else if (tag == 'b' && type == (PyObject *)&PyBool_Type) {
             rc = bits ? hc_text_add(t, "true", 4) : hc_text_add(t, "false", 5);
         } else if (tag == 's' && type == (PyObject *)&PyUnicode_Type) {
-            if (bits > text_left) {
-                PyErr_SetString(PyExc_ValueError, "trace block: a record's text cut short");
-                return -1;
-            }
-            PyObject *str = PyUnicode_DecodeUTF8((const char *)text, (Py_ssize_t)bits, "strict");
+            PyObject *str = PyUnicode_DecodeUTF8((const char *)s, (Py_ssize_t)bits, "strict");
             if (str == NULL) {
                 return -1;
             }
             rc = hc_text_string(t, str);
             Py_DECREF(str);
-            text += bits;
-            text_left -= (size_t)bits;
         } else {
             rc = 1;
         }

@@ -340,3 +340,20 @@ def test_a_batch_larger_than_the_pipe_reaches_the_writer_process_whole() -> None
         t.join(10)
         os.close(read_fd)
     assert bytes(got) == head + data
+
+
+def test_the_writer_process_runs_this_code_from_any_working_folder(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A folder named can_bridge where the run starts (another checkout, a user's own
+    module) is not what the writer process imports: it runs the parent's package."""
+    shadow = tmp_path / "can_bridge"
+    shadow.mkdir()
+    (shadow / "__init__.py").write_text("raise ImportError('the shadow package was imported')\n")
+    monkeypatch.chdir(tmp_path)
+    path = tmp_path / "t.mcap"
+    with TraceWriter(path, writer="process", anchor_ns=0) as trace:
+        trace.record(1, "/x", {"v": 1.5})
+    assert [m for _, _, m in TraceReader(path).messages()] == [
+        {"timestamp": {"sec": 0, "nsec": 1}, "v": 1.5}
+    ]

@@ -151,6 +151,17 @@ _READY_S = 10.0
 _PROCESS_EXIT_S = 120.0
 
 
+def _child_env() -> dict[str, str]:
+    """The writer process's environment: this one, with the folder this process's
+    ``can_bridge`` package was imported from first on ``PYTHONPATH`` (the child then runs
+    the same code, from whatever folder it starts in)."""
+    root = str(Path(__file__).resolve().parents[2])
+    env = dict(os.environ)
+    rest = env.get("PYTHONPATH")
+    env["PYTHONPATH"] = root if not rest else f"{root}{os.pathsep}{rest}"
+    return env
+
+
 def _write_all(fd: int, head: bytes, data: bytes) -> None:
     """Write ``head`` then ``data`` to ``fd`` (a blocking pipe): one ``writev`` while they fit."""
     sent = os.writev(fd, (head, data))
@@ -378,7 +389,10 @@ class TraceWriter:
         }
         try:
             self._process = subprocess.Popen(
-                [sys.executable, "-m", "can_bridge.trace._child", json.dumps(settings)],
+                # -P: not the working folder first on sys.path (a can_bridge/ there would be
+                # imported instead); this process's package folder first instead
+                [sys.executable, "-P", "-m", "can_bridge.trace._child", json.dumps(settings)],
+                env=_child_env(),
                 stdin=subprocess.PIPE,
                 stdout=subprocess.PIPE,
                 pass_fds=(fd,),

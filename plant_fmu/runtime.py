@@ -382,7 +382,6 @@ class PlantInstance:
         )
         self._bool_val = (fmi2Boolean * len(bool_out))()
         self._n_bool = ctypes.c_size_t(len(bool_out))
-        self._only_real = not bool_out and self._real_pos == list(range(len(real_out)))
         # outputs() reads the reals, then the Booleans, and puts them in outputs order
         order = [0] * len(self.output_names)
         for k, pos in enumerate(self._real_pos + self._bool_pos):
@@ -445,8 +444,6 @@ class PlantInstance:
         if status > _WARNING:
             raise self._fail("fmi2GetReal", status)
         values = self._out_val[:]
-        if self._only_real:
-            return values
         if self._bool_pos:
             status = self._get_bool(self._c_comp, self._bool_vr, self._n_bool, self._bool_val)
             if status > _WARNING:

@@ -25,6 +25,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+# the protobuf encoder, imported before "ready" (the nodes' loops start after it): a first
+# channel's registration mid-run does not wait ~30 ms for the protobuf library
+from . import _proto  # noqa: F401
 from ._sink import FLUSH, Sink
 
 _LENGTH = struct.Struct("<I")

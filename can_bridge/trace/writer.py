@@ -352,6 +352,8 @@ class TraceWriter:
         except OSError as exc:
             raise TraceError(f"{self.path}: cannot create trace file: {exc.strerror}") from exc
         self._file = file
+        from . import _proto  # noqa: F401 - imported now, not by the first channel mid-run
+
         try:
             return Sink(
                 file,

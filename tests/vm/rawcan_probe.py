@@ -7,8 +7,8 @@ tests/vm/guest_socketcan.sh. Prints ``metric NAME=VALUE`` lines; exits 1 saying 
                              python-can marks them
   pingpong CHANNEL --count N two processes ping-pong N round trips (bench/codec.py), first
                              python-can's SocketcanBus at both ends, then the raw bus at both
-                             ends: p50/p99 of each and the ratio; the raw bus must not be
-                             slower at the median, and no frame may be lost
+                             ends: p50/p99 of each and the ratio, printed as figures, not
+                             judged (speed belongs in hilcan bench); no frame may be lost
 """
 
 from __future__ import annotations
@@ -94,10 +94,6 @@ def pingpong(channel: str, count: int) -> int:
             problems.append(f"{kind}: {r['lost']} lost, {r['pings']} of {count} round trips")
     for q in ("p50", "p99"):
         metric(f"pingpong_raw_over_python_can_{q}", result[f"raw_over_python_can_{q}"])
-    if result["raw_over_python_can_p50"] > 1.0:
-        problems.append(
-            f"the raw bus is slower at the median: ×{result['raw_over_python_can_p50']}"
-        )
     for p in problems:
         print(f"FAILED: {p}")
     return 1 if problems else 0

@@ -153,6 +153,39 @@ def test_a_sink_writes_the_same_file_with_and_without_the_compiled_encoder(
     assert files[0] == files[1]
 
 
+@pytest.mark.parametrize(
+    "fields",
+    [
+        {"x": "number", "n": "integer"},  # a protobuf channel
+        {"x": "number", "n-th": "integer"},  # "n-th" is no protobuf field name: JSON
+    ],
+    ids=["protobuf", "json"],
+)
+def test_a_thread_writer_pauses_every_few_messages_whatever_the_encoding(
+    tmp_path: Path, fields: dict[str, str]
+) -> None:
+    """``pause`` (where a thread writer lets go of the GIL) comes every 8 items whatever the
+    channel's encoding: a protobuf record used to skip it, so a run of them never paused."""
+    path = tmp_path / "p.mcap"
+    at: list[int] = []
+    x, n = fields
+    with open(path, "wb") as f:
+        sink = Sink(
+            f, path, "zstd", 64 * 1024, profile="p", library="l", clock="plant",
+            anchor_ns=0, on_flush=lambda _: None,
+        )  # fmt: skip
+        items = [(REGISTER, "/t", 1, fields, "hilcan.record.t", b"{}", 1)] + [
+            (RECORD, 1, k, k, {x: 0.5 * k, n: k}) for k in range(200)
+        ]
+        sink.write(items, pause=lambda: at.append(sink.stream._message_count))
+        sink.finish()
+    assert len(at) == 201 // 8, at
+    assert max(b - a for a, b in zip([0, *at], at, strict=False)) <= 8, at
+    got = [decoded for _, _, _, decoded in plain_mcap.messages(path)]
+    assert len(got) == 200
+    assert got[7][n] == 7
+
+
 def test_a_row_is_the_record_of_its_dict(tmp_path: Path) -> None:
     schema = {"x": "number", "n": "integer", "ok": "boolean"}
     for name, call in (

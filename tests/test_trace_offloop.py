@@ -187,6 +187,44 @@ def test_chunk_indexes_do_not_stay_in_memory(tmp_path: Path) -> None:
         assert sum(1 for _ in reader.iter_messages(topics=["/t2"])) == 10_000
 
 
+@pytest.mark.parametrize(
+    ("given", "written"),
+    [
+        (CompressionType.ZSTD, "zstd"),
+        ("zstd", "zstd"),
+        ("ZSTD", "zstd"),
+        ("lz4", "lz4"),
+        (CompressionType.LZ4, "lz4"),
+        ("none", ""),
+        (CompressionType.NONE, ""),
+    ],
+)
+def test_the_chunk_compression_is_named_in_either_case(
+    tmp_path: Path, given: object, written: str
+) -> None:
+    """mcap's CompressionType or its name, upper or lower case, is the compression the chunks
+    get (a lowercase "zstd" used to write them uncompressed)."""
+    path = tmp_path / "c.mcap"
+    with open(path, "wb") as f:
+        stream = McapStream(f, path, given, 1 << 20)  # type: ignore[arg-type]
+        stream.start("", "test")
+        stream.schema(1, "s", "jsonschema", b"{}")
+        stream.channel(1, "/t", "json", 1)
+        for k in range(50):
+            stream.message(1, k, k, b'{"x":1}' * 20)
+        stream.finish()
+    with open(path, "rb") as f:
+        summary = make_reader(f, validate_crcs=True).get_summary()
+    assert summary is not None
+    assert {index.compression for index in summary.chunk_indexes} == {written}
+
+
+def test_an_unknown_chunk_compression_is_an_error_naming_the_file(tmp_path: Path) -> None:
+    path = tmp_path / "c.mcap"
+    with open(path, "wb") as f, pytest.raises(ValueError, match=r"c\.mcap.*'brotli'"):
+        McapStream(f, path, "brotli", 1 << 20)
+
+
 def short(name: str, duration_s: float) -> object:
     return with_overrides(load_scenario(name), duration_s=duration_s)
 

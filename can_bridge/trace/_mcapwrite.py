@@ -80,8 +80,10 @@ class McapStream:
         chunk_size: int,
     ) -> None:
         self._out = stream
-        # "ZSTD", "LZ4" or "NONE": mcap's CompressionType, or its name
-        self._compression: str = getattr(compression, "name", compression)
+        # "ZSTD", "LZ4" or "NONE": mcap's CompressionType, or its name in either case
+        self._compression: str = str(getattr(compression, "name", compression)).upper()
+        if self._compression not in ("ZSTD", "LZ4", "NONE"):
+            raise ValueError(f"{path}: unknown chunk compression {compression!r}")
         self._zstd: Any = None  # the compressor, made with the first chunk (one per stream)
         self._chunk_size = chunk_size
         self._offset = 0

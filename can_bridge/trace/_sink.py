@@ -345,7 +345,6 @@ class Sink:
         stream = self.stream
         channels = self._channels
         dumps = _schema.encode
-        json_record = self._compiled
         count = 0
         for item in self._blocks_written(items, pause) if self._append_block else expand(items):
             count += 1
@@ -365,48 +364,10 @@ class Sink:
                 sec, nsec = divmod(t, 1_000_000_000)
                 if entry.codec is not None:
                     payload = self._proto_record(entry, sec, nsec, values)
-                    if payload is None:
-                        continue
-                    stream.message(channel_id, log_t, t, payload)
-                    self.last_times = (t, log_t)
-                    self.dirty = True
+                else:
+                    payload = self._json_record(entry, sec, nsec, values)
+                if payload is None:  # rejected, and counted
                     continue
-                compiled = entry.compiled
-                payload = None
-                if type(values) is tuple:
-                    if compiled is not None and entry.in_order:
-                        payload = json_record(*compiled, sec, nsec, values)
-                    if payload is None:
-                        assert entry.fields is not None
-                        values = dict(zip(entry.fields, values, strict=True))
-                elif compiled is not None:
-                    payload = json_record(*compiled, sec, nsec, values)
-                # None: another shape, or a NaN (the full check below leaves it out)
-                if payload is None:
-                    shape = (tuple(values), tuple(map(type, values.values())))
-                    if compiled is None and shape == entry.shape:
-                        assert entry.format is not None
-                        text = entry.format(sec, nsec, values)
-                        if text is not None:  # else a NaN: as above
-                            payload = text.encode()
-                if payload is None:
-                    assert entry.fields is not None
-                    message: dict[str, Any] = {"timestamp": {"sec": sec, "nsec": nsec}}
-                    try:
-                        message.update(
-                            _schema.conform(values, entry.fields, f"{self.path}: {entry.topic}")
-                        )
-                    except TraceError as exc:
-                        self._reject(entry.topic, exc)
-                        continue
-                    if all(type_ in _PLAIN for type_ in shape[1]):
-                        entry.shape = shape
-                        entry.format = record_format(*shape)
-                        if json_record is not None:
-                            entry.compiled = compiled_shape(*shape)
-                            entry.in_order = shape[0] == tuple(entry.fields)
-                            self._shape_changed(entry)
-                    payload = dumps(message)
             elif kind == EVENT:
                 _, channel_id, t, log_t, event_kind, detail = item
                 sec, nsec = divmod(t, 1_000_000_000)
@@ -461,6 +422,49 @@ class Sink:
                     pause()
             if seen != count:
                 raise ValueError(f"trace block: {seen} records, {count} expected")
+
+    def _json_record(
+        self, entry: _Channel, sec: int, nsec: int, values: Mapping[str, Any] | tuple[Any, ...]
+    ) -> bytes | None:
+        """A JSON channel's record, or None when it is rejected (counted): the compiled
+        writer for a shape it knows, the topic's format for a known shape without it, else
+        the full check (which learns the shape for the next record)."""
+        compiled_record = self._compiled
+        compiled = entry.compiled
+        payload = None
+        if type(values) is tuple:
+            if compiled is not None and entry.in_order:
+                payload = compiled_record(*compiled, sec, nsec, values)
+            if payload is not None:
+                return payload
+            assert entry.fields is not None
+            values = dict(zip(entry.fields, values, strict=True))
+        elif compiled is not None:
+            payload = compiled_record(*compiled, sec, nsec, values)
+            if payload is not None:
+                return payload
+        # here: another shape, or a NaN (the full check below leaves it out)
+        shape = (tuple(values), tuple(map(type, values.values())))
+        if compiled is None and shape == entry.shape:
+            assert entry.format is not None
+            text = entry.format(sec, nsec, values)
+            if text is not None:  # else a NaN: as above
+                return text.encode()
+        assert entry.fields is not None
+        message: dict[str, Any] = {"timestamp": {"sec": sec, "nsec": nsec}}
+        try:
+            message.update(_schema.conform(values, entry.fields, f"{self.path}: {entry.topic}"))
+        except TraceError as exc:
+            self._reject(entry.topic, exc)
+            return None
+        if all(type_ in _PLAIN for type_ in shape[1]):
+            entry.shape = shape
+            entry.format = record_format(*shape)
+            if compiled_record is not None:
+                entry.compiled = compiled_shape(*shape)
+                entry.in_order = shape[0] == tuple(entry.fields)
+                self._shape_changed(entry)
+        return _schema.encode(message)
 
     def _proto_record(
         self, entry: _Channel, sec: int, nsec: int, values: Mapping[str, Any] | tuple[Any, ...]

@@ -124,15 +124,33 @@ def realtime_beside_floor(
     rates_hz: tuple[float, ...], duration_s: float, rt_priority: int | None
 ) -> list[dict[str, object]]:
     """A realtime run per rate, each followed by cyclictest at the same interval and for
-    the same time, and the run's lateness p99 as a ratio to cyclictest's p99."""
+    the same time, and the run's lateness p99 as a ratio to cyclictest's p99.
+
+    The floor's own misses beside ours: cyclictest's wake-ups later than a cycle's slack
+    (the period less the run's command latency p50: a wake-up of the loop that late
+    misses the deadline) and later than the period. One such wake-up is one miss at
+    least; a loop has three wake-ups a cycle (the bridge's deadline, the controller's
+    sensor set, the bridge's command), so the floor's count is a lower bound of what
+    the machine alone makes a loop miss."""
     out = []
     for rate in rates_hz:
         rt = sections.realtime(rate, duration_s, rt_priority)
-        rt["cyclictest"] = base_floor = floor.cyclictest(round(1e6 / rate), duration_s)
+        period_us = round(1e6 / rate)
+        latency = rt.get("latency_p50")
+        share = latency if isinstance(latency, float) and 0 <= latency < 1 else 0.0
+        slack_us = round(period_us * (1 - share))
+        rt["cyclictest"] = base_floor = floor.cyclictest(
+            period_us, duration_s, late_after_us=(slack_us, period_us)
+        )
         p99 = rt.get("lateness_p99")
         if "p99_us" in base_floor and isinstance(p99, float) and math.isfinite(p99):
             floor_p99_s = base_floor["p99_us"] / 1e6  # type: ignore[operator]
             rt["lateness_p99_to_cyclictest_p99"] = p99 / rate / max(floor_p99_s, 1e-6)
+        late = base_floor.get("late")
+        if isinstance(late, dict):
+            rt["cyclictest_slack_us"] = slack_us
+            rt["cyclictest_later_than_slack"] = late[str(slack_us)]
+            rt["cyclictest_later_than_period"] = late[str(period_us)]
         out.append(rt)
     return out
 
@@ -146,6 +164,16 @@ def print_realtime(runs: list[dict]) -> None:
             print(
                 f"    floor (cyclictest {base['command']}): p50 {base['p50_us']} µs, "
                 f"p99 {base['p99_us']} µs, p99.9 {base['p999_us']} µs, max {base['max_us']} µs"
+            )
+        if "cyclictest_later_than_slack" in rt:
+            samples = base["samples"]
+            slack = rt["cyclictest_later_than_slack"]
+            print(
+                f"    the floor's own misses: {slack} of {samples} wake-ups "
+                f"({100 * slack / samples:.4f} %) later than a cycle's slack "
+                f"({rt['cyclictest_slack_us']} µs: the period less our latency p50), "
+                f"{rt['cyclictest_later_than_period']} later than the period; ours: "
+                f"{rt.get('deadline_misses')} of {rt.get('cycles')} cycles"
             )
         else:
             print(f"    floor: {base.get('skipped', 'not measured')}")

@@ -11,6 +11,7 @@ from __future__ import annotations
 import re
 import shutil
 import subprocess
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -21,19 +22,22 @@ _MAX_RE = re.compile(r"Max Latencies:\s+(\d+)")
 _OVERFLOW_RE = re.compile(r"Histogram Overflows:\s+(\d+)")
 
 
-def parse_histogram(text: str) -> dict[str, float | int]:
+def parse_histogram(text: str, late_after_us: Sequence[int] = ()) -> dict[str, object]:
     """Percentiles of a cyclictest ``-h`` histogram (``µs count`` lines) and its summary.
 
     Parameters
     ----------
     text : str
         cyclictest's standard output with ``-q -h N``.
+    late_after_us : sequence of int
+        Thresholds: how many wake-ups came more than each of them late.
 
     Returns
     -------
     dict
         ``samples``, ``p50_us``, ``p99_us``, ``p999_us``, ``max_us``, ``overflows``; an
-        overflow counts as the histogram's top bucket for the percentiles.
+        overflow counts as the histogram's top bucket for the percentiles (and as later
+        than every threshold). With thresholds, ``late``: ``{str(us): wake-ups later}``.
     """
     latencies: list[int] = []
     counts: list[int] = []
@@ -56,7 +60,7 @@ def parse_histogram(text: str) -> dict[str, float | int]:
     def pct(q: float) -> int:
         return int(latencies[int(np.searchsorted(c, q * c[-1]))])
 
-    return {
+    out: dict[str, object] = {
         "samples": int(c[-1]),
         "p50_us": pct(0.50),
         "p99_us": pct(0.99),
@@ -64,16 +68,23 @@ def parse_histogram(text: str) -> dict[str, float | int]:
         "max_us": max_us,
         "overflows": n_over,
     }
+    if late_after_us:
+        lat = np.asarray(latencies)
+        weights = np.asarray(counts)
+        out["late"] = {str(int(us)): int(weights[lat > us].sum()) for us in late_after_us}
+    return out
 
 
-def cyclictest(interval_us: int, duration_s: float, priority: int = 80) -> dict[str, object]:
+def cyclictest(
+    interval_us: int, duration_s: float, priority: int = 80, late_after_us: Sequence[int] = ()
+) -> dict[str, object]:
     """Run cyclictest for ``duration_s`` at ``interval_us``; percentiles, or why not.
 
     Returns
     -------
     dict
-        :func:`parse_histogram`'s figures plus ``interval_us``, ``priority`` and the
-        command; or ``{"skipped": reason}``.
+        :func:`parse_histogram`'s figures (with ``late`` for ``late_after_us``) plus
+        ``interval_us``, ``priority`` and the command; or ``{"skipped": reason}``.
     """
     exe = shutil.which("cyclictest")
     if exe is None:
@@ -90,7 +101,7 @@ def cyclictest(interval_us: int, duration_s: float, priority: int = 80) -> dict[
     if proc.returncode != 0:
         return {"skipped": f"cyclictest failed: {proc.stderr.strip()[-300:]}"}
     try:
-        out: dict[str, object] = dict(parse_histogram(proc.stdout))
+        out = parse_histogram(proc.stdout, late_after_us)
     except ValueError as exc:
         return {"skipped": str(exc)}
     out |= {"interval_us": interval_us, "priority": priority, "command": " ".join(cmd[1:])}

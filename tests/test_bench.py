@@ -114,8 +114,44 @@ def test_cyclictest_histogram_percentiles_are_read_from_its_output() -> None:
     assert r["p999_us"] == HIST_MAX_US  # the overflow: above the histogram's range
     assert r["max_us"] == 30000
     assert r["overflows"] == 1
+    assert "late" not in r
+    late = parse_histogram(text, (9, 10, 49, 50))["late"]
+    assert late == {"9": 100, "10": 10, "49": 10, "50": 1}  # later than: the overflow too
     with pytest.raises(ValueError, match="no histogram"):
         parse_histogram("T: 0 ( 1) P:80 I:1000 C: 0")
+
+
+def test_the_realtime_section_counts_the_floors_own_misses_beside_ours(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Beside each rate's run, cyclictest's wake-ups later than a cycle's slack (the period
+    less the run's latency p50) and than the period: the misses the machine makes alone."""
+    import bench.__main__ as bench_main
+    from bench import floor, sections
+
+    histogram = "000020 000990\n000800 000007\n001500 000002\n# Histogram Overflows: 00001"
+    asked: list[tuple[int, tuple[int, ...]]] = []
+
+    def fake_cyclictest(
+        interval_us: int, duration_s: float, priority: int = 80, late_after_us: tuple = ()
+    ) -> dict[str, object]:
+        asked.append((interval_us, tuple(late_after_us)))
+        return floor.parse_histogram(histogram, late_after_us) | {"command": "-i 1000"}
+
+    def fake_realtime(rate_hz: float, duration_s: float, rt_priority: int | None) -> dict:
+        return {"latency_p50": 0.25, "lateness_p99": 0.02, "deadline_misses": 5, "cycles": 1000}
+
+    monkeypatch.setattr(floor, "cyclictest", fake_cyclictest)
+    monkeypatch.setattr(sections, "realtime", fake_realtime)
+    (rt,) = bench_main.realtime_beside_floor((1000.0,), 1.0, None)
+    assert asked == [(1000, (750, 1000))]
+    assert rt["cyclictest_slack_us"] == 750
+    assert rt["cyclictest_later_than_slack"] == 10  # 7 at 800 µs, 2 at 1.5 ms, 1 overflow
+    assert rt["cyclictest_later_than_period"] == 3
+    bench_main.print_realtime([rt])
+    shown = capsys.readouterr().out
+    assert "the floor's own misses: 10 of 1000 wake-ups (1.0000 %)" in shown
+    assert "ours: 5 of 1000 cycles" in shown
 
 
 def test_cyclictest_floor_runs_here_or_says_why() -> None:

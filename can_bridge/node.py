@@ -332,9 +332,8 @@ class Bridge:
                 sent_n += 1
         finally:  # what went out is recorded, even if a send failed
             if self.trace is not None:
-                t_ns = self._log_ns(tick)
-                for arb_id, data in frames[:sent_n]:
-                    self.trace.frame(t_ns, arb_id, data, "tx", self.node)
+                sent_frames = frames if sent_n == len(frames) else frames[:sent_n]
+                self.trace.frames(self._log_ns(tick), sent_frames, "tx", self.node)
 
     def _send_status(self, tick: int) -> None:
         values: dict[str, float | str] = {

@@ -269,6 +269,11 @@ def _calls(trace: TraceWriter) -> None:
         trace.frame(k, 0x123, bytes([k % 7]), "rx", "controller", extended=False)
         if k >= 100:
             trace.frame(k, 0x18FF0203, b"", "rx", "late")
+        # a set of frames in one call: a node new at k = 200, a tuple as well as a list
+        trace.frames(k, [(0x18FF0301, bytes([k % 256] * 8)), (0x18FF0302, b"\x01")], "tx",
+                     "bridge" if k < 200 else "set")  # fmt: skip
+        if k % 10 == 0:
+            trace.frames(k, ((0x7FF, b"\x02"),), "rx", "controller", False)
         trace.row(k, TRUTH_TOPIC, (0.5 * k, float("nan") if k == 7 else -1.0 * k), schema)
         if k % 50 == 0:
             trace.row(k, TRUTH_TOPIC, (k, 2.0), schema)  # an int: the Python path
@@ -326,8 +331,45 @@ def test_the_compiled_buffer_writes_what_the_python_path_writes(
             assert (type(trace.frame).__name__ == "builtin_function_or_method") is compiled
             _calls(trace)
         files[compiled] = _messages(path)
-    assert len(files[True]) == 1 + 300 * 2 + 200 + 300 + 6 + 300 + 300 + 5 + 300 + 3 + 600
+    assert len(files[True]) == (
+        1 + 300 * 2 + 200 + 300 * 2 + 30 + 300 + 6 + 300 + 300 + 5 + 300 + 3 + 600
+    )
     assert files[True] == files[False]  # the same messages, in the same order
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_frames_is_frame_for_each_pair_and_refuses_what_is_not_a_pair(
+    tmp_path: Path, compiled: bool
+) -> None:
+    """``frames(t, pairs, ...)`` writes what ``frame`` writes for each pair, in order; a bad
+    pair is the same error on the compiled path and on the Python path, after the pairs
+    before it (as a loop of ``frame`` calls would)."""
+    if compiled and COMPILED is None:
+        pytest.skip("the compiled codec is not built")
+    pairs = [(0x18FF0000 + n, bytes(range(n))) for n in range(9)]
+    files = []
+    for way in ("frames", "frame"):
+        path = tmp_path / f"{way}.mcap"
+        with TraceWriter(path, writer="thread", anchor_ns=0, compiled=compiled) as trace:
+            assert (type(trace.frames).__name__ == "builtin_function_or_method") is compiled
+            for k in range(20):
+                if way == "frames":
+                    trace.frames(k, pairs, "rx", "controller")
+                else:
+                    for arb_id, data in pairs:
+                        trace.frame(k, arb_id, data, "rx", "controller")
+            if way == "frames":
+                with pytest.raises(ValueError, match="each item is \\(arb_id, data\\), got 3"):
+                    trace.frames(20, [(1, b""), (2, b"", 3)], "tx", "bridge")
+                with pytest.raises(TypeError):
+                    trace.frames(20, [7], "tx", "bridge")
+                with pytest.raises(TraceError, match="direction"):
+                    trace.frames(20, [(3, b"")], "up", "bridge")  # type: ignore[arg-type]
+            else:
+                trace.frame(20, 1, b"", "tx", "bridge")  # what frames() wrote before the error
+        files.append(_messages(path))
+    assert files[0] == files[1]
+    assert len(files[0]) == 1 + 20 * 9 + 1
 
 
 @pytest.mark.skipif(COMPILED is None, reason="the compiled codec is not built")

@@ -76,7 +76,7 @@ import threading
 import time
 import types
 from collections import deque
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -335,6 +335,7 @@ class TraceWriter:
                 BINARY,
             )
             self.frame = self._cbuf.frame  # type: ignore[method-assign]
+            self.frames = self._cbuf.frames  # type: ignore[method-assign]
             self.row = self._cbuf.row  # type: ignore[method-assign]
             self.decoded = self._cbuf.decoded  # type: ignore[method-assign]
             self.record = self._cbuf.record  # type: ignore[method-assign]
@@ -635,6 +636,23 @@ class TraceWriter:
         ids = self._node_ids
         if self._cbuf is not None and node not in ids and type(node) is str and len(ids) < 256:
             ids[node] = len(ids)  # the compiled buffer takes this node's frames from now on
+
+    def frames(
+        self,
+        t_ns: int,
+        frames: Sequence[tuple[int, bytes]],
+        direction: Literal["rx", "tx"],
+        node: str,
+        extended: bool = True,
+    ) -> None:
+        """Record several raw CAN frames of one time, in order: :meth:`frame` for each
+        ``(arb_id, data)`` of ``frames``, in one call (a node's sensor set: one call a cycle
+        where a call per frame cost the loop more than the recording itself)."""
+        frame = self.frame
+        for pair in frames:
+            if len(pair) != 2:
+                raise ValueError(f"frames: each item is (arb_id, data), got {len(pair)} values")
+            frame(t_ns, pair[0], pair[1], direction, node, extended)
 
     def signals(
         self,

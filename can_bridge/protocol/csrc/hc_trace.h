@@ -243,6 +243,58 @@ static PyObject *tb_frame(TraceBufferObject *self, PyObject *const *args, size_t
     Py_RETURN_NONE;
 }
 
+PyDoc_STRVAR(tb_frames_doc_batch,
+             "frames(t_ns, frames, direction, node, extended=True)\n\n"
+             "TraceWriter.frames: frame(t_ns, arb_id, data, direction, node, extended) for "
+             "each (arb_id, data) of frames, in order, in one call.");
+
+static PyObject *tb_frames(TraceBufferObject *self, PyObject *const *args, size_t nargsf,
+                           PyObject *kwnames)
+{
+    Py_ssize_t nargs = PyVectorcall_NARGS(nargsf);
+    if (kwnames != NULL || nargs < 4 || nargs > 5) {
+        PyErr_SetString(PyExc_TypeError,
+                        "frames(t_ns, frames, direction, node, extended=True), positional");
+        return NULL;
+    }
+    PyObject *seq = PySequence_Fast(args[1], "frames must be a sequence of (arb_id, data)");
+    if (seq == NULL) {
+        return NULL;
+    }
+    /* frame()'s arguments: t, arb_id, data, direction, node[, extended] */
+    PyObject *argv[6] = {args[0], NULL, NULL, args[2], args[3], nargs == 5 ? args[4] : NULL};
+    PyObject *rc = Py_None;
+    /* the length is read again each time: a slow path's Python code may change a list */
+    for (Py_ssize_t i = 0; i < PySequence_Fast_GET_SIZE(seq); i++) {
+        PyObject *item = Py_NewRef(PySequence_Fast_GET_ITEM(seq, i));
+        PyObject *pair = PyTuple_CheckExact(item) ? Py_NewRef(item)
+                                                  : PySequence_Fast(item, "frames: not a pair");
+        Py_DECREF(item);
+        if (pair == NULL) {
+            rc = NULL;
+            break;
+        }
+        if (PySequence_Fast_GET_SIZE(pair) != 2) {
+            PyErr_Format(PyExc_ValueError, "frames: each item is (arb_id, data), got %zd values",
+                         PySequence_Fast_GET_SIZE(pair));
+            Py_DECREF(pair);
+            rc = NULL;
+            break;
+        }
+        argv[1] = PySequence_Fast_GET_ITEM(pair, 0);
+        argv[2] = PySequence_Fast_GET_ITEM(pair, 1);
+        PyObject *one = tb_frame(self, argv, (size_t)(nargs + 1), NULL);
+        Py_DECREF(pair);
+        if (one == NULL) {
+            rc = NULL;
+            break;
+        }
+        Py_DECREF(one);
+    }
+    Py_DECREF(seq);
+    return rc == NULL ? NULL : Py_NewRef(Py_None);
+}
+
 /* The checks row(), decoded() and record() share: not closed, no keywords, ``lo`` to ``hi``
  * arguments, an int time stamp first (into *t), then a str found in ``table`` and values of
  * ``values_type`` (NULL: a dict or a read-only view of one), and room for a record. Returns
@@ -695,6 +747,8 @@ static void tb_dealloc(TraceBufferObject *self)
 
 static PyMethodDef tb_methods[] = {
     {"frame", (PyCFunction)(void (*)(void))tb_frame, METH_FASTCALL | METH_KEYWORDS, tb_frame_doc},
+    {"frames", (PyCFunction)(void (*)(void))tb_frames, METH_FASTCALL | METH_KEYWORDS,
+     tb_frames_doc_batch},
     {"row", (PyCFunction)(void (*)(void))tb_row, METH_FASTCALL | METH_KEYWORDS, tb_row_doc},
     {"decoded", (PyCFunction)(void (*)(void))tb_decoded, METH_FASTCALL | METH_KEYWORDS,
      tb_decoded_doc},

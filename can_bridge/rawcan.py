@@ -200,11 +200,27 @@ class RawSocketcanBus(can.BusABC):
         """Write ``msg``: one ``send`` of its frame; while the socket's or the device's
         queue is full, retry for up to ``timeout`` seconds, then raise
         ``can.CanOperationError`` (no ``timeout``: at once)."""
-        frame = pack_frame(msg)
+        self._send_packed(pack_frame(msg), msg.channel, timeout)
+
+    def send_frame(self, arbitration_id: int, data: bytes) -> None:
+        """:meth:`send` of a node's frame (a 29-bit data frame; CAN FD with bit-rate switch
+        above 8 bytes, as :func:`~can_bridge.protocol.frames.to_can_message` makes it),
+        packed from the identifier and payload: no ``can.Message`` on the way out."""
+        n = len(data)
+        if not 0 <= arbitration_id <= CAN_EFF_MASK or n > CANFD_MAX_DLEN:
+            raise ValueError(f"not a frame: {arbitration_id:#x}#{bytes(data).hex()}")
+        can_id = arbitration_id | CAN_EFF_FLAG
+        if n > CAN_MAX_DLEN:  # len: the next FD length, the payload zero-padded
+            frame = FD_FRAME.pack(can_id, _WIRE_LENGTH[n], CANFD_FDF | CANFD_BRS, 0, 0, data)
+        else:
+            frame = CLASSIC_FRAME.pack(can_id, n, 0, 0, 0, data)
+        self._send_packed(frame, None, None)
+
+    def _send_packed(self, frame: bytes, channel: object, timeout: float | None) -> None:
         try:
-            sent = self._write(frame, msg)
+            sent = self._write(frame, channel)
         except OSError as error:
-            sent = self._send_when_room(frame, msg, timeout, error)
+            sent = self._send_when_room(frame, channel, timeout, error)
         if sent != len(frame):
             raise can.CanOperationError(f"Failed to transmit: sent {sent} of {len(frame)} bytes")
 
@@ -219,13 +235,13 @@ class RawSocketcanBus(can.BusABC):
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         return self.recv(timeout), True
 
-    def _write(self, frame: bytes, msg: can.Message) -> int:
-        if self._any_channel and msg.channel:
-            return self.socket.sendto(frame, (str(msg.channel),))
+    def _write(self, frame: bytes, channel: object) -> int:
+        if self._any_channel and channel:
+            return self.socket.sendto(frame, (str(channel),))
         return self.socket.send(frame)
 
     def _send_when_room(
-        self, frame: bytes, msg: can.Message, timeout: float | None, error: OSError
+        self, frame: bytes, channel: object, timeout: float | None, error: OSError
     ) -> int:
         deadline = time.monotonic() + (timeout or 0.0)
         while True:
@@ -243,7 +259,7 @@ class RawSocketcanBus(can.BusABC):
             else:  # the device queue: select says writable all along
                 time.sleep(min(_NOBUFS_PAUSE_S, left))
             try:
-                return self._write(frame, msg)
+                return self._write(frame, channel)
             except OSError as again:
                 error = again
 

@@ -199,6 +199,33 @@ def test_send_writes_one_frame_per_message(pair) -> None:
     assert flags == rawcan.CANFD_FDF | rawcan.CANFD_BRS
 
 
+@pytest.mark.parametrize("length", [*FD_LENGTHS, 9, 13, 63])
+def test_send_frame_writes_what_send_writes_for_the_nodes_message(pair, length: int) -> None:
+    """A node's frame (``frame_sender(bus)``: the bus's own ``send_frame``) is on the socket
+    byte for byte what ``send(to_can_message(...))`` puts there: classic up to 8 bytes, CAN FD
+    with bit-rate switch above."""
+    from can_bridge.protocol.frames import frame_sender, to_can_message
+
+    bus, far, _ = pair
+    assert frame_sender(bus) == bus.send_frame
+    data = bytes((7 * k + length) % 256 for k in range(length))
+    for arb_id in (0, 0x18FF1021, 0x1FFFFFFF):
+        bus.send_frame(arb_id, data)
+        bus.send(to_can_message(arb_id, data))
+        assert far.recv(128) == far.recv(128)
+
+
+def test_send_frame_refuses_what_to_can_message_refuses(pair) -> None:
+    from can_bridge.protocol.frames import to_can_message
+
+    bus, _, _ = pair
+    for arb_id, data in ((0x20000000, b""), (-1, b""), (1, bytes(65))):
+        with pytest.raises(ValueError, match=r"(?i)arbitration|length|dlc|data|id"):
+            to_can_message(arb_id, data)
+        with pytest.raises(ValueError, match="not a frame"):
+            bus.send_frame(arb_id, data)
+
+
 def test_received_frames_carry_python_can_fields_and_the_kernel_time_stamp(pair) -> None:
     bus, far, _near = pair
     before = time.time()

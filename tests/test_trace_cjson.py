@@ -309,7 +309,8 @@ def _messages(path: Path) -> list[object]:
         assert summary is not None
         assert summary.statistics is not None
         stats = summary.statistics
-        counts = (stats.message_count, stats.channel_message_counts, len(summary.chunk_indexes))
+        # not the number of chunks: a writer also closes one when its flush interval passes
+        counts = (stats.message_count, stats.channel_message_counts)
         return [
             counts,
             *(

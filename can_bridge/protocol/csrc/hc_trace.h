@@ -379,6 +379,20 @@ static PyObject *tb_row(TraceBufferObject *self, PyObject *const *args, size_t n
     return tb_append_row(self, channel, t, &PyTuple_GET_ITEM(values, 0), n);
 }
 
+/* One signal of decoded(): 1 when ``key`` is the topic's name ``want`` and ``value`` a float
+ * or an int a double holds exactly; 0 otherwise (a bool or a huge int, a NamedSignalValue...:
+ * the Python path's), with no error set. */
+static int tb_signal_ok(PyObject *key, PyObject *want, PyObject *value)
+{
+    int same = key == want || (PyUnicode_CheckExact(key) && PyUnicode_Compare(key, want) == 0);
+    if (PyErr_Occurred()) {
+        PyErr_Clear();
+        return 0;
+    }
+    return same && (PyFloat_CheckExact(value) ||
+                    (PyLong_CheckExact(value) && _PyLong_NumBits(value) <= 53));
+}
+
 /* tb_decoded for signals in a read-only view of a dict (a mappingproxy: what a receiver's
  * RxResult holds): the same checks, the keys in the view's order, its values by key. */
 static PyObject *tb_decoded_proxy(TraceBufferObject *self, PyObject *const *args,
@@ -402,18 +416,15 @@ static PyObject *tb_decoded_proxy(TraceBufferObject *self, PyObject *const *args
             ok = 0;
             break;
         }
-        PyObject *want = PyTuple_GET_ITEM(names, taken);
-        int same = key == want || (PyUnicode_CheckExact(key) && PyUnicode_Compare(key, want) == 0);
-        PyObject *value = same && !PyErr_Occurred() ? PyObject_GetItem(signals, key) : NULL;
-        Py_DECREF(key);
+        PyObject *value = PyObject_GetItem(signals, key);
         if (value == NULL) {
+            Py_DECREF(key);
             ok = 0;
             break;
         }
+        ok = tb_signal_ok(key, PyTuple_GET_ITEM(names, taken), value);
+        Py_DECREF(key);
         values[taken++] = value;
-        /* a bool or a huge int, a NamedSignalValue...: the Python path */
-        ok = PyFloat_CheckExact(value) ||
-             (PyLong_CheckExact(value) && _PyLong_NumBits(value) <= 53);
     }
     Py_XDECREF(it);
     PyObject *rc = NULL;
@@ -461,16 +472,7 @@ static PyObject *tb_decoded(TraceBufferObject *self, PyObject *const *args, size
     Py_ssize_t pos = 0;
     PyObject *key, *value;
     for (Py_ssize_t i = 0; PyDict_Next(signals, &pos, &key, &value); i++) {
-        PyObject *want = PyTuple_GET_ITEM(names, i);
-        int ok = key == want || (PyUnicode_CheckExact(key) && PyUnicode_Compare(key, want) == 0);
-        if (PyErr_Occurred()) {
-            return NULL;
-        }
-        /* a bool or a huge int, a NamedSignalValue...: the Python path */
-        int number = PyFloat_CheckExact(value) ||
-                     (PyLong_CheckExact(value) && _PyLong_NumBits(value) <= 53);
-        if (!ok || !number) {
-            PyErr_Clear();
+        if (!tb_signal_ok(key, PyTuple_GET_ITEM(names, i), value)) {
             return tb_slow(self->slow_decoded, args, nargsf, kwnames);
         }
         values[i] = value;

@@ -106,8 +106,12 @@ class OpTimer:
                 calls[key] += 1
                 local.busy = False
 
+        self.patch(owner, attr, timed)
+
+    def patch(self, owner: object, attr: str, value: object) -> None:
+        """Set ``owner.attr`` to ``value`` until :meth:`restore`."""
         self._undo.append((owner, attr, owner.__dict__.get(attr, _MISSING)))  # type: ignore[attr-defined]
-        setattr(owner, attr, timed)
+        setattr(owner, attr, value)
 
     def restore(self) -> None:
         for owner, attr, saved in reversed(self._undo):
@@ -119,6 +123,9 @@ class OpTimer:
 
 
 _MISSING = object()
+
+#: The trace's calls a node makes (a compiled writer binds some of them on the instance).
+_TRACE_CALLS = ("frame", "frames", "row", "decoded", "record", "signals", "event")
 
 
 @contextmanager
@@ -145,11 +152,20 @@ def _timed_loop(timer: OpTimer) -> Iterator[None]:
         (controller.node, "from_can_message", "can.Message build / parse"),
         (VirtualBus, "send", "bus send"),
         (can.BusABC, "recv", "bus recv (incl. waiting)"),
-        *((TraceWriter, m, "trace calls") for m in ("frame", "record", "signals", "event")),
+        *((TraceWriter, m, "trace calls") for m in _TRACE_CALLS),
         *((PlantInstance, m, "FMU set + step + get") for m in ("set_inputs", "step", "outputs")),
     ]
     for owner, attr, op in wraps:
         timer.wrap(owner, attr, op, cpu_too=op.startswith("bus"))
+    init = TraceWriter.__init__
+
+    def timed_init(self: TraceWriter, *args: Any, **kwargs: Any) -> None:
+        init(self, *args, **kwargs)
+        for name in _TRACE_CALLS:  # the compiled buffer's methods, bound on the instance
+            if name in self.__dict__:
+                timer.wrap(self, name, "trace calls")
+
+    timer.patch(TraceWriter, "__init__", timed_init)
     try:
         yield
     finally:
@@ -258,6 +274,7 @@ def loop_profile(duration_s: float, repeats: int) -> dict[str, Any]:
     for traced in (False, True):
         plain, timed = [], []
         ops: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+        calls: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
         for _ in range(repeats):
             plain.append(one_process(duration_s, traced, None))
             timer = OpTimer()
@@ -271,6 +288,7 @@ def loop_profile(duration_s: float, repeats: int) -> dict[str, Any]:
                     continue
                 ops[thread][f"{op} wall"].append(ns / 1e3 / n)
                 ops[thread][f"{op} cpu"].append(timer.cpu[(thread, op)] / 1e3 / n)
+                calls[thread][op].append(timer.calls[(thread, op)] / n)
                 per_node[thread] += timer.cpu[(thread, op)] / 1e3 / n
             for thread in ("bridge", "controller"):
                 cpu = run["cpu_us_per_cycle"][f"{thread} thread"]
@@ -288,6 +306,10 @@ def loop_profile(duration_s: float, repeats: int) -> dict[str, Any]:
             "us_per_cycle": {
                 node: {k: statistics.median(v) for k, v in rows.items()}
                 for node, rows in ops.items()
+            },
+            "calls_per_cycle": {
+                node: {k: statistics.median(v) for k, v in rows.items()}
+                for node, rows in calls.items()
             },
         }
     out["trace_slowdown"] = (

@@ -99,30 +99,47 @@ def _costs(make: Callable[[Path], Any], calls: int, repeats: int) -> dict[str, A
             "frame": per_call_us(frame, calls, repeats),
             "16-field record": per_call_us(record, calls, repeats),
         }
+        if hasattr(writer, "frames"):  # a set of frames in one call (not in the baseline)
+            frame_set = [(_FRAME_ID + k, _FRAME_DATA) for k in range(_SET_FRAMES)]
+
+            def one_call() -> None:
+                t[0] += 1000
+                writer.frames(t[0], frame_set, "tx", "bench")
+
+            def call_each() -> None:
+                t[0] += 1000
+                for arb_id, data in frame_set:
+                    writer.frame(t[0], arb_id, data, "tx", "bench")
+
+            out[f"{_SET_FRAMES} frames, frames()"] = per_call_us(one_call, calls, repeats)
+            out[f"{_SET_FRAMES} frames, frame() each"] = per_call_us(call_each, calls, repeats)
         t0 = time.perf_counter()
         writer.close()
         out["close_s"] = time.perf_counter() - t0
     return out
 
 
+#: A frame set as the payload manipulator's bridge sends one on classic CAN.
+_SET_FRAMES = 12
+#: Records one round of :func:`_costs`' calls appends: a frame, a record, two frame sets.
+_RECORDS_PER_CALL = 2 + 2 * _SET_FRAMES
+
+
 def loop_cost(calls: int, repeats: int) -> dict[str, Any]:
     """µs per trace call on the caller's thread: threaded writer, synchronous, baseline."""
+    room = _RECORDS_PER_CALL * calls * repeats + 16
     out: dict[str, Any] = {
         # the buffer holds every call, so the figure is the hand-over itself (with the writer
         # thread running beside it), never a drop or a wait
         "writer process (as the nodes use it)": _costs(
-            lambda p: TraceWriter(p, writer="process", buffer_records=2 * calls * repeats + 16),
+            lambda p: TraceWriter(p, writer="process", buffer_records=room),
             calls,
             repeats,
         ),
-        "writer thread": _costs(
-            lambda p: TraceWriter(p, buffer_records=2 * calls * repeats + 16), calls, repeats
-        ),
+        "writer thread": _costs(lambda p: TraceWriter(p, buffer_records=room), calls, repeats),
         # the same writer with every call on the Python path (no compiled loop-side buffer)
         "writer process, Python path": _costs(
-            lambda p: TraceWriter(
-                p, writer="process", buffer_records=2 * calls * repeats + 16, compiled=False
-            ),
+            lambda p: TraceWriter(p, writer="process", buffer_records=room, compiled=False),
             calls,
             repeats,
         ),
@@ -305,7 +322,14 @@ def print_trace(r: dict[str, Any]) -> None:
             print(f"  {name}: skipped ({costs['skipped']})")
             continue
         f, rec = costs["frame"]["median_us"], costs["16-field record"]["median_us"]
-        print(f"  {name:<42} frame {f:7.2f}   16-field record {rec:7.2f}")
+        line = f"  {name:<42} frame {f:7.2f}   16-field record {rec:7.2f}"
+        one, each = (costs.get(f"{_SET_FRAMES} frames, {w}") for w in ("frames()", "frame() each"))
+        if one is not None and each is not None:
+            line += (
+                f"   {_SET_FRAMES} frames: frames() {one['median_us']:6.2f}, "
+                f"frame() each {each['median_us']:6.2f}"
+            )
+        print(line)
     ls = r["lockstep"]
     rates = ls["cycles_per_s"]
     print(f"lockstep, one process, two threads, {ls['cycles']} cycles, median of {ls['repeats']}:")

@@ -177,9 +177,10 @@ def test_profile_times_each_operation_where_it_runs_and_unwraps_after() -> None:
     from can_bridge.protocol import codec
     from can_bridge.trace import TraceWriter
 
-    before = (codec.Sender.encode, codec.Receiver.check, TraceWriter.frame)
+    before = (codec.Sender.encode, codec.Receiver.check, TraceWriter.frame, TraceWriter.__init__)
     r = loop_profile(0.3, 1)
-    assert (codec.Sender.encode, codec.Receiver.check, TraceWriter.frame) == before
+    after = (codec.Sender.encode, codec.Receiver.check, TraceWriter.frame, TraceWriter.__init__)
+    assert after == before
     for kind in ("untraced", "traced"):
         ops = r[kind]["us_per_cycle"]
         for node in ("bridge", "controller"):
@@ -187,6 +188,10 @@ def test_profile_times_each_operation_where_it_runs_and_unwraps_after() -> None:
             assert ops[node]["bus recv (incl. waiting) wall"] > 0
             assert ("trace calls wall" in ops[node]) == (kind == "traced")
         assert ops["bridge"]["FMU set + step + get wall"] > 0
+        if kind == "traced":  # the compiled writer's calls too (bound on the instance)
+            calls = r[kind]["calls_per_cycle"]
+            assert calls["bridge"]["trace calls"] >= 4  # sensor set, truth, command, decoded
+            assert calls["controller"]["trace calls"] >= 6  # 2 frames, 2 decoded, command, law
         assert ops["controller"]["control app step (law) wall"] > 0
         assert r[kind]["loop_cycles_per_s"] > 0
     assert r["traced"]["cpu_us_per_cycle"]["trace writer processes"] > 0

@@ -165,16 +165,16 @@ def print_realtime(runs: list[dict]) -> None:
                 f"    floor (cyclictest {base['command']}): p50 {base['p50_us']} µs, "
                 f"p99 {base['p99_us']} µs, p99.9 {base['p999_us']} µs, max {base['max_us']} µs"
             )
-        if "cyclictest_later_than_slack" in rt:
-            samples = base["samples"]
-            slack = rt["cyclictest_later_than_slack"]
-            print(
-                f"    the floor's own misses: {slack} of {samples} wake-ups "
-                f"({100 * slack / samples:.4f} %) later than a cycle's slack "
-                f"({rt['cyclictest_slack_us']} µs: the period less our latency p50), "
-                f"{rt['cyclictest_later_than_period']} later than the period; ours: "
-                f"{rt.get('deadline_misses')} of {rt.get('cycles')} cycles"
-            )
+            if "cyclictest_later_than_slack" in rt:
+                samples = base["samples"]
+                slack = rt["cyclictest_later_than_slack"]
+                print(
+                    f"    the floor's own misses: {slack} of {samples} wake-ups "
+                    f"({100 * slack / samples:.4f} %) later than a cycle's slack "
+                    f"({rt['cyclictest_slack_us']} µs: the period less our latency p50), "
+                    f"{rt['cyclictest_later_than_period']} later than the period; ours: "
+                    f"{rt.get('deadline_misses')} of {rt.get('cycles')} cycles"
+                )
         else:
             print(f"    floor: {base.get('skipped', 'not measured')}")
 

@@ -152,6 +152,14 @@ def test_the_realtime_section_counts_the_floors_own_misses_beside_ours(
     shown = capsys.readouterr().out
     assert "the floor's own misses: 10 of 1000 wake-ups (1.0000 %)" in shown
     assert "ours: 5 of 1000 cycles" in shown
+    assert "not measured" not in shown
+    del rt["cyclictest_later_than_slack"]  # a floor without the counts: its figures alone
+    bench_main.print_realtime([rt, {"cyclictest": {"skipped": "cyclictest not installed"}}])
+    shown = capsys.readouterr().out
+    assert "floor (cyclictest -i 1000)" in shown
+    assert "own misses" not in shown
+    assert "not measured" not in shown
+    assert "floor: cyclictest not installed" in shown
 
 
 def test_cyclictest_floor_runs_here_or_says_why() -> None:
